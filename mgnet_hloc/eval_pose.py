@@ -29,7 +29,7 @@ import pprint
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import cv2
 import numpy as np
@@ -50,12 +50,15 @@ from .geometry import (
 )
 from .io import open_h5, read_features
 from .match_features import confs as match_confs
-from .matcher import MGNetMatcher, normalized_correspondences
-from .nearest_neighbor import match_nearest_neighbor
-from .data.build import feature_cache_path
-from .data.scenes import load_strecha_scene, select_pairs
+from .matcher import mgnet_outputs, putative_matches
+from .nearest_neighbor import match_nearest_neighbor, matches0_to_pairs
+from .data import reconstruct
+from .data.build import feature_cache_path, read_manifest, resolve_strecha_scene
+from .data.scenes import load_colmap_scene, load_strecha_scene, select_pairs
 
 METHODS = ("NN-ratio", "NN-mutual", "MGNet", "MGNet+RANSAC")
+KEEP_SCORES = ("verification", "probability", "combined")
+SWEEP_THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95)
 THRESHOLDS = (5, 10, 20)
 PLOT_LINES = 400  # matches drawn per picture (a random subset)
 
@@ -66,11 +69,12 @@ confs = {
         "ransac_threshold_px": 1.0,
         "ransac_confidence": 0.99999,
         "inlier_threshold_px": 4.0,
-        "mgnet_threshold": None,  # keep score > this; None: MGNetMatcher's default (0.5)
+        "mgnet_threshold": None,  # keep score > this; None: the weights' keep_threshold
         # MGNet's input normalized with the true K, or with geometry.guess_intrinsics as
         # inside HLoc (which passes no intrinsics); the pose always uses the true K.
         "mgnet_intrinsics": "true",
         "num_plots": 3,
+        "sweep": False,  # also sweep the keep score and threshold (sweep_keep_rules)
         "seed": 0,
     },
 }
@@ -84,6 +88,10 @@ class PosedPair:
     K1: np.ndarray
     R: np.ndarray  # x1 = R x0 + t
     t: np.ndarray
+    # pixels -> normalized coordinates through each camera's own model (distortion
+    # included); None: K alone
+    normalize0: Optional[Callable] = None
+    normalize1: Optional[Callable] = None
 
 
 def pairs_from_strecha(scene_dir: Path, max_rotation_deg: float) -> list[PosedPair]:
@@ -95,6 +103,29 @@ def pairs_from_strecha(scene_dir: Path, max_rotation_deg: float) -> list[PosedPa
         R = v1.R @ v0.R.T
         pairs.append(PosedPair(v0.name, v1.name, v0.K, v1.K, R, v1.t - R @ v0.t))
     return pairs
+
+
+def pairs_from_colmap(model_dir: Path, image_dir: Path, max_rotation_deg: float,
+                      exclude: Sequence[str] = ()) -> list[PosedPair]:
+    """Pairs (i < j) of a COLMAP model's registered images within the rotation limit (and
+    sharing 3D points where the model has them), normalized through each camera's model."""
+    views, covisible = load_colmap_scene(model_dir, image_dir)
+    views = [v for v in views if v.name not in set(exclude)]
+    if covisible is not None:  # recount on the kept views
+        views, covisible = _kept_covisible(model_dir, image_dir, views)
+    pairs = []
+    for i, j in select_pairs(views, max_rotation_deg, covisible, 1 if covisible else 0):
+        v0, v1 = views[i], views[j]
+        R = v1.R @ v0.R.T
+        pairs.append(PosedPair(v0.name, v1.name, v0.K, v1.K, R, v1.t - R @ v0.t, v0.normalize, v1.normalize))
+    return pairs
+
+
+def _kept_covisible(model_dir, image_dir, kept):
+    views, covisible = load_colmap_scene(model_dir, image_dir)
+    index = {v.name: k for k, v in enumerate(views)}
+    ids = [index[v.name] for v in kept]
+    return kept, {(a, b): covisible[(ids[a], ids[b])] for a in range(len(ids)) for b in range(a + 1, len(ids))}
 
 
 def pairs_from_gt_file(path: Path) -> list[PosedPair]:
@@ -136,14 +167,25 @@ def _nn(desc0, desc1, model_conf: dict) -> np.ndarray:
                                   model_conf.get("do_mutual_check", True), model_conf.get("distance_threshold"))
 
 
+def undistorted_pixels(kpts: np.ndarray, K: np.ndarray, normalize) -> np.ndarray:
+    """Keypoints as a pinhole camera K would see them: K applied to the camera's own
+    normalization (the keypoints themselves when the camera has no distortion)."""
+    if normalize is None:
+        return kpts
+    x = normalize(kpts)
+    return x @ K[:2, :2].T + K[:2, 2]
+
+
 def evaluate_pair(pair: PosedPair, feats0: dict, feats1: dict, methods: Sequence[str],
                   model: Optional[torch.nn.Module], conf: dict) -> dict:
     """Per method: pose errors, kept / correct counts, time; plus the GT-inlier count."""
-    kpts0 = np.asarray(feats0["keypoints"], np.float64)
-    kpts1 = np.asarray(feats1["keypoints"], np.float64)
+    K0, K1 = np.asarray(pair.K0, np.float64), np.asarray(pair.K1, np.float64)
+    raw0 = np.asarray(feats0["keypoints"], np.float64)
+    raw1 = np.asarray(feats1["keypoints"], np.float64)
+    kpts0 = undistorted_pixels(raw0, K0, pair.normalize0)
+    kpts1 = undistorted_pixels(raw1, K1, pair.normalize1)
     desc0 = torch.from_numpy(np.asarray(feats0["descriptors"], np.float32))
     desc1 = torch.from_numpy(np.asarray(feats1["descriptors"], np.float32))
-    K0, K1 = np.asarray(pair.K0, np.float64), np.asarray(pair.K1, np.float64)
     ransac_threshold = conf["ransac_threshold_px"] / np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]])
 
     def is_inlier(matches):
@@ -161,28 +203,33 @@ def evaluate_pair(pair: PosedPair, feats0: dict, feats1: dict, methods: Sequence
             if model is None:
                 raise ValueError(f"Method {method} needs an MGNet model.")
             if mgnet_putative is None:  # NN + network once, timed into both MGNet methods
-                nn_conf = {k: MGNetMatcher.default_conf[k]
-                           for k in ("ratio_threshold", "distance_threshold", "do_mutual_check")}
-                matches = _nn(desc0, desc1, nn_conf).numpy()
-                device = next(model.parameters()).device
-                if conf["mgnet_intrinsics"] == "guessed":
+                matches0, side = putative_matches(desc0, desc1, model.conf)
+                matches = matches0_to_pairs(matches0)
+                side = {k: v[matches[:, 0]] for k, v in side.items()}
+                if conf["mgnet_intrinsics"] == "guessed":  # as inside HLoc: raw keypoints, guessed pinhole
                     net_K = [guess_intrinsics(*np.asarray(f["image_size"], np.float64)) for f in (feats0, feats1)]
+                    net_kpts = (raw0, raw1)
                 elif conf["mgnet_intrinsics"] == "true":
-                    net_K = [K0, K1]
+                    net_K, net_kpts = [K0, K1], (kpts0, kpts1)
                 else:
                     raise ValueError(f"mgnet_intrinsics must be 'true' or 'guessed', got {conf['mgnet_intrinsics']!r}")
-                corr = normalized_correspondences(
-                    torch.from_numpy(kpts0).to(device), torch.from_numpy(kpts1).to(device),
-                    torch.from_numpy(matches).to(device), torch.from_numpy(net_K[0]), torch.from_numpy(net_K[1]))
-                with torch.no_grad():
-                    out = model(corr[None])
+                out = mgnet_outputs(model, torch.from_numpy(net_kpts[0]), torch.from_numpy(net_kpts[1]),
+                                    matches, torch.from_numpy(net_K[0]), torch.from_numpy(net_K[1]), **side)
                 threshold = conf["mgnet_threshold"]
                 if threshold is None:
-                    threshold = MGNetMatcher.default_conf["threshold"]
-                keep = out["scores"][0].float().cpu().numpy() > threshold
-                E_pred = out["essential"][0].double().cpu().numpy()
+                    threshold = model.conf["keep_threshold"]
+                scores = out["scores"].float().cpu().numpy()
+                matches = matches.numpy()
+                keep = scores > threshold
+                E_pred = out["essential"].double().cpu().numpy()
                 mgnet_putative = (matches, keep, E_pred, time.perf_counter() - start)
                 result["mgnet_matches"] = (matches, keep)
+                result["mgnet_scores"] = {
+                    "verification": out["verification"].float().cpu().numpy(),
+                    "probability": out["probabilities"].float().cpu().numpy(),
+                    "correct": is_inlier(matches) if len(matches) else np.zeros(0, bool),
+                    "matches": matches, "kpts0": kpts0, "kpts1": kpts1,
+                }
                 start = time.perf_counter()
             matches, keep, E_net, extra_time = mgnet_putative
             kept = matches[keep]
@@ -207,6 +254,73 @@ def evaluate_pair(pair: PosedPair, feats0: dict, feats1: dict, methods: Sequence
             "kept": int(len(kept)), "correct": int(correct.sum()), "time": elapsed,
         }
     return result
+
+
+def sweep_keep_rules(results: list[dict], pairs: list[PosedPair], conf: dict,
+                     thresholds: Sequence[float] = SWEEP_THRESHOLDS) -> dict:
+    """For each keep score and threshold: precision and recall of the kept matches (over
+    the GT inliers among all nearest neighbours, as in the table) and AUC@5/10/20 of the
+    pose from RANSAC on them."""
+    cv2.setRNGSeed(conf["seed"])
+    sweep = {}
+    for rule in KEEP_SCORES:
+        rows = []
+        for threshold in thresholds:
+            errors, tp, kept_total = [], 0, 0
+            for result, pair in zip(results, pairs):
+                s = result["mgnet_scores"]
+                score = {"verification": s["verification"], "probability": s["probability"],
+                         "combined": np.sqrt(s["verification"] * s["probability"])}[rule]
+                keep = score > threshold
+                kept = s["matches"][keep]
+                tp += int((keep & s["correct"]).sum())
+                kept_total += int(keep.sum())
+                K0, K1 = np.asarray(pair.K0, np.float64), np.asarray(pair.K1, np.float64)
+                x0 = normalize_keypoints(s["kpts0"][kept[:, 0]], K0)
+                x1 = normalize_keypoints(s["kpts1"][kept[:, 1]], K1)
+                focal = np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]])
+                estimate = estimate_pose_ransac(x0, x1, conf["ransac_threshold_px"] / focal, conf["ransac_confidence"])
+                errors.append(np.inf if estimate is None else max(relative_pose_error(*estimate[:2], pair.R, pair.t)))
+            gt = sum(r["gt_inliers"] for r in results)
+            rows.append({"threshold": threshold, "precision": tp / max(kept_total, 1), "recall": tp / max(gt, 1),
+                         **{f"AUC{t}": a for t, a in zip(THRESHOLDS, pose_auc(errors, THRESHOLDS))}})
+        sweep[rule] = rows
+    return sweep
+
+
+def plot_sweep(path: Path, sweeps: dict[str, dict]) -> None:
+    """Precision against recall, and RANSAC AUC@5 against the threshold, per keep score
+    and evaluated set."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(11, 4.2))
+    for k, (name, sweep) in enumerate(sweeps.items()):
+        for rule, style in zip(KEEP_SCORES, ("-", "--", ":")):
+            rows = sweep[rule]
+            ax0.plot([r["recall"] for r in rows], [r["precision"] for r in rows], style, marker=".",
+                     color=f"C{k}", label=f"{name} {rule}")
+            ax1.plot([r["threshold"] for r in rows], [r["AUC5"] for r in rows], style, marker=".",
+                     color=f"C{k}", label=f"{name} {rule}")
+    ax0.set_xlabel("recall of GT inliers"); ax0.set_ylabel("precision of kept matches"); ax0.grid(alpha=0.3)
+    ax1.set_xlabel("keep threshold"); ax1.set_ylabel("AUC@5 (RANSAC on kept matches)"); ax1.grid(alpha=0.3)
+    ax1.legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def format_sweep(name: str, sweep: dict) -> str:
+    lines = [f"{name}: keep rule sweep (precision / recall / AUC@5 after RANSAC)",
+             "| threshold | " + " | ".join(KEEP_SCORES) + " |", "|---" * (len(KEEP_SCORES) + 1) + "|"]
+    for k, threshold in enumerate(sweep[KEEP_SCORES[0]]):
+        cells = [f"{sweep[r][k]['precision']:.3f} / {sweep[r][k]['recall']:.3f} / {sweep[r][k]['AUC5']:.3f}"
+                 for r in KEEP_SCORES]
+        lines.append(f"| {threshold['threshold']:.2f} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def summarize(results: list[dict], methods: Sequence[str]) -> dict:
@@ -297,12 +411,12 @@ def evaluate_set(name: str, pairs: list[PosedPair], image_dir: Path, output: Pat
     for pair in tqdm(pairs, desc=name):
         results.append(evaluate_pair(pair, cache[pair.name0], cache[pair.name1], methods, model, conf))
     table = summarize(results, methods)
+    sweep = sweep_keep_rules(results, pairs, conf) if conf["sweep"] and any(m.startswith("MGNet") for m in methods) else None
     if any(m.startswith("MGNet") for m in methods):
         for pair, result in list(zip(pairs, results))[: conf["num_plots"]]:
             matches, keep = result["mgnet_matches"]
             k0, k1 = cache[pair.name0]["keypoints"], cache[pair.name1]["keypoints"]
-            correct = pixel_epipolar_distance(k0[matches[:, 0]], k1[matches[:, 1]], pair.K0, pair.K1, pair.R,
-                                              pair.t) < conf["inlier_threshold_px"]
+            correct = result["mgnet_scores"]["correct"]
             title = (f"{name}: {pair.name0} - {pair.name1} ({min(len(matches), PLOT_LINES)} lines shown)\nMGNet keeps {keep.sum()} of "
                      f"{len(matches)} mutual NN ({(keep & correct).sum()} correct: green, {(keep & ~correct).sum()} "
                      f"wrong: red),\nrejects {(~keep & correct).sum()} correct (yellow), {(~keep & ~correct).sum()} wrong (blue)")
@@ -311,7 +425,11 @@ def evaluate_set(name: str, pairs: list[PosedPair], image_dir: Path, output: Pat
                          extract_features.read_image(image_dir / pair.name1), k0, k1, matches, keep, correct, title)
     for r in results:
         r.pop("mgnet_matches", None)
-    return {"name": name, "num_pairs": len(pairs), "table": table, "pairs": results}
+        r.pop("mgnet_scores", None)
+    evaluation = {"name": name, "num_pairs": len(pairs), "table": table, "pairs": results}
+    if sweep is not None:
+        evaluation["sweep"] = sweep
+    return evaluation
 
 
 def main(
@@ -322,16 +440,27 @@ def main(
     weights: Optional[str] = "default",
     methods: Sequence[str] = METHODS,
     conf: Optional[dict] = None,
+    colmap: Sequence[tuple[Path, Path]] = (),
+    manifest: Optional[Path] = None,
+    root: Optional[Path] = None,
 ) -> list[dict]:
-    """Evaluate on each Strecha scene and / or the pairs file; print and save the tables
-    (output/results.json, pictures in output/plots)."""
+    """Evaluate on each Strecha scene, COLMAP (model, images) pair, pairs file and the
+    sources of a data manifest (mgnet_hloc.data.build.read_manifest); print per-scene and
+    mean tables and save them (output/results.json, pictures in output/plots)."""
     conf = {**confs["default"], **(conf or {})}
     logger.info(f"Relative-pose evaluation with configuration:\n{pprint.pformat(conf)}")
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         raise ValueError(f"Unknown methods {unknown}; known: {list(METHODS)}")
-    if not strecha and pairs_file is None:
-        raise ValueError("Nothing to evaluate: give Strecha scenes and/or a pairs file with an image folder.")
+    sources = [(Path(scene).name, "strecha", Path(scene), None, ()) for scene in strecha]
+    sources += [(Path(m).resolve().parent.name, "colmap", Path(m), Path(i), ()) for m, i in colmap]
+    for source in read_manifest(manifest, root) if manifest is not None else []:
+        path = Path(source["path"])
+        sources.append((source.get("name", path.name), source["kind"], path, source.get("images"),
+                        source.get("exclude", ())))
+    if not sources and pairs_file is None:
+        raise ValueError("Nothing to evaluate: give Strecha scenes, COLMAP models, a manifest or a pairs file "
+                         "with an image folder.")
     if pairs_file is not None and image_dir is None:
         raise ValueError("A pairs file needs its image folder (image_dir).")
     output = Path(output)
@@ -342,16 +471,33 @@ def main(
 
         model = load_model(weights)
     evaluations = []
-    for scene in strecha:
-        scene = Path(scene)
-        pairs = pairs_from_strecha(scene, conf["max_rotation_deg"])
-        evaluations.append(evaluate_set(scene.name, pairs, scene / "images", output, methods, model, conf))
+    for name, kind, path, images, exclude in sources:
+        if kind == "strecha":
+            scene = resolve_strecha_scene(path)
+            pairs = pairs_from_strecha(scene, conf["max_rotation_deg"])
+            pairs = [p for p in pairs if p.name0 not in exclude and p.name1 not in exclude]
+            images = scene / "images"
+        else:
+            if kind == "photos":
+                images, path = path, reconstruct.main(path, output / f"{name}-reconstruction")
+            pairs = pairs_from_colmap(path, images, conf["max_rotation_deg"], exclude)
+        evaluations.append(evaluate_set(name, pairs, images, output, methods, model, conf))
     if pairs_file is not None:
         pairs = pairs_from_gt_file(pairs_file)
         evaluations.append(evaluate_set(Path(pairs_file).stem, pairs, Path(image_dir), output, methods, model, conf))
     for evaluation in evaluations:
         print(format_table(evaluation["name"], evaluation["num_pairs"], evaluation["table"]))
-    report = {"conf": conf, "weights": str(weights), "evaluations": evaluations}
+    mean = None
+    if len(evaluations) > 1:
+        mean = {m: {k: np.mean([e["table"][m][k] for e in evaluations], axis=0).tolist()
+                    for k in evaluations[0]["table"][m]} for m in evaluations[0]["table"]}
+        print(format_table(f"mean over {len(evaluations)} sets", sum(e["num_pairs"] for e in evaluations), mean))
+    sweeps = {e["name"]: e["sweep"] for e in evaluations if "sweep" in e}
+    if sweeps:
+        for name, sweep in sweeps.items():
+            print(format_sweep(name, sweep))
+        plot_sweep(output / "keep_rule_sweep.png", sweeps)
+    report = {"conf": conf, "weights": str(weights), "evaluations": evaluations, "mean": mean}
     tmp = output / "results.json.tmp"
     tmp.write_text(json.dumps(report, indent=1, default=float))
     tmp.replace(output / "results.json")
@@ -362,6 +508,11 @@ def main(
 def _parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--strecha", nargs="*", type=Path, default=[], help="Strecha-format scene directories")
+    parser.add_argument("--colmap", type=Path, action="append", default=[], help="COLMAP model folder (repeatable)")
+    parser.add_argument("--images", type=Path, action="append", default=[], help="the images of each --colmap model")
+    parser.add_argument("--manifest", type=Path, help="data manifest of scenes to evaluate (configs/data-val.json)")
+    parser.add_argument("--root", type=Path, help="folder that the manifest's relative paths start from")
+    parser.add_argument("--sweep", action="store_true", help="sweep MGNet's keep score and threshold (plot + table)")
     parser.add_argument("--pairs", type=Path, help="SuperGlue pairs_with_gt file")
     parser.add_argument("--image_dir", type=Path, help="images of the pairs file")
     parser.add_argument("--output", type=Path, required=True)
@@ -380,5 +531,10 @@ if __name__ == "__main__":
     overrides = {k: v for k, v in (("max_rotation_deg", args.max_rotation_deg), ("num_plots", args.num_plots),
                                    ("mgnet_threshold", args.mgnet_threshold),
                                    ("mgnet_intrinsics", args.mgnet_intrinsics)) if v is not None}
+    if args.sweep:
+        overrides["sweep"] = True
+    if len(args.colmap) != len(args.images):
+        raise SystemExit(f"--colmap given {len(args.colmap)} times but --images {len(args.images)} times")
     main(args.output, args.strecha, args.pairs, args.image_dir,
-         None if args.weights.lower() == "none" else args.weights, args.methods, overrides)
+         None if args.weights.lower() == "none" else args.weights, args.methods, overrides,
+         list(zip(args.colmap, args.images)), args.manifest, args.root)

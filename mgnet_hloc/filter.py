@@ -5,7 +5,7 @@ import numpy as np
 import torch
 
 from .checkpoint import load_model
-from .matcher import MGNetMatcher, intrinsics_or_guess, score_matches
+from .matcher import intrinsics_or_guess, score_matches
 
 _default_models: dict = {}
 
@@ -20,14 +20,20 @@ def filter_matches(
     threshold: float | None = None,
     image_size0=None,
     image_size1=None,
+    ratio: np.ndarray | None = None,
+    mutual: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Score matches with MGNet and say which to keep.
 
     kpts0 (N0, 2), kpts1 (N1, 2): keypoints in pixels (HLoc's convention, pixel centers at
     integers); matches (M, 2): index pairs into them; K0, K1: 3x3 intrinsics, or None to
     use the pinhole guessed from image_size0/1 (w, h). model: an MGNet (default: the
-    package's weights, loaded once); threshold: keep score > threshold (default 0.5, as
-    MGNetMatcher). Returns keep (M,) bool and scores (M,) float32 in [0, 1].
+    package's weights, loaded once); threshold: keep score > threshold (default: the
+    weights' keep_threshold, as MGNetMatcher). ratio, mutual (M,): the side information
+    of each match, for weights that take it (model.conf["side_information"]; mgnet_hloc.nearest_neighbor.
+    nearest_neighbors_with_side_information computes both). The matches should be of the
+    kind the weights were trained on (model.conf["input_matches"]: mutual or all nearest
+    neighbours). Returns keep (M,) bool and scores (M,) float32 in [0, 1].
     """
     kpts0 = np.asarray(kpts0, np.float64).reshape(-1, 2)
     kpts1 = np.asarray(kpts1, np.float64).reshape(-1, 2)
@@ -38,16 +44,23 @@ def filter_matches(
         raise ValueError(
             f"matches index outside the keypoints ({len(kpts0)} and {len(kpts1)} keypoints)."
         )
-    if threshold is None:
-        threshold = MGNetMatcher.default_conf["threshold"]
     if model is None:
         if "default" not in _default_models:
             _default_models["default"] = load_model("default")
         model = _default_models["default"]
+    if threshold is None:
+        threshold = model.conf["keep_threshold"]
     if len(matches) == 0:
         return np.zeros(0, bool), np.zeros(0, np.float32)
+    side = {}
+    for name, values in (("ratio", ratio), ("mutual", mutual)):
+        if values is not None:
+            values = np.asarray(values, np.float32).reshape(-1)
+            if len(values) != len(matches):
+                raise ValueError(f"{name} has {len(values)} values for {len(matches)} matches.")
+            side[name] = torch.from_numpy(values)
     scores = score_matches(
         model, torch.from_numpy(kpts0), torch.from_numpy(kpts1), torch.from_numpy(matches),
-        intrinsics_or_guess(K0, image_size0), intrinsics_or_guess(K1, image_size1),
+        intrinsics_or_guess(K0, image_size0), intrinsics_or_guess(K1, image_size1), **side,
     ).float().cpu().numpy()
     return scores > threshold, scores

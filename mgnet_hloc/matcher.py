@@ -25,7 +25,8 @@ from torch import nn
 
 from .checkpoint import load_model
 from .geometry import guess_intrinsics
-from .nearest_neighbor import nearest_neighbor_matches0
+from .model import model_input
+from .nearest_neighbor import nearest_neighbor_matches0, nearest_neighbors_with_side_information
 
 
 def intrinsics_or_guess(K, image_size) -> torch.Tensor:
@@ -53,11 +54,42 @@ def normalized_correspondences(kpts0, kpts1, matches, K0, K1) -> torch.Tensor:
 
 
 @torch.no_grad()
-def score_matches(model: nn.Module, kpts0, kpts1, matches, K0, K1) -> torch.Tensor:
-    """MGNet's score (M,) in [0, 1] of each match (M, 2), on the model's device."""
+def mgnet_outputs(model: nn.Module, kpts0, kpts1, matches, K0, K1, **side) -> dict[str, torch.Tensor]:
+    """MGNet on one pair: pixel keypoints (N0, 2), (N1, 2), matches (M, 2), 3x3 K0, K1 and
+    the (M,) side information the weights take (model.conf["side_information"]) -> the
+    network's outputs without the batch axis (scores (M,), essential (3, 3), ...), on the
+    model's device."""
     device = next(model.parameters()).device
     corr = normalized_correspondences(kpts0.to(device), kpts1.to(device), matches.to(device), K0, K1)
-    return model(corr[None])["scores"][0]
+    names = model.conf["side_information"]
+    inputs = model_input(corr, names, **{k: side.get(k) for k in names})
+    out = model(inputs[None])
+    return {k: v[0] for k, v in out.items() if torch.is_tensor(v)}
+
+
+def score_matches(model: nn.Module, kpts0, kpts1, matches, K0, K1, **side) -> torch.Tensor:
+    """MGNet's score (M,) in [0, 1] of each match (M, 2) (see mgnet_outputs)."""
+    return mgnet_outputs(model, kpts0, kpts1, matches, K0, K1, **side)["scores"]
+
+
+def putative_matches(desc0: torch.Tensor, desc1: torch.Tensor, model_conf: dict, ratio_threshold=None,
+                     distance_threshold=None) -> tuple[torch.Tensor, dict]:
+    """Nearest-neighbour matches0 (N0,) of (D, N0) and (D, N1) descriptors as the weights
+    expect them (model_conf["input_matches"]: "mutual" or "all" nearest neighbours), after
+    HLoc's optional ratio and distance tests, and their side information {name: (N0,)}."""
+    mutual_check = model_conf["input_matches"] == "mutual"
+    if not model_conf["side_information"]:
+        matches0, _ = nearest_neighbor_matches0(desc0, desc1, ratio_threshold, mutual_check, distance_threshold)
+        return matches0, {}
+    nn_index, ratio, mutual = nearest_neighbors_with_side_information(desc0, desc1)
+    keep = mutual.clone() if mutual_check else torch.ones_like(mutual)
+    if ratio_threshold:
+        keep &= ratio <= ratio_threshold
+    if distance_threshold and desc1.shape[-1]:
+        sim = (desc0.float() * desc1.float().to(desc0.device)[:, nn_index]).sum(0)
+        keep &= 2 * (1 - sim) <= distance_threshold**2
+    matches0 = torch.where(keep, nn_index, nn_index.new_tensor(-1))
+    return matches0, {"ratio": ratio, "mutual": mutual.float()}
 
 
 class MGNetMatcher(nn.Module):
@@ -68,8 +100,10 @@ class MGNetMatcher(nn.Module):
 
     default_conf = {
         "weights": "default",  # "default", a checkpoint path, or None (untrained)
-        "threshold": 0.5,  # keep a match when MGNet's score > threshold
-        "do_mutual_check": True,  # nearest-neighbour options, HLoc's names
+        "threshold": None,  # keep a match when MGNet's score > threshold (None: the weights' keep_threshold)
+        # nearest-neighbour options, HLoc's names; do_mutual_check None: as the weights
+        # expect (their conf's "input_matches"); a value that contradicts them is an error
+        "do_mutual_check": None,
         "ratio_threshold": None,
         "distance_threshold": None,
         "device": None,  # None: CUDA when available, else CPU
@@ -83,14 +117,20 @@ class MGNetMatcher(nn.Module):
             raise ValueError(f"Unknown MGNetMatcher options {unknown}; known: {sorted(self.default_conf)}.")
         self.conf = {**self.default_conf, **conf}
         self.model = load_model(self.conf["weights"], self.conf["device"])
+        if self.conf["threshold"] is None:
+            self.conf["threshold"] = self.model.conf["keep_threshold"]
+        expected = self.model.conf["input_matches"] == "mutual"
+        if self.conf["do_mutual_check"] is not None and bool(self.conf["do_mutual_check"]) != expected:
+            raise ValueError(
+                f"MGNet weights {self.conf['weights']!r} were trained on {self.model.conf['input_matches']} "
+                f"nearest-neighbour matches; do_mutual_check={self.conf['do_mutual_check']} would feed them "
+                "another kind. Leave do_mutual_check unset (None).")
 
-    def putative_matches(self, desc0: torch.Tensor, desc1: torch.Tensor) -> torch.Tensor:
-        """(N0,) NN matches0 of (D, N0) and (D, N1) descriptors with the conf's settings."""
-        matches0, _ = nearest_neighbor_matches0(
-            desc0, desc1, self.conf["ratio_threshold"], self.conf["do_mutual_check"],
-            self.conf["distance_threshold"],
-        )
-        return matches0
+    def putative_matches(self, desc0: torch.Tensor, desc1: torch.Tensor) -> tuple[torch.Tensor, dict]:
+        """(N0,) NN matches0 of (D, N0) and (D, N1) descriptors as the weights expect them,
+        and their side information."""
+        return putative_matches(desc0, desc1, self.model.conf, self.conf["ratio_threshold"],
+                                self.conf["distance_threshold"])
 
     @torch.no_grad()
     def forward(self, data: dict) -> dict[str, torch.Tensor]:
@@ -98,7 +138,7 @@ class MGNetMatcher(nn.Module):
             raise ValueError("MGNetMatcher matches one pair at a time (batch size 1).")
         device = next(self.model.parameters()).device
         kpts0, kpts1 = data["keypoints0"][0].to(device), data["keypoints1"][0].to(device)
-        matches0 = self.putative_matches(data["descriptors0"][0].to(device), data["descriptors1"][0].to(device))
+        matches0, side = self.putative_matches(data["descriptors0"][0].to(device), data["descriptors1"][0].to(device))
         K0, K1 = (
             intrinsics_or_guess(
                 data[f"intrinsics{i}"][0] if f"intrinsics{i}" in data else None,
@@ -108,7 +148,7 @@ class MGNetMatcher(nn.Module):
         )
         idx0 = torch.nonzero(matches0 > -1)[:, 0]
         pairs = torch.stack([idx0, matches0[idx0]], -1)
-        scores = score_matches(self.model, kpts0, kpts1, pairs, K0, K1)
+        scores = score_matches(self.model, kpts0, kpts1, pairs, K0, K1, **{k: v[idx0] for k, v in side.items()})
         keep = scores > self.conf["threshold"]
         out_matches = torch.full_like(matches0, -1)
         out_matches[idx0[keep]] = matches0[idx0[keep]]

@@ -27,9 +27,12 @@ Decisions the paper leaves open (see ../shared/docs/model.md), and why:
 - Verification gives a soft score: scores = exp(-ln 2 * d / tau), d the squared symmetric
   epipolar distance to the estimated E, tau = `verification_threshold` (1e-4, the
   ground-truth label threshold). score > 0.5 is exactly the paper's hard decision d < tau,
-  and HLoc gets the per-match score it stores as matching_scores0.
-- N < 8 (E undetermined): "essential" is zero and the scores fall back to iteration 2's
-  inlier probability sigmoid(P_g^2). N < k: each node takes all N nodes as neighbours.
+  and HLoc gets the per-match score it stores as matching_scores0. Which score keeps a
+  match (this verification, the inlier probability, or their geometric mean) and at which
+  threshold is part of the conf ("keep_score", "keep_threshold"), decided on real
+  validation pairs (mgnet_hloc.eval_pose --sweep).
+- N < 8 (E undetermined): "essential" is zero and every score falls back to iteration
+  2's inlier probability sigmoid(P_g^2). N < k: each node takes all N nodes as neighbours.
   N = 0: empty outputs.
 """
 from __future__ import annotations
@@ -61,10 +64,34 @@ default_conf = {
     "implementation": "fast",
     "verification_threshold": 1e-4,
     "norm_eps": 1e-3,
+    # Per-correspondence inputs after the 4 coordinates, in this order (SIDE_INFORMATION):
+    # "ratio", the nearest / second-nearest descriptor distance, and "mutual", 1 for a
+    # mutual nearest neighbour (informative only when the input is not mutual-only).
+    "side_information": (),
+    # The putative matches the weights were trained on, which the matcher builds for them:
+    # "mutual" or "all" nearest neighbours (no effect on the network itself).
+    "input_matches": "mutual",
+    # What "scores" is, the number a match is kept by (score > keep_threshold):
+    # "verification" the soft epipolar check against the estimated E, "probability" the
+    # network's inlier probability sigmoid(P_g^2), "combined" their geometric mean.
+    "keep_score": "verification",
+    "keep_threshold": 0.5,
 }
+KEEP_SCORES = ("verification", "probability", "combined")
 
 GLOBAL_GRAPHS = ("gcn", "gaa", "gaia", "gsda")
 LOCAL_GRAPHS = ("implicit", "explicit")
+SIDE_INFORMATION = ("ratio", "mutual")
+
+
+def model_input(correspondences: torch.Tensor, side_information=(), **side: torch.Tensor) -> torch.Tensor:
+    """(..., N, 4) normalized correspondences and the named side inputs (..., N) ->
+    (..., N, 4 + len(side_information)), the input of an MGNet with that conf."""
+    missing = [name for name in side_information if side.get(name) is None]
+    if missing:
+        raise ValueError(f"these MGNet weights need the side information {missing} of every correspondence")
+    channels = [side[name].to(correspondences)[..., None] for name in side_information]
+    return torch.cat([correspondences, *channels], -1)
 
 
 def context_norm(x: torch.Tensor, eps: float) -> torch.Tensor:
@@ -332,28 +359,44 @@ class MGNet(nn.Module):
             raise ValueError(f"local_graphs must be a sequence of {LOCAL_GRAPHS}, not {conf['local_graphs']!r}")
         if conf["implementation"] not in ("fast", "plain"):
             raise ValueError(f"implementation must be 'fast' or 'plain', not {conf['implementation']!r}")
+        conf["side_information"] = tuple(conf["side_information"])
+        if conf["keep_score"] not in KEEP_SCORES:
+            raise ValueError(f"keep_score must be one of {KEEP_SCORES}, not {conf['keep_score']!r}")
+        if conf["input_matches"] not in ("mutual", "all"):
+            raise ValueError(f"input_matches must be 'mutual' or 'all', not {conf['input_matches']!r}")
+        if any(name not in SIDE_INFORMATION for name in conf["side_information"]) or len(
+                set(conf["side_information"])) != len(conf["side_information"]):
+            raise ValueError(f"side_information must hold distinct names of {SIDE_INFORMATION}, "
+                             f"not {conf['side_information']!r}")
         n_it = conf["iterations"]
-        # Iteration i > 1 sees C and relu(tanh(P_g)) of the previous iteration; the last
-        # iteration's global head also predicts the eight-point weights.
+        self.input_channels = 4 + len(conf["side_information"])
+        # Iteration i > 1 sees the input and relu(tanh(P_g)) of the previous iteration; the
+        # last iteration's global head also predicts the eight-point weights.
         self.iterations = nn.ModuleList(
-            Iteration(conf, 4 if i == 0 else 5, 2 if i == n_it - 1 else 1) for i in range(n_it)
+            Iteration(conf, self.input_channels + (i > 0), 2 if i == n_it - 1 else 1) for i in range(n_it)
         )
 
     def forward(self, correspondences: torch.Tensor) -> dict[str, torch.Tensor | list]:
-        """correspondences (B, N, 4) normalized (x0, y0, x1, y1) -> dict with
-        scores (B, N) in [0, 1], logits [P_l^1, P_g^1, P_l^2, P_g^2] each (B, N),
-        essential (B, 3, 3), probabilities (B, N) = sigmoid(P_g^2),
-        epipolar_distance (B, N) to the estimated E."""
-        corr = correspondences
-        b, n, _ = corr.shape
+        """correspondences (B, N, 4 + s): normalized (x0, y0, x1, y1), then the conf's
+        side information (`model_input`) -> dict with scores (B, N) in [0, 1] (the
+        conf's keep_score), logits [P_l^1, P_g^1, P_l^2, P_g^2] each (B, N), essential
+        (B, 3, 3), probabilities (B, N) = sigmoid(P_g^2), verification (B, N) and
+        epipolar_distance (B, N) to the estimated E. Under autocast the eight-point solve
+        and the verification run in float32."""
+        b, n, c = correspondences.shape
+        if c != self.input_channels:
+            raise ValueError(f"MGNet with side information {self.conf['side_information']} takes "
+                             f"(B, N, {self.input_channels}) inputs, got {tuple(correspondences.shape)}")
+        inputs = correspondences
+        corr = correspondences[..., :4]
         if n == 0:
             empty = corr.new_zeros(b, 0)
             return {
-                "scores": empty, "probabilities": empty, "epipolar_distance": empty,
+                "scores": empty, "probabilities": empty, "verification": empty, "epipolar_distance": empty,
                 "logits": [empty] * (2 * len(self.iterations)),
                 "essential": corr.new_zeros(b, 3, 3),
             }
-        x = corr.transpose(1, 2)  # (B, 4, N)
+        x = inputs.transpose(1, 2)  # (B, 4 + s, N)
         logits = []
         for i, iteration in enumerate(self.iterations):
             local_logits, global_out = iteration(x)
@@ -361,19 +404,25 @@ class MGNet(nn.Module):
             logits += [local_logits, global_logits]
             if i < len(self.iterations) - 1:
                 prior = torch.relu(torch.tanh(global_logits)).detach()
-                x = torch.cat([corr.transpose(1, 2), prior[:, None]], 1)  # (B, 5, N)
-        probabilities = torch.sigmoid(global_logits)
+                x = torch.cat([inputs.transpose(1, 2), prior[:, None].to(inputs)], 1)  # (B, 5 + s, N)
+        logits = [lg.float() for lg in logits]
+        probabilities = torch.sigmoid(logits[-1])
         if n < 8:
             return {
-                "scores": probabilities, "probabilities": probabilities,
+                "scores": probabilities, "probabilities": probabilities, "verification": probabilities,
                 "epipolar_distance": corr.new_full((b, n), float("inf")), "logits": logits,
                 "essential": corr.new_zeros(b, 3, 3),
             }
-        weights = probabilities * torch.exp(global_out[:, 1].clamp(max=10.0))
-        essential = weighted_eight_point(corr, weights)
-        distance = symmetric_epipolar_distance(corr[..., :2], corr[..., 2:], essential)
-        scores = torch.exp(-math.log(2) * distance / self.conf["verification_threshold"])
+        with torch.autocast(corr.device.type, enabled=False):
+            corr = corr.float()
+            weights = probabilities * torch.exp(global_out[:, 1].float().clamp(max=10.0))
+            essential = weighted_eight_point(corr, weights)
+            distance = symmetric_epipolar_distance(corr[..., :2], corr[..., 2:], essential)
+            verification = torch.exp(-math.log(2) * distance / self.conf["verification_threshold"])
+        scores = {"verification": verification, "probability": probabilities,
+                  "combined": torch.sqrt(verification * probabilities)}[self.conf["keep_score"]]
         return {
-            "scores": scores, "probabilities": probabilities, "epipolar_distance": distance,
+            "scores": scores, "probabilities": probabilities, "verification": verification,
+            "epipolar_distance": distance,
             "logits": logits, "essential": essential,
         }

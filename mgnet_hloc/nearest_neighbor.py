@@ -61,6 +61,29 @@ def nearest_neighbor_matches0(
     return matches0, scores0
 
 
+def nearest_neighbors_with_side_information(
+    desc0: torch.Tensor, desc1: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """For each of the (D, N0) descriptors of image 0, against (D, N1) of image 1: the
+    index (N0,) of its nearest neighbour, Lowe's ratio (N0,) of the distances to the nearest
+    and the second-nearest (0 when image 1 has a single descriptor) and whether the match
+    is mutual (N0,) bool; one similarity matrix, on the descriptors' device."""
+    n0, n1 = desc0.shape[-1], desc1.shape[-1]
+    if n0 == 0 or n1 == 0:
+        empty = torch.zeros(0, device=desc0.device)
+        return empty.long(), empty, empty.bool()
+    sim = desc0.float().T @ desc1.float().to(desc0.device)  # (N0, N1)
+    top = sim.topk(min(2, n1), dim=1)
+    nn = top.indices[:, 0]
+    if n1 > 1:
+        dist = (2 * (1 - top.values)).clamp(min=0).sqrt()
+        ratio = dist[:, 0] / dist[:, 1].clamp(min=1e-10)
+    else:
+        ratio = torch.zeros(n0, device=desc0.device)
+    mutual = sim.argmax(dim=0)[nn] == torch.arange(n0, device=desc0.device)
+    return nn, ratio, mutual
+
+
 def matches0_to_pairs(matches0) -> np.ndarray | torch.Tensor:
     """(N0,) matches0 -> (M, 2) index pairs (i, matches0[i]) where matches0[i] > -1."""
     if isinstance(matches0, torch.Tensor):

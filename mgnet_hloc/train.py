@@ -5,8 +5,11 @@
 
 `--data` takes "synthetic" (the unlimited generator) or OANet-layout HDF5 files (the
 YFCC100M / SUN3D dumps of OANet, CLNet and U-Match, or files written by
-`python -m mgnet_hloc.data.build`). The output folder holds last.pt (resumed from when
-present), best.pt (best validation mAP@5), log.jsonl and loss_curve.png.
+`python -m mgnet_hloc.data.build`). `--val` files are real pairs, each validated twice: with
+their true intrinsics and with the guessed pinhole (as inside HLoc). The output folder holds
+last.pt (resumed from when present), best.pt, log.jsonl and loss_curve.png. best.pt is
+chosen by the mean AUC@5 of the pose from RANSAC on the kept matches over the real
+validation sets (synthetic mAP@5 when there are none).
 """
 from __future__ import annotations
 
@@ -26,9 +29,9 @@ from .checkpoint import default_device, read_checkpoint, save_checkpoint
 from .data import INLIER_THRESHOLD, PairCollator
 from .data.oanet import OANetDataset, confs as oanet_confs
 from .data.synthetic import SyntheticValidationSet, sample_pair, pair_rng
-from .geometry import pose_auc, pose_map, recover_pose, relative_pose_error
+from .geometry import estimate_pose_ransac, pose_auc, pose_map, recover_pose, relative_pose_error
 from .losses import mgnet_loss
-from .model import MGNet
+from .model import MGNet, model_input
 
 # The paper's recipe (Implementation Details): also the GPU preset.
 default_conf = {
@@ -41,11 +44,23 @@ default_conf = {
     "decay_every": 20_000,  # then lr x decay_factor every decay_every steps
     "decay_factor": 0.4,
     "max_steps": 500_000,
+    # "step": x decay_factor every decay_every steps after the warm-up (the paper); "plateau":
+    # x decay_factor only after `patience` validations without a better selection score.
+    "schedule": "step",
+    "patience": 2,
     "geometric_loss_start": 20_000,  # OANet / CLNet start L_e once the classifier is sane
     "data_weights": None,  # sampling weight per --data source (default: equal)
     # Which matches of an OANet-layout file to train on: "mutual" nearest neighbours (what
     # mgnet_hloc's matcher feeds MGNet) or "all" nearest neighbours (OANet's input).
     "file_input": "mutual",
+    # share of file items normalized with the guessed pinhole (HLoc passes no intrinsics)
+    "guessed_intrinsics_probability": 0.0,
+    # "bf16": forward and backward under bfloat16 autocast (eight-point, verification and
+    # loss in float32); "fp32": plain float32
+    "precision": "fp32",
+    # a checkpoint to start from (fine-tuning); input channels it lacks start at zero
+    "init_weights": None,
+    "ransac_threshold_px": 1.0,  # validation: RANSAC on the kept matches
     "validation_every": 5_000,
     "validation_pairs": 200,  # fixed synthetic pairs, plus every --val file
     "checkpoint_every": 1_000,
@@ -55,11 +70,54 @@ default_conf = {
 }
 
 
-def lr_factor(step: int, conf: dict) -> float:
-    """Linear warm-up to 1, then x decay_factor every decay_every steps."""
+def lr_factor(step: int, conf: dict, decays: int = 0) -> float:
+    """Linear warm-up to 1, then x decay_factor every decay_every steps ("step"), or
+    x decay_factor per decay that validation called for ("plateau")."""
     if step < conf["warmup_steps"]:
         return (step + 1) / conf["warmup_steps"]
+    if conf.get("schedule") == "plateau":
+        return conf["decay_factor"] ** decays
     return conf["decay_factor"] ** ((step - conf["warmup_steps"]) // conf["decay_every"])
+
+
+def load_initial_weights(model: MGNet, path: Path) -> None:
+    """Weights of a checkpoint into `model`; perceptron inputs that the checkpoint lacks
+    (side information, inserted before iteration 2's prior channel) start at zero."""
+    state = read_checkpoint(path)["state_dict"]
+    own = model.state_dict()
+    for key, value in state.items():
+        if key not in own:
+            raise ValueError(f"{path}: parameter {key} does not exist in this network")
+        target = own[key]
+        if value.shape == target.shape:
+            target.copy_(value)
+        elif key.endswith("perceptron.weight") and value.shape[0] == target.shape[0]:
+            target.zero_()
+            target[:, :4] = value[:, :4]
+            if value.shape[1] > 4:  # iteration 2's prior is the last channel in both
+                target[:, -1] = value[:, -1]
+        else:
+            raise ValueError(f"{path}: parameter {key} has shape {tuple(value.shape)}, "
+                             f"this network's {tuple(target.shape)}")
+
+
+class RealPairs(torch.utils.data.Dataset):
+    """Real validation pairs of an OANet-layout file: the network's input normalized with
+    the true or the guessed intrinsics, "true_correspondences" always with the true ones."""
+
+    def __init__(self, path: Path, file_input: str, intrinsics: str = "true"):
+        self.true = OANetDataset(path, oanet_confs[file_input])
+        self.guessed = (OANetDataset(path, {**oanet_confs[file_input], "guessed_intrinsics_probability": 1.0})
+                        if intrinsics == "guessed" else None)
+
+    def __len__(self) -> int:
+        return len(self.true)
+
+    def __getitem__(self, index: int) -> dict:
+        item = self.true[index]
+        if self.guessed is not None:
+            item = {**self.guessed[index], "true_correspondences": item["correspondences"]}
+        return item
 
 
 class MixedPairs(torch.utils.data.IterableDataset):
@@ -71,14 +129,15 @@ class MixedPairs(torch.utils.data.IterableDataset):
     """
 
     def __init__(self, sources: list[str], weights: list[float] | None, seed: int,
-                 num_correspondences: int, file_input: str = "mutual"):
+                 num_correspondences: int, file_input: str = "mutual", guessed_intrinsics_probability: float = 0.0):
         super().__init__()
         self.sources, self.seed, self.n = list(sources), seed, num_correspondences
         w = np.asarray(weights if weights is not None else [1.0] * len(sources), np.float64)
         if len(w) != len(self.sources) or (w < 0).any() or w.sum() <= 0:
             raise ValueError(f"data_weights {weights} do not fit the data sources {sources}")
         self.weights = w / w.sum()
-        self.datasets = {s: OANetDataset(Path(s), oanet_confs[file_input]) for s in self.sources if s != "synthetic"}
+        file_conf = {**oanet_confs[file_input], "guessed_intrinsics_probability": guessed_intrinsics_probability}
+        self.datasets = {s: OANetDataset(Path(s), file_conf) for s in self.sources if s != "synthetic"}
 
     def __iter__(self):
         info = torch.utils.data.get_worker_info()
@@ -95,37 +154,63 @@ class MixedPairs(torch.utils.data.IterableDataset):
             index += 1
 
 
+def batch_input(model: MGNet, batch: dict) -> torch.Tensor:
+    """The network input (B, N, 4 + s) of a collated batch."""
+    side = model.conf["side_information"]
+    return model_input(batch["correspondences"], side, **{k: batch.get(k) for k in side})
+
+
 @torch.no_grad()
-def validate(model: MGNet, dataset, device, batch_size: int = 8) -> dict:
-    """mAP@5/10/20 and AUC@5/10/20 of the pose from the estimated E and the kept
-    correspondences, and precision / recall of the kept ones, on held-out pairs."""
+def validate(model: MGNet, dataset, device, batch_size: int = 8, ransac_threshold_px: float = 1.0) -> dict:
+    """On held-out pairs: mAP@5/10/20 and AUC@5/10/20 of the pose from the estimated E and
+    the kept correspondences, AUC@5/10/20 of the pose from RANSAC on the kept matches
+    (real pairs with intrinsics; threshold in pixels over the mean focal), and precision /
+    recall of the kept ones."""
+    import cv2
+
+    cv2.setRNGSeed(0)
     model.eval()
-    errors, tp, fp, fn = [], 0, 0, 0
+    errors, ransac_errors, tp, fp, fn = [], [], 0, 0, 0
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, collate_fn=PairCollator(None))
     for batch in loader:
-        out = model(batch["correspondences"].to(device))
+        out = model(batch_input(model, batch).to(device))
         keep = (out["scores"] > 0.5).cpu() & batch["mask"]
         label = (batch["epipolar_distance"] < INLIER_THRESHOLD) & batch["mask"]
         tp += int((keep & label).sum()); fp += int((keep & ~label).sum()); fn += int((~keep & label).sum())
         for b in range(len(keep)):
             corr = batch["correspondences"][b][keep[b]].numpy()
             pose = recover_pose(out["essential"][b].cpu().numpy(), corr[:, :2], corr[:, 2:])
-            if pose is None:
-                errors.append(np.inf)
+            R_gt, t_gt = batch["R"][b].numpy(), batch["t"][b].numpy()
+            errors.append(max(relative_pose_error(*pose, R_gt, t_gt)) if pose is not None else np.inf)
+            if "K0" not in batch:
                 continue
-            err_R, err_t = relative_pose_error(*pose, batch["R"][b].numpy(), batch["t"][b].numpy())
-            errors.append(max(err_R, err_t))
+            true = batch["true_correspondences"][b] if "true_correspondences" in batch else batch["correspondences"][b]
+            true = true[keep[b]].numpy()
+            focal = float(np.mean([batch[k][b, i, i] for k in ("K0", "K1") for i in (0, 1)]))
+            estimate = estimate_pose_ransac(true[:, :2], true[:, 2:], ransac_threshold_px / focal)
+            ransac_errors.append(max(relative_pose_error(*estimate[:2], R_gt, t_gt)) if estimate else np.inf)
     model.train()
     m = pose_map(errors)
     a = pose_auc(errors)
-    return {
+    results = {
         "mAP5": m[0], "mAP10": m[1], "mAP20": m[2], "AUC5": a[0], "AUC10": a[1], "AUC20": a[2],
         "precision": tp / max(tp + fp, 1), "recall": tp / max(tp + fn, 1), "pairs": len(errors),
     }
+    if ransac_errors:
+        r = pose_auc(ransac_errors)
+        results.update({"AUC5_ransac": r[0], "AUC10_ransac": r[1], "AUC20_ransac": r[2]})
+    return results
+
+
+def selection_score(results: dict[str, dict]) -> float:
+    """What best.pt maximizes: mean RANSAC AUC@5 over the real sets, else synthetic mAP@5."""
+    real = [r["AUC5_ransac"] for name, r in results.items() if name != "synthetic"]
+    return float(np.mean(real)) if real else results["synthetic"]["mAP5"]
 
 
 def plot_log(log_path: Path, png_path: Path):
-    """Loss terms and validation mAP@5 against the step."""
+    """Loss terms, and per validation set its pose score (RANSAC AUC@5 on real sets, mAP@5
+    on synthetic ones) and kept-match precision, against the step."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -138,9 +223,13 @@ def plot_log(log_path: Path, png_path: Path):
     for key in ("total", "classification", "geometric"):
         ax0.plot([r["step"] for r in train], [r[key] for r in train], label=key)
     ax0.set_xlabel("step"); ax0.set_ylabel("loss"); ax0.set_yscale("log"); ax0.legend(); ax0.grid(alpha=0.3)
-    for key in ("mAP5", "AUC5", "precision", "recall"):
-        ax1.plot([r["step"] for r in val], [r[key] for r in val], marker="o", label=key)
-    ax1.set_xlabel("step"); ax1.set_ylim(0, 1); ax1.legend(); ax1.grid(alpha=0.3)
+    for k, name in enumerate(dict.fromkeys(r["set"] for r in val)):
+        rows_set = [r for r in val if r["set"] == name]
+        key = "AUC5_ransac" if "AUC5_ransac" in rows_set[0] else "mAP5"
+        steps = [r["step"] for r in rows_set]
+        ax1.plot(steps, [r[key] for r in rows_set], marker="o", color=f"C{k}", label=f"{name} {key}")
+        ax1.plot(steps, [r["precision"] for r in rows_set], ls="--", color=f"C{k}", label=f"{name} precision")
+    ax1.set_xlabel("step"); ax1.set_ylim(0, 1); ax1.legend(fontsize=7); ax1.grid(alpha=0.3)
     ax1.set_title("validation")
     fig.tight_layout()
     fig.savefig(png_path, dpi=100)
@@ -162,22 +251,35 @@ def main(conf: dict, data: list[str], output: Path, validation_files: list[Path]
     output.mkdir(parents=True, exist_ok=True)
     device = torch.device(device) if device else default_device()
     torch.manual_seed(conf["seed"])
-    model = MGNet(conf["model"]).to(device).train()
+    model = MGNet({**conf["model"], "input_matches": conf["file_input"]}).to(device).train()
     optimizer = torch.optim.Adam(model.parameters(), lr=conf["lr"])
-    step, best, elapsed = 0, -1.0, 0.0
+    step, best, elapsed, decays, stale = 0, -1.0, 0.0, 0, 0
     last = output / "last.pt"
     if last.exists():
         ckpt = read_checkpoint(last)
         model.load_state_dict(ckpt["state_dict"])
         optimizer.load_state_dict(ckpt["optimizer"])
         step, best, elapsed = ckpt["step"], ckpt["best"], ckpt.get("elapsed_s", 0.0)
+        decays, stale = ckpt.get("decays", 0), ckpt.get("stale", 0)
         logger.info(f"Resuming from {last} at step {step}.")
+    elif conf["init_weights"]:
+        load_initial_weights(model, Path(conf["init_weights"]))
+        logger.info(f"Starting from the weights of {conf['init_weights']}.")
     # step 0: a fresh schedule; on resume, continue from the saved step (the optimizer state
     # holds each group's initial_lr)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, conf), last_epoch=step - 1)
+    schedule = {"decays": decays}
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda s: lr_factor(s, conf, schedule["decays"]), last_epoch=step - 1)
     val_sets = {"synthetic": SyntheticValidationSet(conf["validation_pairs"], num_correspondences=conf["num_correspondences"])}
-    val_sets.update({Path(p).stem: OANetDataset(Path(p), oanet_confs[conf["file_input"]]) for p in validation_files})
-    stream = MixedPairs(data, conf["data_weights"], conf["seed"] + step, conf["num_correspondences"], conf["file_input"])
+    if model.conf["side_information"]:  # synthetic pairs have no descriptors
+        val_sets = {}
+    for path in validation_files:
+        val_sets[Path(path).stem] = RealPairs(Path(path), conf["file_input"], "true")
+        val_sets[Path(path).stem + "-guessed"] = RealPairs(Path(path), conf["file_input"], "guessed")
+    if not val_sets:
+        raise ValueError("a network with side information needs real validation pairs (--val)")
+    stream = MixedPairs(data, conf["data_weights"], conf["seed"] + step, conf["num_correspondences"],
+                        conf["file_input"], conf["guessed_intrinsics_probability"])
     loader = torch.utils.data.DataLoader(
         stream, batch_size=conf["batch_size"], num_workers=conf["num_workers"],
         collate_fn=PairCollator(conf["num_correspondences"]), persistent_workers=conf["num_workers"] > 0,
@@ -189,8 +291,10 @@ def main(conf: dict, data: list[str], output: Path, validation_files: list[Path]
 
     def checkpoint(path: Path):
         save_checkpoint(path, model, {**metadata, "step": step, "elapsed_s": elapsed},
-                        optimizer=optimizer.state_dict(), step=step, best=best, elapsed_s=elapsed)
+                        optimizer=optimizer.state_dict(), step=step, best=best, elapsed_s=elapsed,
+                        decays=schedule["decays"], stale=stale)
 
+    autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=conf["precision"] == "bf16")
     log = open(output / "log.jsonl", "a")
     progress = tqdm(total=conf["max_steps"], initial=step, desc="train", dynamic_ncols=True)
     t_last = time.time()
@@ -199,7 +303,8 @@ def main(conf: dict, data: list[str], output: Path, validation_files: list[Path]
         if step >= conf["max_steps"]:
             break
         batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
-        out = model(batch["correspondences"])
+        with autocast:
+            out = model(batch_input(model, batch))
         losses = mgnet_loss(out, batch, conf["loss"], use_geometric=step >= conf["geometric_loss_start"])
         optimizer.zero_grad()
         losses["total"].backward()
@@ -220,16 +325,24 @@ def main(conf: dict, data: list[str], output: Path, validation_files: list[Path]
             log.write(json.dumps(row) + "\n"); log.flush()
             progress.set_postfix(loss=f"{row['total']:.3f}", lr=f"{row['lr']:.1e}")
         if step % conf["validation_every"] == 0 or step == conf["max_steps"]:
-            results = {name: validate(model, ds, device) for name, ds in val_sets.items()}
-            score = results["synthetic"]["mAP5"] if len(results) == 1 else float(
-                np.mean([r["mAP5"] for n, r in results.items() if n != "synthetic"]))
+            results = {name: validate(model, ds, device, 8 if name == "synthetic" else 1, conf["ransac_threshold_px"])
+                       for name, ds in val_sets.items()}
+            score = selection_score(results)
             for name, r in results.items():
                 log.write(json.dumps({"kind": "validation", "set": name, "step": step, **r}) + "\n")
                 logger.info(f"step {step} validation {name}: " + ", ".join(f"{k} {v:.3f}" for k, v in r.items() if k != "pairs"))
+            log.write(json.dumps({"kind": "selection", "step": step, "score": score}) + "\n")
             log.flush()
             if score > best:
-                best = score
+                best, stale = score, 0
                 checkpoint(output / "best.pt")
+            elif step >= conf["warmup_steps"]:
+                stale += 1
+                if conf["schedule"] == "plateau" and stale >= conf["patience"]:
+                    schedule["decays"] += 1
+                    stale = 0
+                    logger.info(f"step {step}: no better validation for {conf['patience']} rounds, "
+                                f"learning rate x{conf['decay_factor']}")
             plot_log(output / "log.jsonl", output / "loss_curve.png")
         if step % conf["checkpoint_every"] == 0 or step == conf["max_steps"]:
             checkpoint(last)
@@ -237,7 +350,7 @@ def main(conf: dict, data: list[str], output: Path, validation_files: list[Path]
     log.close()
     if not (output / "best.pt").exists():
         checkpoint(output / "best.pt")
-    logger.info(f"Trained {step} steps in {elapsed / 3600:.2f} h; best validation mAP@5 {best:.3f}; "
+    logger.info(f"Trained {step} steps in {elapsed / 3600:.2f} h; best validation score {best:.3f}; "
                 f"checkpoints in {output}.")
     return output / "best.pt"
 
@@ -249,8 +362,11 @@ if __name__ == "__main__":
     parser.add_argument("--val", action="append", type=Path, default=[], help="held-out OANet-layout .h5 (repeatable)")
     parser.add_argument("--output", type=Path, required=True)
     parser.add_argument("--device", default=None)
-    parser.add_argument("--max-steps", type=int, default=None)
+    parser.add_argument("--init_weights", type=Path, help="checkpoint to start from (fine-tuning)")
+    parser.add_argument("--max_steps", "--max-steps", type=int, default=None)
     args = parser.parse_args()
     conf = json.loads(args.config.read_text()) if args.config else {}
     conf = {k: v for k, v in conf.items() if not k.startswith("_")}
+    if args.init_weights:
+        conf["init_weights"] = str(args.init_weights)
     main(conf, args.data, args.output, args.val, args.device, args.max_steps)

@@ -113,7 +113,7 @@ def test_colmap_scene(tmp_path):
     rec.write(str(tmp_path))
     loaded, covisible = load_colmap_scene(tmp_path, tmp_path / "images")
     assert [v.name for v in loaded] == ["0.jpg", "1.jpg", "2.jpg"]
-    assert covisible == {(0, 1): 0, (0, 2): 0, (1, 2): 0}
+    assert covisible is None  # a model without 3D points: pairs are chosen by pose and inliers
     np.testing.assert_allclose(loaded[1].R, views[1].R, atol=1e-9)
     np.testing.assert_allclose(loaded[1].t, views[1].t, atol=1e-9)
     np.testing.assert_allclose(loaded[0].K, [[800, 0, 319.5], [0, 810, 239.5], [0, 0, 1]])

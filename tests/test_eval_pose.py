@@ -6,6 +6,8 @@ import numpy as np
 import pytest
 import torch
 
+from mgnet_hloc.model import MGNet
+
 from mgnet_hloc import load_model, save_checkpoint
 from mgnet_hloc.eval_pose import (
     METHODS,
@@ -146,9 +148,12 @@ class _OracleNet(torch.nn.Module):
     def __init__(self, E):
         super().__init__()
         self.E, self.dummy = torch.as_tensor(E), torch.nn.Parameter(torch.zeros(1))
+        self.conf = {**MGNet.default_conf}
 
     def forward(self, corr):
-        return {"scores": torch.ones(corr.shape[:2]), "essential": self.E[None].to(corr.dtype)}
+        ones = torch.ones(corr.shape[:2])
+        return {"scores": ones, "verification": ones, "probabilities": ones,
+                "essential": self.E[None].to(corr.dtype)}
 
 
 @pytest.mark.parametrize("intrinsics", ["true", "guessed"])

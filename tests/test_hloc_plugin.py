@@ -138,8 +138,10 @@ for i, desc in enumerate((desc0, desc1)):
                  f"descriptors{i}": desc[None], f"scores{i}": torch.rand(1, n),
                  f"image_size{i}": torch.tensor([[640.0, 480.0]]),
                  f"image{i}": torch.empty((1, 480, 640))})
-ckpt = "ckpt.pt"
+ckpt, ckpt_all = "ckpt.pt", "ckpt_all.pt"
 save_checkpoint(ckpt, load_model(None, "cpu"))
+from mgnet_hloc.model import MGNet
+save_checkpoint(ckpt_all, MGNet({"input_matches": "all"}))  # weights for all nearest neighbours
 Model = dynamic_load(matchers, "mgnet")
 
 @torch.no_grad()
@@ -165,7 +167,7 @@ out["nn_differ"] = nn_mutual.shape != nn_ratio.shape or not torch.equal(nn_mutua
 keep_all = run(weights=ckpt, threshold=-1.0)
 out["keep_all_is_nn"] = torch.equal(pairs(keep_all), nn_mutual)
 out["keep_all_nn_options"] = torch.equal(
-    pairs(run(weights=ckpt, threshold=-1.0, do_mutual_check=False, ratio_threshold=0.9)), nn_ratio)
+    pairs(run(weights=ckpt_all, threshold=-1.0, do_mutual_check=False, ratio_threshold=0.9)), nn_ratio)
 none = run(weights=ckpt, threshold=1.0)
 out["keep_none"] = [int((none["matches0"] > -1).sum()), float(none["matching_scores0"].abs().sum())]
 scores = keep_all["matching_scores0"][0][pairs(keep_all)[:, 0]]

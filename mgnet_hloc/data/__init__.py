@@ -7,7 +7,8 @@ Every dataset yields items as dicts of numpy arrays:
   "E" (3, 3) float32: GT essential matrix [t]_x R with unit t;
   "R" (3, 3), "t" (3,) float32: GT relative pose, x1 = R x0 + t;
   optionally "K0", "K1" (3, 3) float32 (the intrinsics that normalized the
-      correspondences) and "name" (str).
+      correspondences), "ratio", "mutual" (N,) float32 (descriptor distance ratio, mutual
+      nearest-neighbour flag), "pixels" (N, 4) (the keypoints in pixels) and "name" (str).
 `collate_pairs` turns a list of them into a batch with exactly N correspondences per pair.
 `with_guessed_intrinsics` re-expresses an item as MGNet sees a pair inside HLoc, where
 no intrinsics are passed and the matcher normalizes with geometry.guess_intrinsics.
@@ -27,6 +28,8 @@ INLIER_THRESHOLD = 1e-4
 PAD_EPIPOLAR_DISTANCE = 1.0
 # Fixed-size arrays that are stacked into batches when every item has them.
 STACKED_KEYS = ("E", "R", "t", "K0", "K1")
+# Per-correspondence side information (N,) that collates like the correspondences.
+SIDE_KEYS = ("ratio", "mutual")
 
 
 def with_guessed_intrinsics(item: dict, size0, size1) -> dict:
@@ -39,12 +42,15 @@ def with_guessed_intrinsics(item: dict, size0, size1) -> dict:
     "intrinsics" is set to "guessed"."""
     K0, K1 = np.asarray(item["K0"], np.float64), np.asarray(item["K1"], np.float64)
     G0, G1 = guess_intrinsics(*size0), guess_intrinsics(*size1)
-    corr = np.asarray(item["correspondences"], np.float64)
+    if "pixels" in item:  # exact, whatever the camera model
+        pixels = np.asarray(item["pixels"], np.float64)
+    else:  # pinhole cameras: back through K
+        corr = np.asarray(item["correspondences"], np.float64)
+        pixels = np.concatenate([corr[:, :2] @ K0[:2, :2].T + K0[:2, 2], corr[:, 2:] @ K1[:2, :2].T + K1[:2, 2]], 1)
     out = dict(item)
     parts = []
-    for x, K, G in ((corr[:, :2], K0, G0), (corr[:, 2:], K1, G1)):
-        pixels = x @ K[:2, :2].T + K[:2, 2]
-        parts.append(normalize_keypoints(pixels, G))
+    for x, G in ((pixels[:, :2], G0), (pixels[:, 2:], G1)):
+        parts.append(normalize_keypoints(x, G))
     out["correspondences"] = np.concatenate(parts, 1).astype(np.float32)
     E = np.asarray(item["E"], np.float64)
     E_new = G1.T @ np.linalg.inv(K1).T @ E @ np.linalg.inv(K0) @ G0
@@ -83,7 +89,8 @@ def collate_pairs(
     over the mask count every correspondence once.
 
     Returns torch tensors "correspondences" (B, N, 4), "epipolar_distance" (B, N),
-    "mask" (B, N) bool, the STACKED_KEYS every item has, and "name" (list) when present.
+    "mask" (B, N) bool, the SIDE_KEYS (B, N), "true_correspondences" (B, N, 4) and
+    STACKED_KEYS every item has, and "name" (list) when present.
     """
     if not items:
         raise ValueError("collate_pairs got an empty list of items")
@@ -93,6 +100,11 @@ def collate_pairs(
     corr = torch.zeros(len(items), n, 4)
     dist = torch.full((len(items), n), PAD_EPIPOLAR_DISTANCE)
     mask = torch.zeros(len(items), n, dtype=torch.bool)
+    side_keys = [key for key in SIDE_KEYS if all(key in item for item in items)]
+    side = {key: torch.zeros(len(items), n) for key in side_keys}
+    if all("true_correspondences" in item for item in items):  # validation with guessed K
+        side_keys.append("true_correspondences")
+        side["true_correspondences"] = torch.zeros(len(items), n, 4)
     for b, item in enumerate(items):
         c = torch.as_tensor(np.asarray(item["correspondences"], np.float32)).reshape(-1, 4)
         d = torch.as_tensor(np.asarray(item["epipolar_distance"], np.float32)).reshape(-1)
@@ -104,7 +116,10 @@ def collate_pairs(
         corr[b, : len(idx)] = c[idx]
         dist[b, : len(idx)] = d[idx]
         mask[b, : len(idx)] = first
-    batch = {"correspondences": corr, "epipolar_distance": dist, "mask": mask}
+        for key in side_keys:
+            values = torch.as_tensor(np.asarray(item[key], np.float32))
+            side[key][b, : len(idx)] = values.reshape(len(c), -1).squeeze(-1)[idx]
+    batch = {"correspondences": corr, "epipolar_distance": dist, "mask": mask, **side}
     for key in STACKED_KEYS:
         if all(key in item for item in items):
             batch[key] = torch.stack(

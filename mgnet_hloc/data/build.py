@@ -18,11 +18,15 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import itertools
 import json
 import pprint
+import zlib
+from contextlib import nullcontext
 from pathlib import Path
 from typing import Optional, Sequence
 
+import h5py
 import numpy as np
 import torch
 from tqdm import tqdm
@@ -31,8 +35,10 @@ from .. import logger
 from .. import extract_features
 from ..geometry import essential_from_pose, relative_pose, symmetric_epipolar_distance_np
 from ..io import read_features, open_h5
-from ..nearest_neighbor import match_nearest_neighbor
+from ..nearest_neighbor import nearest_neighbors_with_side_information
 from . import INLIER_THRESHOLD
+from . import reconstruct
+from .augment import augment_image, invert_affine, map_points
 from .oanet import OANetWriter
 from .scenes import STRECHA_SPLIT, View, load_colmap_scene, load_strecha_scene, select_pairs, strecha_root
 
@@ -42,24 +48,21 @@ confs = {
         "max_rotation_deg": 60.0,
         "min_covisible": 20,  # COLMAP models only: shared 3D points of a pair
         "both_directions": True,  # (i, j) and (j, i): different nearest-neighbour sets
+        # Extra correspondence sets per pair, each from SIFT re-extracted on randomly
+        # transformed images (mgnet_hloc.data.augment; options in "augmentation").
+        "augmentations": 0,
+        "augmentation": {},
+        "min_inliers": 0,  # skip sets with fewer GT inliers among the mutual NN matches
+        "seed": 0,
     },
 }
-
-
-def nearest_neighbor_ratios(desc0: np.ndarray, desc1: np.ndarray) -> np.ndarray:
-    """(N0,) ratio of the distances to the nearest and second-nearest descriptor of
-    image 1 for each descriptor of image 0 (L2-normalized descriptors, (D, N))."""
-    d0, d1 = torch.from_numpy(np.asarray(desc0, np.float32)), torch.from_numpy(np.asarray(desc1, np.float32))
-    if d1.shape[1] < 2:
-        return np.zeros(d0.shape[1], np.float32)
-    sim = (d0.T @ d1).topk(2, dim=1).values
-    dist = (2 * (1 - sim)).clamp(min=0).sqrt()
-    return (dist[:, 0] / dist[:, 1].clamp(min=1e-10)).numpy()
+confs["sift-nn-aug"] = {**confs["sift-nn"], "augmentations": 3, "min_inliers": 15}
 
 
 def pair_correspondences(view0: View, view1: View, feats0: dict, feats1: dict) -> dict:
     """OANet-style correspondences of a pair: every keypoint of image 0 with its nearest
-    neighbour in image 1; with ratios, mutual flags, GT distances and relative pose."""
+    neighbour in image 1; with ratios, mutual flags, GT distances, relative pose and the
+    matched keypoints in pixels ("pixels" (N, 4))."""
     desc0 = np.asarray(feats0["descriptors"], np.float32)
     desc1 = np.asarray(feats1["descriptors"], np.float32)
     kpts0 = np.asarray(feats0["keypoints"], np.float64)
@@ -70,11 +73,9 @@ def pair_correspondences(view0: View, view1: View, feats0: dict, feats1: dict) -
                 f"Image {view.name}: features are for size {tuple(feats['image_size'])}, "
                 f"the camera for {view.size}"
             )
-    matches = match_nearest_neighbor(desc0, desc1, mutual_check=False)
-    mutual = match_nearest_neighbor(desc0, desc1, mutual_check=True)
-    is_mutual = np.zeros(len(kpts0), bool)
-    is_mutual[mutual[:, 0]] = True
-    ratios = nearest_neighbor_ratios(desc0, desc1)
+    nn, ratios, is_mutual = (v.numpy() for v in nearest_neighbors_with_side_information(
+        torch.from_numpy(desc0), torch.from_numpy(desc1)))
+    matches = np.stack([np.arange(len(nn)), nn], 1)
     R, t = relative_pose(view0.R, view0.t, view1.R, view1.t)
     x0 = view0.normalized(kpts0[matches[:, 0]])
     x1 = view1.normalized(kpts1[matches[:, 1]])
@@ -87,11 +88,41 @@ def pair_correspondences(view0: View, view1: View, feats0: dict, feats1: dict) -
         "t": t,
         "K0": view0.K,
         "K1": view1.K,
-        "ratios": ratios[matches[:, 0]],
-        "mutuals": is_mutual[matches[:, 0]].astype(np.float32),
+        "ratios": ratios,
+        "mutuals": is_mutual.astype(np.float32),
         "size0": view0.size,
         "size1": view1.size,
+        "pixels": np.concatenate([kpts0[matches[:, 0]], kpts1[matches[:, 1]]], 1).astype(np.float32),
     }
+
+
+def augmented_features(view: View, image_dir: Path, index: int, conf: dict) -> dict:
+    """SIFT of augmentation `index` (>= 1) of a view's image, keypoints mapped back to the
+    original image's pixels; the transform is seeded by (seed, index, image name)."""
+    name = view.image_path.relative_to(image_dir).as_posix()
+    rng = np.random.default_rng([conf["seed"], index, zlib.crc32(name.encode())])
+    image = extract_features.read_image(view.image_path)
+    augmented, A = augment_image(image, rng, conf["augmentation"])
+    feats = extract_features.extract_sift(augmented, extract_features.confs[conf["features"]])
+    feats["keypoints"] = map_points(invert_affine(A), feats["keypoints"]).astype(np.float32)
+    feats["image_size"] = np.array([image.shape[1], image.shape[0]])
+    return feats
+
+
+def _augmented_scene_features(views: list[View], image_dir: Path, path: Path, conf: dict,
+                              indices: Sequence[int]) -> None:
+    """Cache augmented features in `path` under "<index>/<image name>" (resumable)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with h5py.File(path, "a") as f:
+        todo = [(a, v) for a in indices for v in views
+                if f"{a}/{v.image_path.relative_to(image_dir).as_posix()}" not in f]
+        for a, view in tqdm(todo, desc="augmented SIFT", disable=not todo):
+            feats = augmented_features(view, image_dir, a, conf)
+            group = f.create_group(f"{a}/{view.image_path.relative_to(image_dir).as_posix()}")
+            group.create_dataset("keypoints", data=feats["keypoints"])
+            group.create_dataset("descriptors", data=feats["descriptors"].astype(np.float16))
+            group.create_dataset("image_size", data=feats["image_size"])
+            f.flush()
 
 
 def feature_cache_path(cache_dir: Path, scene_name: str, conf: dict) -> Path:
@@ -109,6 +140,11 @@ def _scene_features(views: list[View], image_dir: Path, feature_path: Path, conf
     return feature_path
 
 
+def pair_name(scene_name: str, view0: View, view1: View, augmentation: int) -> str:
+    name = f"{scene_name}:{view0.name} {view1.name}"
+    return name if augmentation == 0 else f"{name} aug{augmentation}"
+
+
 def build_scene(
     writer: OANetWriter,
     scene_name: str,
@@ -118,26 +154,39 @@ def build_scene(
     conf: dict,
     covisible: Optional[dict] = None,
 ) -> dict:
-    """Write all pairs of one scene that are not in the writer yet; returns a summary."""
+    """Write all pairs of one scene that are not in the writer yet, once from the original
+    images and once per augmentation; returns a summary."""
     pairs = select_pairs(views, conf["max_rotation_deg"], covisible, conf["min_covisible"] if covisible else 0)
     if conf["both_directions"]:
         pairs = pairs + [(j, i) for i, j in pairs]
-    todo = [(i, j) for i, j in pairs if f"{scene_name}:{views[i].name} {views[j].name}" not in writer.names]
-    summary = {"scene": scene_name, "pairs": len(pairs), "new": len(todo), "inlier_ratio": [], "mutual_inlier_ratio": []}
+    sets = [(a, i, j) for a in range(conf["augmentations"] + 1) for i, j in pairs]
+    todo = [(a, i, j) for a, i, j in sets if pair_name(scene_name, views[i], views[j], a) not in writer.names]
+    summary = {"scene": scene_name, "images": len(views), "pairs": len(pairs), "sets": len(sets),
+               "new": 0, "skipped": 0, "inlier_ratio": [], "mutual_inlier_ratio": []}
     if not todo:
         return summary
     _scene_features(views, image_dir, feature_path, conf)
+    augmented_path = feature_path.with_name(feature_path.stem + "-augmented.h5")
+    if conf["augmentations"]:
+        _augmented_scene_features(views, image_dir, augmented_path, conf, range(1, conf["augmentations"] + 1))
     cache = {}
-    with open_h5(feature_path) as features:
-        for i, j in tqdm(todo, desc=scene_name):
+    with open_h5(feature_path) as features, \
+            (open_h5(augmented_path) if conf["augmentations"] else nullcontext()) as augmented:
+        for a, i, j in tqdm(todo, desc=scene_name):
             for k in (i, j):
-                if k not in cache:
-                    cache[k] = read_features(features, views[k].image_path.relative_to(image_dir).as_posix())
-            item = pair_correspondences(views[i], views[j], cache[i], cache[j])
-            writer.write(f"{scene_name}:{views[i].name} {views[j].name}", **item)
+                if (a, k) not in cache:
+                    name = views[k].image_path.relative_to(image_dir).as_posix()
+                    cache[(a, k)] = read_features(features if a == 0 else augmented,
+                                                  name if a == 0 else f"{a}/{name}")
+            item = pair_correspondences(views[i], views[j], cache[(a, i)], cache[(a, j)])
             inlier = item["epipolar_distance"] < INLIER_THRESHOLD
-            summary["inlier_ratio"].append(float(inlier.mean()) if len(inlier) else 0.0)
             mutual = item["mutuals"] > 0
+            if int((inlier & mutual).sum()) < conf["min_inliers"]:
+                summary["skipped"] += 1
+                continue
+            writer.write(pair_name(scene_name, views[i], views[j], a), **item)
+            summary["new"] += 1
+            summary["inlier_ratio"].append(float(inlier.mean()) if len(inlier) else 0.0)
             summary["mutual_inlier_ratio"].append(float(inlier[mutual].mean()) if mutual.any() else 0.0)
     return summary
 
@@ -153,39 +202,101 @@ def resolve_strecha_scene(scene: str | Path) -> Path:
     raise FileNotFoundError(f"Strecha scene {scene!r} not found (neither a directory nor in {strecha_root()})")
 
 
+def read_manifest(path: Path, root: Optional[Path] = None) -> list[dict]:
+    """Sources of a manifest: a JSON list of {"kind": "strecha" | "colmap" | "photos",
+    "path": Strecha scene (a name under ../shared/data/strecha or a folder) / model dir /
+    photo folder, "images": image folder (colmap), "name", "exclude": [image names],
+    "matching" (photos)}; other relative paths start at `root` (default: the manifest's
+    folder). Keys starting with "_" are comments."""
+    path = Path(path)
+    try:
+        sources = json.loads(path.read_text())
+    except (OSError, ValueError) as error:
+        raise ValueError(f"Cannot read data manifest {path}: {error}") from None
+    if isinstance(sources, dict):
+        sources = sources.get("sources")
+    if not isinstance(sources, list):
+        raise ValueError(f"Data manifest {path}: expected a list of sources (or {{'sources': [...]}})")
+    root = Path(root) if root else path.parent
+    out = []
+    for k, source in enumerate(sources):
+        if not isinstance(source, dict) or source.get("kind") not in ("strecha", "colmap", "photos") or "path" not in source:
+            raise ValueError(f"Data manifest {path}: source {k} needs a kind (strecha, colmap, photos) and a path")
+        source = {key: v for key, v in source.items() if not key.startswith("_")}
+        for key in ("path", "images"):
+            if key in source and not (key == "path" and source["kind"] == "strecha"):
+                source[key] = root / source[key]
+        out.append(source)
+    return out
+
+
+def _without(views: list[View], exclude: Sequence[str], source: str) -> list[View]:
+    unknown = set(exclude) - {v.name for v in views}
+    if unknown:
+        raise ValueError(f"{source}: excluded images {sorted(unknown)} are not in the scene")
+    return [v for v in views if v.name not in set(exclude)]
+
+
 def main(
     output: Path,
     strecha: Sequence[str | Path] = (),
     colmap: Sequence[tuple[Path, Path]] = (),
     cache_dir: Optional[Path] = None,
     conf: Optional[dict] = None,
+    photos: Sequence[Path] = (),
+    manifest: Optional[Path] = None,
+    root: Optional[Path] = None,
 ) -> Path:
-    """Build (or complete) `output` from Strecha scenes and COLMAP (model, images) pairs."""
+    """Build (or complete) `output` from Strecha scenes, COLMAP (model, images) pairs,
+    folders of unposed photos (reconstructed by mgnet_hloc.data.reconstruct into the cache)
+    and the sources of a manifest."""
     conf = {**confs["sift-nn"], **(conf or {})}
     logger.info(f"Building correspondences with configuration:\n{pprint.pformat(conf)}")
     output = Path(output)
     cache_dir = Path(cache_dir) if cache_dir else output.with_name(output.stem + "-cache")
-    if not strecha and not colmap:
-        raise ValueError("Nothing to build: give Strecha scenes and/or COLMAP models.")
+    sources = [{"kind": "strecha", "path": s} for s in strecha]
+    sources += [{"kind": "colmap", "path": Path(m), "images": Path(i)} for m, i in colmap]
+    sources += [{"kind": "photos", "path": Path(p)} for p in photos]
+    if manifest is not None:
+        sources += read_manifest(manifest, root)
+    if not sources:
+        raise ValueError("Nothing to build: give Strecha scenes, COLMAP models, photo folders or a manifest.")
     summaries = []
-    with OANetWriter(output) as writer:
-        for scene in strecha:
-            scene_dir = resolve_strecha_scene(scene)
-            if scene_dir.name in STRECHA_SPLIT["validation"]:
-                logger.warning(f"{scene_dir.name} is the Strecha validation scene: never train or tune on it.")
-            views = load_strecha_scene(scene_dir)
-            feature_path = feature_cache_path(cache_dir, scene_dir.name, conf)
-            summaries.append(build_scene(writer, scene_dir.name, views, scene_dir / "images", feature_path, conf))
-        for model_dir, image_dir in colmap:
-            views, covisible = load_colmap_scene(model_dir, image_dir)
-            name = Path(model_dir).resolve().as_posix().strip("/").replace("/", "-")
+    with OANetWriter(output, flush_items=256, flush_seconds=300) as writer:
+        for source in sources:
+            kind = source["kind"]
+            covisible = None
+            if kind == "strecha":
+                scene_dir = resolve_strecha_scene(source["path"])
+                if scene_dir.name in STRECHA_SPLIT["validation"]:
+                    logger.warning(f"{scene_dir.name} is the Strecha validation scene: never train or tune on it.")
+                name, image_dir = source.get("name", scene_dir.name), scene_dir / "images"
+                views = load_strecha_scene(scene_dir)
+            else:
+                if kind == "photos":
+                    image_dir = Path(source["path"])
+                    name = source.get("name", image_dir.resolve().as_posix().strip("/").replace("/", "-"))
+                    model_dir = reconstruct.main(image_dir, cache_dir / f"{name}-reconstruction",
+                                                 {"matching": source.get("matching", "exhaustive")})
+                else:
+                    model_dir, image_dir = Path(source["path"]), Path(source["images"])
+                    name = source.get("name", model_dir.resolve().as_posix().strip("/").replace("/", "-"))
+                views, covisible = load_colmap_scene(model_dir, image_dir)
+            if source.get("exclude"):
+                kept = _without(views, source["exclude"], f"source {name}")
+                if covisible is not None:
+                    index = {id(v): k for k, v in enumerate(views)}
+                    covisible = {(a, b): covisible[(index[id(kept[a])], index[id(kept[b])])]
+                                 for a, b in itertools.combinations(range(len(kept)), 2)}
+                views = kept
             feature_path = feature_cache_path(cache_dir, name, conf)
-            summaries.append(build_scene(writer, name, views, Path(image_dir), feature_path, conf, covisible))
+            summaries.append(build_scene(writer, name, views, image_dir, feature_path, conf, covisible))
         total = writer.length + len(writer.buffer)
     for s in summaries:
         ratios = s["inlier_ratio"]
         logger.info(
-            f"{s['scene']}: {s['pairs']} pairs ({s['new']} new)"
+            f"{s['scene']}: {s['images']} images, {s['pairs']} pairs, {s['sets']} sets ({s['new']} new, "
+            f"{s['skipped']} with fewer than {conf['min_inliers']} mutual inliers skipped)"
             + (f", inlier ratio of all NN {np.mean(ratios):.3f}, of mutual NN {np.mean(s['mutual_inlier_ratio']):.3f}"
                if ratios else "")
         )
@@ -197,10 +308,15 @@ def _parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--strecha", nargs="*", default=[], help="scene directories or names under ../shared/data/strecha")
     parser.add_argument("--colmap", nargs=2, action="append", default=[], metavar=("MODEL_DIR", "IMAGE_DIR"))
+    parser.add_argument("--photos", action="append", type=Path, default=[],
+                        help="a folder of unposed photos of one scene, reconstructed with pycolmap (repeatable)")
+    parser.add_argument("--manifest", type=Path, help="JSON list of sources (see read_manifest)")
+    parser.add_argument("--root", type=Path, help="folder that the manifest's relative paths start from")
     parser.add_argument("--output", type=Path, required=True)
     parser.add_argument("--cache_dir", type=Path)
     parser.add_argument("--conf", default="sift-nn", choices=list(confs))
     parser.add_argument("--max_rotation_deg", type=float)
+    parser.add_argument("--augmentations", type=int, help="extra augmented correspondence sets per pair")
     parser.add_argument("--one_direction", action="store_true", help="only (i, j) with i < j")
     return parser.parse_args(argv)
 
@@ -210,7 +326,9 @@ if __name__ == "__main__":
     overrides = {}
     if args.max_rotation_deg is not None:
         overrides["max_rotation_deg"] = args.max_rotation_deg
+    if args.augmentations is not None:
+        overrides["augmentations"] = args.augmentations
     if args.one_direction:
         overrides["both_directions"] = False
     main(args.output, args.strecha, [tuple(map(Path, c)) for c in args.colmap], args.cache_dir,
-         {**confs[args.conf], **overrides})
+         {**confs[args.conf], **overrides}, args.photos, args.manifest, args.root)

@@ -12,7 +12,9 @@ Layout: one group per quantity, one float32 dataset per pair named "0", "1", ...
   cx1s, cy1s, cx2s, cy2s (1,), f1s, f2s (1, 2) = (fx, fy)   intrinsics of both images.
 OANet's xs hold one match per keypoint of image 0 (plain nearest neighbour), with the
 ratio and mutual flags beside it. Files written here add groups that OANet's reader
-ignores: "names" (one string per pair) and "size1s", "size2s" ((1, 2) image width, height).
+ignores: "names" (one string per pair), "size1s", "size2s" ((1, 2) image width, height) and
+"pixels" ((N, 4) the matched keypoints in pixels, which re-normalize exactly with other
+intrinsics even for cameras with distortion).
 """
 from __future__ import annotations
 
@@ -35,7 +37,7 @@ REQUIRED_GROUPS = ("xs", "ys", "Rs", "ts")
 INTRINSICS_GROUPS = ("cx1s", "cy1s", "cx2s", "cy2s", "f1s", "f2s")
 SIDE_GROUPS = ("ratios", "mutuals")
 SIZE_GROUPS = ("size1s", "size2s")
-WRITE_ORDER = ("ys", "Rs", "ts") + SIDE_GROUPS + INTRINSICS_GROUPS + SIZE_GROUPS + ("names", "xs")
+WRITE_ORDER = ("ys", "Rs", "ts") + SIDE_GROUPS + INTRINSICS_GROUPS + SIZE_GROUPS + ("pixels", "names", "xs")
 
 confs = {
     # The paper's / OANet's training input: every nearest-neighbour match.
@@ -111,6 +113,8 @@ class OANetDataset(torch.utils.data.Dataset):
             if all(g in f for g in INTRINSICS_GROUPS):
                 item["K0"] = _intrinsics(f["f1s"][key], f["cx1s"][key], f["cy1s"][key]).astype(np.float32)
                 item["K1"] = _intrinsics(f["f2s"][key], f["cx2s"][key], f["cy2s"][key]).astype(np.float32)
+            if "pixels" in f:
+                item["pixels"] = np.asarray(f["pixels"][key], np.float32).reshape(-1, 4)[keep]
             for side in SIDE_GROUPS:
                 if side in f:
                     item[side[:-1]] = np.asarray(f[side][key], np.float32).reshape(-1)[keep]
@@ -182,8 +186,10 @@ class OANetWriter:
         mutuals: Optional[np.ndarray] = None,
         size0=None,
         size1=None,
+        pixels: Optional[np.ndarray] = None,
     ):
-        """Add one pair (t of any norm; stored unit-norm; image sizes (w, h) optional)."""
+        """Add one pair (t of any norm; stored unit-norm; image sizes (w, h) and the
+        keypoints in pixels (N, 4) optional)."""
         if name in self.names:
             raise ValueError(f"{self.path}: pair {name!r} is already written")
         corr = np.asarray(correspondences, np.float32).reshape(-1, 4)
@@ -208,6 +214,10 @@ class OANetWriter:
             "cx2s": K1[0, 2:3], "cy2s": K1[1, 2:3], "f2s": np.array([[K1[0, 0], K1[1, 1]]]),
             "xs": corr.reshape(1, n, 4),
         }
+        if pixels is not None:
+            values["pixels"] = np.asarray(pixels, np.float32).reshape(-1, 4)
+            if len(values["pixels"]) != n:
+                raise ValueError(f"pair {name!r}: {n} correspondences but {len(values['pixels'])} pixel rows")
         for group, size in zip(SIZE_GROUPS, (size0, size1)):
             if size is not None:
                 values[group] = np.asarray(size, np.float64).reshape(1, 2)

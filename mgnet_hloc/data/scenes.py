@@ -110,7 +110,8 @@ def load_strecha_scene(scene_dir: Path) -> list[View]:
 
 def load_colmap_scene(model_dir: Path, image_dir: Path) -> tuple[list[View], dict]:
     """Registered views of a COLMAP model and, per pair of view indices, the number of 3D
-    points they share. Keypoints are normalized through the camera's own model
+    points they share (None when the model has no points: pairs are then chosen by pose
+    and by their ground-truth inliers). Keypoints are normalized through the camera's own model
     (distortion included); K is its pinhole part, shifted to HLoc's pixel convention."""
     import pycolmap
 
@@ -137,6 +138,8 @@ def load_colmap_scene(model_dir: Path, image_dir: Path) -> tuple[list[View], dic
         views.append(View(image.name, path, K, pose.rotation.matrix(), np.asarray(pose.translation),
                           (camera.width, camera.height), normalize))
         point_sets.append({p.point3D_id for p in image.points2D if p.has_point3D()})
+    if not reconstruction.num_points3D():
+        return views, None
     covisible = {
         (i, j): len(point_sets[i] & point_sets[j])
         for i, j in itertools.combinations(range(len(views)), 2)

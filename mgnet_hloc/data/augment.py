@@ -1,0 +1,103 @@
+"""Image augmentation for building training correspondences: one posed image gives many
+different SIFT sets, each labelled from the same ground truth.
+
+An augmented image is the original under a random similarity (in-plane rotation, scale
+0.5 to 1) and random photometric changes (blur, brightness, contrast, gamma, noise; with
+probability `night_probability` a night-like darkening). SIFT detected in it is mapped
+back to the original image's pixels by the inverse similarity, so the camera of the
+original image still normalizes it.
+
+Coordinates follow HLoc's convention (pixel centers at integers), which is also OpenCV's
+for warpAffine and for resize: resizing by s maps x to (x + 0.5) s - 0.5.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+default_conf = {
+    "max_rotation_deg": 30.0,  # uniform in [-max, max]
+    "scale": (0.5, 1.0),  # uniform
+    "blur_probability": 0.3,
+    "blur_sigma": (0.5, 1.5),  # px, Gaussian
+    "brightness": (-0.15, 0.15),  # added, image in [0, 1]
+    "contrast": (0.7, 1.3),  # multiplied around the mean
+    "gamma": (0.7, 1.5),
+    "noise_sigma": (0.0, 0.02),
+    "night_probability": 0.25,
+    "night_gain": (0.08, 0.3),  # the image times this, then gamma
+    "night_gamma": (1.2, 2.2),
+    "night_noise_sigma": (0.005, 0.02),
+}
+
+
+def similarity(width: int, height: int, angle_deg: float, scale: float) -> tuple[np.ndarray, tuple[int, int]]:
+    """A (2, 3) mapping original pixels to augmented ones (scale, then rotation about the
+    center) and the augmented (w, h) that holds the whole transformed image."""
+    resize = np.array([[scale, 0, 0.5 * scale - 0.5], [0, scale, 0.5 * scale - 0.5], [0, 0, 1]])
+    w1, h1 = max(1, round(width * scale)), max(1, round(height * scale))
+    a = np.deg2rad(angle_deg)
+    c, s = np.cos(a), np.sin(a)
+    # rotated size: the bounding box of the rotated (w1, h1) rectangle
+    w2 = int(np.ceil(abs(c) * w1 + abs(s) * h1 - 1e-9))
+    h2 = int(np.ceil(abs(s) * w1 + abs(c) * h1 - 1e-9))
+    center1 = np.array([(w1 - 1) / 2, (h1 - 1) / 2])
+    center2 = np.array([(w2 - 1) / 2, (h2 - 1) / 2])
+    rot = np.array([[c, -s], [s, c]])
+    rotate = np.eye(3)
+    rotate[:2, :2] = rot
+    rotate[:2, 2] = center2 - rot @ center1
+    return (rotate @ resize)[:2], (w2, h2)
+
+
+def map_points(A: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(N, 2) points through a (2, 3) affine map."""
+    points = np.asarray(points, np.float64).reshape(-1, 2)
+    return points @ A[:, :2].T + A[:, 2]
+
+
+def invert_affine(A: np.ndarray) -> np.ndarray:
+    M = np.vstack([A, [0, 0, 1]])
+    return np.linalg.inv(M)[:2]
+
+
+def photometric(gray: np.ndarray, rng: np.random.Generator, conf: dict) -> np.ndarray:
+    """Random blur, brightness, contrast, gamma, noise (or a night) of a [0, 1] float image."""
+    x = gray.astype(np.float32)
+    if rng.random() < conf["blur_probability"]:
+        x = cv2.GaussianBlur(x, (0, 0), rng.uniform(*conf["blur_sigma"]))
+    if rng.random() < conf["night_probability"]:
+        x = np.clip(x * rng.uniform(*conf["night_gain"]), 0, 1) ** rng.uniform(*conf["night_gamma"])
+        sigma = rng.uniform(*conf["night_noise_sigma"])
+    else:
+        mean = float(x.mean())
+        x = (x - mean) * rng.uniform(*conf["contrast"]) + mean + rng.uniform(*conf["brightness"])
+        x = np.clip(x, 0, 1) ** rng.uniform(*conf["gamma"])
+        sigma = rng.uniform(*conf["noise_sigma"])
+    x = x + rng.normal(0, sigma, x.shape).astype(np.float32)
+    return np.clip(x, 0, 1)
+
+
+def augment_image(image: np.ndarray, rng: np.random.Generator, conf: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """uint8 grayscale (H, W) image -> (augmented uint8 image, A (2, 3) from original to
+    augmented pixels). Pixels outside the original image are black."""
+    conf = {**default_conf, **(conf or {})}
+    if image.ndim != 2:
+        image = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    h, w = image.shape
+    scale = rng.uniform(*conf["scale"])
+    A, (w2, h2) = similarity(w, h, rng.uniform(-1, 1) * conf["max_rotation_deg"], scale)
+    gray = image.astype(np.float32) / 255.0
+    if scale < 1:  # area interpolation against aliasing, then rotate the smaller image
+        w1, h1 = max(1, round(w * scale)), max(1, round(h * scale))
+        small = cv2.resize(gray, (w1, h1), interpolation=cv2.INTER_AREA)
+        sx, sy = w1 / w, h1 / h  # the exact factors of the rounded size
+        resize = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]])
+        rest = np.vstack([A, [0, 0, 1]]) @ np.linalg.inv(
+            np.array([[scale, 0, 0.5 * scale - 0.5], [0, scale, 0.5 * scale - 0.5], [0, 0, 1]]))
+        A = (rest @ resize)[:2]
+        warped = cv2.warpAffine(small, rest[:2], (w2, h2), flags=cv2.INTER_LINEAR, borderValue=0)
+    else:
+        warped = cv2.warpAffine(gray, A, (w2, h2), flags=cv2.INTER_LINEAR, borderValue=0)
+    out = photometric(warped, rng, conf)
+    return np.round(out * 255).astype(np.uint8), A

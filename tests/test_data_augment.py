@@ -1,0 +1,63 @@
+"""Build-time augmentation: the similarity maps pixels exactly, SIFT found in an augmented
+image lands back on the original image's keypoints, and the photometric part stays in range."""
+import numpy as np
+import pytest
+
+from mgnet_hloc import extract_features
+from mgnet_hloc.data.augment import augment_image, invert_affine, map_points, photometric, similarity
+
+
+def test_similarity_maps_pixel_centers():
+    # scale 0.5 of a 4 x 2 image, no rotation: pixel centers 0..3 -> (x + 0.5) / 2 - 0.5
+    A, size = similarity(4, 2, 0.0, 0.5)
+    assert size == (2, 1)
+    np.testing.assert_allclose(map_points(A, [[0, 0], [3, 1]]), [[-0.25, -0.25], [1.25, 0.25]])
+    # 90 degrees: the image center stays the center, the size swaps
+    A, size = similarity(4, 2, 90.0, 1.0)
+    assert size == (2, 4)
+    np.testing.assert_allclose(map_points(A, [[1.5, 0.5]]), [[0.5, 1.5]], atol=1e-12)
+    np.testing.assert_allclose(map_points(invert_affine(A), map_points(A, [[3, 0]])), [[3, 0]], atol=1e-12)
+
+
+def test_augmented_image_content_follows_the_map():
+    image = np.zeros((60, 80), np.uint8)
+    image[20, 50] = 255  # one bright pixel
+    quiet = {"blur_probability": 0, "night_probability": 0, "brightness": (0, 0), "contrast": (1, 1),
+             "gamma": (1, 1), "noise_sigma": (0, 0), "scale": (1, 1)}
+    augmented, A = augment_image(image, np.random.default_rng(3), quiet)
+    y, x = np.unravel_index(np.argmax(augmented), augmented.shape)
+    np.testing.assert_allclose(map_points(A, [[50, 20]])[0], [x, y], atol=0.75)
+
+
+def test_photometric_stays_in_range_and_night_darkens():
+    rng = np.random.default_rng(0)
+    gray = rng.uniform(0.3, 0.9, (32, 32)).astype(np.float32)
+    night = photometric(gray, rng, {**_defaults(), "night_probability": 1.0, "blur_probability": 0.0})
+    assert night.min() >= 0 and night.max() <= 1
+    assert night.mean() < 0.5 * gray.mean()
+
+
+def _defaults():
+    from mgnet_hloc.data.augment import default_conf
+
+    return dict(default_conf)
+
+
+@pytest.mark.slow
+def test_sift_of_a_rotated_scaled_image_maps_back_to_the_original_keypoints():
+    rng = np.random.default_rng(0)
+    texture = (rng.uniform(0, 255, (48, 64))).astype(np.float32)
+    import cv2
+
+    image = cv2.resize(cv2.GaussianBlur(texture, (0, 0), 1.0), (320, 240), interpolation=cv2.INTER_CUBIC)
+    image = np.clip(image, 0, 255).astype(np.uint8)
+    conf = extract_features.confs["sift-4096"]
+    original = extract_features.extract_sift(image, conf)["keypoints"]
+    photometric_off = {"blur_probability": 0, "night_probability": 0, "brightness": (0, 0),
+                       "contrast": (1, 1), "gamma": (1, 1), "noise_sigma": (0, 0), "scale": (0.7, 0.7)}
+    augmented, A = augment_image(image, np.random.default_rng(1), photometric_off)
+    found = map_points(invert_affine(A), extract_features.extract_sift(augmented, conf)["keypoints"])
+    # most keypoints of the augmented image sit within a pixel of one of the original's
+    nearest = np.sqrt(((found[:, None] - original[None]) ** 2).sum(-1)).min(1)
+    assert len(found) > 50
+    assert np.median(nearest) < 1.0

@@ -1,0 +1,124 @@
+"""Side information (descriptor ratio, mutual flag) as input channels, and the input that
+weights declare: the matcher and filter_matches build exactly what the weights expect."""
+import numpy as np
+import pytest
+import torch
+
+from mgnet_hloc import filter_matches, save_checkpoint
+from mgnet_hloc.data import collate_pairs
+from mgnet_hloc.matcher import MGNetMatcher, putative_matches
+from mgnet_hloc.model import MGNet, model_input
+from mgnet_hloc.nearest_neighbor import nearest_neighbor_matches0, nearest_neighbors_with_side_information
+from mgnet_hloc.train import load_initial_weights
+
+
+def _descriptors(seed=0, n0=40, n1=30):
+    g = torch.Generator().manual_seed(seed)
+    d0 = torch.nn.functional.normalize(torch.randn(16, n0, generator=g), dim=0)
+    d1 = torch.nn.functional.normalize(torch.randn(16, n1, generator=g), dim=0)
+    d1[:, :20] = torch.nn.functional.normalize(d0[:, :20] + 0.05 * torch.randn(16, 20, generator=g), dim=0)
+    return d0, d1
+
+
+def test_nearest_neighbors_with_side_information_by_hand():
+    d0 = torch.tensor([[1.0, 0.0, 0.6], [0.0, 1.0, 0.8]])  # (D = 2, N0 = 3)
+    d1 = torch.tensor([[1.0, 0.0], [0.0, 1.0]])  # (D = 2, N1 = 2)
+    nn, ratio, mutual = nearest_neighbors_with_side_information(d0, d1)
+    assert nn.tolist() == [0, 1, 1]
+    assert mutual.tolist() == [True, True, False]  # image 1's descriptor 1 prefers descriptor 1
+    # distances of descriptor 2: sqrt(2 - 2 * 0.8) to its nearest, sqrt(2 - 2 * 0.6) to the second
+    np.testing.assert_allclose(ratio.numpy(), [0.0, 0.0, np.sqrt(0.4 / 0.8)], atol=1e-6)
+    nn, ratio, mutual = nearest_neighbors_with_side_information(d0, d1[:, :1])
+    assert nn.tolist() == [0, 0, 0] and ratio.tolist() == [0, 0, 0]
+
+
+def test_putative_matches_without_side_information_are_hlocs_nn():
+    d0, d1 = _descriptors()
+    for input_matches, mutual in (("mutual", True), ("all", False)):
+        conf = {"input_matches": input_matches, "side_information": ()}
+        matches0, side = putative_matches(d0, d1, conf)
+        assert side == {}
+        torch.testing.assert_close(matches0, nearest_neighbor_matches0(d0, d1, mutual_check=mutual)[0])
+        # with side information: the same matches, and their ratios and flags
+        matches0_side, side = putative_matches(d0, d1, {**conf, "side_information": ("ratio",)})
+        torch.testing.assert_close(matches0_side, matches0)
+        assert side["ratio"].shape == (40,) and side["mutual"].dtype == torch.float32
+    ratio_matches, _ = putative_matches(d0, d1, {"input_matches": "mutual", "side_information": ("ratio",)}, 0.8)
+    hloc = nearest_neighbor_matches0(d0, d1, ratio_threshold=0.8, mutual_check=False)[0]
+    assert ((ratio_matches > -1) <= (hloc > -1)).all()  # one-way ratio test, then mutual
+
+
+def test_model_input_order_and_missing_side():
+    corr = torch.zeros(2, 5, 4)
+    x = model_input(corr, ("ratio", "mutual"), ratio=torch.full((2, 5), 0.5), mutual=torch.ones(2, 5))
+    assert x.shape == (2, 5, 6) and (x[..., 4] == 0.5).all() and (x[..., 5] == 1).all()
+    with pytest.raises(ValueError, match="ratio"):
+        model_input(corr, ("ratio",))
+    with pytest.raises(ValueError, match=r"\(B, N, 5\)"):
+        MGNet({"side_information": ["ratio"]})(corr)
+    with pytest.raises(ValueError, match="side_information"):
+        MGNet({"side_information": ["ratio", "ratio"]})
+
+
+def test_zero_initialised_side_channels_reproduce_the_starting_weights(tmp_path):
+    torch.manual_seed(0)
+    base = MGNet().eval()
+    path = save_checkpoint(tmp_path / "base.pt", base)
+    extended = MGNet({"side_information": ["ratio", "mutual"]}).eval()
+    load_initial_weights(extended, path)
+    corr = torch.rand(1, 64, 4) - 0.5
+    side = {"ratio": torch.rand(1, 64), "mutual": torch.ones(1, 64)}
+    with torch.no_grad():
+        expected = base(corr)["scores"]
+        got = extended(model_input(corr, ("ratio", "mutual"), **side))["scores"]
+    torch.testing.assert_close(got, expected)
+    with pytest.raises(ValueError, match="shape"):
+        load_initial_weights(MGNet({"channels": 64}), path)
+
+
+def test_collate_gathers_side_information_with_the_correspondences():
+    items = [{"correspondences": np.arange(12, dtype=np.float32).reshape(3, 4),
+              "epipolar_distance": np.zeros(3, np.float32), "ratio": np.array([0.1, 0.2, 0.3], np.float32),
+              "mutual": np.array([1, 0, 1], np.float32)}]
+    batch = collate_pairs(items, 3, torch.Generator().manual_seed(0))
+    for b in range(3):  # the ratio of each row belongs to its correspondence
+        row = int(batch["correspondences"][0, b, 0]) // 4
+        assert batch["ratio"][0, b] == pytest.approx([0.1, 0.2, 0.3][row])
+        assert batch["mutual"][0, b] == [1, 0, 1][row]
+
+
+def _pair(seed=0):
+    rng = np.random.default_rng(seed)
+    kpts0, kpts1 = rng.uniform(0, 640, (40, 2)), rng.uniform(0, 640, (30, 2))
+    d0, d1 = _descriptors(seed)
+    size = torch.tensor([[640.0, 480.0]])
+    return {"keypoints0": torch.from_numpy(kpts0)[None].float(), "keypoints1": torch.from_numpy(kpts1)[None].float(),
+            "descriptors0": d0[None], "descriptors1": d1[None], "image_size0": size, "image_size1": size}
+
+
+def test_matcher_builds_the_input_the_weights_declare(tmp_path):
+    torch.manual_seed(0)
+    weights = save_checkpoint(tmp_path / "all.pt", MGNet({"side_information": ["ratio", "mutual"], "input_matches": "all"}))
+    matcher = MGNetMatcher({"weights": str(weights), "threshold": -1.0, "device": "cpu"})
+    out = matcher(_pair())
+    # every keypoint of image 0 has a nearest neighbour: all NN were scored and kept
+    assert (out["matches0"] > -1).all()
+    with pytest.raises(ValueError, match="trained on all nearest-neighbour"):
+        MGNetMatcher({"weights": str(weights), "do_mutual_check": True})
+    mutual = save_checkpoint(tmp_path / "mutual.pt", MGNet())
+    out = MGNetMatcher({"weights": str(mutual), "threshold": -1.0, "device": "cpu"})(_pair())
+    expected = nearest_neighbor_matches0(_pair()["descriptors0"][0], _pair()["descriptors1"][0])[0]
+    torch.testing.assert_close(out["matches0"][0], expected)
+
+
+def test_filter_matches_asks_for_the_side_information_the_weights_need():
+    torch.manual_seed(0)
+    model = MGNet({"side_information": ["ratio"]}).eval()
+    rng = np.random.default_rng(0)
+    kpts = rng.uniform(0, 100, (20, 2))
+    matches = np.stack([np.arange(20), np.arange(20)], 1)
+    K = np.array([[100.0, 0, 50], [0, 100, 50], [0, 0, 1]])
+    with pytest.raises(ValueError, match="ratio"):
+        filter_matches(kpts, kpts, matches, K, K, model=model)
+    keep, scores = filter_matches(kpts, kpts, matches, K, K, model=model, ratio=np.full(20, 0.5))
+    assert keep.shape == scores.shape == (20,)
