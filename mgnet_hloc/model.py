@@ -31,6 +31,16 @@ Decisions the paper leaves open (see ../shared/docs/model.md), and why:
 - N < 8 (E undetermined): "essential" is zero and the scores fall back to iteration 2's
   inlier probability sigmoid(P_g^2). N < k: each node takes all N nodes as neighbours.
   N = 0: empty outputs.
+
+Batches of pairs of different sizes are padded to a common N with a mask (B, N), True where
+a correspondence is real. Every step that mixes correspondences ignores the padded ones:
+context-norm statistics, the DiffPool softmax over N, the kNN neighbours, the global graph's
+sums, the eight-point weights; N < 8 and N < k hold per pair. In eval mode a padded batch
+gives each pair's scores as alone, up to float rounding (training-mode batch norms would
+count padded entries in their batch statistics).
+
+Reduced precision: under torch.autocast the matrix products run in bf16 / fp16; the kNN
+similarity, the eight-point solve and the verification are computed in fp32.
 """
 from __future__ import annotations
 
@@ -67,9 +77,15 @@ GLOBAL_GRAPHS = ("gcn", "gaa", "gaia", "gsda")
 LOCAL_GRAPHS = ("implicit", "explicit")
 
 
-def context_norm(x: torch.Tensor, eps: float) -> torch.Tensor:
-    """Instance normalization over the N correspondences; (B, C, N). Zero for N = 1."""
-    return F.layer_norm(x, x.shape[-1:], eps=eps)
+def context_norm(x: torch.Tensor, eps: float, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Instance normalization over the N correspondences; (B, C, N). Zero for N = 1.
+    mask (B, N): statistics over the valid entries only; padded entries become 0."""
+    if mask is None:
+        return F.layer_norm(x, x.shape[-1:], eps=eps)
+    m = mask[:, None, :].to(x.dtype)  # (B, 1, N)
+    count = m.sum(-1, keepdim=True)
+    centered = (x - (x * m).sum(-1, keepdim=True) / count) * m
+    return centered * torch.rsqrt(centered.square().sum(-1, keepdim=True) / count + eps)
 
 
 class Conv1x1(nn.Conv1d):
@@ -100,9 +116,10 @@ class PointCN(nn.Module):
             Conv1x1(channels, out_channels) if out_channels != channels else nn.Identity()
         )
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, C, N) -> (B, C', N)
-        y = self.conv1(torch.relu(self.bn1(context_norm(x, self.eps))))
-        y = self.conv2(torch.relu(self.bn2(context_norm(y, self.eps))))
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        # (B, C, N), mask (B, N) or None -> (B, C', N)
+        y = self.conv1(torch.relu(self.bn1(context_norm(x, self.eps, mask))))
+        y = self.conv2(torch.relu(self.bn2(context_norm(y, self.eps, mask))))
         return y + self.shortcut(x)
 
 
@@ -133,37 +150,64 @@ class ImplicitGraph(nn.Module):
         super().__init__()
         c, m, eps = conf["channels"], conf["clusters"], conf["norm_eps"]
         self.eps = eps
-        self.pre = nn.Sequential(*[PointCN(c, eps=eps) for _ in range(conf["blocks_pre_pool"])])
+        self.pre = nn.ModuleList(PointCN(c, eps=eps) for _ in range(conf["blocks_pre_pool"]))
         self.pool_bn = nn.BatchNorm1d(c)
         self.pool_conv = Conv1x1(c, m)
         self.filters = nn.Sequential(*[OAFilter(c, m, eps) for _ in range(conf["oa_filters"])])
         self.unpool_bn = nn.BatchNorm1d(c)
         self.unpool_conv = Conv1x1(c, m)
         self.fuse = PointCN(2 * c, c, eps=eps)
-        self.post = nn.Sequential(*[PointCN(c, eps=eps) for _ in range(conf["blocks_implicit"] - 1)])
+        self.post = nn.ModuleList(PointCN(c, eps=eps) for _ in range(conf["blocks_implicit"] - 1))
 
-    def assignment(self, x: torch.Tensor, bn: nn.Module, conv: nn.Module) -> torch.Tensor:
-        return conv(torch.relu(bn(context_norm(x, self.eps))))  # (B, M, N)
+    def assignment(self, x: torch.Tensor, bn: nn.Module, conv: nn.Module, mask) -> torch.Tensor:
+        return conv(torch.relu(bn(context_norm(x, self.eps, mask))))  # (B, M, N)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, C, N)
-        x = self.pre(x)
-        # DiffPool: each cluster is a soft average over the N nodes.
-        pool = torch.softmax(self.assignment(x, self.pool_bn, self.pool_conv), dim=2)
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        # (B, C, N), mask (B, N) or None -> (B, C, N)
+        for block in self.pre:
+            x = block(x, mask)
+        # DiffPool: each cluster is a soft average over the N (valid) nodes.
+        pool_logits = self.assignment(x, self.pool_bn, self.pool_conv, mask)
+        if mask is not None:
+            pool_logits = pool_logits.masked_fill(~mask[:, None, :], float("-inf"))
+        pool = torch.softmax(pool_logits, dim=2)
         clusters = self.filters(x @ pool.transpose(1, 2))  # (B, C, M)
         # DiffUnpool: each node is a soft mixture of the M clusters.
-        unpool = torch.softmax(self.assignment(x, self.unpool_bn, self.unpool_conv), dim=1)
-        x = self.fuse(torch.cat([x, clusters @ unpool], 1))  # (B, C, N)
-        return self.post(x)
+        unpool = torch.softmax(self.assignment(x, self.unpool_bn, self.unpool_conv, mask), dim=1)
+        x = self.fuse(torch.cat([x, clusters @ unpool], 1), mask)  # (B, C, N)
+        for block in self.post:
+            x = block(x, mask)
+        return x
 
 
-def knn_indices(x: torch.Tensor, k: int) -> torch.Tensor:
-    """Indices (B, N, k) of the k nearest nodes in feature space (self included)."""
-    # -|f_i - f_j|^2 / 2 = f_i . f_j - |f_j|^2 / 2 - |f_i|^2 / 2; the last term is constant
-    # along each row, the others are one product of [f; 1] with [f; -|f|^2 / 2].
-    half_sq = -0.5 * (x * x).sum(1, keepdim=True)  # (B, 1, N)
-    rows = torch.cat([x, torch.ones_like(half_sq)], 1).transpose(1, 2)  # (B, N, C + 1)
-    similarity = rows @ torch.cat([x, half_sq], 1)  # (B, N, N)
-    return similarity.topk(min(k, x.shape[-1]), dim=-1).indices
+KNN_CHUNK_ENTRIES = 2**24  # similarity entries computed at once (64 MiB in fp32)
+
+
+def knn_indices(x: torch.Tensor, k: int, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Indices (B, N, min(k, N)) of the nearest nodes of x (B, C, N) in feature space, self
+    included, in fp32. mask (B, N): padded nodes are nobody's neighbour; a node of a pair with
+    fewer valid nodes than neighbours repeats its nearest one (the max over neighbours is
+    unchanged). The (B, N, N) similarities are computed for chunks of rows of at most
+    KNN_CHUNK_ENTRIES entries and reduced to their top k at once, so memory is
+    O(B N k) + 64 MiB (N = 50,000: 10 MiB of indices) and the result is the unchunked one."""
+    with torch.autocast(x.device.type, enabled=False):
+        x = x.float()
+        # -|f_i - f_j|^2 / 2 = f_i . f_j - |f_j|^2 / 2 - |f_i|^2 / 2; the last term is constant
+        # along each row, the others are one product of [f; 1] with [f; -|f|^2 / 2].
+        half_sq = -0.5 * (x * x).sum(1, keepdim=True)  # (B, 1, N)
+        if mask is not None:  # -inf similarity to padded nodes
+            half_sq = half_sq.masked_fill(~mask[:, None, :], float("-inf"))
+        rows = torch.cat([x, torch.ones_like(half_sq)], 1).transpose(1, 2)  # (B, N, C + 1)
+        cols = torch.cat([x, half_sq], 1)  # (B, C + 1, N)
+        b, n = rows.shape[:2]
+        k = min(k, n)
+        step = max(1, KNN_CHUNK_ENTRIES // (b * n))
+        top = [(rows[:, i : i + step] @ cols).topk(k, dim=-1) for i in range(0, n, step)]
+        idx = torch.cat([t.indices for t in top], 1)  # (B, N, k)
+        if mask is not None:
+            padded = torch.cat([t.values for t in top], 1) == float("-inf")
+            idx = torch.where(padded, idx[..., :1], idx)
+        return idx
 
 
 class ExplicitGraph(nn.Module):
@@ -178,9 +222,7 @@ class ExplicitGraph(nn.Module):
         self.bn1 = nn.BatchNorm1d(c)
         self.edge2 = nn.Linear(c, c)
         self.bn2 = nn.BatchNorm1d(c)
-        self.post = nn.Sequential(
-            *[PointCN(c, eps=conf["norm_eps"]) for _ in range(conf["blocks_explicit"])]
-        )
+        self.post = nn.ModuleList(PointCN(c, eps=conf["norm_eps"]) for _ in range(conf["blocks_explicit"]))
 
     def first_edge_layer(self, x: torch.Tensor, idx: torch.Tensor, weight: torch.Tensor,
                          bias: torch.Tensor) -> torch.Tensor:
@@ -203,9 +245,10 @@ class ExplicitGraph(nn.Module):
             return own[:, :, None, :] - neighbour
         return torch.sub(own[:, :, None, :], neighbour, out=neighbour)  # in place: no copy
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, C, N)
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        # (B, C, N), mask (B, N) or None -> (B, C, N)
         b, c, n = x.shape
-        idx = knn_indices(x, self.k)
+        idx = knn_indices(x, self.k, mask)
         if self.training or self.plain:  # batch norms as modules on (B N k, C) edges
             h = self.first_edge_layer(x, idx, self.edge1.weight, self.edge1.bias)
             k = h.shape[2]
@@ -218,7 +261,10 @@ class ExplicitGraph(nn.Module):
             # max_j (W h_ij + b) = max_j (W h_ij) + b: the bias is added after the max.
             h = (h @ w2.T).amax(2) + b2  # (B, N, C)
         # max_j relu(h_ij) = relu(max_j h_ij): the last ReLU runs on (B, N, C) only.
-        return self.post(torch.relu(h).transpose(1, 2))  # (B, C, N)
+        x = torch.relu(h).transpose(1, 2)  # (B, C, N)
+        for block in self.post:
+            x = block(x, mask)
+        return x
 
 
 def fold_batch_norm(linear: nn.Linear, bn: nn.BatchNorm1d) -> tuple[torch.Tensor, torch.Tensor]:
@@ -239,8 +285,9 @@ def exp_kernel_features(p: torch.Tensor) -> torch.Tensor:
     return p[..., None] ** n * inv_sqrt_factorial
 
 
-def global_edges(v: torch.Tensor, p: torch.Tensor, kind: str) -> torch.Tensor:
-    """Global-graph messages E^g (B, C, N) from nodes v (B, C, N), p = relu(tanh(P_l)) (B, N).
+def global_edges(v: torch.Tensor, p: torch.Tensor, kind: str, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Global-graph messages E^g (B, C, N) from nodes v (B, C, N), p = relu(tanh(P_l)) (B, N);
+    mask (B, N): the sums run over the valid nodes only.
 
     With A = softmax(p p^T) over its first index (A_ij = exp(p_i p_j) / Z_j,
     Z_j = sum_i exp(p_i p_j)):
@@ -248,12 +295,17 @@ def global_edges(v: torch.Tensor, p: torch.Tensor, kind: str) -> torch.Tensor:
     gcn (CLNet): D^-1/2 (p p^T + I) D^-1/2 v with D the row sums of p p^T + I.
     Every kernel is low rank, so all are computed in O(N) without the N x N matrix.
     """
+    if mask is not None:  # p = 0 removes a node from the gcn sums, phi = 0 from the others
+        p = p * mask
     if kind == "gcn":  # (p p^T + I) u = p (p^T u) + u
         d = torch.rsqrt(p * p.sum(-1, keepdim=True) + 1)  # (B, N)
         u = v * d[:, None, :]
         return (((u @ p[..., None]) * p[:, None, :]) + u) * d[:, None, :]
     phi = exp_kernel_features(p)  # (B, N, R)
-    col_sum = phi @ phi.sum(1)[..., None]  # (B, N, 1): Z_j
+    if mask is not None:
+        phi = phi * mask[..., None]
+    # Z_j >= (valid nodes) >= 1 for a valid j; the clamp only keeps padded Z_j = 0 finite
+    col_sum = (phi @ phi.sum(1)[..., None]).clamp(min=1)  # (B, N, 1): Z_j
     if kind == "gsda":
         degree = 1 + phi @ (phi.transpose(1, 2) @ (1 / col_sum))  # (B, N, 1)
         return v * degree.transpose(1, 2)
@@ -261,15 +313,21 @@ def global_edges(v: torch.Tensor, p: torch.Tensor, kind: str) -> torch.Tensor:
     return attended + v if kind == "gaia" else attended
 
 
-def global_edges_plain(v: torch.Tensor, p: torch.Tensor, kind: str) -> torch.Tensor:
+def global_edges_plain(v: torch.Tensor, p: torch.Tensor, kind: str, mask: torch.Tensor | None = None) -> torch.Tensor:
     """`global_edges` with the N x N adjacency built explicitly, as the paper writes it."""
+    if mask is not None:
+        p = p * mask
     eye = torch.eye(p.shape[1], device=p.device, dtype=p.dtype)
     outer = p[:, :, None] * p[:, None, :]  # (B, N, N)
     if kind == "gcn":
         adj = outer + eye
         d = adj.sum(-1).rsqrt()  # (B, N)
         return (v * d[:, None, :]) @ adj * d[:, None, :]
+    if mask is not None:  # padded i out of the softmax, padded j out of the sums over j
+        outer = outer.masked_fill(~mask[:, :, None], float("-inf"))
     adj = torch.softmax(outer, dim=1)  # A_ij = exp(p_i p_j) / sum_i' exp(p_i' p_j)
+    if mask is not None:
+        adj = adj * mask[:, None, :]
     if kind == "gsda":
         return v * (adj + eye).sum(-1)[:, None, :]
     if kind == "gaia":
@@ -286,29 +344,32 @@ class Iteration(nn.Module):
         self.global_graph = conf["global_graph"]
         self.global_edges = global_edges_plain if conf["implementation"] == "plain" else global_edges
         self.perceptron = Conv1x1(in_channels, c)
-        self.local_graphs = nn.Sequential(
-            *[ImplicitGraph(conf) if g == "implicit" else ExplicitGraph(conf)
-              for g in conf["local_graphs"]]
+        self.local_graphs = nn.ModuleList(
+            ImplicitGraph(conf) if g == "implicit" else ExplicitGraph(conf) for g in conf["local_graphs"]
         )
         self.local_head = Conv1x1(c, 1)
         self.global_block = PointCN(2 * c, c, eps=conf["norm_eps"])
         self.global_head = Conv1x1(c, global_outputs)
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        v = self.local_graphs(self.perceptron(x))  # (B, C, N)
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        # (B, channels, N), mask (B, N) or None -> (B, N), (B, outputs, N)
+        v = self.perceptron(x)  # (B, C, N)
+        for graph in self.local_graphs:
+            v = graph(v, mask)
         local_logits = self.local_head(v)[:, 0]  # (B, N)
         p = torch.relu(torch.tanh(local_logits))
-        g = self.global_block(torch.cat([v, self.global_edges(v, p, self.global_graph)], 1))
-        return local_logits, self.global_head(g)  # (B, N), (B, outputs, N)
+        g = self.global_block(torch.cat([v, self.global_edges(v, p, self.global_graph, mask)], 1), mask)
+        return local_logits, self.global_head(g)
 
 
 def weighted_eight_point(corr: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     """Essential matrices (B, 3, 3), unit Frobenius norm, with x1^T E x0 = 0.
 
-    corr (B, N, 4) normalized (x0, y0, x1, y1); weights (B, N) >= 0. E is the eigenvector of
-    the smallest eigenvalue of X^T W X; its sign is fixed so the largest entry is positive.
+    corr (B, N, >= 4) whose first 4 channels are normalized (x0, y0, x1, y1); weights (B, N)
+    >= 0. E is the eigenvector of the smallest eigenvalue of X^T W X; its sign is fixed so the
+    largest entry is positive.
     """
-    x0, y0, x1, y1 = corr.unbind(-1)
+    x0, y0, x1, y1 = corr[..., :4].unbind(-1)
     ones = torch.ones_like(x0)
     X = torch.stack([x1 * x0, x1 * y0, x1, y1 * x0, y1 * y0, y1, x0, y0, ones], -1)  # (B, N, 9)
     w = weights / (weights.sum(-1, keepdim=True) + 1e-8)
@@ -339,11 +400,14 @@ class MGNet(nn.Module):
             Iteration(conf, 4 if i == 0 else 5, 2 if i == n_it - 1 else 1) for i in range(n_it)
         )
 
-    def forward(self, correspondences: torch.Tensor) -> dict[str, torch.Tensor | list]:
+    def forward(self, correspondences: torch.Tensor, mask: torch.Tensor | None = None) -> dict[str, torch.Tensor | list]:
         """correspondences (B, N, 4) normalized (x0, y0, x1, y1) -> dict with
         scores (B, N) in [0, 1], logits [P_l^1, P_g^1, P_l^2, P_g^2] each (B, N),
         essential (B, 3, 3), probabilities (B, N) = sigmoid(P_g^2),
-        epipolar_distance (B, N) to the estimated E."""
+        epipolar_distance (B, N) to the estimated E.
+        mask (B, N) bool, optional (None: all valid): False marks padding; each pair needs at
+        least one valid correspondence. Padded entries get scores, probabilities and logits 0
+        and distance inf. Outputs are fp32 (or fp64 for fp64 input), also under autocast."""
         corr = correspondences
         b, n, _ = corr.shape
         if n == 0:
@@ -353,26 +417,47 @@ class MGNet(nn.Module):
                 "logits": [empty] * (2 * len(self.iterations)),
                 "essential": corr.new_zeros(b, 3, 3),
             }
+        if mask is not None:
+            mask = torch.as_tensor(mask, device=corr.device)
+            if mask.shape != (b, n) or mask.dtype != torch.bool:
+                raise ValueError(f"mask must be bool of shape {(b, n)}, got {mask.dtype} {tuple(mask.shape)}.")
+            if not mask.any(1).all():
+                raise ValueError("mask: every pair needs at least one valid correspondence.")
+            if mask.all():
+                mask = None
+        dtype = torch.promote_types(corr.dtype, torch.float32)  # of the outputs and the geometry
         x = corr.transpose(1, 2)  # (B, 4, N)
         logits = []
         for i, iteration in enumerate(self.iterations):
-            local_logits, global_out = iteration(x)
+            local_logits, global_out = iteration(x, mask)
             global_logits = global_out[:, 0]
-            logits += [local_logits, global_logits]
+            logits += [local_logits.to(dtype), global_logits.to(dtype)]
             if i < len(self.iterations) - 1:
                 prior = torch.relu(torch.tanh(global_logits)).detach()
-                x = torch.cat([corr.transpose(1, 2), prior[:, None]], 1)  # (B, 5, N)
-        probabilities = torch.sigmoid(global_logits)
-        if n < 8:
-            return {
-                "scores": probabilities, "probabilities": probabilities,
-                "epipolar_distance": corr.new_full((b, n), float("inf")), "logits": logits,
-                "essential": corr.new_zeros(b, 3, 3),
-            }
-        weights = probabilities * torch.exp(global_out[:, 1].clamp(max=10.0))
-        essential = weighted_eight_point(corr, weights)
-        distance = symmetric_epipolar_distance(corr[..., :2], corr[..., 2:], essential)
-        scores = torch.exp(-math.log(2) * distance / self.conf["verification_threshold"])
+                x = torch.cat([corr.transpose(1, 2), prior[:, None].to(corr.dtype)], 1)  # (B, 5, N)
+        if mask is not None:
+            logits = [lg.masked_fill(~mask, 0) for lg in logits]
+        with torch.autocast(corr.device.type, enabled=False):  # the geometry in fp32
+            global_out = global_out.to(dtype)
+            probabilities = torch.sigmoid(logits[-1])
+            if mask is not None:
+                probabilities = probabilities.masked_fill(~mask, 0)
+            if n < 8:
+                return {
+                    "scores": probabilities, "probabilities": probabilities,
+                    "epipolar_distance": corr.new_full((b, n), float("inf")), "logits": logits,
+                    "essential": corr.new_zeros(b, 3, 3),
+                }
+            geometry = corr[..., :4].to(dtype)
+            weights = probabilities * torch.exp(global_out[:, 1].clamp(max=10.0))
+            essential = weighted_eight_point(geometry, weights)
+            distance = symmetric_epipolar_distance(geometry[..., :2], geometry[..., 2:], essential)
+            scores = torch.exp(-math.log(2) * distance / self.conf["verification_threshold"])
+            if mask is not None:  # pairs with N < 8 as alone; padded entries out
+                small = mask.sum(1) < 8
+                essential = essential.masked_fill(small[:, None, None], 0)
+                distance = distance.masked_fill(small[:, None] | ~mask, float("inf"))
+                scores = torch.where(small[:, None], probabilities, scores.masked_fill(~mask, 0))
         return {
             "scores": scores, "probabilities": probabilities, "epipolar_distance": distance,
             "logits": logits, "essential": essential,

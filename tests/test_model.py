@@ -275,3 +275,59 @@ def test_default_weights_are_shipped_and_trained():
         kept += int(keep.sum()); correct += int((keep & label).sum()); inliers += int(label.sum())
     # an untrained network keeps matches at about the inlier ratio; these weights separate them
     assert correct / kept > 0.75 and correct / inliers > 0.6
+
+
+def pad(pairs):
+    """Pairs (N_i, 4) -> padded (B, N_max, 4) with random junk in the padding, mask (B, N_max)."""
+    n = max(len(c) for c in pairs)
+    x = torch.randn(len(pairs), n, 4, generator=torch.Generator().manual_seed(9)).to(pairs[0]) * 5
+    mask = torch.zeros(len(pairs), n, dtype=torch.bool)
+    for i, c in enumerate(pairs):
+        x[i, : len(c)], mask[i, : len(c)] = c, True
+    return x, mask
+
+
+@pytest.mark.parametrize("implementation", ["fast", "plain"])
+def test_padded_batch_equals_pairs_alone(implementation):
+    # float64: in fp32, rounding differences of iteration 1 are amplified by the context norm
+    # of iteration 2's prior channel when a pair has a handful of nearly equal priors
+    torch.manual_seed(0)
+    model = random_bn_statistics(MGNet({"implementation": implementation})).eval().double()
+    # N < 8 (no E), N < k = 24 (all nodes neighbours), and larger pairs in one batch
+    sizes = [5, 1, 17, 150, 300, 8]
+    pairs = [correspondences(1, n, seed=n)[0].double() for n in sizes]
+    x, mask = pad(pairs)
+    with torch.no_grad():
+        batch = model(x, mask)
+        for i, (n, c) in enumerate(zip(sizes, pairs)):
+            alone = model(c[None])
+            for la, lb in zip(alone["logits"], batch["logits"]):
+                torch.testing.assert_close(lb[i, :n], la[0], atol=1e-6, rtol=1e-6)
+                assert (lb[i, n:] == 0).all()
+            torch.testing.assert_close(batch["essential"][i], alone["essential"][0], atol=1e-6, rtol=1e-6)
+            torch.testing.assert_close(batch["scores"][i, :n], alone["scores"][0], atol=1e-3, rtol=1e-3)
+            assert (batch["scores"][i, n:] == 0).all() and (batch["epipolar_distance"][i, n:] == float("inf")).all()
+
+
+def test_mask_all_valid_is_no_mask_and_bad_masks_are_named(model):
+    x = correspondences(2, 50)
+    with torch.no_grad():
+        assert torch.equal(model(x, torch.ones(2, 50, dtype=torch.bool))["scores"], model(x)["scores"])
+        with pytest.raises(ValueError, match="at least one valid"):
+            model(x, torch.tensor([[True] * 50, [False] * 50]))
+        with pytest.raises(ValueError, match="mask must be bool"):
+            model(x, torch.ones(2, 49, dtype=torch.bool))
+
+
+def test_knn_chunks_equal_one_product(monkeypatch):
+    from mgnet_hloc import model as model_module
+
+    x = torch.randn(2, 16, 1000, generator=torch.Generator().manual_seed(0))
+    mask = torch.ones(2, 1000, dtype=torch.bool)
+    mask[1, 10:] = False  # 10 valid nodes, 24 neighbours: the nearest repeats
+    whole = model_module.knn_indices(x, 24, mask)
+    monkeypatch.setattr(model_module, "KNN_CHUNK_ENTRIES", 2 * 1000 * 7)  # chunks of 7 rows
+    assert torch.equal(model_module.knn_indices(x, 24, mask), whole)
+    assert torch.equal(model_module.knn_indices(x, 24), model_module.knn_indices(x, 24, None))
+    assert (whole[1, :10] < 10).all() and set(whole[1, 3].tolist()) == set(range(10))
+    assert (whole[1, :10, 0] == torch.arange(10)).all()  # self is the nearest
