@@ -16,6 +16,12 @@ principal point at the image center, COLMAP's prior). The data loaders apply the
 when training on guessed input (`guessed_intrinsics_probability`); the default weights were
 trained on true intrinsics, and on fountain-P11 score as well with the guess (eval_pose
 --mgnet_intrinsics guessed: AUC@5 0.931 against 0.919 with the true K, within RANSAC noise).
+
+Precision ("precision" option): "auto" runs MGNet's matrix products in bf16 on CPUs with
+AVX-512 BF16 or AMX (on fountain-P11's 27 pairs i-(i+1..i+3) the kept matches agree with
+fp32 on 99.94% of the matches; `python -m mgnet_hloc.benchmark` measures it) and in fp32
+elsewhere (on CUDA until the same agreement is measured there); "fp32", "bf16", "fp16" force
+one. The kNN similarities, the eight-point solve and the verification are always fp32.
 """
 from __future__ import annotations
 
@@ -26,6 +32,18 @@ from torch import nn
 from .checkpoint import load_model
 from .geometry import guess_intrinsics
 from .nearest_neighbor import nearest_neighbor_matches0
+
+PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
+
+
+def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
+    """The autocast dtype of a "precision" option on device; None: fp32."""
+    if precision == "auto":
+        fast_bf16 = torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
+        return torch.bfloat16 if device.type == "cpu" and fast_bf16 else None
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be 'auto' or one of {sorted(PRECISIONS)}, not {precision!r}.")
+    return PRECISIONS[precision]
 
 
 def intrinsics_or_guess(K, image_size) -> torch.Tensor:
@@ -60,6 +78,27 @@ def score_matches(model: nn.Module, kpts0, kpts1, matches, K0, K1) -> torch.Tens
     return model(corr[None])["scores"][0]
 
 
+@torch.no_grad()
+def score_correspondences(model: nn.Module, corrs: list[torch.Tensor], dtype: torch.dtype | None = None) -> list[torch.Tensor]:
+    """MGNet's scores (M_i,) fp32 of each pair's correspondences (M_i, C) in one padded batch
+    (on the model's device); dtype: autocast dtype of the matrix products (None: fp32)."""
+    device = next(model.parameters()).device
+    scores = [torch.zeros(0, device=device) for _ in corrs]
+    todo = [i for i, c in enumerate(corrs) if len(c)]  # a pair without matches has no scores
+    if not todo:
+        return scores
+    n = max(len(corrs[i]) for i in todo)
+    x = torch.zeros(len(todo), n, corrs[todo[0]].shape[-1], device=device)
+    mask = torch.zeros(len(todo), n, dtype=torch.bool, device=device)
+    for row, i in enumerate(todo):
+        x[row, : len(corrs[i])], mask[row, : len(corrs[i])] = corrs[i], True
+    with torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None):
+        out = model(x, mask)["scores"]
+    for row, i in enumerate(todo):
+        scores[i] = out[row, : len(corrs[i])]
+    return scores
+
+
 class MGNetMatcher(nn.Module):
     """HLoc-shaped matcher: data with keypoints0/1 (1, N, 2), descriptors0/1 (1, D, N),
     image_size0/1 (1, 2) (w, h) and optional intrinsics0/1 (1, 3, 3) -> matches0 (1, N0)
@@ -73,6 +112,7 @@ class MGNetMatcher(nn.Module):
         "ratio_threshold": None,
         "distance_threshold": None,
         "device": None,  # None: CUDA when available, else CPU
+        "precision": "auto",  # auto | fp32 | bf16 | fp16 (module docstring)
     }
 
     def __init__(self, conf: dict | None = None):
@@ -83,6 +123,7 @@ class MGNetMatcher(nn.Module):
             raise ValueError(f"Unknown MGNetMatcher options {unknown}; known: {sorted(self.default_conf)}.")
         self.conf = {**self.default_conf, **conf}
         self.model = load_model(self.conf["weights"], self.conf["device"])
+        self.autocast_dtype = autocast_dtype(self.conf["precision"], next(self.model.parameters()).device)
 
     def putative_matches(self, desc0: torch.Tensor, desc1: torch.Tensor) -> torch.Tensor:
         """(N0,) NN matches0 of (D, N0) and (D, N1) descriptors with the conf's settings."""
@@ -93,25 +134,30 @@ class MGNetMatcher(nn.Module):
         return matches0
 
     @torch.no_grad()
-    def forward(self, data: dict) -> dict[str, torch.Tensor]:
-        if data["keypoints0"].shape[0] != 1:
-            raise ValueError("MGNetMatcher matches one pair at a time (batch size 1).")
+    def correspondences(self, data: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One pair's data without the batch axis -> matches0 (N0,) of the putative matches,
+        idx0 (M,) their indices in image 0, and MGNet's input (M, 4), on the model's device."""
         device = next(self.model.parameters()).device
-        kpts0, kpts1 = data["keypoints0"][0].to(device), data["keypoints1"][0].to(device)
-        matches0 = self.putative_matches(data["descriptors0"][0].to(device), data["descriptors1"][0].to(device))
-        K0, K1 = (
-            intrinsics_or_guess(
-                data[f"intrinsics{i}"][0] if f"intrinsics{i}" in data else None,
-                data[f"image_size{i}"][0] if f"image_size{i}" in data else None,
-            )
-            for i in (0, 1)
-        )
+        kpts0, kpts1 = data["keypoints0"].to(device), data["keypoints1"].to(device)
+        matches0 = self.putative_matches(data["descriptors0"].to(device), data["descriptors1"].to(device))
+        K0, K1 = (intrinsics_or_guess(data.get(f"intrinsics{i}"), data.get(f"image_size{i}")) for i in (0, 1))
         idx0 = torch.nonzero(matches0 > -1)[:, 0]
         pairs = torch.stack([idx0, matches0[idx0]], -1)
-        scores = score_matches(self.model, kpts0, kpts1, pairs, K0, K1)
+        return matches0, idx0, normalized_correspondences(kpts0, kpts1, pairs, K0, K1)
+
+    def select(self, matches0: torch.Tensor, idx0: torch.Tensor, scores: torch.Tensor) -> dict[str, torch.Tensor]:
+        """matches0 (N0,) and matching_scores0 (N0,) of the matches whose score > threshold."""
         keep = scores > self.conf["threshold"]
         out_matches = torch.full_like(matches0, -1)
         out_matches[idx0[keep]] = matches0[idx0[keep]]
-        out_scores = torch.zeros(matches0.shape, device=device)
+        out_scores = torch.zeros(matches0.shape, device=matches0.device)
         out_scores[idx0[keep]] = scores[keep].float()
-        return {"matches0": out_matches[None], "matching_scores0": out_scores[None]}
+        return {"matches0": out_matches, "matching_scores0": out_scores}
+
+    @torch.no_grad()
+    def forward(self, data: dict) -> dict[str, torch.Tensor]:
+        if data["keypoints0"].shape[0] != 1:
+            raise ValueError("MGNetMatcher matches one pair at a time (batch size 1).")
+        matches0, idx0, corr = self.correspondences({k: v[0] for k, v in data.items()})
+        scores = score_correspondences(self.model, [corr], self.autocast_dtype)[0]
+        return {k: v[None] for k, v in self.select(matches0, idx0, scores).items()}

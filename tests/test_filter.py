@@ -65,7 +65,8 @@ def test_guessed_intrinsics_need_the_image_size(model):
 
 def test_matcher_outputs_hloc_format_and_agrees_with_filter(model, tmp_path):
     weights = save_checkpoint(tmp_path / "random.pt", model, metadata={"note": "random init"})
-    matcher = MGNetMatcher({"weights": str(weights), "threshold": -1.0, "device": "cpu"})
+    matcher = MGNetMatcher({"weights": str(weights), "threshold": -1.0, "device": "cpu",
+                            "precision": "fp32"})  # filter_matches scores in fp32
     rs = np.random.RandomState(1)
     n0, n1 = 25, 20
     desc1 = rs.randn(16, n1).astype(np.float32)

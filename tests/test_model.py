@@ -1,5 +1,9 @@
 """MGNet: shapes, the properties of model.md, exact small cases, checkpoints."""
 import math
+import os
+import subprocess
+import sys
+import textwrap
 
 import numpy as np
 import pytest
@@ -331,3 +335,21 @@ def test_knn_chunks_equal_one_product(monkeypatch):
     assert torch.equal(model_module.knn_indices(x, 24), model_module.knn_indices(x, 24, None))
     assert (whole[1, :10] < 10).all() and set(whole[1, 3].tolist()) == set(range(10))
     assert (whole[1, :10, 0] == torch.arange(10)).all()  # self is the nearest
+
+
+@pytest.mark.slow
+def test_fifty_thousand_correspondences_within_two_gib():
+    # memory linear in N: the kNN never holds the (N, N) similarities (40 GB at N = 100k)
+    script = textwrap.dedent("""
+        import resource, torch
+        from mgnet_hloc import MGNet
+        torch.manual_seed(0)
+        with torch.no_grad():
+            out = MGNet().eval()(torch.randn(1, 50_000, 4) * 0.5)
+        assert out["scores"].shape == (1, 50_000) and torch.isfinite(out["scores"]).all()
+        print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+    """)
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert run.returncode == 0, run.stderr
+    assert int(run.stdout.split()[-1]) < 2 * 2**20  # KiB: 1.6 GiB measured
