@@ -5,9 +5,11 @@ Confs: "mgnet" (mutual nearest neighbours filtered by MGNet) and HLoc's baseline
 Like HLoc: pairs already in the matches file are skipped (unless overwrite), (a, b) and
 (b, a) are matched once, keys are `names_to_pair(name0, name1)`. Features are read by
 background DataLoader workers and results written by a background thread, so that the
-GPU only computes. Pairs are not batched: MGNet normalizes over all the correspondences of
-a pair (context norm, global graph), so padding pairs to a common size would change the
-scores. A killed run resumes where it stopped (see mgnet_hloc.io.H5Appender).
+GPU only computes. MGNet scores `batch_size` pairs at once (conf; unset: BATCH_SIZES of the
+device), padded to the largest with a mask that keeps each pair's scores as alone (up to
+float rounding); pairs are sorted by their number of putative matches within windows of
+SORT_WINDOW batches, so that little is padded. A killed run resumes where it stopped (see
+mgnet_hloc.io.H5Appender).
 """
 from __future__ import annotations
 
@@ -28,12 +30,13 @@ from tqdm import tqdm
 from . import logger
 from .io import (H5Appender, list_h5_names, matches_for_writing, names_to_pair,
                  names_to_pair_old, open_h5, parse_pairs, read_features, unique_pairs)
-from .matcher import MGNetMatcher
+from .matcher import MGNetMatcher, score_correspondences
 from .nearest_neighbor import NearestNeighborMatcher
 
 confs = {
     "mgnet": {
         "output": "matches-mgnet",
+        "batch_size": None,  # MGNet pairs per batch; None: BATCH_SIZES of the device
         "model": {"name": "mgnet", **{k: v for k, v in MGNetMatcher.default_conf.items() if k != "device"}},
     },
     "NN-ratio": {
@@ -50,6 +53,10 @@ MATCHERS = {"mgnet": MGNetMatcher, "nearest_neighbor": NearestNeighborMatcher}
 FLUSH_ITEMS = 256  # pairs per part file: at most this many are recomputed after a kill
 NUM_WORKERS = min(4, os.cpu_count() or 1)  # feature-loading processes
 CACHE_IMAGES = 32  # features kept per loader worker (pairs files group pairs by query)
+# MGNet pairs per batch when the conf has no batch_size: on the 2-core CPU a batch is no
+# faster per pair than one pair (python -m mgnet_hloc.benchmark); a GPU needs many.
+BATCH_SIZES = {"cpu": 1, "cuda": 32}
+SORT_WINDOW = 4  # batches whose pairs are sorted by size together
 
 
 def build_matcher(model_conf: dict) -> torch.nn.Module:
@@ -184,12 +191,33 @@ def match_from_paths(conf, pairs_path: Path, match_path: Path, feature_path_q: P
         model = build_matcher(conf["model"])
         params = list(model.parameters())  # MGNet sits on its conf's device; NN has none
         device = params[0].device if params else torch.device("cuda" if torch.cuda.is_available() else "cpu")
-        _run(model, device, pairs, out, FeaturePairsDataset(pairs, feature_path_q, feature_path_ref, intrinsics))
+        batch_size = conf.get("batch_size") or BATCH_SIZES.get(device.type, 1)
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be at least 1, not {batch_size}.")
+        _run(model, device, pairs, out, FeaturePairsDataset(pairs, feature_path_q, feature_path_ref, intrinsics),
+             batch_size if isinstance(model, MGNetMatcher) else 1)
 
 
-def _run(model, device, pairs, out: H5Appender, dataset: FeaturePairsDataset):
-    """Loader workers -> model on device -> writer thread; the writer's results are kept
-    (flushed and merged) even when an error or an interrupt stops the loop."""
+def _score_window(model: MGNetMatcher, window: list, batch_size: int):
+    """[((name0, name1), data)] -> [((name0, name1), output)]: putative matches per pair,
+    then MGNet on batches of pairs sorted by their number of matches."""
+    prepared = [(pair, model.correspondences({k: v[0] for k, v in data.items()})) for pair, data in window]
+    prepared.sort(key=lambda item: len(item[1][2]))
+    for start in range(0, len(prepared), batch_size):
+        batch = prepared[start : start + batch_size]
+        try:
+            scores = score_correspondences(model.model, [corr for _, (_, _, corr) in batch], model.autocast_dtype)
+        except Exception as error:
+            names = ", ".join(f"({a}, {b})" for (a, b), _ in batch)
+            raise RuntimeError(f"Matching the batch of pairs {names} failed: {error}") from error
+        for (pair, (matches0, idx0, _)), s in zip(batch, scores):
+            yield pair, model.select(matches0, idx0, s)
+
+
+def _run(model, device, pairs, out: H5Appender, dataset: FeaturePairsDataset, batch_size: int = 1):
+    """Loader workers -> model on device (batch_size > 1: MGNetMatcher's pairs in batches)
+    -> writer thread; the writer's results are kept (flushed and merged) even when an error
+    or an interrupt stops the loop."""
     loader = torch.utils.data.DataLoader(
         dataset, batch_size=1, shuffle=False, num_workers=NUM_WORKERS,
         pin_memory=device.type == "cuda",
@@ -210,6 +238,15 @@ def _run(model, device, pairs, out: H5Appender, dataset: FeaturePairsDataset):
     writer.start()
     start = time.time()
     done = 0
+    window: list = []
+
+    def put(pair, pred):
+        nonlocal done
+        results.put((names_to_pair(*pair), pred["matches0"], pred["matching_scores0"]))
+        done += 1
+        if errors:
+            raise errors[0]
+
     try:
         for (name0, name1), data in tqdm(zip(pairs, loader), total=len(pairs), smoothing=0.1):
             for i, name in enumerate((name0, name1)):
@@ -217,14 +254,20 @@ def _run(model, device, pairs, out: H5Appender, dataset: FeaturePairsDataset):
                     empty.add(name)
                     logger.warning(f"Image {name} has no keypoints: its pairs get no matches.")
             data = {k: v.to(device, non_blocking=True) for k, v in data.items()}
+            if batch_size > 1:
+                window.append(((name0, name1), data))
+                if len(window) == batch_size * SORT_WINDOW:
+                    for pair, pred in _score_window(model, window, batch_size):
+                        put(pair, pred)
+                    window = []
+                continue
             try:
                 pred = model(data)
             except Exception as error:
                 raise RuntimeError(f"Matching pair ({name0}, {name1}) failed: {error}") from error
-            results.put((names_to_pair(name0, name1), pred["matches0"][0], pred["matching_scores0"][0]))
-            done += 1
-            if errors:
-                raise errors[0]
+            put((name0, name1), {k: v[0] for k, v in pred.items()})
+        for pair, pred in _score_window(model, window, batch_size) if window else ():
+            put(pair, pred)
     finally:
         results.put(None)
         writer.join()
@@ -233,7 +276,7 @@ def _run(model, device, pairs, out: H5Appender, dataset: FeaturePairsDataset):
     elapsed = time.time() - start
     logger.info(
         f"Matched {done} pairs in {elapsed:.1f} s ({done / max(elapsed, 1e-9):.1f} pairs/s) "
-        f"on {device}" + (f"; {len(empty)} image(s) without keypoints." if empty else ".")
+        f"on {device}" + (f", {batch_size} pairs per batch" if batch_size > 1 else "") + (f"; {len(empty)} image(s) without keypoints." if empty else ".")
     )
 
 
@@ -246,6 +289,9 @@ def _parse_args(argv=None):
     parser.add_argument("--features_ref", type=Path)
     parser.add_argument("--conf", default="mgnet", choices=list(confs))
     parser.add_argument("--weights", help="MGNet checkpoint (conf mgnet; default: the package's)")
+    parser.add_argument("--batch_size", type=int, help="MGNet pairs per batch (default: by device)")
+    parser.add_argument("--precision", choices=["auto", "fp32", "bf16", "fp16"],
+                        help="MGNet's precision (conf mgnet; default: auto)")
     parser.add_argument("--overwrite", action="store_true")
     return parser.parse_args(argv)
 
@@ -253,7 +299,10 @@ def _parse_args(argv=None):
 if __name__ == "__main__":
     args = _parse_args()
     conf = confs[args.conf]
-    if args.weights:
-        conf = {**conf, "model": {**conf["model"], "weights": args.weights}}
+    for key in ("weights", "precision"):
+        if getattr(args, key):
+            conf = {**conf, "model": {**conf["model"], key: getattr(args, key)}}
+    if args.batch_size:
+        conf = {**conf, "batch_size": args.batch_size}
     main(conf, args.pairs, args.features, args.export_dir, args.matches, args.features_ref,
          args.overwrite)

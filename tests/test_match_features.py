@@ -203,3 +203,53 @@ def test_cli(tmp_path):
     assert proc.returncode == 0, proc.stderr
     out = tmp_path / "feats-sift-n4096_matches-NN-mutual-ratio.8_pairs.h5"
     assert _keys(out) == {"db-a.jpg/db-b.jpg"}
+
+
+def _write_scene(path, sizes, seed=0):
+    """Images of one set of 3D points from cameras translated sideways (30% of the
+    keypoints moved at random: outliers), with different numbers of keypoints each."""
+    rs = np.random.RandomState(seed)
+    n = max(sizes.values())
+    base_desc = rs.randn(32, n)
+    points = np.c_[rs.uniform(-2, 2, (n, 2)), rs.uniform(4, 8, n)]
+    feats = {}
+    for i, name in enumerate(NAMES):
+        keep = rs.permutation(n)[: sizes[name]]
+        desc = base_desc[:, keep] + 0.05 * rs.randn(32, len(keep))
+        p = points[keep] + [0.3 * i, 0.1 * i, 0]
+        kpts = 768 * p[:, :2] / p[:, 2:] + [320, 240] + 0.3 * rs.randn(len(keep), 2)
+        outliers = rs.rand(len(keep)) < 0.3
+        kpts[outliers] = rs.rand(outliers.sum(), 2) * [640, 480]
+        feats[name] = {"keypoints": kpts.astype(np.float32),
+                       "descriptors": (desc / np.linalg.norm(desc, axis=0)).astype(np.float32),
+                       "scores": np.zeros(len(keep), np.float32), "image_size": np.array([640, 480])}
+    io.write_features(path, feats)
+    return path
+
+
+def test_mgnet_batches_give_the_unbatched_matches(tmp_path, monkeypatch, caplog):
+    # pairs of 0 (no keypoints), 5 (< 8) and 200 to 400 keypoints. (A pair with a handful of
+    # confident matches has a near-degenerate eight-point problem whose E amplifies float
+    # rounding; tests/test_model.py checks such pairs in float64.)
+    sizes = dict(zip(NAMES, [0, 5, 200, 300, 400]))
+    feats = _write_scene(tmp_path / "f.h5", sizes)
+    pairs = _pairs(tmp_path / "p.txt", [(a, b) for i, a in enumerate(NAMES) for b in NAMES[i + 1 :]])
+    monkeypatch.setattr(mf, "SORT_WINDOW", 1)  # several windows, the last one short
+    out = {}
+    for batch_size in (1, 3):
+        conf = {**mf.confs["mgnet"], "batch_size": batch_size,
+                "model": {**mf.confs["mgnet"]["model"], "device": "cpu", "precision": "fp32"}}
+        with caplog.at_level(logging.INFO, logger="mgnet_hloc"):
+            out[batch_size] = mf.main(conf, pairs, feats, matches=tmp_path / f"b{batch_size}.h5")
+    assert "Matched 10 pairs" in caplog.text and "3 pairs per batch" in caplog.text
+    kept = 0
+    for i, a in enumerate(NAMES):
+        for b in NAMES[i + 1 :]:
+            (m1, s1), (m3, s3) = (io.read_matches(out[bs], a, b) for bs in (1, 3))
+            np.testing.assert_array_equal(m3, m1)
+            # exp(-ln 2 d / 1e-4) amplifies float-level differences of E (test_model.py)
+            np.testing.assert_allclose(s3, s1, atol=3e-2)
+            kept += len(m1)
+    assert kept > 100  # the default weights keep many of the true matches
+    with pytest.raises(ValueError, match="batch_size"):
+        mf.main({**mf.confs["mgnet"], "batch_size": -2}, pairs, feats, matches=tmp_path / "bad.h5")
