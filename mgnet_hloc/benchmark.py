@@ -1,14 +1,21 @@
-"""Inference speed and memory of MGNet: the fast implementation beside the plain one.
+"""Inference speed of MGNet and of matching end to end.
 
-    python -m mgnet_hloc.benchmark [--sizes 1000 2048 4096] [--repeats 5] [--devices cpu cuda]
+    python -m mgnet_hloc.benchmark [--device cpu|cuda] [--sizes 1000 2048 4096] [--repeats 5]
+    python -m mgnet_hloc.benchmark --compare_plain   # the fast beside the plain implementation
 
-For each N it prints milliseconds per pair (median of --repeats after two warm-up runs) and peak
-memory for inference, for the default ("fast") implementation and for the same network
-computed the plain way (edge features [f_i || f_i - f_j] materialised for all k neighbours
-before the first layer, batch norms applied as modules, the N x N global adjacency built),
-their ratio, and the largest difference between the two outputs (they must agree within
-float tolerance). Each CPU measurement runs in a fresh process so that its peak resident
-memory is its own; on CUDA, peak memory is torch.cuda.max_memory_allocated.
+One run prints: a 10-GFLOP matrix product in fp32 and in the reduced precision (bf16 on the
+CPU and on CUDA cards that have it, else fp16) as yardsticks of the machine; then, for each N,
+milliseconds per pair and pairs per second of MGNet (default weights) for one pair in fp32,
+one pair in reduced precision and batches of B = 8 and 32 pairs in the precision that
+match_features uses ("auto"); then on Strecha's fountain-P11 (../shared/data/strecha; SIFT
+4096 extracted into --outputs if missing), the 27 pairs i-(i+1..i+3): the share of matches
+whose keep / reject decision in reduced precision and in a batch equals fp32 alone, and the
+end-to-end pairs per second of match_features with "mgnet" against "NN-mutual" alone.
+Times are medians of --repeats after a warm-up. --compare_plain prints, per N, the fast and
+the plain implementation (edge features [f_i || f_i - f_j] materialised for all k
+neighbours, batch norms as modules, the N x N global adjacency built) with peak memory and
+their largest output difference; each CPU measurement runs in a fresh process so that its
+peak resident memory is its own; on CUDA, peak memory is torch.cuda.max_memory_allocated.
 """
 from __future__ import annotations
 
@@ -18,7 +25,9 @@ import resource
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 import torch
 
@@ -27,9 +36,9 @@ from .model import MGNet
 IMPLEMENTATIONS = ("fast", "plain")
 
 
-def make_inputs(n: int, seed: int = 0) -> torch.Tensor:
-    """A pair of N correspondences in normalized coordinates (B = 1)."""
-    return torch.randn(1, n, 4, generator=torch.Generator().manual_seed(seed)) * 0.5
+def make_inputs(n: int, b: int = 1, seed: int = 0) -> torch.Tensor:
+    """B pairs of N correspondences in normalized coordinates."""
+    return torch.randn(b, n, 4, generator=torch.Generator().manual_seed(seed)) * 0.5
 
 
 def make_model(implementation: str, device: torch.device) -> MGNet:
@@ -73,7 +82,120 @@ def measure_in_subprocess(n: int, implementation: str, device: str, repeats: int
     return json.loads(result.stdout.splitlines()[-1])
 
 
-def main(sizes=(1000, 2048, 4096), repeats: int = 5, devices=None) -> list[dict]:
+SHARED_FOUNTAIN = Path(__file__).resolve().parents[2] / "shared" / "data" / "strecha" / "fountain-P11"
+
+
+def reduced_dtype(device: torch.device) -> torch.dtype:
+    if device.type == "cuda" and not torch.cuda.is_bf16_supported():
+        return torch.float16
+    return torch.bfloat16
+
+
+def timed(fn, device: torch.device, repeats: int) -> float:
+    """Median milliseconds of fn() over repeats after one warm-up call."""
+    times = []
+    for i in range(repeats + 1):
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        start = time.perf_counter()
+        fn()
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        if i:
+            times.append(1000 * (time.perf_counter() - start))
+    return statistics.median(times)
+
+
+def yardstick(device: torch.device, repeats: int) -> None:
+    n = 1710  # 2 n^3 = 10.0 GFLOP
+    for dtype in (torch.float32, reduced_dtype(device)):
+        a, b = (torch.randn(n, n, device=device, dtype=dtype) for _ in range(2))
+        ms = timed(lambda: a @ b, device, repeats)
+        print(f"  {n}^2 matrix product ({2 * n**3 / 1e9:.1f} GFLOP) {str(dtype)[6:]:>8}: {ms:8.1f} ms = "
+              f"{2 * n**3 / ms / 1e6:7.0f} GFLOP/s")
+
+
+def speed(model, device: torch.device, sizes, repeats: int) -> None:
+    from .matcher import autocast_dtype, score_correspondences
+
+    auto = autocast_dtype("auto", device)
+    cases = [("fp32", 1, None), (str(reduced_dtype(device))[6:], 1, reduced_dtype(device))]
+    cases += [(str(auto)[6:] if auto else "fp32", b, auto) for b in (8, 32)]
+    print(f"  {'N':>5} {'precision':>9} {'B':>3} | {'ms/pair':>8} {'pairs/s':>8}")
+    for n in sizes:
+        for name, b, dtype in cases:
+            corrs = list(make_inputs(n, b).to(device).unbind(0))
+            ms = timed(lambda: score_correspondences(model, corrs, dtype), device,
+                       repeats if b == 1 or device.type == "cuda" else 1) / b
+            print(f"  {n:>5} {name:>9} {b:>3} | {ms:>8.1f} {1000 / ms:>8.1f}")
+
+
+def fountain(device: torch.device, outputs: Path) -> None:
+    """Agreement of reduced precision and batches with fp32 alone, and match_features end
+    to end against NN-mutual, on the 27 fountain-P11 pairs i-(i+1..i+3)."""
+    from . import extract_features, logger, match_features
+    from .io import parse_pairs
+    from .matcher import MGNetMatcher, score_correspondences
+
+    if not SHARED_FOUNTAIN.exists():
+        print(f"  skipped: {SHARED_FOUNTAIN} not found")
+        return
+    outputs.mkdir(parents=True, exist_ok=True)
+    features = outputs / "feats-sift-n4096.h5"
+    if not features.exists():
+        extract_features.main(extract_features.confs["sift-4096"], SHARED_FOUNTAIN / "images", feature_path=features)
+    names = sorted(p.name for p in (SHARED_FOUNTAIN / "images").glob("*.jpg"))
+    pairs_path = outputs / "pairs-fountain.txt"
+    pairs_path.write_text("".join(f"{a} {names[j]}\n" for i, a in enumerate(names)
+                                  for j in range(i + 1, min(i + 4, len(names)))))
+    pairs = parse_pairs(pairs_path)
+    dataset = match_features.FeaturePairsDataset(pairs, features, features)
+    matcher = MGNetMatcher({"device": str(device)})
+    prepared = [matcher.correspondences(dataset[i]) for i in range(len(pairs))]
+    corrs = [c for _, _, c in prepared]
+    reference = [s > 0.5 for c in corrs for s in score_correspondences(matcher.model, [c])]
+    total = sum(len(c) for c in corrs)
+    for what, dtype, b in (("reduced precision", reduced_dtype(device), 1), ("fp32, B = 8", None, 8),
+                           ("reduced precision, B = 8", reduced_dtype(device), 8)):
+        order = sorted(range(len(corrs)), key=lambda i: len(corrs[i]))
+        same = 0
+        for start in range(0, len(order), b):
+            group = order[start : start + b]
+            for i, s in zip(group, score_correspondences(matcher.model, [corrs[i] for i in group], dtype)):
+                same += int(((s > 0.5) == reference[i]).sum())
+        print(f"  kept / rejected as fp32 alone, {what:>24}: {same / total:.4%} of {total} matches")
+    level = logger.level
+    logger.setLevel("WARNING")
+    rates = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in ("NN-mutual", "mgnet", "NN-mutual", "mgnet"):  # the second run counts (warm caches)
+            start = time.perf_counter()
+            match_features.main(match_features.confs[name], pairs_path, features,
+                                matches=Path(tmp, f"{name}.h5"), overwrite=True)
+            rates[name] = 1000 * (time.perf_counter() - start) / len(pairs)
+    logger.setLevel(level)
+    for name, ms in rates.items():
+        print(f"  match_features {name:>9} end to end: {ms:7.1f} ms/pair = {1000 / ms:6.1f} pairs/s")
+    print(f"  mgnet / NN-mutual: {rates['mgnet'] / rates['NN-mutual']:.2f}x")
+
+
+def main(device: str = "cpu", sizes=(1000, 2048, 4096), repeats: int = 5, outputs: Path = Path("outputs/benchmark")):
+    from .checkpoint import load_model
+
+    dev = torch.device(device)
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} CPU threads, device {device}"
+          + (f" ({torch.cuda.get_device_name(dev)})" if dev.type == "cuda" else ""))
+    print("Yardstick:")
+    yardstick(dev, repeats)
+    print("MGNet, default weights, random correspondences:")
+    model = load_model("default", device)
+    speed(model, dev, sizes, repeats)
+    print("fountain-P11, 27 pairs, SIFT 4096:")
+    fountain(dev, Path(outputs))
+
+
+def compare_plain(sizes=(1000, 2048, 4096), repeats: int = 5, devices=None) -> list[dict]:
+    """The fast and the plain implementation side by side (B = 1, fp32)."""
     devices = devices or (["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"])
     print(f"MGNet inference, B = 1, torch {torch.__version__}, {torch.get_num_threads()} CPU threads"
           + (f", {torch.cuda.get_device_name()}" if "cuda" in devices else ""))
@@ -104,8 +226,13 @@ if __name__ == "__main__":
         print(json.dumps(result))
         sys.exit(0)
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     parser.add_argument("--sizes", type=int, nargs="+", default=[1000, 2048, 4096])
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--devices", nargs="+", default=None, choices=["cpu", "cuda"])
+    parser.add_argument("--outputs", type=Path, default=Path("outputs/benchmark"))
+    parser.add_argument("--compare_plain", action="store_true")
     args = parser.parse_args()
-    main(args.sizes, args.repeats, args.devices)
+    if args.compare_plain:
+        compare_plain(args.sizes, args.repeats, [args.device])
+    else:
+        main(args.device, args.sizes, args.repeats, args.outputs)
