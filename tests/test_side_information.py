@@ -122,3 +122,26 @@ def test_filter_matches_asks_for_the_side_information_the_weights_need():
         filter_matches(kpts, kpts, matches, K, K, model=model)
     keep, scores = filter_matches(kpts, kpts, matches, K, K, model=model, ratio=np.full(20, 0.5))
     assert keep.shape == scores.shape == (20,)
+
+
+def test_export_writes_the_keep_rule_and_drops_training_state(tmp_path):
+    from mgnet_hloc import load_model
+    from mgnet_hloc.checkpoint import read_checkpoint
+    from mgnet_hloc.export import main as export
+
+    torch.manual_seed(0)
+    model = MGNet({"side_information": ["ratio"]})
+    ckpt = save_checkpoint(tmp_path / "best.pt", model, {"step": 7}, optimizer={"state": {}}, step=7)
+    out = export(ckpt, tmp_path / "w.pt", "combined", 0.3, "the commands")
+    raw = read_checkpoint(out)
+    assert "optimizer" not in raw and raw["metadata"]["made_by"] == "the commands" and raw["metadata"]["step"] == 7
+    loaded = load_model(out, "cpu")
+    assert loaded.conf["keep_score"] == "combined" and loaded.conf["keep_threshold"] == 0.3
+    corr = model_input(torch.rand(1, 30, 4) - 0.5, ("ratio",), ratio=torch.rand(1, 30))
+    with torch.no_grad():
+        o = loaded(corr)
+    torch.testing.assert_close(o["scores"], torch.sqrt(o["verification"] * o["probabilities"]))
+    matcher = MGNetMatcher({"weights": str(out), "device": "cpu"})
+    assert matcher.conf["threshold"] == 0.3  # the weights' threshold unless one is given
+    with pytest.raises(ValueError, match="keep_threshold"):
+        export(ckpt, tmp_path / "bad.pt", keep_threshold=1.5)

@@ -99,3 +99,55 @@ def test_tiny_training_run_writes_everything_and_resumes(tmp_path):
 def test_missing_training_data_is_named(tmp_path):
     with pytest.raises(FileNotFoundError, match="nowhere.h5"):
         train(TINY, [str(tmp_path / "nowhere.h5")], tmp_path / "out", device="cpu")
+
+
+def test_plateau_schedule_decays_only_when_asked():
+    conf = {"warmup_steps": 100, "decay_every": 10, "decay_factor": 0.5, "schedule": "plateau"}
+    assert lr_factor(49, conf) == pytest.approx(0.5)
+    assert lr_factor(5_000, conf) == 1.0  # no decay without a plateau, however long
+    assert lr_factor(5_000, conf, decays=2) == pytest.approx(0.25)
+
+
+def _real_file(path, pairs=6, n=60, seed=0):
+    """A small OANet-layout file of synthetic pairs written like the real builder's
+    output (intrinsics, image sizes, ratios, mutual flags)."""
+    import numpy as np
+
+    from mgnet_hloc.data.oanet import OANetWriter
+    from mgnet_hloc.data.synthetic import sample_pair, pair_rng
+
+    rng = np.random.default_rng(seed)
+    with OANetWriter(path) as writer:
+        for k in range(pairs):
+            item = sample_pair(pair_rng(seed, k), n)
+            inlier = item["epipolar_distance"] < 1e-4
+            ratios = np.where(inlier, rng.uniform(0.3, 0.8, n), rng.uniform(0.7, 1.0, n))
+            writer.write(f"pair{k}", item["correspondences"], item["epipolar_distance"], item["R"], item["t"],
+                         item["K0"], item["K1"], ratios, np.ones(n), (640, 480), (640, 480))
+    return path
+
+
+@pytest.mark.slow
+def test_tiny_real_run_bf16_side_information_from_initial_weights(tmp_path):
+    from mgnet_hloc import save_checkpoint
+    from mgnet_hloc.model import MGNet
+
+    data, val = _real_file(tmp_path / "train.h5"), _real_file(tmp_path / "val.h5", pairs=3, seed=1)
+    torch.manual_seed(0)
+    init = save_checkpoint(tmp_path / "init.pt", MGNet())
+    conf = {**TINY, "precision": "bf16", "model": {"side_information": ["ratio"]}, "init_weights": str(init),
+            "schedule": "plateau", "patience": 1, "validation_every": 1, "warmup_steps": 0,
+            "guessed_intrinsics_probability": 0.5}
+    train(conf, [str(data)], tmp_path / "out", [val], device="cpu")
+    rows = [json.loads(line) for line in (tmp_path / "out" / "log.jsonl").read_text().splitlines()]
+    sets = {r["set"] for r in rows if r["kind"] == "validation"}
+    assert sets == {"val", "val-guessed"}  # no synthetic validation: it has no descriptors
+    assert all("AUC5_ransac" in r for r in rows if r["kind"] == "validation")
+    selection = [r["score"] for r in rows if r["kind"] == "selection"]
+    assert len(selection) == 3
+    model = load_model(tmp_path / "out" / "best.pt", device="cpu")
+    assert model.conf["side_information"] == ("ratio",) and model.conf["input_matches"] == "mutual"
+    last = read_checkpoint(tmp_path / "out" / "last.pt")
+    assert {"decays", "stale"} <= set(last)  # the plateau schedule's state resumes with the run
+    with pytest.raises(ValueError, match="real validation"):
+        train(conf, [str(data)], tmp_path / "out2", [], device="cpu")

@@ -1,0 +1,51 @@
+"""Turn a training checkpoint into shippable weights: no optimizer state, the keep rule
+decided on validation pairs written into the network's configuration, and a record of how
+the weights were made.
+
+  python -m mgnet_hloc.export --checkpoint outputs/train/best.pt \
+      --output mgnet_hloc/weights/mgnet_default.pt --keep_score verification --keep_threshold 0.5 \
+      --made_by "python -m mgnet_hloc.train ..."
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+from pathlib import Path
+
+from . import logger
+from .checkpoint import model_from_checkpoint, save_checkpoint
+from .model import KEEP_SCORES
+
+
+def main(checkpoint: Path, output: Path, keep_score: str | None = None, keep_threshold: float | None = None,
+         made_by: str | None = None) -> Path:
+    """Write `output` from `checkpoint` (weights_only in both directions)."""
+    model, ckpt = model_from_checkpoint(Path(checkpoint))
+    if keep_score is not None:
+        if keep_score not in KEEP_SCORES:
+            raise ValueError(f"keep_score must be one of {KEEP_SCORES}, not {keep_score!r}")
+        model.conf["keep_score"] = keep_score
+    if keep_threshold is not None:
+        if not 0.0 <= keep_threshold < 1.0:
+            raise ValueError(f"keep_threshold must be in [0, 1), not {keep_threshold}")
+        model.conf["keep_threshold"] = float(keep_threshold)
+    metadata = dict(ckpt.get("metadata", {}))
+    metadata["exported"] = datetime.datetime.now().isoformat(timespec="seconds")
+    metadata["exported_from"] = str(checkpoint)
+    if made_by:
+        metadata["made_by"] = made_by
+    path = save_checkpoint(Path(output), model, metadata)
+    logger.info(f"Exported {checkpoint} (step {metadata.get('step', '?')}) to {path}: keep_score "
+                f"{model.conf['keep_score']}, keep_threshold {model.conf['keep_threshold']}.")
+    return path
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--checkpoint", type=Path, required=True)
+    parser.add_argument("--output", type=Path, required=True)
+    parser.add_argument("--keep_score", choices=KEEP_SCORES)
+    parser.add_argument("--keep_threshold", type=float)
+    parser.add_argument("--made_by", help="the commands that made the checkpoint, kept in its metadata")
+    args = parser.parse_args()
+    main(args.checkpoint, args.output, args.keep_score, args.keep_threshold, args.made_by)

@@ -1,0 +1,35 @@
+"""Unposed photos -> pseudo ground truth: weak models are refused with the reason, and
+data manifests resolve their sources."""
+import json
+
+import pytest
+
+from mgnet_hloc.data.build import read_manifest
+from mgnet_hloc.data.reconstruct import WeakReconstructionError, check_model, confs
+
+
+def test_weak_models_are_refused_with_every_reason(tmp_path):
+    conf = confs["default"]
+    good = {"images": 10, "registered": 9, "points": 5000, "mean_reprojection_error_px": 0.7}
+    check_model(good, conf, tmp_path)
+    with pytest.raises(WeakReconstructionError, match=r"5 of 10 images registered \(at least 6") as error:
+        check_model({**good, "registered": 5, "points": 12, "mean_reprojection_error_px": 3.0}, conf, tmp_path)
+    assert "12 points" in str(error.value) and "3.00 px" in str(error.value) and str(tmp_path) in str(error.value)
+    with pytest.raises(WeakReconstructionError, match="reprojection"):
+        check_model({**good, "mean_reprojection_error_px": float("nan")}, conf, tmp_path)
+
+
+def test_manifest_paths_and_errors(tmp_path):
+    manifest = tmp_path / "m.json"
+    manifest.write_text(json.dumps({"_comment": "x", "sources": [
+        {"kind": "strecha", "path": "entry-P10"},
+        {"kind": "colmap", "path": "fox/sparse", "images": "fox/images", "exclude": ["a.jpg"], "_note": "y"},
+        {"kind": "photos", "path": "photos"}]}))
+    sources = read_manifest(manifest, tmp_path / "root")
+    assert sources[0]["path"] == "entry-P10"  # a Strecha name stays a name
+    assert sources[1] == {"kind": "colmap", "path": tmp_path / "root" / "fox/sparse",
+                          "images": tmp_path / "root" / "fox/images", "exclude": ["a.jpg"]}
+    assert read_manifest(manifest)[2]["path"] == tmp_path / "photos"  # default root: the manifest's folder
+    manifest.write_text(json.dumps([{"kind": "video", "path": "x"}]))
+    with pytest.raises(ValueError, match="m.json: source 0"):
+        read_manifest(manifest)
