@@ -12,6 +12,7 @@ from pathlib import Path
 import torch
 
 from .model import MGNet
+from .validation import model_conf_problems
 
 FORMAT = "mgnet-hloc/checkpoint-v1"
 DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "mgnet_default.pt"
@@ -51,6 +52,10 @@ def save_checkpoint(path: Path, model: MGNet, metadata: dict | None = None, **ex
 def read_checkpoint(path: Path) -> dict:
     """Load and validate a checkpoint dict (no code execution)."""
     path = Path(path)
+    if path.is_dir():
+        raise CheckpointError(
+            f"MGNet checkpoint {path} is a directory, not a checkpoint file: pass the .pt file in it."
+        )
     if not path.is_file():
         raise CheckpointError(f"MGNet checkpoint {path} does not exist.")
     try:
@@ -74,6 +79,12 @@ def read_checkpoint(path: Path) -> dict:
 def model_from_checkpoint(path: Path) -> tuple[MGNet, dict]:
     """Build the network a checkpoint describes and load its weights."""
     ckpt = read_checkpoint(path)
+    problems = model_conf_problems({**MGNet.default_conf, **ckpt["conf"]})
+    if problems:
+        raise CheckpointError(
+            f"MGNet checkpoint {path} has an invalid configuration: {'; '.join(problems)}. "
+            "It was not written by mgnet_hloc.train or was edited: use another checkpoint."
+        )
     try:
         model = MGNet(ckpt["conf"])
     except (ValueError, KeyError, TypeError) as e:

@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from . import validation
 from .checkpoint import load_model
 from .matcher import MGNetMatcher, intrinsics_or_guess, score_matches
 
@@ -28,18 +29,18 @@ def filter_matches(
     use the pinhole guessed from image_size0/1 (w, h). model: an MGNet (default: the
     package's weights, loaded once); threshold: keep score > threshold (default 0.5, as
     MGNetMatcher). Returns keep (M,) bool and scores (M,) float32 in [0, 1].
+    Wrong shapes, non-integer indices, NaN / inf values, keypoints far outside the image or
+    the intrinsics' field of view, a singular K and a non-finite threshold raise
+    mgnet_hloc.validation.BadInputError (a ValueError) naming the argument.
     """
-    kpts0 = np.asarray(kpts0, np.float64).reshape(-1, 2)
-    kpts1 = np.asarray(kpts1, np.float64).reshape(-1, 2)
-    matches = np.asarray(matches, np.int64).reshape(-1, 2)
-    if len(matches) and (
-        matches.min() < 0 or matches[:, 0].max() >= len(kpts0) or matches[:, 1].max() >= len(kpts1)
-    ):
-        raise ValueError(
-            f"matches index outside the keypoints ({len(kpts0)} and {len(kpts1)} keypoints)."
-        )
+    kpts0, kpts1 = validation.keypoints(kpts0, "kpts0"), validation.keypoints(kpts1, "kpts1")
+    matches = validation.index_pairs(matches, "matches", len(kpts0), len(kpts1))
+    validation.keypoints_in_image(kpts0, image_size0, "kpts0")
+    validation.keypoints_in_image(kpts1, image_size1, "kpts1")
     if threshold is None:
         threshold = MGNetMatcher.default_conf["threshold"]
+    threshold = validation.finite_number(threshold, "threshold")
+    K0, K1 = intrinsics_or_guess(K0, image_size0, "K0"), intrinsics_or_guess(K1, image_size1, "K1")
     if model is None:
         if "default" not in _default_models:
             _default_models["default"] = load_model("default")
@@ -48,6 +49,6 @@ def filter_matches(
         return np.zeros(0, bool), np.zeros(0, np.float32)
     scores = score_matches(
         model, torch.from_numpy(kpts0), torch.from_numpy(kpts1), torch.from_numpy(matches),
-        intrinsics_or_guess(K0, image_size0), intrinsics_or_guess(K1, image_size1),
+        K0, K1,
     ).float().cpu().numpy()
     return scores > threshold, scores

@@ -19,25 +19,27 @@ trained on true intrinsics, and on fountain-P11 score as well with the guess (ev
 """
 from __future__ import annotations
 
-import numpy as np
+import math
+
 import torch
 from torch import nn
 
+from . import validation
 from .checkpoint import load_model
 from .geometry import guess_intrinsics
 from .nearest_neighbor import nearest_neighbor_matches0
 
 
-def intrinsics_or_guess(K, image_size) -> torch.Tensor:
-    """(3, 3) float64 K: the given one, or the guess from image_size (w, h)."""
+def intrinsics_or_guess(K, image_size, name: str = "K") -> torch.Tensor:
+    """(3, 3) float64 K: the given one (checked: finite, invertible), or the guess from
+    image_size (w, h)."""
     if K is not None:
-        K = torch.as_tensor(np.asarray(K) if not isinstance(K, torch.Tensor) else K)
-        if K.shape != (3, 3):
-            raise ValueError(f"Intrinsics must be 3x3, got shape {tuple(K.shape)}.")
-        return K.double().cpu()
+        return torch.from_numpy(validation.intrinsics(K, name))
     if image_size is None:
         raise ValueError("Either the intrinsics K or the image size (w, h) is needed.")
     w, h = (float(v) for v in torch.as_tensor(image_size).reshape(-1)[:2])
+    if not (math.isfinite(w) and math.isfinite(h) and w > 0 and h > 0):
+        raise validation.BadInputError(f"Image size of {name} must be positive, got ({w}, {h}).")
     return torch.from_numpy(guess_intrinsics(w, h))
 
 
@@ -57,6 +59,7 @@ def score_matches(model: nn.Module, kpts0, kpts1, matches, K0, K1) -> torch.Tens
     """MGNet's score (M,) in [0, 1] of each match (M, 2), on the model's device."""
     device = next(model.parameters()).device
     corr = normalized_correspondences(kpts0.to(device), kpts1.to(device), matches.to(device), K0, K1)
+    validation.normalized_in_range(corr)
     return model(corr[None])["scores"][0]
 
 
@@ -64,7 +67,8 @@ class MGNetMatcher(nn.Module):
     """HLoc-shaped matcher: data with keypoints0/1 (1, N, 2), descriptors0/1 (1, D, N),
     image_size0/1 (1, 2) (w, h) and optional intrinsics0/1 (1, 3, 3) -> matches0 (1, N0)
     long (index into image 1 or -1) and matching_scores0 (1, N0) (MGNet's score of the
-    kept matches, 0 elsewhere)."""
+    kept matches, 0 elsewhere). Bad input (wrong shapes, NaN / inf, keypoints far outside
+    the image, a singular K) raises mgnet_hloc.validation.BadInputError naming the key."""
 
     default_conf = {
         "weights": "default",  # "default", a checkpoint path, or None (untrained)
@@ -82,6 +86,7 @@ class MGNetMatcher(nn.Module):
         if unknown:
             raise ValueError(f"Unknown MGNetMatcher options {unknown}; known: {sorted(self.default_conf)}.")
         self.conf = {**self.default_conf, **conf}
+        self.conf["threshold"] = validation.finite_number(self.conf["threshold"], "MGNetMatcher threshold")
         self.model = load_model(self.conf["weights"], self.conf["device"])
 
     def putative_matches(self, desc0: torch.Tensor, desc1: torch.Tensor) -> torch.Tensor:
@@ -96,6 +101,7 @@ class MGNetMatcher(nn.Module):
     def forward(self, data: dict) -> dict[str, torch.Tensor]:
         if data["keypoints0"].shape[0] != 1:
             raise ValueError("MGNetMatcher matches one pair at a time (batch size 1).")
+        validation.pair_features(data)
         device = next(self.model.parameters()).device
         kpts0, kpts1 = data["keypoints0"][0].to(device), data["keypoints1"][0].to(device)
         matches0 = self.putative_matches(data["descriptors0"][0].to(device), data["descriptors1"][0].to(device))
@@ -103,6 +109,7 @@ class MGNetMatcher(nn.Module):
             intrinsics_or_guess(
                 data[f"intrinsics{i}"][0] if f"intrinsics{i}" in data else None,
                 data[f"image_size{i}"][0] if f"image_size{i}" in data else None,
+                f"intrinsics{i}",
             )
             for i in (0, 1)
         )

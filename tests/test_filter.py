@@ -102,3 +102,71 @@ def test_matcher_outputs_hloc_format_and_agrees_with_filter(model, tmp_path):
 def test_matcher_rejects_unknown_options():
     with pytest.raises(ValueError, match="Unknown MGNetMatcher options.*thresh"):
         MGNetMatcher({"weights": None, "thresh": 0.3})
+
+
+def test_bad_arrays_are_refused_naming_the_argument(model):
+    """Issue 10 case 1: no reshaping of what does not fit, no silent garbage."""
+    kpts0, kpts1, matches = _problem(m=12)
+    cases = [
+        ((kpts0, kpts1, matches.T), r"matches must have shape \(M, 2\).*\(2, 12\)"),
+        ((kpts0, kpts1, np.c_[matches, matches[:, :1]]), r"matches must have shape \(M, 2\).*\(12, 3\)"),
+        ((np.c_[kpts0, kpts0[:, :1]], kpts1, matches), r"kpts0 must have shape \(N, 2\).*\(40, 3\)"),
+        ((kpts0, kpts1, matches + 0.4), "matches must hold integer indices.*float64"),
+        ((kpts0, kpts1.reshape(-1), matches), r"kpts1 must have shape \(N, 2\)"),
+    ]
+    for args, message in cases:
+        with pytest.raises(ValueError, match=message):
+            filter_matches(*args, K0, K1, model=model)
+    for threshold in (float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="threshold must be finite"):
+            filter_matches(kpts0, kpts1, matches, K0, K1, model=model, threshold=threshold)
+
+
+def test_non_finite_and_far_keypoints_are_named(model):
+    """Issue 10 cases 1-2: NaN / inf / 1e30 keypoints never give scores."""
+    kpts0, kpts1, matches = _problem(m=12)
+    bad = kpts0.copy()
+    bad[matches[3, 0]] = np.nan
+    with pytest.raises(ValueError, match=r"kpts0 holds 1 NaN or inf keypoint"):
+        filter_matches(bad, kpts1, matches, K0, K1, model=model)
+    bad[matches[3, 0]] = 1e30
+    with pytest.raises(ValueError, match="correspondence.*focal lengths off the optical axis.*#3"):
+        filter_matches(bad, kpts1, matches, K0, K1, model=model)
+    with pytest.raises(ValueError, match="kpts0: 1 keypoint.*far outside the 640x480 image"):
+        filter_matches(bad, kpts1, matches, None, None, model=model, image_size0=(640, 480),
+                       image_size1=(640, 480))
+
+
+def test_singular_intrinsics_are_named(model):
+    """Issue 10 case 9: a singular K is refused by name, not a raw linalg.inv error."""
+    kpts0, kpts1, matches = _problem(m=12)
+    singular = K1.copy()
+    singular[2] = 0
+    with pytest.raises(ValueError, match="Intrinsics K1 are singular"):
+        filter_matches(kpts0, kpts1, matches, K0, singular, model=model)
+    with pytest.raises(ValueError, match="Intrinsics K0 holds 1 NaN"):
+        filter_matches(kpts0, kpts1, matches, np.where(K0 == 500.0, np.nan, K0), K1, model=model)
+
+
+def test_matcher_refuses_bad_input_naming_the_key(model, tmp_path):
+    """Issue 10 cases 1-2 and 9 through MGNetMatcher."""
+    matcher = MGNetMatcher({"weights": None, "device": "cpu"})
+    rs = np.random.RandomState(0)
+    data = {
+        "keypoints0": torch.rand(1, 20, 2) * 100, "keypoints1": torch.rand(1, 20, 2) * 100,
+        "descriptors0": torch.randn(1, 8, 20), "descriptors1": torch.randn(1, 8, 20),
+        "image_size0": torch.tensor([[100, 100]]), "image_size1": torch.tensor([[100, 100]]),
+    }
+    assert matcher(data)["matches0"].shape == (1, 20)
+    bad = {**data, "keypoints1": data["keypoints1"].clone()}
+    bad["keypoints1"][0, rs.randint(20), 0] = float("inf")
+    with pytest.raises(ValueError, match="keypoints1 holds 1 NaN or inf keypoint"):
+        matcher(bad)
+    with pytest.raises(ValueError, match=r"descriptors0 must have shape \(1, D, 20\)"):
+        matcher({**data, "descriptors0": torch.randn(1, 8, 19)})
+    with pytest.raises(ValueError, match="keypoints0: 20 keypoint.*far outside"):
+        matcher({**data, "keypoints0": data["keypoints0"] * 1e28})
+    with pytest.raises(ValueError, match="Intrinsics intrinsics1 are singular"):
+        matcher({**data, "intrinsics1": torch.zeros(1, 3, 3, dtype=torch.float64)})
+    with pytest.raises(ValueError, match="MGNetMatcher threshold must be finite"):
+        MGNetMatcher({"weights": None, "threshold": float("nan")})
