@@ -81,6 +81,21 @@ def unique_pairs(pairs: Iterable[tuple[str, str]]) -> list[tuple[str, str]]:
     return out
 
 
+def check_pair_keys(pairs: Iterable[tuple[str, str]], source: Path | str = "the pairs") -> None:
+    """ValueError naming both pairs if two different pairs would get the same matches.h5
+    key, in either orientation (names that differ only by "/" against "-")."""
+    seen: dict[tuple[str, str], tuple[str, str]] = {}
+    for a, b in unique_pairs(pairs):
+        key = tuple(sorted((a.replace("/", "-"), b.replace("/", "-"))))
+        other = seen.setdefault(key, (a, b))
+        if other != (a, b):
+            raise ValueError(
+                f"Pairs {other} and {(a, b)} of {source} would be stored under the same "
+                f"matches.h5 key {names_to_pair(*other)!r} (HLoc's names_to_pair replaces '/' by "
+                "'-'), so one would overwrite the other: rename one of the images."
+            )
+
+
 def open_h5(path: Path, mode: str = "r") -> h5py.File:
     """h5py.File with errors that name the file (missing, truncated, corrupted)."""
     path = Path(path)
@@ -258,6 +273,10 @@ class H5Appender:
 
     def add(self, key: str, datasets: Mapping[str, np.ndarray], attrs: Mapping | None = None):
         self.buffer.append((key, dict(datasets), dict(attrs or {})))
+        self.flush_if_due()
+
+    def flush_if_due(self):
+        """Flush when flush_items are buffered or flush_seconds have passed since the last."""
         if (
             len(self.buffer) >= self.flush_items
             or time.monotonic() - self.last_flush > self.flush_seconds

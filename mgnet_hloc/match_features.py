@@ -8,6 +8,9 @@ background DataLoader workers and results written by a background thread, so tha
 GPU only computes. Pairs are not batched: MGNet normalizes over all the correspondences of
 a pair (context norm, global graph), so padding pairs to a common size would change the
 scores. A killed run resumes where it stopped (see mgnet_hloc.io.H5Appender).
+A pair whose input is unusable (NaN / inf keypoints or descriptors, keypoints far outside
+the image or the camera's field of view) is skipped with a warning naming it and counted in
+the final summary; nothing is written for it, so a re-run tries it again.
 """
 from __future__ import annotations
 
@@ -26,7 +29,8 @@ import torch
 from tqdm import tqdm
 
 from . import logger
-from .io import (H5Appender, list_h5_names, matches_for_writing, names_to_pair,
+from . import validation
+from .io import (H5Appender, check_pair_keys, list_h5_names, matches_for_writing, names_to_pair,
                  names_to_pair_old, open_h5, parse_pairs, read_features, unique_pairs)
 from .matcher import MGNetMatcher
 from .nearest_neighbor import NearestNeighborMatcher
@@ -47,7 +51,8 @@ confs = {
 }
 
 MATCHERS = {"mgnet": MGNetMatcher, "nearest_neighbor": NearestNeighborMatcher}
-FLUSH_ITEMS = 256  # pairs per part file: at most this many are recomputed after a kill
+FLUSH_ITEMS = 256  # pairs per part file: at most this many are recomputed after a kill,
+FLUSH_SECONDS = 10.0  # or this many seconds of matching (also while a slow pair runs)
 NUM_WORKERS = min(4, os.cpu_count() or 1)  # feature-loading processes
 CACHE_IMAGES = 32  # features kept per loader worker (pairs files group pairs by query)
 
@@ -168,7 +173,10 @@ def match_from_paths(conf, pairs_path: Path, match_path: Path, feature_path_q: P
         if not Path(path).exists():
             raise FileNotFoundError(f"{what} feature file {path} does not exist.")
     all_pairs = parse_pairs(pairs_path)
-    with H5Appender(match_path, flush_items=FLUSH_ITEMS) as out:
+    check_pair_keys(all_pairs, pairs_path)
+    if intrinsics is not None:
+        intrinsics = {name: validation.intrinsics(K, f"of image {name!r}") for name, K in intrinsics.items()}
+    with H5Appender(match_path, flush_items=FLUSH_ITEMS, flush_seconds=FLUSH_SECONDS) as out:
         pairs = find_unique_new_pairs(all_pairs, out.keys(), overwrite)
         if not pairs:
             logger.info("Skipping the matching: all pairs are in %s.", match_path)
@@ -197,12 +205,22 @@ def _run(model, device, pairs, out: H5Appender, dataset: FeaturePairsDataset):
     results: queue.Queue = queue.Queue(maxsize=64)
     errors: list[BaseException] = []
     empty: set[str] = set()
+    skipped: list[tuple[str, str]] = []
 
     def write():
-        while (item := results.get()) is not None:
-            pair, matches0, scores0 = item
+        while True:
             try:
-                out.add(pair, matches_for_writing(matches0.cpu().numpy(), scores0.cpu().numpy(), pair))
+                item = results.get(timeout=FLUSH_SECONDS / 4)
+            except queue.Empty:  # a slow pair: the results before it are flushed on time
+                item = ()
+            if item is None:
+                break
+            try:
+                if item:
+                    pair, matches0, scores0 = item
+                    out.add(pair, matches_for_writing(matches0.cpu().numpy(), scores0.cpu().numpy(), pair))
+                else:
+                    out.flush_if_due()
             except BaseException as error:  # reported by the main thread
                 errors.append(error)
 
@@ -218,7 +236,12 @@ def _run(model, device, pairs, out: H5Appender, dataset: FeaturePairsDataset):
                     logger.warning(f"Image {name} has no keypoints: its pairs get no matches.")
             data = {k: v.to(device, non_blocking=True) for k, v in data.items()}
             try:
+                validation.pair_features(data)
                 pred = model(data)
+            except validation.BadInputError as error:  # one bad pair does not stop the run
+                logger.warning(f"Pair ({name0}, {name1}) skipped, nothing written for it: {error}")
+                skipped.append((name0, name1))
+                continue
             except Exception as error:
                 raise RuntimeError(f"Matching pair ({name0}, {name1}) failed: {error}") from error
             results.put((names_to_pair(name0, name1), pred["matches0"][0], pred["matching_scores0"][0]))
@@ -233,7 +256,9 @@ def _run(model, device, pairs, out: H5Appender, dataset: FeaturePairsDataset):
     elapsed = time.time() - start
     logger.info(
         f"Matched {done} pairs in {elapsed:.1f} s ({done / max(elapsed, 1e-9):.1f} pairs/s) "
-        f"on {device}" + (f"; {len(empty)} image(s) without keypoints." if empty else ".")
+        f"on {device}" + (f"; {len(empty)} image(s) without keypoints" if empty else "")
+        + (f"; {len(skipped)} pair(s) skipped for bad input, e.g. {skipped[0]} (not written: "
+           "fix their features and re-run to match them)" if skipped else "") + "."
     )
 
 

@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from mgnet_hloc import logger
 from mgnet_hloc.geometry import skew
-from mgnet_hloc.io import open_h5, parse_pairs, read_features, read_matches, unique_pairs
+from mgnet_hloc.io import MissingItemError, open_h5, parse_pairs, read_features, read_matches, unique_pairs
 
 from .models import atomic_write_text, read_model
 
@@ -98,7 +98,8 @@ def import_into_database(
 ) -> dict:
     """Keypoints, matches and (for "poses") verified two-view geometries; returns stats."""
     ids = {im.name: im.image_id for im in rec.images.values()}
-    stats = {"pairs": 0, "matches": 0, "verified_matches": 0}
+    stats = {"pairs": 0, "matches": 0, "verified_matches": 0, "missing_pairs": 0}
+    missing = []
     with pycolmap.Database.open(database) as db, open_h5(features) as ffd, open_h5(matches) as mfd:
         keypoints = {}
         for name, image_id in tqdm(sorted(ids.items()), desc="keypoints"):
@@ -110,7 +111,11 @@ def import_into_database(
                 if name not in ids:
                     raise ValueError(f"pair ({name0}, {name1}): {name} is not a posed image of the reference model")
             id0, id1 = ids[name0], ids[name1]
-            m, scores = read_matches(mfd, name0, name1)
+            try:
+                m, scores = read_matches(mfd, name0, name1)
+            except MissingItemError:  # e.g. skipped by match_features for bad input
+                missing.append((name0, name1))
+                continue
             if conf.get("min_match_score") is not None:
                 m = m[scores > conf["min_match_score"]]
             db.write_matches(id0, id1, m.astype(np.uint32))
@@ -125,6 +130,11 @@ def import_into_database(
             )
             db.write_two_view_geometry(id0, id1, geometry)
             stats["verified_matches"] += int(ok.sum())
+    if missing and not stats["pairs"]:
+        raise ValueError(f"None of the {len(missing)} pairs is in {matches}: was it matched with another pairs file?")
+    if missing:
+        stats["missing_pairs"] = len(missing)
+        logger.warning(f"{len(missing)} pair(s) are not in {matches} (e.g. {missing[0]}) and are left out.")
     return stats
 
 

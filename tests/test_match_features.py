@@ -1,9 +1,11 @@
 """match_features: HLoc's semantics (keys, skip done, (a, b) once), resume after a kill,
 errors naming the bad file / image / pair."""
 import logging
+import re
 import subprocess
 import sys
 import textwrap
+import time
 
 import h5py
 import numpy as np
@@ -203,3 +205,73 @@ def test_cli(tmp_path):
     assert proc.returncode == 0, proc.stderr
     out = tmp_path / "feats-sift-n4096_matches-NN-mutual-ratio.8_pairs.h5"
     assert _keys(out) == {"db-a.jpg/db-b.jpg"}
+
+
+def _set_keypoint(path, name, index, value):
+    with h5py.File(path, "a") as fd:
+        kpts = fd[name]["keypoints"][()]
+        kpts[index] = value
+        fd[name]["keypoints"][...] = kpts
+
+
+@pytest.mark.parametrize("value, reason", [(np.nan, "keypoints0 holds 1 NaN or inf keypoint"),
+                                           (1e30, "keypoints0: 1 keypoint.*far outside the 640x480 image")])
+def test_bad_keypoint_skips_its_pairs_only_named_and_counted(tmp_path, caplog, value, reason):
+    """Issue 10 case 2: the run goes on, the bad pairs are named, counted, and not written."""
+    feats = _write_features(tmp_path / "f.h5")
+    _set_keypoint(feats, "db/c.jpg", 7, value)
+    pairs = _pairs(tmp_path / "p.txt", [("db/c.jpg", "db/a.jpg"), ("db/a.jpg", "db/b.jpg"), ("db/c.jpg", "db/b.jpg")])
+    with caplog.at_level(logging.INFO, logger="mgnet_hloc"):
+        path = mf.main(mf.confs["NN-mutual"], pairs, feats, matches=tmp_path / "m.h5")
+    assert _keys(path) == {"db-a.jpg/db-b.jpg"}
+    for pair in ("(db/c.jpg, db/a.jpg)", "(db/c.jpg, db/b.jpg)"):
+        assert re.search(re.escape(f"Pair {pair} skipped, nothing written for it: ") + reason, caplog.text)
+    assert "Matched 1 pairs" in caplog.text and "2 pair(s) skipped for bad input" in caplog.text
+    _set_keypoint(feats, "db/c.jpg", 7, 5.0)  # fixed features: a re-run matches the skipped pairs
+    mf.main(mf.confs["NN-mutual"], pairs, feats, matches=path)
+    assert len(_keys(path)) == 3
+
+
+def test_colliding_pair_keys_are_refused_naming_both(tmp_path):
+    """Issue 10 case 8: 'db/a.jpg' and 'db-a.jpg' map to one HLoc key; refused before writing."""
+    feats = _write_features(tmp_path / "f.h5")
+    pairs = _pairs(tmp_path / "p.txt", [("db/a.jpg", "db/b.jpg"), ("db-b.jpg", "db/a.jpg")])
+    with pytest.raises(ValueError, match=r"\('db/a.jpg', 'db/b.jpg'\) and \('db-b.jpg', 'db/a.jpg'\) of .*p.txt"
+                       r" would be stored under the same matches.h5 key 'db-a.jpg/db-b.jpg'"):
+        mf.main(mf.confs["NN-mutual"], pairs, feats, matches=tmp_path / "m.h5")
+    assert not (tmp_path / "m.h5").exists()
+
+
+def test_singular_intrinsics_are_named_before_matching(tmp_path):
+    """Issue 10 case 9: a singular K in the intrinsics mapping is named by image."""
+    feats = _write_features(tmp_path / "f.h5")
+    pairs = _pairs(tmp_path / "p.txt", [("db/a.jpg", "db/b.jpg")])
+    with pytest.raises(ValueError, match="Intrinsics of image 'db/b.jpg' are singular"):
+        mf.main(mf.confs["NN-mutual"], pairs, feats, matches=tmp_path / "m.h5",
+                intrinsics={"db/a.jpg": np.eye(3), "db/b.jpg": np.zeros((3, 3))})
+    assert not (tmp_path / "m.h5").exists()
+
+
+def test_results_before_a_slow_pair_are_on_disk_in_time(tmp_path, monkeypatch):
+    """Issue 10 case 9: while a slow pair runs, what came before it is already flushed
+    (a kill then loses at most FLUSH_SECONDS of work, not FLUSH_ITEMS pairs)."""
+    feats = _write_features(tmp_path / "f.h5")
+    pairs = _pairs(tmp_path / "p.txt", [("db/a.jpg", "db/b.jpg"), ("db/a.jpg", "db/c.jpg"), ("db/b.jpg", "db/c.jpg")])
+    seen = []
+
+    class SlowThird(mf.NearestNeighborMatcher):
+        def forward(self, data):
+            if len(seen) == 2:
+                time.sleep(0.6)
+                parts = sorted((tmp_path / "m.h5.parts").glob("part-*.h5"))
+                seen.append(set().union(*(_keys(p) for p in parts)))
+            else:
+                seen.append(None)
+            return super().forward(data)
+
+    monkeypatch.setattr(mf, "MATCHERS", {"nearest_neighbor": SlowThird})
+    monkeypatch.setattr(mf, "FLUSH_SECONDS", 0.2)
+    assert mf.FLUSH_ITEMS > 3
+    mf.main(mf.confs["NN-mutual"], pairs, feats, matches=tmp_path / "m.h5")
+    assert seen[2] == {"db-a.jpg/db-b.jpg", "db-a.jpg/db-c.jpg"}
+    assert len(_keys(tmp_path / "m.h5")) == 3
