@@ -15,12 +15,18 @@ open for writing is unreadable after a kill, so new items go first to small part
 (`<file>.parts/part-*.h5`, each written under a temporary name then os.replace'd) and are
 merged into a copy of the main file that replaces it with os.replace. A killed run
 leaves the main file intact plus the parts written so far; the next write merges them.
+Several processes may write one file: part names are unique per process, and writing a
+part, merging and listing keys hold an exclusive lock on `<file>.lock` (fcntl.flock, released
+by the system when a process dies), so no process merges into or deletes what another
+is writing.
 """
 from __future__ import annotations
 
+import fcntl
 import os
 import shutil
 import time
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterable, Mapping
 
@@ -254,6 +260,7 @@ class H5Appender:
     def __init__(self, path: Path, flush_items: int = 256, flush_seconds: float = 30.0):
         self.path = Path(path)
         self.parts_dir = self.path.with_name(self.path.name + ".parts")
+        self.lock_path = self.path.with_name(self.path.name + ".lock")
         self.flush_items, self.flush_seconds = flush_items, flush_seconds
         self.buffer: list[tuple[str, dict, dict]] = []
         self.last_flush = time.monotonic()
@@ -270,6 +277,16 @@ class H5Appender:
 
     def _parts(self) -> list[Path]:
         return sorted(self.parts_dir.glob("part-*.h5")) if self.parts_dir.exists() else []
+
+    @contextmanager
+    def _locked(self):
+        """Exclusive lock of the target among processes (the lock file stays in place)."""
+        with open(self.lock_path, "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(lock, fcntl.LOCK_UN)
 
     def add(self, key: str, datasets: Mapping[str, np.ndarray], attrs: Mapping | None = None):
         self.buffer.append((key, dict(datasets), dict(attrs or {})))
@@ -288,23 +305,28 @@ class H5Appender:
         self.last_flush = time.monotonic()
         if not self.buffer:
             return
-        self.parts_dir.mkdir(exist_ok=True)
-        part = self.parts_dir / f"part-{time.time_ns():020d}-{os.getpid()}.h5"
-        tmp = part.with_suffix(".tmp")
-        with h5py.File(str(tmp), "w", libver="latest") as fd:
-            for key, datasets, attrs in self.buffer:
-                _write_group(fd, key, datasets, attrs)
-        os.replace(tmp, part)
+        with self._locked():  # a merge neither removes the folder nor reads a half part
+            self.parts_dir.mkdir(exist_ok=True)
+            part = self.parts_dir / f"part-{time.time_ns():020d}-{os.getpid()}.h5"
+            tmp = part.with_suffix(".tmp")
+            with h5py.File(str(tmp), "w", libver="latest") as fd:
+                for key, datasets, attrs in self.buffer:
+                    _write_group(fd, key, datasets, attrs)
+            os.replace(tmp, part)
         self.buffer = []
 
     def commit(self):
         """Flush, then merge all part files into the target file."""
         self.flush()
+        with self._locked():
+            self._merge_parts()
+
+    def _merge_parts(self):
         parts = self._parts()
         if not parts:
             return
         tmp = self.path.with_name(self.path.name + ".merge.tmp")
-        tmp.unlink(missing_ok=True)  # left by a merge that was killed
+        tmp.unlink(missing_ok=True)  # left by a merge that was killed (the lock is ours)
         if self.path.exists():
             open_h5(self.path).close()  # a broken target is reported, not copied
             shutil.copyfile(self.path, tmp)
@@ -327,9 +349,10 @@ class H5Appender:
 
     def keys(self) -> set[str]:
         keys = set(key for key, _, _ in self.buffer)
-        for path in ([self.path] if self.path.exists() else []) + self._parts():
-            with open_h5(path) as fd:
-                keys.update(_item_keys(fd))
+        with self._locked():
+            for path in ([self.path] if self.path.exists() else []) + self._parts():
+                with open_h5(path) as fd:
+                    keys.update(_item_keys(fd))
         return keys
 
 

@@ -3,6 +3,7 @@ import os
 import subprocess
 import sys
 import textwrap
+import time
 
 import h5py
 import numpy as np
@@ -140,3 +141,33 @@ def test_killed_writer_loses_nothing_flushed(tmp_path):
     np.testing.assert_array_equal(io.read_matches(path, "r3", "q")[0], [[3, 0]])
     assert not any(p.name.endswith(".tmp") for p in tmp_path.iterdir())
     assert os.path.getsize(path) > 0
+
+
+def test_two_processes_writing_one_file_lose_nothing(tmp_path):
+    """Issue 10 case 4: two writers of one file, merging often, keep every item of both."""
+    target, start = tmp_path / "feats.h5", tmp_path / "start"
+    script = textwrap.dedent(f"""
+        import sys, time
+        from pathlib import Path
+        import numpy as np
+        from mgnet_hloc import io
+        who = sys.argv[1]
+        while not Path({str(start)!r}).exists():
+            time.sleep(0.01)
+        with io.H5Appender(Path({str(target)!r}), flush_items=2) as out:
+            for i in range(40):
+                out.add(f"{{who}}/{{i}}", {{"keypoints": np.full((3, 2), i, np.float32)}})
+                if i % 4 == 3:
+                    out.commit()
+    """)
+    procs = [subprocess.Popen([sys.executable, "-c", script, who], stderr=subprocess.PIPE, text=True)
+             for who in ("a", "b")]
+    time.sleep(1.5)  # both imported and waiting
+    start.touch()
+    errors = [p.communicate(timeout=120)[1] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], errors
+    with h5py.File(target, "r") as fd:
+        keys = set(io._item_keys(fd))
+        assert keys == {f"{who}/{i}" for who in "ab" for i in range(40)}
+        assert (fd["b/39/keypoints"][()] == 39).all()
+    assert not (tmp_path / "feats.h5.parts").exists()
