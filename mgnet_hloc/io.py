@@ -45,6 +45,20 @@ class MissingItemError(KeyError):
         return str(self.args[0])
 
 
+class CorruptFileError(OSError, ValueError):
+    """An HDF5 file that cannot be read (truncated or corrupted); the message names it."""
+
+
+H5_ERRORS = (OSError, RuntimeError, KeyError)  # what h5py raises on a corrupted file
+
+
+def _corrupted(filename, what: str, error: BaseException) -> CorruptFileError:
+    return CorruptFileError(
+        f"Cannot read {what} from HDF5 file {filename} ({error}); it is truncated or corrupted "
+        "(e.g. a process was killed while writing it, or a bad copy): delete it and recompute."
+    )
+
+
 def names_to_pair(name0: str, name1: str, separator: str = "/") -> str:
     """HLoc's key of a pair in matches.h5 ("/" in names replaced by "-")."""
     return separator.join((name0.replace("/", "-"), name1.replace("/", "-")))
@@ -110,34 +124,25 @@ def open_h5(path: Path, mode: str = "r") -> h5py.File:
     try:
         return h5py.File(str(path), mode, libver="latest")
     except OSError as error:
-        raise OSError(
-            f"Cannot open HDF5 file {path} ({error}); it is truncated or corrupted "
-            "(e.g. a process was killed while writing it): delete it and recompute."
-        ) from error
+        raise _corrupted(path, "anything", error) from error
 
 
 def list_h5_names(path: Path) -> list[str]:
     """Names of the groups that hold datasets (image names of a features.h5), sorted."""
-    names = set()
     with open_h5(path) as fd:
-
-        def visit(_, obj):
-            if isinstance(obj, h5py.Dataset):
-                names.add(obj.parent.name.strip("/"))
-
-        fd.visititems(visit)
-    return sorted(names)
+        return _item_keys(fd)
 
 
 def _read_group(fd: h5py.File, key: str, what: str, keys=None) -> dict[str, np.ndarray]:
-    if key not in fd or not isinstance(fd[key], h5py.Group):
-        raise MissingItemError(f"{what} not found in {fd.filename}.")
-    grp = fd[key]
     try:
-        return {k: v[()] for k, v in grp.items()
+        if key not in fd or not isinstance(fd[key], h5py.Group):
+            raise MissingItemError(f"{what} not found in {fd.filename}.")
+        return {k: v[()] for k, v in fd[key].items()
                 if isinstance(v, h5py.Dataset) and (keys is None or k in keys)}
-    except OSError as error:
-        raise OSError(f"Cannot read {what} from {fd.filename}: {error}") from error
+    except MissingItemError:
+        raise
+    except H5_ERRORS as error:
+        raise _corrupted(fd.filename, what, error) from error
 
 
 def read_features(fd: h5py.File | Path, name: str, keys=None) -> dict[str, np.ndarray]:
@@ -189,8 +194,11 @@ def find_pair(fd: h5py.File, name0: str, name1: str) -> tuple[str, bool]:
         (names_to_pair_old(name0, name1), False),
         (names_to_pair_old(name1, name0), True),
     ):
-        if key in fd and isinstance(fd[key], h5py.Group) and "matches0" in fd[key]:
-            return key, reverse
+        try:
+            if key in fd and isinstance(fd[key], h5py.Group) and "matches0" in fd[key]:
+                return key, reverse
+        except H5_ERRORS as error:
+            raise _corrupted(fd.filename, f"pair ({name0!r}, {name1!r})", error) from error
     raise MissingItemError(
         f"Pair ({name0!r}, {name1!r}) not found in {fd.filename}: "
         "was it matched with another pairs file?"
@@ -364,7 +372,10 @@ def _item_keys(fd: h5py.File) -> list[str]:
         if isinstance(obj, h5py.Dataset):
             keys.add(obj.parent.name.strip("/"))
 
-    fd.visititems(visit)
+    try:
+        fd.visititems(visit)
+    except H5_ERRORS as error:
+        raise _corrupted(fd.filename, "the list of items", error) from error
     return sorted(keys)
 
 

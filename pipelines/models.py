@@ -11,7 +11,9 @@ queries/*_with_intrinsics.txt).
 from __future__ import annotations
 
 import argparse
+import mmap
 import os
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -127,6 +129,7 @@ def read_nvm(
     nvm_path, intrinsics_path = Path(nvm_path), Path(intrinsics_path)
     cameras = read_intrinsics(intrinsics_path)
     lines = _nvm_lines(nvm_path)
+    line_no = 0
     try:
         line_no, fields = next(lines)
         if fields[0] != "NVM_V3":
@@ -143,13 +146,18 @@ def read_nvm(
                 raise ValueError(f"{nvm_path}:{line_no}: image {name} not in {intrinsics_path}")
             image_rows.append((name, np.array(fields[2:9], np.float64), line_no))
         point_rows = []
-        num_points = 0
         line = next(lines, None)
-        if line is not None:
-            line_no, fields = line
-            num_points = 0 if skip_points else int(fields[0])
+        if line is None:
+            raise ValueError(
+                f"{nvm_path}: file ends after the {num_images} cameras, before the point count "
+                "(a model without points has a line `0`): the file is truncated"
+            )
+        line_no, fields = line
+        num_points = 0 if skip_points else int(fields[0])
         for _ in range(num_points):
             line_no, fields = next(lines)
+            if len(fields) < 7:
+                raise ValueError(f"{nvm_path}:{line_no}: expected X Y Z R G B N and N observations")
             num_obs = int(fields[6])
             obs = np.array(fields[7 : 7 + 4 * num_obs], np.float64).reshape(-1, 4)
             if len(obs) != num_obs:
@@ -158,7 +166,7 @@ def read_nvm(
                 (np.array(fields[:3], np.float64), np.array(fields[3:6], np.float64), obs, line_no)
             )
     except StopIteration:
-        raise ValueError(f"{nvm_path}: file ends early") from None
+        raise ValueError(f"{nvm_path}: file ends early (after line {line_no}): the file is truncated") from None
     except ValueError as error:
         if str(error).startswith(str(nvm_path)):
             raise
@@ -249,14 +257,82 @@ def write_nvm(reconstruction: pycolmap.Reconstruction, nvm_path: Path) -> None:
     atomic_write_text(nvm_path, "\n".join(lines))
 
 
+# COLMAP binary records: fixed head (struct format), then a counted list of items of
+# `item` bytes (the count is the head's last field; a name ends with a NUL byte).
+CAMERA_HEAD = "<iiQQ"  # camera_id, model_id, width, height; then num_params doubles
+IMAGE_HEAD = "<I4d3dI"  # image_id, qvec, tvec, camera_id; then name, then the points2D
+POINT_HEAD = "<Q3d3BdQ"  # point3D_id, xyz, rgb, error, track length; then the track
+FRAME_HEAD = "<II4d3dI"  # frame_id, rig_id, pose, number of data ids; then the data ids
+ITEM_SIZES = {"points2D": 24, "track": 8, "data ids": 16}
+
+
+def _num_params(model_id: int) -> int:
+    return len(pycolmap.Camera.create(0, pycolmap.CameraModelId(model_id), 1.0, 1, 1).params)
+
+
+def check_binary_file(path: Path) -> int:
+    """Walk the records of a COLMAP cameras / images / points3D / frames .bin file;
+    ValueError naming the file and the record if it is cut short or has extra bytes
+    (COLMAP itself would then read garbage, crash or hang). Returns the record count."""
+    kind = path.name.split(".")[0]
+    size = path.stat().st_size
+    if size < 8:
+        raise ValueError(f"{path}: {size} bytes, not even the record count: the file is truncated")
+    with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
+        (num,) = struct.unpack_from("<Q", data, 0)
+        pos, record = 8, 0
+
+        def need(n: int, what: str):
+            if pos + n > size:
+                raise ValueError(
+                    f"{path}: record {record + 1} of {num} ({what}) ends beyond the file's {size} "
+                    "bytes: the file is truncated (copy or download it again)"
+                )
+
+        for record in range(num):
+            head = {"cameras": CAMERA_HEAD, "images": IMAGE_HEAD, "points3D": POINT_HEAD,
+                    "frames": FRAME_HEAD}[kind]
+            need(struct.calcsize(head), f"{kind} header")
+            fields = struct.unpack_from(head, data, pos)
+            pos += struct.calcsize(head)
+            if kind == "cameras":
+                try:
+                    n, item = _num_params(fields[1]), 8
+                except (ValueError, TypeError):
+                    raise ValueError(f"{path}: record {record + 1} of {num}: unknown camera model "
+                                     f"{fields[1]}: the file is corrupted") from None
+            elif kind == "images":
+                end = data.find(b"\0", pos)
+                if end < 0:
+                    need(size - pos + 1, f"name of image {fields[0]}")
+                pos = end + 1
+                need(8, f"image {fields[0]}")
+                (n,) = struct.unpack_from("<Q", data, pos)
+                pos, item = pos + 8, ITEM_SIZES["points2D"]
+            else:
+                n, item = fields[-1], ITEM_SIZES["track" if kind == "points3D" else "data ids"]
+            need(n * item, f"{kind} id {fields[0]}")
+            pos += n * item
+        if pos != size:
+            raise ValueError(
+                f"{path}: {size - pos} bytes after its {num} records: the file is corrupted"
+            )
+    return num
+
+
 def read_model(path: Path) -> pycolmap.Reconstruction:
-    """A COLMAP model folder (binary or text) -> Reconstruction, with a clear error."""
+    """A COLMAP model folder (binary or text) -> Reconstruction, with a clear error
+    (binary files are checked record by record first, see check_binary_file)."""
     path = Path(path)
     if not path.is_dir():
         raise FileNotFoundError(f"no COLMAP model folder at {path}")
+    if (path / "images.bin").exists():
+        for name in ("cameras.bin", "images.bin", "points3D.bin", "frames.bin"):
+            if (path / name).exists():
+                check_binary_file(path / name)
     try:
         return pycolmap.Reconstruction(path)
-    except ValueError as error:
+    except (ValueError, IndexError, MemoryError, RuntimeError) as error:
         raise ValueError(f"cannot read the COLMAP model in {path}: {error}") from None
 
 

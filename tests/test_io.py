@@ -171,3 +171,19 @@ def test_two_processes_writing_one_file_lose_nothing(tmp_path):
         assert keys == {f"{who}/{i}" for who in "ab" for i in range(40)}
         assert (fd["b/39/keypoints"][()] == 39).all()
     assert not (tmp_path / "feats.h5.parts").exists()
+
+
+def test_h5_corrupted_in_the_middle_is_named(tmp_path):
+    """Issue 10 case 6: h5py's 'Object visitation failed' becomes an error naming the file."""
+    path = tmp_path / "feats.h5"
+    io.write_features(path, {f"db/{i}.jpg": _features(50, seed=i) for i in range(20)})
+    data = bytearray(path.read_bytes())
+    for frac in (0.5, 0.9):
+        middle = int(len(data) * frac)
+        corrupted = tmp_path / f"corrupted{frac}.h5"
+        corrupted.write_bytes(data[:middle] + b"\xff" * 512 + data[middle + 512:])
+        with pytest.raises(ValueError, match=f"from HDF5 file {corrupted}.*truncated or corrupted"):
+            io.list_h5_names(corrupted)
+        with pytest.raises(ValueError, match=f"{corrupted}"):
+            for i in range(20):
+                io.read_features(corrupted, f"db/{i}.jpg")

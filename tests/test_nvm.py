@@ -128,3 +128,60 @@ def test_bad_inputs_name_the_file(tmp_path, nvm_files):
         read_nvm(nvm, nvm_files[1])
     with pytest.raises(FileNotFoundError, match="no COLMAP model"):
         read_model(tmp_path / "nothing")
+
+
+def test_cut_nvm_is_named_with_its_line(tmp_path, nvm_files):
+    """Issue 10 case 6: an NVM cut short fails naming file and line, never loads partly."""
+    nvm = tmp_path / "cut.nvm"
+    lines = NVM.splitlines()
+    nvm.write_text("\n".join(lines[:8]) + "\n1 1 10 0\n")  # the second point line cut short
+    with pytest.raises(ValueError, match=r"cut.nvm:9: expected X Y Z R G B N"):
+        read_nvm(nvm, nvm_files[1])
+    nvm.write_text("\n".join(lines[:5]) + "\n")  # cut before the point count
+    with pytest.raises(ValueError, match="cut.nvm: file ends after the 2 cameras, before the point count"):
+        read_nvm(nvm, nvm_files[1])
+    nvm.write_text("\n".join(lines[:4]) + "\n")  # cut in the cameras
+    with pytest.raises(ValueError, match=r"cut.nvm: file ends early \(after line 4\)"):
+        read_nvm(nvm, nvm_files[1])
+
+
+def _binary_model(path):
+    rng = np.random.default_rng(0)
+    rec = pycolmap.Reconstruction()
+    cam = pycolmap.Camera(model="SIMPLE_RADIAL", width=64, height=48, params=[50, 32, 24, 0.01])
+    for i in range(3):
+        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(rng.normal(size=3) * 0.2), rng.normal(size=3))
+        add_posed_image(rec, f"db/{i}.jpg", cam, pose, rng.uniform(0, 40, (5, 2)))
+    for k in range(4):
+        track = pycolmap.Track()
+        track.add_element(1, k)
+        track.add_element(3, k)
+        rec.add_point3D(np.array([0.5, 0.2, 3.0 + k]), track, np.array([9, 8, 7], np.uint8))
+    path.mkdir()
+    rec.write(path)
+    return path
+
+
+@pytest.mark.parametrize("name, keep, message", [
+    ("images.bin", -3, r"record 3 of 3 \(images id 3\) ends beyond"),  # pycolmap loads it silently
+    ("images.bin", 305, r"record 2 of 3 \(.*\) ends beyond"),  # pycolmap: unordered_map::at
+    ("images.bin", 4, "4 bytes, not even the record count"),  # pycolmap hangs
+    ("points3D.bin", -10, r"record 4 of 4 \(points3D id 4\) ends beyond"),
+    ("cameras.bin", -1, r"record 3 of 3 \(cameras id 3\)"),
+    ("frames.bin", -20, r"record 3 of 3 \(frames"),
+])
+def test_truncated_binary_model_is_named_with_its_record(tmp_path, name, keep, message):
+    """Issue 10 case 6: a truncated COLMAP .bin is refused naming the file and record."""
+    model = _binary_model(tmp_path / "model")
+    (model / name).write_bytes((model / name).read_bytes()[:keep])
+    with pytest.raises(ValueError, match=f"{name}: {message}.*truncated"):
+        read_model(model)
+
+
+def test_binary_model_with_extra_bytes_is_refused(tmp_path):
+    model = _binary_model(tmp_path / "model")
+    assert read_model(model).num_points3D() == 4  # the intact model reads
+    with open(model / "points3D.bin", "ab") as f:
+        f.write(b"\0" * 5)
+    with pytest.raises(ValueError, match="points3D.bin: 5 bytes after its 4 records"):
+        read_model(model)
