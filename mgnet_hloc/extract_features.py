@@ -9,7 +9,6 @@ a COLMAP database. (HLoc's own "dog" extractor omits this shift: its keypoints a
 from __future__ import annotations
 
 import argparse
-import glob
 import pprint
 import warnings
 from pathlib import Path
@@ -154,16 +153,29 @@ def read_image(path: Path) -> np.ndarray:
     return image
 
 
+def check_image_dir(image_dir: Path) -> Path:
+    """image_dir as a Path; FileNotFoundError / NotADirectoryError naming it otherwise."""
+    image_dir = Path(image_dir)
+    if not image_dir.exists():
+        raise FileNotFoundError(f"Image folder {image_dir} does not exist.")
+    if not image_dir.is_dir():
+        raise NotADirectoryError(f"Image folder {image_dir} is not a folder.")
+    return image_dir
+
+
 def list_images(image_dir: Path, image_list=None) -> list[str]:
-    """Image names relative to image_dir: all images found (HLoc's globs) or those of
-    image_list (a text file of names, or a list)."""
+    """Image names relative to image_dir (a folder, never a pattern): all images found
+    (HLoc's globs, recursively) or those of image_list (a text file of names, or a list)."""
     if image_list is None:
+        image_dir = check_image_dir(image_dir)
         paths = set()
-        for pattern in IMAGE_GLOBS:
-            paths.update(glob.glob((Path(image_dir) / "**" / pattern).as_posix(), recursive=True))
+        for pattern in IMAGE_GLOBS:  # rglob: characters such as [ ] in image_dir are literal
+            paths.update(p for p in image_dir.rglob(pattern) if p.is_file())
         if not paths:
-            raise ValueError(f"Could not find any image in {image_dir}.")
-        return sorted(Path(p).relative_to(image_dir).as_posix() for p in paths)
+            raise ValueError(
+                f"Image folder {image_dir} holds no image ({', '.join(IMAGE_GLOBS)}, in any subfolder)."
+            )
+        return sorted(p.relative_to(image_dir).as_posix() for p in paths)
     if isinstance(image_list, (str, Path)):
         with open(image_list) as f:
             names = [line.split()[0] for line in f if line.strip() and not line.startswith("#")]
@@ -203,7 +215,7 @@ def main(
     export_dir / conf["output"].h5); images already there are skipped unless overwrite.
     An unreadable image is logged by name and skipped; the others are written."""
     logger.info(f"Extracting local features with configuration:\n{pprint.pformat(conf)}")
-    image_dir = Path(image_dir)
+    image_dir = check_image_dir(image_dir)
     if feature_path is None:
         if export_dir is None:
             raise ValueError("Provide export_dir or feature_path.")

@@ -120,3 +120,22 @@ def test_strecha_matches_agree_with_ground_truth():
     lines = x0 @ F.T
     dist = np.abs(np.sum(lines * x1, 1)) / np.linalg.norm(lines[:, :2], axis=1)
     assert len(m) > 500 and np.median(dist) < 0.5
+
+
+def test_image_dir_is_a_folder_not_a_pattern(tmp_path):
+    """Issue 10 case 7: a folder named like a glob pattern works; missing, not a folder and
+    empty are three different errors naming it."""
+    images = tmp_path / "br[1]"
+    (images / "sub").mkdir(parents=True)
+    cv2.imwrite(str(images / "sub" / "a.png"), _textured(50, 60))
+    (images / "notes.txt").write_text("not an image")
+    assert ef.list_images(images) == ["sub/a.png"]
+    with pytest.raises(FileNotFoundError, match=r"Image folder .*absent does not exist"):
+        ef.list_images(tmp_path / "absent")
+    with pytest.raises(FileNotFoundError, match=r"Image folder .*absent does not exist"):
+        ef.main(ef.confs["sift"], tmp_path / "absent", tmp_path / "out", image_list=["a.png"])
+    with pytest.raises(NotADirectoryError, match=r"notes.txt is not a folder"):
+        ef.list_images(images / "notes.txt")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match=r"Image folder .*empty holds no image"):
+        ef.list_images(tmp_path / "empty")
