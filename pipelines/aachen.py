@@ -6,12 +6,16 @@ from the reference poses, localization of the day and night queries, accuracy re
 database_intrinsics.txt) or v1.1 (a COLMAP model in 3D-models/aachen_v_1_1/), detected.
 Without --dataset it runs on the built-in demo scene (pipelines.demo); `--scene
 fountain-P11` runs on pipelines.make_aachen_like of ../shared/data/strecha/fountain-P11.
-Every stage keeps what exists in --outputs, so a re-run recomputes nothing done (use a
-new --outputs after changing weights or options).
+Every stage keeps what exists in --outputs, so a re-run recomputes nothing done. What each
+kept artefact was made from (dataset, input files, counts, options, weights) is part of its
+name (the query pairs: `pairs-query-given{num_loc}-{digest of --query-pairs}.txt`) or is
+recorded next to it (`<artefact>.provenance.json`): a re-run with other input refuses to
+reuse it and names it (delete it or use a new --outputs).
 """
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 from pathlib import Path
 
@@ -19,7 +23,9 @@ import numpy as np
 import pycolmap
 
 from mgnet_hloc import extract_features, load_model, logger, match_features
+from mgnet_hloc.checkpoint import DEFAULT_WEIGHTS
 from mgnet_hloc.io import parse_pairs
+from mgnet_hloc.validation import check_positive_int, positive_int
 
 from . import demo, evaluation, localization, make_aachen_like, pairs, triangulation
 from .models import add_posed_image, atomic_write_text, read_model, read_nvm
@@ -27,6 +33,39 @@ from .results import read_poses
 
 MATCHERS = ("mgnet", "NN-ratio", "NN-mutual")
 STRECHA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "strecha"
+
+
+def digest(value) -> str:
+    """8 hex digits of the SHA-1 of a file's bytes (a Path) or of a JSON-able value."""
+    data = Path(value).read_bytes() if isinstance(value, Path) else json.dumps(
+        value, sort_keys=True, default=str).encode()
+    return hashlib.sha1(data).hexdigest()[:8]
+
+
+def check_provenance(artefact: Path, made_from: dict) -> None:
+    """Record what `artefact` is made from (before making it), or refuse, naming it, when it
+    was recorded as made from something else. An artefact without a record (kept from an
+    older version) is taken as made from `made_from`."""
+    record = artefact.with_name(artefact.name + ".provenance.json")
+    made_from = json.loads(json.dumps(made_from, sort_keys=True, default=str))
+    if record.exists():
+        old = json.loads(record.read_text())
+        if old != made_from:
+            diff = "; ".join(f"{k}: {old.get(k)!r}, now {made_from.get(k)!r}"
+                             for k in sorted(set(old) | set(made_from)) if old.get(k) != made_from.get(k))
+            raise ValueError(
+                f"{artefact} was made from other input ({diff}): delete it (and {record.name}) to "
+                "recompute it, or use a new --outputs."
+            )
+        return
+    atomic_write_text(record, json.dumps(made_from, indent=1, sort_keys=True) + "\n")
+
+
+def weights_digest(weights) -> str:
+    """What identifies MGNet's weights: the checkpoint's content digest, or "random"."""
+    if weights is None:
+        return "random"
+    return digest(DEFAULT_WEIGHTS if weights == "default" else Path(weights))
 
 
 def find_reference(dataset: Path) -> tuple[str, Path]:
@@ -48,6 +87,7 @@ def find_reference(dataset: Path) -> tuple[str, Path]:
 def load_reference(dataset: Path, outputs: Path) -> pycolmap.Reconstruction:
     """The reference poses as a COLMAP model in outputs/sfm_reference (converted once)."""
     path = outputs / "sfm_reference"
+    check_provenance(path, {"dataset": str(dataset.resolve())})
     if (path / "images.bin").exists():
         return read_model(path)
     kind, source = find_reference(dataset)
@@ -121,6 +161,13 @@ def run(
     """The whole pipeline; returns the report (accuracy per matcher and condition, retrieval
     recall, triangulation summaries) when ground truth is known, else None."""
     dataset, outputs = Path(dataset), Path(outputs)
+    if not dataset.is_dir():
+        raise FileNotFoundError(f"Dataset folder {dataset} does not exist (--dataset)"
+                                if not dataset.exists() else f"Dataset {dataset} is not a folder (--dataset)")
+    num_covis = check_positive_int(num_covis, "num_covis (--num-covis)")
+    num_loc = check_positive_int(num_loc, "num_loc (--num-loc)")
+    if query_pairs is not None and not Path(query_pairs).is_file():
+        raise FileNotFoundError(f"Query pairs file {query_pairs} does not exist (--query-pairs).")
     if "mgnet" in matchers:  # a missing or broken checkpoint fails now, not after extraction
         model_conf = matcher_conf("mgnet", weights, device)["model"]
         load_model(model_conf["weights"], model_conf.get("device"))
@@ -138,7 +185,11 @@ def run(
         feature_path=outputs / f"{feature_conf['output']}.h5",
     )
     db_pairs = pairs.main(outputs / f"pairs-db-covis{num_covis}.txt", num_covis, model=reference)
-    loc_name = f"pairs-query-{'given' if query_pairs else 'bow'}{num_loc}.txt"
+    if query_pairs:
+        loc_name = f"pairs-query-given{num_loc}-{digest(Path(query_pairs))}.txt"
+    else:
+        loc_name = f"pairs-query-bow{num_loc}.txt"
+        check_provenance(outputs / loc_name, {"features": features.name, "retrieval": pairs.confs["bow-rootsift"]})
     loc_pairs = pairs.main(outputs / loc_name, num_loc, features=features, query_names=list(queries),
                            db_names=db_names, pairs_file=query_pairs)
     intrinsics = intrinsics_matrices(reference, queries)
@@ -147,6 +198,13 @@ def run(
     for name in matchers:
         conf = matcher_conf(name, weights, device)
         run_dir = outputs / name
+        check_provenance(run_dir, {  # the weights by content; the device changes no result
+            "matcher": {k: v for k, v in conf["model"].items() if k not in ("weights", "device")},
+            "weights": weights_digest(conf["model"]["weights"]) if name == "mgnet" else None,
+            "features": features.name})
+        check_provenance(run_dir / "sfm", {"pairs": db_pairs.name, "triangulation": triangulation_conf})
+        results_path = run_dir / f"Aachen_mgnet-hloc_{name}_{loc_name}"
+        check_provenance(results_path, {"localization": localization_conf})
         sfm_matches = match_features.main(conf, db_pairs, features, matches=run_dir / "matches-db.h5",
                                           intrinsics=intrinsics)
         sfm = triangulation.main(run_dir / "sfm", reference, images, db_pairs, features, sfm_matches,
@@ -154,7 +212,7 @@ def run(
         loc_matches = match_features.main(conf, loc_pairs, features, matches=run_dir / "matches-query.h5",
                                           intrinsics=intrinsics)
         results[name] = localization.main(sfm, query_lists, loc_pairs, features, loc_matches,
-                                          run_dir / f"Aachen_mgnet-hloc_{name}_{loc_name}", localization_conf)
+                                          results_path, localization_conf)
 
     gt = Path(gt) if gt else dataset / make_aachen_like.GT_NAME
     if not gt.exists():
@@ -181,6 +239,8 @@ def prepare_dataset(dataset: Path | None, scene: str | None, outputs: Path, scen
                     demo_conf: str = "default") -> Path:
     """The dataset folder: given, the demo scene, or a Strecha scene made Aachen-like."""
     if dataset is not None:
+        if not Path(dataset).is_dir():
+            raise FileNotFoundError(f"Dataset folder {dataset} does not exist or is not a folder (--dataset).")
         return Path(dataset)
     if scene is None:
         return demo.main(outputs / "dataset", demo_conf)
@@ -202,8 +262,8 @@ def main(argv=None):
     parser.add_argument("--outputs", type=Path, default=Path("outputs/aachen"))
     parser.add_argument("--matcher", nargs="+", default=["mgnet"], choices=MATCHERS)
     parser.add_argument("--query-pairs", type=Path, help="retrieval pairs, e.g. pairs-query-netvlad50.txt")
-    parser.add_argument("--num-covis", type=int, default=20)
-    parser.add_argument("--num-loc", type=int, default=50)
+    parser.add_argument("--num-covis", type=positive_int, default=20, help="covisibility pairs per database image")
+    parser.add_argument("--num-loc", type=positive_int, default=50, help="retrieved database images per query")
     parser.add_argument("--gt", type=Path, help="ground-truth poses in the results format")
     parser.add_argument("--device", help="MGNet's device (default: CUDA when available)")
     parser.add_argument("--weights", help="MGNet checkpoint path ('random': untrained; default: the package's)")

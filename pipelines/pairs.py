@@ -20,6 +20,7 @@ from tqdm import tqdm
 
 from mgnet_hloc import logger
 from mgnet_hloc.io import list_h5_names, parse_pairs, read_features
+from mgnet_hloc.validation import check_positive_int, positive_int
 
 from .models import atomic_write_text, read_model
 
@@ -174,6 +175,19 @@ def pairs_from_file(path: Path, query_names: list[str], db_names: list[str], num
     return [(q, d) for q in query_names for d in per_query.get(q, [])[:num_matched]]
 
 
+def no_pairs_message(query_names, db_names, pairs_file) -> str:
+    if query_names is None:
+        return "No covisibility pairs: the reference model has no two images that see the same points."
+    if pairs_file is None:
+        return f"No retrieval pairs for the {len(query_names)} queries and {len(db_names)} database images."
+    first = next(iter(parse_pairs(pairs_file)), None)
+    return (
+        f"{pairs_file} has no pair between the {len(query_names)} queries (e.g. {query_names[:1]}) "
+        f"and the {len(db_names)} database images (e.g. {db_names[:1]}); its first pair is {first}: "
+        "its image names must be the dataset's (same folders, e.g. query/day/... and db/...)."
+    )
+
+
 def retrieval_recall(pairs: list[tuple[str, str]], overlapping: dict[str, set[str]]) -> float:
     """Mean over queries of the fraction of their overlapping database images retrieved."""
     retrieved: dict[str, set[str]] = {}
@@ -195,8 +209,10 @@ def main(
 ) -> Path:
     """Covisibility pairs of `model` (no `query_names`), or retrieval pairs of the queries
     against `db_names` from `pairs_file` or, without one, bag of words on `features`.
-    An existing `output` is kept (delete it to recompute)."""
+    An existing `output` is kept (delete it to recompute); no pair at all is an error, so
+    that an empty file is never kept."""
     output = Path(output)
+    check_positive_int(num_matched, "num_matched")
     if output.exists():
         logger.info("Pairs %s exist, kept.", output)
         return output
@@ -211,6 +227,8 @@ def main(
         if features is None:
             raise ValueError("retrieval without a pairs file needs the features")
         pairs = retrieval_pairs(features, query_names, db_names, num_matched, conf)
+    if not pairs:
+        raise ValueError(no_pairs_message(query_names, db_names, pairs_file))
     write_pairs(pairs, output)
     logger.info("Wrote %d pairs to %s.", len(pairs), output)
     return output
@@ -223,7 +241,7 @@ def _image_names(features: Path, prefix: str) -> list[str]:
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--output", type=Path, required=True)
-    parser.add_argument("--num_matched", type=int, required=True)
+    parser.add_argument("--num_matched", type=positive_int, required=True)
     parser.add_argument("--model", type=Path, help="COLMAP model: covisibility pairs")
     parser.add_argument("--features", type=Path, help="features.h5: retrieval of query/* against db/*")
     parser.add_argument("--pairs_file", type=Path, help="given retrieval pairs to filter")

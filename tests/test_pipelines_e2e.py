@@ -3,6 +3,7 @@ pipelines.aachen (SIFT, NN-ratio and MGNet with an untrained test checkpoint, tr
 localization, report). Kept small: few images, at most 512 / 1024 keypoints."""
 import json
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -117,3 +118,62 @@ def test_cli_on_tiny_demo(tmp_path):
     assert list(report) == ["NN-ratio", "NN-mutual"] and set(report["NN-ratio"]) == {"day", "night"}
     assert len((out / "pairs-query-bow2.txt").read_text().splitlines()) == 2 * 4
     assert (out / "dataset" / make_aachen_like.GT_NAME).exists()
+
+
+def _copy_outputs(demo_run, tmp_path):
+    dataset, outputs, _ = demo_run
+    shutil.copytree(outputs, tmp_path / "outputs")
+    return dataset, tmp_path / "outputs"
+
+
+def test_query_pairs_are_keyed_on_the_given_file(demo_run, tmp_path):
+    """Issue 10 case 5: a pairs file with other names is refused before anything is kept,
+    and the corrected file is then used (not an empty cache)."""
+    dataset, outputs = _copy_outputs(demo_run, tmp_path)
+    queries = sorted(read_intrinsics(dataset / make_aachen_like.QUERY_LISTS["day"]))
+    db = sorted(im.name for im in read_nvm(dataset / "3D-models" / make_aachen_like.NVM_NAME,
+                                           dataset / "3D-models" / "database_intrinsics.txt").images.values())
+    wrong = tmp_path / "netvlad-wrong.txt"
+    wrong.write_text("".join(f"{q.split('/')[-1]} {d.split('/')[-1]}\n" for q in queries for d in db[:2]))
+    kwargs = dict(num_covis=4, num_loc=2, feature_conf=small_sift(512))
+    with pytest.raises(ValueError, match=r"netvlad-wrong.txt has no pair between the .* queries"):
+        aachen.run(dataset, outputs, ["NN-ratio"], query_pairs=wrong, **kwargs)
+    assert not list(outputs.glob("pairs-query-given*"))
+    right = tmp_path / "netvlad.txt"
+    right.write_text("".join(f"{q} {d}\n" for q in queries for d in db[:2]))
+    aachen.run(dataset, outputs, ["NN-ratio"], query_pairs=right, **kwargs)
+    [kept] = outputs.glob("pairs-query-given2-*.txt")
+    assert kept.name == f"pairs-query-given2-{aachen.digest(right)}.txt"
+    assert kept.read_text() == right.read_text()
+    assert (outputs / "NN-ratio" / f"Aachen_mgnet-hloc_NN-ratio_{kept.name}").exists()
+
+
+def test_other_weights_or_options_do_not_reuse_outputs(demo_run, tmp_path):
+    """Issue 10 case 5: matches, model and results are kept only for what made them."""
+    dataset, outputs = _copy_outputs(demo_run, tmp_path)
+    kwargs = dict(num_covis=4, num_loc=3, device="cpu", feature_conf=small_sift(512))
+    with pytest.raises(ValueError, match=r"outputs/mgnet was made from other input \(weights: '[0-9a-f]{8}', now 'random'"):
+        aachen.run(dataset, outputs, ["mgnet"], weights="random", **kwargs)
+    loc = {**aachen.localization.confs["default"], "estimation": {"ransac": {"max_error": 3.0}}}
+    with pytest.raises(ValueError, match=r"Aachen_mgnet-hloc_NN-ratio_pairs-query-bow3.txt was made from other input \(localization"):
+        aachen.run(dataset, outputs, ["NN-ratio"], localization_conf=loc, **kwargs)
+    other = tmp_path / "other-dataset"
+    shutil.copytree(dataset, other)
+    with pytest.raises(ValueError, match=r"sfm_reference was made from other input \(dataset"):
+        aachen.run(other, outputs, ["NN-ratio"], **kwargs)
+
+
+def test_counts_and_dataset_are_checked_first(tmp_path, capsys):
+    """Issue 10 cases 5 and 7: --num-covis 0, --num-loc -3, a missing --dataset."""
+    for flag, value in (("--num-covis", "0"), ("--num-loc", "-3")):
+        with pytest.raises(SystemExit):
+            aachen.main(["--outputs", str(tmp_path / "o"), flag, value])
+        assert f"argument {flag}: expected an integer >= 1, got {int(value)}" in capsys.readouterr().err
+    with pytest.raises(FileNotFoundError, match=r"Dataset folder .*absent does not exist"):
+        aachen.main(["--dataset", str(tmp_path / "absent"), "--outputs", str(tmp_path / "o")])
+    with pytest.raises(FileNotFoundError, match=r"Dataset folder .*absent does not exist"):
+        aachen.run(tmp_path / "absent", tmp_path / "o", ["NN-ratio"])
+    (tmp_path / "d").mkdir()
+    with pytest.raises(ValueError, match=r"num_loc \(--num-loc\) must be an integer >= 1, got -3"):
+        aachen.run(tmp_path / "d", tmp_path / "o", ["NN-ratio"], num_loc=-3)
+    assert not (tmp_path / "o").exists()
