@@ -267,7 +267,8 @@ ITEM_SIZES = {"points2D": 24, "track": 8, "data ids": 16}
 
 
 def _num_params(model_id: int) -> int:
-    return len(pycolmap.Camera.create_from_model_id(0, pycolmap.CameraModelId(model_id), 1.0, 1, 1).params)
+    create = getattr(pycolmap.Camera, "create_from_model_id", None) or pycolmap.Camera.create  # pycolmap < 3.13
+    return len(create(0, pycolmap.CameraModelId(model_id), 1.0, 1, 1).params)
 
 
 def check_binary_file(path: Path) -> int:
