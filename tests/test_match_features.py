@@ -214,21 +214,26 @@ def _set_keypoint(path, name, index, value):
         fd[name]["keypoints"][...] = kpts
 
 
+MGNET_RANDOM = {"output": "m", "model": {**mf.confs["mgnet"]["model"], "weights": None, "device": "cpu"}}
+
+
+@pytest.mark.parametrize("conf", [mf.confs["NN-mutual"], MGNET_RANDOM], ids=["NN-mutual", "mgnet"])
 @pytest.mark.parametrize("value, reason", [(np.nan, "keypoints0 holds 1 NaN or inf keypoint"),
                                            (1e30, "keypoints0: 1 keypoint.*far outside the 640x480 image")])
-def test_bad_keypoint_skips_its_pairs_only_named_and_counted(tmp_path, caplog, value, reason):
-    """Issue 10 case 2: the run goes on, the bad pairs are named, counted, and not written."""
+def test_bad_keypoint_skips_its_pairs_only_named_and_counted(tmp_path, caplog, value, reason, conf):
+    """Issue 10 case 2: the run goes on (MGNet used to stop at linalg.eigh), the bad pairs
+    are named, counted, and not written."""
     feats = _write_features(tmp_path / "f.h5")
     _set_keypoint(feats, "db/c.jpg", 7, value)
     pairs = _pairs(tmp_path / "p.txt", [("db/c.jpg", "db/a.jpg"), ("db/a.jpg", "db/b.jpg"), ("db/c.jpg", "db/b.jpg")])
     with caplog.at_level(logging.INFO, logger="mgnet_hloc"):
-        path = mf.main(mf.confs["NN-mutual"], pairs, feats, matches=tmp_path / "m.h5")
+        path = mf.main(conf, pairs, feats, matches=tmp_path / "m.h5")
     assert _keys(path) == {"db-a.jpg/db-b.jpg"}
     for pair in ("(db/c.jpg, db/a.jpg)", "(db/c.jpg, db/b.jpg)"):
         assert re.search(re.escape(f"Pair {pair} skipped, nothing written for it: ") + reason, caplog.text)
     assert "Matched 1 pairs" in caplog.text and "2 pair(s) skipped for bad input" in caplog.text
     _set_keypoint(feats, "db/c.jpg", 7, 5.0)  # fixed features: a re-run matches the skipped pairs
-    mf.main(mf.confs["NN-mutual"], pairs, feats, matches=path)
+    mf.main(conf, pairs, feats, matches=path)
     assert len(_keys(path)) == 3
 
 
