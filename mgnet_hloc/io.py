@@ -15,12 +15,18 @@ open for writing is unreadable after a kill, so new items go first to small part
 (`<file>.parts/part-*.h5`, each written under a temporary name then os.replace'd) and are
 merged into a copy of the main file that replaces it with os.replace. A killed run
 leaves the main file intact plus the parts written so far; the next write merges them.
+Several processes may write one file: part names are unique per process, and writing a
+part, merging and listing keys hold an exclusive lock on `<file>.lock` (fcntl.flock, released
+by the system when a process dies), so no process merges into or deletes what another
+is writing.
 """
 from __future__ import annotations
 
+import fcntl
 import os
 import shutil
 import time
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterable, Mapping
 
@@ -37,6 +43,20 @@ class MissingItemError(KeyError):
 
     def __str__(self) -> str:
         return str(self.args[0])
+
+
+class CorruptFileError(OSError, ValueError):
+    """An HDF5 file that cannot be read (truncated or corrupted); the message names it."""
+
+
+H5_ERRORS = (OSError, RuntimeError, KeyError)  # what h5py raises on a corrupted file
+
+
+def _corrupted(filename, what: str, error: BaseException) -> CorruptFileError:
+    return CorruptFileError(
+        f"Cannot read {what} from HDF5 file {filename} ({error}); it is truncated or corrupted "
+        "(e.g. a process was killed while writing it, or a bad copy): delete it and recompute."
+    )
 
 
 def names_to_pair(name0: str, name1: str, separator: str = "/") -> str:
@@ -81,6 +101,21 @@ def unique_pairs(pairs: Iterable[tuple[str, str]]) -> list[tuple[str, str]]:
     return out
 
 
+def check_pair_keys(pairs: Iterable[tuple[str, str]], source: Path | str = "the pairs") -> None:
+    """ValueError naming both pairs if two different pairs would get the same matches.h5
+    key, in either orientation (names that differ only by "/" against "-")."""
+    seen: dict[tuple[str, str], tuple[str, str]] = {}
+    for a, b in unique_pairs(pairs):
+        key = tuple(sorted((a.replace("/", "-"), b.replace("/", "-"))))
+        other = seen.setdefault(key, (a, b))
+        if other != (a, b):
+            raise ValueError(
+                f"Pairs {other} and {(a, b)} of {source} would be stored under the same "
+                f"matches.h5 key {names_to_pair(*other)!r} (HLoc's names_to_pair replaces '/' by "
+                "'-'), so one would overwrite the other: rename one of the images."
+            )
+
+
 def open_h5(path: Path, mode: str = "r") -> h5py.File:
     """h5py.File with errors that name the file (missing, truncated, corrupted)."""
     path = Path(path)
@@ -89,34 +124,25 @@ def open_h5(path: Path, mode: str = "r") -> h5py.File:
     try:
         return h5py.File(str(path), mode, libver="latest")
     except OSError as error:
-        raise OSError(
-            f"Cannot open HDF5 file {path} ({error}); it is truncated or corrupted "
-            "(e.g. a process was killed while writing it): delete it and recompute."
-        ) from error
+        raise _corrupted(path, "anything", error) from error
 
 
 def list_h5_names(path: Path) -> list[str]:
     """Names of the groups that hold datasets (image names of a features.h5), sorted."""
-    names = set()
     with open_h5(path) as fd:
-
-        def visit(_, obj):
-            if isinstance(obj, h5py.Dataset):
-                names.add(obj.parent.name.strip("/"))
-
-        fd.visititems(visit)
-    return sorted(names)
+        return _item_keys(fd)
 
 
 def _read_group(fd: h5py.File, key: str, what: str, keys=None) -> dict[str, np.ndarray]:
-    if key not in fd or not isinstance(fd[key], h5py.Group):
-        raise MissingItemError(f"{what} not found in {fd.filename}.")
-    grp = fd[key]
     try:
-        return {k: v[()] for k, v in grp.items()
+        if key not in fd or not isinstance(fd[key], h5py.Group):
+            raise MissingItemError(f"{what} not found in {fd.filename}.")
+        return {k: v[()] for k, v in fd[key].items()
                 if isinstance(v, h5py.Dataset) and (keys is None or k in keys)}
-    except OSError as error:
-        raise OSError(f"Cannot read {what} from {fd.filename}: {error}") from error
+    except MissingItemError:
+        raise
+    except H5_ERRORS as error:
+        raise _corrupted(fd.filename, what, error) from error
 
 
 def read_features(fd: h5py.File | Path, name: str, keys=None) -> dict[str, np.ndarray]:
@@ -168,8 +194,11 @@ def find_pair(fd: h5py.File, name0: str, name1: str) -> tuple[str, bool]:
         (names_to_pair_old(name0, name1), False),
         (names_to_pair_old(name1, name0), True),
     ):
-        if key in fd and isinstance(fd[key], h5py.Group) and "matches0" in fd[key]:
-            return key, reverse
+        try:
+            if key in fd and isinstance(fd[key], h5py.Group) and "matches0" in fd[key]:
+                return key, reverse
+        except H5_ERRORS as error:
+            raise _corrupted(fd.filename, f"pair ({name0!r}, {name1!r})", error) from error
     raise MissingItemError(
         f"Pair ({name0!r}, {name1!r}) not found in {fd.filename}: "
         "was it matched with another pairs file?"
@@ -239,6 +268,7 @@ class H5Appender:
     def __init__(self, path: Path, flush_items: int = 256, flush_seconds: float = 30.0):
         self.path = Path(path)
         self.parts_dir = self.path.with_name(self.path.name + ".parts")
+        self.lock_path = self.path.with_name(self.path.name + ".lock")
         self.flush_items, self.flush_seconds = flush_items, flush_seconds
         self.buffer: list[tuple[str, dict, dict]] = []
         self.last_flush = time.monotonic()
@@ -256,8 +286,22 @@ class H5Appender:
     def _parts(self) -> list[Path]:
         return sorted(self.parts_dir.glob("part-*.h5")) if self.parts_dir.exists() else []
 
+    @contextmanager
+    def _locked(self):
+        """Exclusive lock of the target among processes (the lock file stays in place)."""
+        with open(self.lock_path, "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(lock, fcntl.LOCK_UN)
+
     def add(self, key: str, datasets: Mapping[str, np.ndarray], attrs: Mapping | None = None):
         self.buffer.append((key, dict(datasets), dict(attrs or {})))
+        self.flush_if_due()
+
+    def flush_if_due(self):
+        """Flush when flush_items are buffered or flush_seconds have passed since the last."""
         if (
             len(self.buffer) >= self.flush_items
             or time.monotonic() - self.last_flush > self.flush_seconds
@@ -269,23 +313,28 @@ class H5Appender:
         self.last_flush = time.monotonic()
         if not self.buffer:
             return
-        self.parts_dir.mkdir(exist_ok=True)
-        part = self.parts_dir / f"part-{time.time_ns():020d}-{os.getpid()}.h5"
-        tmp = part.with_suffix(".tmp")
-        with h5py.File(str(tmp), "w", libver="latest") as fd:
-            for key, datasets, attrs in self.buffer:
-                _write_group(fd, key, datasets, attrs)
-        os.replace(tmp, part)
+        with self._locked():  # a merge neither removes the folder nor reads a half part
+            self.parts_dir.mkdir(exist_ok=True)
+            part = self.parts_dir / f"part-{time.time_ns():020d}-{os.getpid()}.h5"
+            tmp = part.with_suffix(".tmp")
+            with h5py.File(str(tmp), "w", libver="latest") as fd:
+                for key, datasets, attrs in self.buffer:
+                    _write_group(fd, key, datasets, attrs)
+            os.replace(tmp, part)
         self.buffer = []
 
     def commit(self):
         """Flush, then merge all part files into the target file."""
         self.flush()
+        with self._locked():
+            self._merge_parts()
+
+    def _merge_parts(self):
         parts = self._parts()
         if not parts:
             return
         tmp = self.path.with_name(self.path.name + ".merge.tmp")
-        tmp.unlink(missing_ok=True)  # left by a merge that was killed
+        tmp.unlink(missing_ok=True)  # left by a merge that was killed (the lock is ours)
         if self.path.exists():
             open_h5(self.path).close()  # a broken target is reported, not copied
             shutil.copyfile(self.path, tmp)
@@ -308,9 +357,10 @@ class H5Appender:
 
     def keys(self) -> set[str]:
         keys = set(key for key, _, _ in self.buffer)
-        for path in ([self.path] if self.path.exists() else []) + self._parts():
-            with open_h5(path) as fd:
-                keys.update(_item_keys(fd))
+        with self._locked():
+            for path in ([self.path] if self.path.exists() else []) + self._parts():
+                with open_h5(path) as fd:
+                    keys.update(_item_keys(fd))
         return keys
 
 
@@ -322,7 +372,10 @@ def _item_keys(fd: h5py.File) -> list[str]:
         if isinstance(obj, h5py.Dataset):
             keys.add(obj.parent.name.strip("/"))
 
-    fd.visititems(visit)
+    try:
+        fd.visititems(visit)
+    except H5_ERRORS as error:
+        raise _corrupted(fd.filename, "the list of items", error) from error
     return sorted(keys)
 
 

@@ -25,10 +25,12 @@ one. The kNN similarities, the eight-point solve and the verification are always
 """
 from __future__ import annotations
 
-import numpy as np
+import math
+
 import torch
 from torch import nn
 
+from . import validation
 from .checkpoint import load_model
 from .geometry import guess_intrinsics
 from .model import model_input
@@ -47,16 +49,16 @@ def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
     return PRECISIONS[precision]
 
 
-def intrinsics_or_guess(K, image_size) -> torch.Tensor:
-    """(3, 3) float64 K: the given one, or the guess from image_size (w, h)."""
+def intrinsics_or_guess(K, image_size, name: str = "K") -> torch.Tensor:
+    """(3, 3) float64 K: the given one (checked: finite, invertible), or the guess from
+    image_size (w, h)."""
     if K is not None:
-        K = torch.as_tensor(np.asarray(K) if not isinstance(K, torch.Tensor) else K)
-        if K.shape != (3, 3):
-            raise ValueError(f"Intrinsics must be 3x3, got shape {tuple(K.shape)}.")
-        return K.double().cpu()
+        return torch.from_numpy(validation.intrinsics(K, name))
     if image_size is None:
         raise ValueError("Either the intrinsics K or the image size (w, h) is needed.")
     w, h = (float(v) for v in torch.as_tensor(image_size).reshape(-1)[:2])
+    if not (math.isfinite(w) and math.isfinite(h) and w > 0 and h > 0):
+        raise validation.BadInputError(f"Image size of {name} must be positive, got ({w}, {h}).")
     return torch.from_numpy(guess_intrinsics(w, h))
 
 
@@ -79,6 +81,7 @@ def mgnet_outputs(model: nn.Module, kpts0, kpts1, matches, K0, K1, **side) -> di
     model's device."""
     device = next(model.parameters()).device
     corr = normalized_correspondences(kpts0.to(device), kpts1.to(device), matches.to(device), K0, K1)
+    validation.normalized_in_range(corr)
     names = model.conf["side_information"]
     inputs = model_input(corr, names, **{k: side.get(k) for k in names})
     out = model(inputs[None])
@@ -135,7 +138,8 @@ class MGNetMatcher(nn.Module):
     """HLoc-shaped matcher: data with keypoints0/1 (1, N, 2), descriptors0/1 (1, D, N),
     image_size0/1 (1, 2) (w, h) and optional intrinsics0/1 (1, 3, 3) -> matches0 (1, N0)
     long (index into image 1 or -1) and matching_scores0 (1, N0) (MGNet's score of the
-    kept matches, 0 elsewhere)."""
+    kept matches, 0 elsewhere). Bad input (wrong shapes, NaN / inf, keypoints far outside
+    the image, a singular K) raises mgnet_hloc.validation.BadInputError naming the key."""
 
     default_conf = {
         "weights": "default",  # "default", a checkpoint path, or None (untrained)
@@ -159,6 +163,7 @@ class MGNetMatcher(nn.Module):
         self.model = load_model(self.conf["weights"], self.conf["device"])
         if self.conf["threshold"] is None:
             self.conf["threshold"] = self.model.conf["keep_threshold"]
+        self.conf["threshold"] = validation.finite_number(self.conf["threshold"], "MGNetMatcher threshold")
         expected = self.model.conf["input_matches"] == "mutual"
         if self.conf["do_mutual_check"] is not None and bool(self.conf["do_mutual_check"]) != expected:
             raise ValueError(
@@ -180,10 +185,12 @@ class MGNetMatcher(nn.Module):
         device = next(self.model.parameters()).device
         kpts0, kpts1 = data["keypoints0"].to(device), data["keypoints1"].to(device)
         matches0, side = self.putative_matches(data["descriptors0"].to(device), data["descriptors1"].to(device))
-        K0, K1 = (intrinsics_or_guess(data.get(f"intrinsics{i}"), data.get(f"image_size{i}")) for i in (0, 1))
+        K0, K1 = (intrinsics_or_guess(data.get(f"intrinsics{i}"), data.get(f"image_size{i}"), f"intrinsics{i}")
+                  for i in (0, 1))
         idx0 = torch.nonzero(matches0 > -1)[:, 0]
         pairs = torch.stack([idx0, matches0[idx0]], -1)
         corr = normalized_correspondences(kpts0, kpts1, pairs, K0, K1)
+        validation.normalized_in_range(corr)
         names = self.model.conf["side_information"]
         return matches0, idx0, model_input(corr, names, **{k: side[k][idx0] for k in names})
 
@@ -200,6 +207,7 @@ class MGNetMatcher(nn.Module):
     def forward(self, data: dict) -> dict[str, torch.Tensor]:
         if data["keypoints0"].shape[0] != 1:
             raise ValueError("MGNetMatcher matches one pair at a time (batch size 1).")
+        validation.pair_features(data)
         matches0, idx0, corr = self.correspondences({k: v[0] for k, v in data.items()})
         scores = score_correspondences(self.model, [corr], self.autocast_dtype)[0]
         return {k: v[None] for k, v in self.select(matches0, idx0, scores).items()}

@@ -261,7 +261,7 @@ def main(
         sources += read_manifest(manifest, root)
     if not sources:
         raise ValueError("Nothing to build: give Strecha scenes, COLMAP models, photo folders or a manifest.")
-    summaries = []
+    summaries, refused = [], []
     with OANetWriter(output, flush_items=256, flush_seconds=300) as writer:
         for source in sources:
             kind = source["kind"]
@@ -276,8 +276,13 @@ def main(
                 if kind == "photos":
                     image_dir = Path(source["path"])
                     name = source.get("name", image_dir.resolve().as_posix().strip("/").replace("/", "-"))
-                    model_dir = reconstruct.main(image_dir, cache_dir / f"{name}-reconstruction",
-                                                 {"matching": source.get("matching", "exhaustive")})
+                    try:
+                        model_dir = reconstruct.main(image_dir, cache_dir / f"{name}-reconstruction",
+                                                     {"matching": source.get("matching", "exhaustive")})
+                    except reconstruct.WeakReconstructionError as error:  # the other sources go on
+                        logger.warning(f"Source {name} left out: {error}")
+                        refused.append(name)
+                        continue
                 else:
                     model_dir, image_dir = Path(source["path"]), Path(source["images"])
                     name = source.get("name", model_dir.resolve().as_posix().strip("/").replace("/", "-"))
@@ -300,7 +305,8 @@ def main(
             + (f", inlier ratio of all NN {np.mean(ratios):.3f}, of mutual NN {np.mean(s['mutual_inlier_ratio']):.3f}"
                if ratios else "")
         )
-    logger.info(f"{output} holds {total} pairs.")
+    logger.info(f"{output} holds {total} pairs." + (f" Left out (weak reconstructions): {', '.join(refused)}."
+                                                    if refused else ""))
     return output
 
 

@@ -103,6 +103,7 @@ def main(image_dir: Path, output: Path, conf: dict | None = None) -> Path:
             raise ValueError(f"matching must be 'exhaustive' or 'sequential', not {conf['matching']!r}")
         options = pycolmap.IncrementalPipelineOptions()
         options.random_seed = conf["seed"]
+        options.num_threads = 1  # with the seed: the same model on every run
         options.min_model_size = conf["min_registered"]
         options.mapper.init_min_tri_angle = conf["init_min_tri_angle"]
         options.mapper.init_min_num_inliers = conf["init_min_num_inliers"]
