@@ -68,6 +68,8 @@ confs = {
         "max_rotation_deg": 60.0,
         "ransac_threshold_px": 1.0,
         "ransac_confidence": 0.99999,
+        # RANSAC runs per pair (each a sample of the pose error): more runs, less noise in AUC
+        "ransac_runs": 1,
         "inlier_threshold_px": 4.0,
         "mgnet_threshold": None,  # keep score > this; None: the weights' keep_threshold
         # MGNet's input normalized with the true K, or with geometry.guess_intrinsics as
@@ -240,17 +242,18 @@ def evaluate_pair(pair: PosedPair, feats0: dict, feats1: dict, methods: Sequence
             E_cam = E_net if conf["mgnet_intrinsics"] == "true" else \
                 K1.T @ np.linalg.inv(net_K[1]).T @ E_net @ np.linalg.inv(net_K[0]) @ K0
             pose = recover_pose(E_cam, x0, x1)
+            poses = [pose]
         else:
-            estimate = estimate_pose_ransac(x0, x1, ransac_threshold, conf["ransac_confidence"])
-            pose = None if estimate is None else estimate[:2]
+            poses = []
+            for _ in range(conf["ransac_runs"]):
+                estimate = estimate_pose_ransac(x0, x1, ransac_threshold, conf["ransac_confidence"])
+                poses.append(None if estimate is None else estimate[:2])
         elapsed = time.perf_counter() - start + extra_time
-        if pose is None:
-            err_R = err_t = float("inf")
-        else:
-            err_R, err_t = relative_pose_error(pose[0], pose[1], pair.R, pair.t)
+        errors = [(float("inf"), float("inf")) if pose is None else relative_pose_error(pose[0], pose[1], pair.R, pair.t)
+                  for pose in poses]
         correct = is_inlier(kept) if len(kept) else np.zeros(0, bool)
         result["methods"][method] = {
-            "error_R": err_R, "error_t": err_t, "error": max(err_R, err_t),
+            "error_R": errors[0][0], "error_t": errors[0][1], "errors": [max(e) for e in errors],
             "kept": int(len(kept)), "correct": int(correct.sum()), "time": elapsed,
         }
     return result
@@ -279,8 +282,9 @@ def sweep_keep_rules(results: list[dict], pairs: list[PosedPair], conf: dict,
                 x0 = normalize_keypoints(s["kpts0"][kept[:, 0]], K0)
                 x1 = normalize_keypoints(s["kpts1"][kept[:, 1]], K1)
                 focal = np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]])
-                estimate = estimate_pose_ransac(x0, x1, conf["ransac_threshold_px"] / focal, conf["ransac_confidence"])
-                errors.append(np.inf if estimate is None else max(relative_pose_error(*estimate[:2], pair.R, pair.t)))
+                for _ in range(conf["ransac_runs"]):
+                    estimate = estimate_pose_ransac(x0, x1, conf["ransac_threshold_px"] / focal, conf["ransac_confidence"])
+                    errors.append(np.inf if estimate is None else max(relative_pose_error(*estimate[:2], pair.R, pair.t)))
             gt = sum(r["gt_inliers"] for r in results)
             rows.append({"threshold": threshold, "precision": tp / max(kept_total, 1), "recall": tp / max(gt, 1),
                          **{f"AUC{t}": a for t, a in zip(THRESHOLDS, pose_auc(errors, THRESHOLDS))}})
@@ -324,12 +328,13 @@ def format_sweep(name: str, sweep: dict) -> str:
 
 
 def summarize(results: list[dict], methods: Sequence[str]) -> dict:
-    """Per method: AUC, mAP, precision / recall (pooled over pairs), time per pair."""
+    """Per method: AUC, mAP (over every RANSAC run of every pair), precision / recall
+    (pooled over pairs), time per pair."""
     table = {}
     gt_total = sum(r["gt_inliers"] for r in results)
     for method in methods:
         rows = [r["methods"][method] for r in results]
-        errors = [row["error"] for row in rows]
+        errors = [e for row in rows for e in row["errors"]]
         kept = sum(row["kept"] for row in rows)
         correct = sum(row["correct"] for row in rows)
         table[method] = {
@@ -519,6 +524,9 @@ def _parse_args(argv=None):
     parser.add_argument("--weights", default="default", help='"default", a checkpoint path, or "none" (untrained)')
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
     parser.add_argument("--max_rotation_deg", type=float)
+    parser.add_argument("--features", choices=list(extract_features.confs),
+                        help="SIFT settings (default sift-4096; sift: HLoc's)")
+    parser.add_argument("--ransac_runs", type=int, help="RANSAC runs per pair (default 1)")
     parser.add_argument("--num_plots", type=int)
     parser.add_argument("--mgnet_threshold", type=float, help="keep matches with MGNet score above (default 0.5)")
     parser.add_argument("--mgnet_intrinsics", choices=["true", "guessed"],
@@ -529,7 +537,8 @@ def _parse_args(argv=None):
 if __name__ == "__main__":
     args = _parse_args()
     overrides = {k: v for k, v in (("max_rotation_deg", args.max_rotation_deg), ("num_plots", args.num_plots),
-                                   ("mgnet_threshold", args.mgnet_threshold),
+                                   ("mgnet_threshold", args.mgnet_threshold), ("features", args.features),
+                                   ("ransac_runs", args.ransac_runs),
                                    ("mgnet_intrinsics", args.mgnet_intrinsics)) if v is not None}
     if args.sweep:
         overrides["sweep"] = True

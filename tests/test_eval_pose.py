@@ -110,12 +110,17 @@ def test_pixel_epipolar_distance():
 
 
 def test_summarize_counts():
-    rows = [{"gt_inliers": 10, "methods": {"NN-ratio": {"error": 1.0, "kept": 8, "correct": 6, "time": 0.1}}},
-            {"gt_inliers": 30, "methods": {"NN-ratio": {"error": float("inf"), "kept": 2, "correct": 1, "time": 0.3}}}]
+    rows = [{"gt_inliers": 10, "methods": {"NN-ratio": {"errors": [1.0], "kept": 8, "correct": 6, "time": 0.1}}},
+            {"gt_inliers": 30, "methods": {"NN-ratio": {"errors": [float("inf")], "kept": 2, "correct": 1, "time": 0.3}}}]
     table = summarize(rows, ["NN-ratio"])["NN-ratio"]
     assert table["precision"] == pytest.approx(7 / 10) and table["recall"] == pytest.approx(7 / 40)
     assert table["failures"] == 1 and table["time_per_pair_ms"] == pytest.approx(200)
     assert table["auc"][0] == pytest.approx(0.5 * (1 - 0.5 / 5))  # half the pairs at 1 deg
+    # several RANSAC runs per pair: each run is one sample of the error
+    rows[0]["methods"]["NN-ratio"]["errors"] = [1.0, 3.0]
+    table = summarize(rows, ["NN-ratio"])["NN-ratio"]
+    # errors 1, 3, inf: recall 1/3 from 1 deg, 2/3 from 3 deg; area (1/6 + 2 * 1/2 + 2 * 2/3) / 5
+    assert table["auc"][0] == pytest.approx((1 / 6 + 1 + 4 / 3) / 5)
     assert "NN-ratio" in format_table("x", 2, {"NN-ratio": table})
 
 
@@ -178,5 +183,5 @@ def test_mgnet_pose_uses_the_network_frame(intrinsics):
     conf = {**confs["default"], "mgnet_intrinsics": intrinsics}
     result = evaluate_pair(pair, feats[0], feats[1], ["MGNet", "MGNet+RANSAC"], _OracleNet(E), conf)
     for method in ("MGNet", "MGNet+RANSAC"):
-        assert result["methods"][method]["error"] < 0.1
+        assert max(result["methods"][method]["errors"]) < 0.1
         assert result["methods"][method]["kept"] == result["methods"][method]["correct"] == 80
