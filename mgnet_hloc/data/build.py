@@ -323,6 +323,8 @@ def _parse_args(argv=None):
     parser.add_argument("--conf", default="sift-nn", choices=list(confs))
     parser.add_argument("--max_rotation_deg", type=float)
     parser.add_argument("--augmentations", type=int, help="extra augmented correspondence sets per pair")
+    parser.add_argument("--features", choices=list(extract_features.confs),
+                        help="SIFT settings (default: the conf's, sift-4096; sift: HLoc's)")
     parser.add_argument("--one_direction", action="store_true", help="only (i, j) with i < j")
     return parser.parse_args(argv)
 
@@ -334,6 +336,8 @@ if __name__ == "__main__":
         overrides["max_rotation_deg"] = args.max_rotation_deg
     if args.augmentations is not None:
         overrides["augmentations"] = args.augmentations
+    if args.features is not None:
+        overrides["features"] = args.features
     if args.one_direction:
         overrides["both_directions"] = False
     main(args.output, args.strecha, [tuple(map(Path, c)) for c in args.colmap], args.cache_dir,
