@@ -178,3 +178,56 @@ def test_build_colmap_model_matches_strecha_build(tmp_path):
         np.testing.assert_allclose(a[i]["epipolar_distance"], b[i]["epipolar_distance"], rtol=1e-3, atol=1e-9)
         np.testing.assert_allclose(a[i]["K0"], b[i]["K0"], atol=1e-4)
         assert (a[i]["epipolar_distance"] < INLIER_THRESHOLD).mean() > 0.3
+
+
+def test_colmap_camera_with_distortion_normalizes_through_its_model(tmp_path):
+    """OPENCV camera (as ../shared/data/fox): keypoints are undistorted by the camera's own
+    model, not by K alone; pixels map back exactly for guessed-intrinsics items."""
+    rec = pycolmap.Reconstruction()
+    camera = pycolmap.Camera.create_from_model_name(1, "OPENCV", 500.0, 540, 960)
+    camera.params = [500.0, 505.0, 270.0, 480.0, 0.058, -0.081, 0.001, -0.002]
+    rec.add_camera_with_trivial_rig(camera)
+    image = pycolmap.Image(name="a.jpg", keypoints=np.zeros((0, 2)), camera_id=1, image_id=1)
+    rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d())
+    rec.write(str(tmp_path))
+    (tmp_path / "images").mkdir()
+    (tmp_path / "images" / "a.jpg").write_bytes(b"")
+    (view,), covisible = load_colmap_scene(tmp_path, tmp_path / "images")
+    x = np.array([[0.3, -0.4], [-0.5, 0.6], [0.01, 0.02]])  # normalized, undistorted
+    r2 = (x**2).sum(1, keepdims=True)
+    k1, k2, p1, p2 = 0.058, -0.081, 0.001, -0.002
+    radial = 1 + k1 * r2 + k2 * r2**2
+    xd = x * radial + np.c_[2 * p1 * x[:, 0] * x[:, 1] + p2 * (r2[:, 0] + 2 * x[:, 0] ** 2),
+                            p1 * (r2[:, 0] + 2 * x[:, 1] ** 2) + 2 * p2 * x[:, 0] * x[:, 1]]
+    pixels = xd * [500.0, 505.0] + [270.0, 480.0] - 0.5  # HLoc's convention: centers at integers
+    np.testing.assert_allclose(view.normalized(pixels), x, atol=1e-6)
+    assert not np.allclose(normalize_keypoints(pixels, view.K), x, atol=1e-3)  # K alone is wrong here
+    assert covisible is None
+
+
+@pytest.mark.slow
+@pytest.mark.shared_data
+def test_build_with_augmentations_labels_every_set(tmp_path):
+    scene = strecha_root() / "entry-P10"
+    if not scene.exists():
+        pytest.skip(f"Strecha data not found at {scene}")
+    tiny = tmp_path / "entry-P10"
+    for sub, suffix in (("images", ""), ("gt_dense_cameras", ".camera")):
+        (tiny / sub).mkdir(parents=True)
+        for name in ("0003.jpg", "0004.jpg"):
+            (tiny / sub / (name + suffix)).symlink_to(scene / sub / (name + suffix))
+    conf = {"augmentations": 2, "both_directions": False, "min_inliers": 15}
+    out = build_main(tmp_path / "aug.h5", [tiny], cache_dir=tmp_path / "cache", conf=conf)
+    ds = OANetDataset(out, oanet_confs["mutual"])
+    names = sorted(ds[i]["name"] for i in range(len(ds)))
+    assert names == ["entry-P10:0003.jpg 0004.jpg", "entry-P10:0003.jpg 0004.jpg aug1",
+                     "entry-P10:0003.jpg 0004.jpg aug2"]
+    items = [ds[i] for i in range(3)]
+    assert len({len(item["correspondences"]) for item in items}) > 1  # different SIFT sets
+    for item in items:  # each labelled from the same ground truth, and the labels hold
+        inlier = item["epipolar_distance"] < INLIER_THRESHOLD
+        confident = (item["ratio"] < 0.7) & inlier
+        assert inlier.mean() > 0.3
+        assert np.median(np.sqrt(item["epipolar_distance"][confident] / 2)) * item["K0"][0, 0] < 1.0
+        np.testing.assert_allclose(normalize_keypoints(item["pixels"][:, :2], item["K0"]),
+                                   item["correspondences"][:, :2], atol=1e-5)
