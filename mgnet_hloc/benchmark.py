@@ -116,7 +116,7 @@ def yardstick(device: torch.device, repeats: int) -> None:
 
 
 def speed(model, device: torch.device, sizes, repeats: int) -> None:
-    from .matcher import autocast_dtype, score_correspondences
+    from .matcher import autocast_dtype, mgnet_outputs
 
     auto = autocast_dtype("auto", device)
     cases = [("fp32", 1, None), (str(reduced_dtype(device))[6:], 1, reduced_dtype(device))]
@@ -125,7 +125,7 @@ def speed(model, device: torch.device, sizes, repeats: int) -> None:
     for n in sizes:
         for name, b, dtype in cases:
             corrs = list(make_inputs(n, b).to(device).unbind(0))
-            ms = timed(lambda: score_correspondences(model, corrs, dtype), device,
+            ms = timed(lambda: mgnet_outputs(model, corrs, dtype), device,
                        repeats if b == 1 or device.type == "cuda" else 1) / b
             print(f"  {n:>5} {name:>9} {b:>3} | {ms:>8.1f} {1000 / ms:>8.1f}")
 
@@ -135,7 +135,7 @@ def fountain(device: torch.device, outputs: Path) -> None:
     to end against NN-mutual, on the 27 fountain-P11 pairs i-(i+1..i+3)."""
     from . import extract_features, logger, match_features
     from .io import parse_pairs
-    from .matcher import MGNetMatcher, score_correspondences
+    from .matcher import MGNetMatcher, mgnet_outputs
 
     if not SHARED_FOUNTAIN.exists():
         print(f"  skipped: {SHARED_FOUNTAIN} not found")
@@ -153,7 +153,7 @@ def fountain(device: torch.device, outputs: Path) -> None:
     matcher = MGNetMatcher({"device": str(device)})
     prepared = [matcher.correspondences(dataset[i]) for i in range(len(pairs))]
     corrs = [c for _, _, c in prepared]
-    reference = [s > 0.5 for c in corrs for s in score_correspondences(matcher.model, [c])]
+    reference = [o["scores"] > 0.5 for c in corrs for o in mgnet_outputs(matcher.model, [c])]
     total = sum(len(c) for c in corrs)
     for what, dtype, b in (("reduced precision", reduced_dtype(device), 1), ("fp32, B = 8", None, 8),
                            ("reduced precision, B = 8", reduced_dtype(device), 8)):
@@ -161,8 +161,8 @@ def fountain(device: torch.device, outputs: Path) -> None:
         same = 0
         for start in range(0, len(order), b):
             group = order[start : start + b]
-            for i, s in zip(group, score_correspondences(matcher.model, [corrs[i] for i in group], dtype)):
-                same += int(((s > 0.5) == reference[i]).sum())
+            for i, o in zip(group, mgnet_outputs(matcher.model, [corrs[i] for i in group], dtype)):
+                same += int(((o["scores"] > 0.5) == reference[i]).sum())
         print(f"  kept / rejected as fp32 alone, {what:>24}: {same / total:.4%} of {total} matches")
     level = logger.level
     logger.setLevel("WARNING")

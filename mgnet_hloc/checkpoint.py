@@ -5,12 +5,11 @@ execute code; anything wrong with a file is reported with its path.
 """
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import torch
 
+from .atomic import atomic_path
 from .model import MGNet
 from .validation import model_conf_problems
 
@@ -37,15 +36,8 @@ def save_checkpoint(path: Path, model: MGNet, metadata: dict | None = None, **ex
     conf = {k: list(v) if isinstance(v, tuple) else v for k, v in model.conf.items()}
     state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
     payload = {"format": FORMAT, "conf": conf, "state_dict": state, "metadata": metadata or {}, **extra}
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         torch.save(payload, tmp)
-        os.chmod(tmp, 0o644)  # mkstemp makes it private; a checkpoint is meant to be shared
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
     return path
 
 

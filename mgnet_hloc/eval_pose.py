@@ -37,20 +37,21 @@ import torch
 from tqdm import tqdm
 
 from . import extract_features, logger
+from .atomic import atomic_write_text
 from .geometry import (
-    essential_from_pose,
     estimate_pose_ransac,
     guess_intrinsics,
     normalize_keypoints,
+    pixel_epipolar_distance,
     pose_auc,
     pose_map,
     recover_pose,
+    relative_pose,
     relative_pose_error,
-    symmetric_epipolar_distance_np,
 )
 from .io import open_h5, read_features
 from .match_features import confs as match_confs
-from .matcher import mgnet_outputs, putative_matches
+from .matcher import mgnet_input, mgnet_outputs, putative_matches
 from .nearest_neighbor import match_nearest_neighbor, matches0_to_pairs
 from .data import reconstruct
 from .data.build import feature_cache_path, read_manifest, resolve_strecha_scene
@@ -102,8 +103,7 @@ def pairs_from_strecha(scene_dir: Path, max_rotation_deg: float) -> list[PosedPa
     pairs = []
     for i, j in select_pairs(views, max_rotation_deg):
         v0, v1 = views[i], views[j]
-        R = v1.R @ v0.R.T
-        pairs.append(PosedPair(v0.name, v1.name, v0.K, v1.K, R, v1.t - R @ v0.t))
+        pairs.append(PosedPair(v0.name, v1.name, v0.K, v1.K, *relative_pose(v0.R, v0.t, v1.R, v1.t)))
     return pairs
 
 
@@ -118,8 +118,8 @@ def pairs_from_colmap(model_dir: Path, image_dir: Path, max_rotation_deg: float,
     pairs = []
     for i, j in select_pairs(views, max_rotation_deg, covisible, 1 if covisible else 0):
         v0, v1 = views[i], views[j]
-        R = v1.R @ v0.R.T
-        pairs.append(PosedPair(v0.name, v1.name, v0.K, v1.K, R, v1.t - R @ v0.t, v0.normalize, v1.normalize))
+        pairs.append(PosedPair(v0.name, v1.name, v0.K, v1.K, *relative_pose(v0.R, v0.t, v1.R, v1.t),
+                               v0.normalize, v1.normalize))
     return pairs
 
 
@@ -155,13 +155,6 @@ def pairs_from_gt_file(path: Path) -> list[PosedPair]:
     if not pairs:
         raise ValueError(f"Pairs file {path} holds no pair.")
     return pairs
-
-
-def pixel_epipolar_distance(kpts0, kpts1, K0, K1, R, t) -> np.ndarray:
-    """sqrt(d0^2 + d1^2): the symmetric epipolar distance in pixels of (N, 2) pixel pairs."""
-    E = essential_from_pose(R, t)
-    F = np.linalg.inv(K1).T @ E @ np.linalg.inv(K0)
-    return np.sqrt(symmetric_epipolar_distance_np(kpts0, kpts1, F))
 
 
 def _nn(desc0, desc1, model_conf: dict) -> np.ndarray:
@@ -215,8 +208,11 @@ def evaluate_pair(pair: PosedPair, feats0: dict, feats1: dict, methods: Sequence
                     net_K, net_kpts = [K0, K1], (kpts0, kpts1)
                 else:
                     raise ValueError(f"mgnet_intrinsics must be 'true' or 'guessed', got {conf['mgnet_intrinsics']!r}")
-                out = mgnet_outputs(model, torch.from_numpy(net_kpts[0]), torch.from_numpy(net_kpts[1]),
-                                    matches, torch.from_numpy(net_K[0]), torch.from_numpy(net_K[1]), **side)
+                device = next(model.parameters()).device
+                inputs = mgnet_input(model.conf, *(torch.from_numpy(k).to(device) for k in net_kpts),
+                                     matches.to(device), *(torch.from_numpy(K) for K in net_K),
+                                     {k: v.to(device) for k, v in side.items()})
+                out = mgnet_outputs(model, [inputs])[0]
                 threshold = conf["mgnet_threshold"]
                 if threshold is None:
                     threshold = model.conf["keep_threshold"]
@@ -503,9 +499,7 @@ def main(
             print(format_sweep(name, sweep))
         plot_sweep(output / "keep_rule_sweep.png", sweeps)
     report = {"conf": conf, "weights": str(weights), "evaluations": evaluations, "mean": mean}
-    tmp = output / "results.json.tmp"
-    tmp.write_text(json.dumps(report, indent=1, default=float))
-    tmp.replace(output / "results.json")
+    atomic_write_text(output / "results.json", json.dumps(report, indent=1, default=float))
     logger.info(f"Wrote {output / 'results.json'} and pictures in {output / 'plots'}.")
     return evaluations
 

@@ -6,7 +6,7 @@ import torch
 
 from . import validation
 from .checkpoint import load_model
-from .matcher import intrinsics_or_guess, score_matches
+from .matcher import intrinsics_or_guess, mgnet_input, mgnet_outputs
 
 _default_models: dict = {}
 
@@ -62,8 +62,8 @@ def filter_matches(
             if len(values) != len(matches):
                 raise ValueError(f"{name} has {len(values)} values for {len(matches)} matches.")
             side[name] = torch.from_numpy(values)
-    scores = score_matches(
-        model, torch.from_numpy(kpts0), torch.from_numpy(kpts1), torch.from_numpy(matches),
-        K0, K1, **side,
-    ).float().cpu().numpy()
+    device = next(model.parameters()).device
+    inputs = mgnet_input(model.conf, torch.from_numpy(kpts0).to(device), torch.from_numpy(kpts1).to(device),
+                         torch.from_numpy(matches).to(device), K0, K1, {k: v.to(device) for k, v in side.items()})
+    scores = mgnet_outputs(model, [inputs])[0]["scores"].float().cpu().numpy()
     return scores > threshold, scores

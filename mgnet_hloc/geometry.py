@@ -50,6 +50,18 @@ def essential_from_pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return skew(t / n if n > 0 else t) @ np.asarray(R, dtype=np.float64)
 
 
+def _epipolar_terms(x0: torch.Tensor, x1: torch.Tensor, E: torch.Tensor):
+    """(x1^T E x0) (..., N) and the squared norms (..., N) of the first two coordinates of
+    the epipolar lines E^T x1 (in image 0) and E x0 (in image 1)."""
+    ones = torch.ones_like(x0[..., :1])
+    x0h = torch.cat([x0, ones], -1)  # (..., N, 3)
+    x1h = torch.cat([x1, ones], -1)
+    Ex0 = x0h @ E.transpose(-1, -2)  # (..., N, 3) rows are E x0
+    Etx1 = x1h @ E  # (..., N, 3) rows are E^T x1
+    residual = (x1h * Ex0).sum(-1)
+    return residual, Etx1[..., 0] ** 2 + Etx1[..., 1] ** 2, Ex0[..., 0] ** 2 + Ex0[..., 1] ** 2
+
+
 def symmetric_epipolar_distance(x0: torch.Tensor, x1: torch.Tensor, E: torch.Tensor) -> torch.Tensor:
     """Squared symmetric epipolar distance of correspondences to E.
 
@@ -57,17 +69,18 @@ def symmetric_epipolar_distance(x0: torch.Tensor, x1: torch.Tensor, E: torch.Ten
     Returns (..., N): (x1^T E x0)^2 * (1 / |(E x0)_{1,2}|^2 + 1 / |(E^T x1)_{1,2}|^2),
     the quantity OANet / CLNet threshold at 1e-4 for ground-truth labels.
     """
-    ones = torch.ones_like(x0[..., :1])
-    x0h = torch.cat([x0, ones], -1)  # (..., N, 3)
-    x1h = torch.cat([x1, ones], -1)
-    Ex0 = x0h @ E.transpose(-1, -2)  # (..., N, 3) rows are E x0
-    Etx1 = x1h @ E  # (..., N, 3) rows are E^T x1
-    num = (x1h * Ex0).sum(-1) ** 2
+    residual, line0, line1 = _epipolar_terms(x0, x1, E)
     eps = torch.finfo(x0.dtype).tiny
-    return num * (
-        1.0 / (Ex0[..., 0] ** 2 + Ex0[..., 1] ** 2 + eps)
-        + 1.0 / (Etx1[..., 0] ** 2 + Etx1[..., 1] ** 2 + eps)
-    )
+    return residual**2 * (1.0 / (line1 + eps) + 1.0 / (line0 + eps))
+
+
+def epipolar_line_distances(x0: np.ndarray, x1: np.ndarray, E: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) distances (float64, in the units of x0 and x1) of x0 to its epipolar line
+    E^T x1 in image 0 and of x1 to E x0 in image 1; (N, 2) coordinates, x1^T E x0 = 0."""
+    residual, line0, line1 = _epipolar_terms(
+        *(torch.from_numpy(np.asarray(v, np.float64)) for v in (x0, x1, E)))
+    residual = residual.abs()
+    return (residual / line0.sqrt().clamp(min=1e-12)).numpy(), (residual / line1.sqrt().clamp(min=1e-12)).numpy()
 
 
 def symmetric_epipolar_distance_np(x0: np.ndarray, x1: np.ndarray, E: np.ndarray) -> np.ndarray:
@@ -77,6 +90,13 @@ def symmetric_epipolar_distance_np(x0: np.ndarray, x1: np.ndarray, E: np.ndarray
         torch.from_numpy(np.asarray(x1, np.float64)),
         torch.from_numpy(np.asarray(E, np.float64)),
     ).numpy()
+
+
+def pixel_epipolar_distance(kpts0, kpts1, K0, K1, R, t) -> np.ndarray:
+    """sqrt(d0^2 + d1^2): the symmetric epipolar distance in pixels of (N, 2) pixel pairs
+    under the pose x1 = R x0 + t of pinhole cameras K0, K1."""
+    F = np.linalg.inv(K1).T @ essential_from_pose(R, t) @ np.linalg.inv(K0)
+    return np.sqrt(symmetric_epipolar_distance_np(kpts0, kpts1, F))
 
 
 def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:

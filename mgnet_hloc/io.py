@@ -12,8 +12,8 @@ also accept the reversed pair (matches flipped) and the old "_"-joined key.
 
 Writes are atomic per item and never leave a broken file behind: an HDF5 file held
 open for writing is unreadable after a kill, so new items go first to small part files
-(`<file>.parts/part-*.h5`, each written under a temporary name then os.replace'd) and are
-merged into a copy of the main file that replaces it with os.replace. A killed run
+(`<file>.parts/part-*.h5`, each written by mgnet_hloc.atomic.atomic_path) and are
+merged into a copy of the main file that replaces it (atomic_path again). A killed run
 leaves the main file intact plus the parts written so far; the next write merges them.
 Several processes may write one file: part names are unique per process, and writing a
 part, merging and listing keys hold an exclusive lock on `<file>.lock` (fcntl.flock, released
@@ -34,6 +34,7 @@ import h5py
 import numpy as np
 
 from . import logger
+from .atomic import atomic_path
 
 MAX_INT16 = np.iinfo(np.int16).max
 
@@ -261,7 +262,7 @@ class H5Appender:
     `add(key, datasets, attrs)` buffers; every `flush_items` items or `flush_seconds` the
     buffer is written to a part file next to the target; `commit()` (also on leaving the
     `with` block, even after an error) merges all parts into the target by
-    copy + os.replace. Parts left by a killed run are merged on the next open.
+    atomic_path. Parts left by a killed run are merged on the next open.
     `keys()` are the keys in the target plus those already in parts.
     """
 
@@ -309,18 +310,16 @@ class H5Appender:
             self.flush()
 
     def flush(self):
-        """Write the buffered items to a new part file (tmp name, then os.replace)."""
+        """Write the buffered items to a new part file (atomic_path)."""
         self.last_flush = time.monotonic()
         if not self.buffer:
             return
         with self._locked():  # a merge neither removes the folder nor reads a half part
             self.parts_dir.mkdir(exist_ok=True)
             part = self.parts_dir / f"part-{time.time_ns():020d}-{os.getpid()}.h5"
-            tmp = part.with_suffix(".tmp")
-            with h5py.File(str(tmp), "w", libver="latest") as fd:
+            with atomic_path(part) as tmp, h5py.File(str(tmp), "w", libver="latest") as fd:
                 for key, datasets, attrs in self.buffer:
                     _write_group(fd, key, datasets, attrs)
-            os.replace(tmp, part)
         self.buffer = []
 
     def commit(self):
@@ -333,12 +332,9 @@ class H5Appender:
         parts = self._parts()
         if not parts:
             return
-        tmp = self.path.with_name(self.path.name + ".merge.tmp")
-        tmp.unlink(missing_ok=True)  # left by a merge that was killed (the lock is ours)
         if self.path.exists():
             open_h5(self.path).close()  # a broken target is reported, not copied
-            shutil.copyfile(self.path, tmp)
-        with h5py.File(str(tmp), "a", libver="latest") as dst:
+        with atomic_path(self.path, copy=True) as tmp, h5py.File(str(tmp), "a", libver="latest") as dst:
             for part in parts:
                 with open_h5(part) as src:
                     for key in _item_keys(src):
@@ -347,8 +343,7 @@ class H5Appender:
                         parent = key.rpartition("/")[0]
                         src.copy(src[key], dst.require_group(parent) if parent else dst,
                                  name=key.rpartition("/")[2])
-        os.replace(tmp, self.path)
-        for part in parts + list(self.parts_dir.glob("part-*.tmp")):  # tmp: killed flushes
+        for part in parts + list(self.parts_dir.glob("part-*.h5.tmp")):  # tmp: killed flushes
             part.unlink()
         try:
             self.parts_dir.rmdir()

@@ -34,7 +34,7 @@ from . import logger
 from . import validation
 from .io import (H5Appender, check_pair_keys, list_h5_names, matches_for_writing, names_to_pair,
                  names_to_pair_old, open_h5, parse_pairs, read_features, unique_pairs)
-from .matcher import MGNetMatcher, score_correspondences
+from .matcher import MGNetMatcher, mgnet_outputs
 from .nearest_neighbor import NearestNeighborMatcher
 
 confs = {
@@ -213,12 +213,12 @@ def _score_window(model: MGNetMatcher, prepared: list, batch_size: int):
     for start in range(0, len(prepared), batch_size):
         batch = prepared[start : start + batch_size]
         try:
-            scores = score_correspondences(model.model, [corr for _, (_, _, corr) in batch], model.autocast_dtype)
+            outputs = mgnet_outputs(model.model, [corr for _, (_, _, corr) in batch], model.autocast_dtype)
         except Exception as error:
             names = ", ".join(f"({a}, {b})" for (a, b), _ in batch)
             raise RuntimeError(f"Matching the batch of pairs {names} failed: {error}") from error
-        for (pair, (matches0, idx0, _)), s in zip(batch, scores):
-            yield pair, model.select(matches0, idx0, s)
+        for (pair, (matches0, idx0, _)), out in zip(batch, outputs):
+            yield pair, model.select(matches0, idx0, out["scores"])
 
 
 def _run(model, device, pairs, out: H5Appender, dataset: FeaturePairsDataset, batch_size: int = 1):

@@ -3,24 +3,20 @@
 Putative matches: mutual nearest neighbours without a ratio test by default. OANet,
 CLNet and MGNet are trained and evaluated on plain nearest-neighbour SIFT matches (the
 ratio test is at most a side input there): the network is the outlier filter, and a
-ratio test would first throw away inliers it could have kept (on Strecha's fountain-P11,
-mutual-only matches hold 90% of the ground-truth inliers against 74% with ratio 0.8, at a
-precision of 0.61 against 0.94 that MGNet is there to raise; ../shared/data/strecha). The
-mutual check removes many-to-one matches, which can never all be right, and HLoc applies
-it in all its NN baselines. The training data (mgnet_hloc.data, conf "mutual") are built
-the same way. Any HLoc NN setting can be chosen instead (conf).
+ratio test would first throw away inliers it could have kept. The mutual check removes
+many-to-one matches, which can never all be right, and HLoc applies it in all its NN
+baselines. The training data (mgnet_hloc.data, conf "mutual") are built the same way.
+Any HLoc NN setting can be chosen instead (conf).
 
 Keypoints are normalized with the cameras' intrinsics K when known (the pipelines pass
 them), else with the pinhole of `mgnet_hloc.geometry.guess_intrinsics` (focal 1.2 max(w, h),
 principal point at the image center, COLMAP's prior). The data loaders apply the same guess
-when training on guessed input (`guessed_intrinsics_probability`); the default weights were
-trained on true intrinsics, and on fountain-P11 score as well with the guess (eval_pose
---mgnet_intrinsics guessed: AUC@5 0.931 against 0.919 with the true K, within RANSAC noise).
+when training on guessed input (`guessed_intrinsics_probability`); `python -m
+mgnet_hloc.eval_pose --mgnet_intrinsics guessed` measures what the guess costs.
 
 Precision ("precision" option): "auto" runs MGNet's matrix products in bf16 on CPUs with
-AVX-512 BF16 or AMX (on fountain-P11's 27 pairs i-(i+1..i+3) the kept matches agree with
-fp32 on 99.94% of the matches; `python -m mgnet_hloc.benchmark` measures it) and in fp32
-elsewhere (on CUDA until the same agreement is measured there); "fp32", "bf16", "fp16" force
+AVX-512 BF16 or AMX and in fp32 elsewhere (on CUDA until the agreement with fp32 is
+measured there; `python -m mgnet_hloc.benchmark` measures it); "fp32", "bf16", "fp16" force
 one. The kNN similarities, the eight-point solve and the verification are always fp32.
 """
 from __future__ import annotations
@@ -73,24 +69,15 @@ def normalized_correspondences(kpts0, kpts1, matches, K0, K1) -> torch.Tensor:
     return torch.cat(out, -1).float()
 
 
-@torch.no_grad()
-def mgnet_outputs(model: nn.Module, kpts0, kpts1, matches, K0, K1, **side) -> dict[str, torch.Tensor]:
-    """MGNet on one pair: pixel keypoints (N0, 2), (N1, 2), matches (M, 2), 3x3 K0, K1 and
-    the (M,) side information the weights take (model.conf["side_information"]) -> the
-    network's outputs without the batch axis (scores (M,), essential (3, 3), ...), on the
-    model's device."""
-    device = next(model.parameters()).device
-    corr = normalized_correspondences(kpts0.to(device), kpts1.to(device), matches.to(device), K0, K1)
+def mgnet_input(model_conf: dict, kpts0, kpts1, matches, K0, K1, side: dict | None = None) -> torch.Tensor:
+    """MGNet's input (M, 4 + s) of one pair: pixel keypoints (N0, 2), (N1, 2), matches
+    (M, 2), 3x3 K0, K1 and the (M,) side information the weights take
+    (model_conf["side_information"]), on the keypoints' device."""
+    corr = normalized_correspondences(kpts0, kpts1, matches, K0, K1)
     validation.normalized_in_range(corr)
-    names = model.conf["side_information"]
-    inputs = model_input(corr, names, **{k: side.get(k) for k in names})
-    out = model(inputs[None])
-    return {k: v[0] for k, v in out.items() if torch.is_tensor(v)}
-
-
-def score_matches(model: nn.Module, kpts0, kpts1, matches, K0, K1, **side) -> torch.Tensor:
-    """MGNet's score (M,) in [0, 1] of each match (M, 2) (see mgnet_outputs)."""
-    return mgnet_outputs(model, kpts0, kpts1, matches, K0, K1, **side)["scores"]
+    names = model_conf["side_information"]
+    side = side or {}
+    return model_input(corr, names, **{k: side.get(k) for k in names})
 
 
 def putative_matches(desc0: torch.Tensor, desc1: torch.Tensor, model_conf: dict, ratio_threshold=None,
@@ -114,24 +101,29 @@ def putative_matches(desc0: torch.Tensor, desc1: torch.Tensor, model_conf: dict,
 
 
 @torch.no_grad()
-def score_correspondences(model: nn.Module, corrs: list[torch.Tensor], dtype: torch.dtype | None = None) -> list[torch.Tensor]:
-    """MGNet's scores (M_i,) fp32 of each pair's correspondences (M_i, C) in one padded batch
-    (on the model's device); dtype: autocast dtype of the matrix products (None: fp32)."""
+def mgnet_outputs(model: nn.Module, inputs: list[torch.Tensor], dtype: torch.dtype | None = None
+                  ) -> list[dict[str, torch.Tensor]]:
+    """MGNet on each pair's input (M_i, 4 + s) (`mgnet_input`), all in one padded batch on
+    the model's device -> per pair its fp32 outputs without padding: scores, probabilities,
+    verification, epipolar_distance (M_i,) and essential (3, 3). dtype: autocast dtype of
+    the matrix products (None: fp32). A pair without matches gets empty outputs."""
     device = next(model.parameters()).device
-    scores = [torch.zeros(0, device=device) for _ in corrs]
-    todo = [i for i, c in enumerate(corrs) if len(c)]  # a pair without matches has no scores
+    keys = ("scores", "probabilities", "verification", "epipolar_distance")
+    outputs = [{**{k: torch.zeros(0, device=device) for k in keys}, "essential": torch.zeros(3, 3, device=device)}
+               for _ in inputs]
+    todo = [i for i, c in enumerate(inputs) if len(c)]
     if not todo:
-        return scores
-    n = max(len(corrs[i]) for i in todo)
-    x = torch.zeros(len(todo), n, corrs[todo[0]].shape[-1], device=device)
+        return outputs
+    n = max(len(inputs[i]) for i in todo)
+    x = torch.zeros(len(todo), n, inputs[todo[0]].shape[-1], device=device)
     mask = torch.zeros(len(todo), n, dtype=torch.bool, device=device)
     for row, i in enumerate(todo):
-        x[row, : len(corrs[i])], mask[row, : len(corrs[i])] = corrs[i], True
+        x[row, : len(inputs[i])], mask[row, : len(inputs[i])] = inputs[i], True
     with torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None):
-        out = model(x, mask)["scores"]
+        out = model(x, mask)
     for row, i in enumerate(todo):
-        scores[i] = out[row, : len(corrs[i])]
-    return scores
+        outputs[i] = {**{k: out[k][row, : len(inputs[i])] for k in keys}, "essential": out["essential"][row]}
+    return outputs
 
 
 class MGNetMatcher(nn.Module):
@@ -189,10 +181,8 @@ class MGNetMatcher(nn.Module):
                   for i in (0, 1))
         idx0 = torch.nonzero(matches0 > -1)[:, 0]
         pairs = torch.stack([idx0, matches0[idx0]], -1)
-        corr = normalized_correspondences(kpts0, kpts1, pairs, K0, K1)
-        validation.normalized_in_range(corr)
-        names = self.model.conf["side_information"]
-        return matches0, idx0, model_input(corr, names, **{k: side[k][idx0] for k in names})
+        return matches0, idx0, mgnet_input(self.model.conf, kpts0, kpts1, pairs, K0, K1,
+                                           {k: v[idx0] for k, v in side.items()})
 
     def select(self, matches0: torch.Tensor, idx0: torch.Tensor, scores: torch.Tensor) -> dict[str, torch.Tensor]:
         """matches0 (N0,) and matching_scores0 (N0,) of the matches whose score > threshold."""
@@ -209,5 +199,5 @@ class MGNetMatcher(nn.Module):
             raise ValueError("MGNetMatcher matches one pair at a time (batch size 1).")
         validation.pair_features(data)
         matches0, idx0, corr = self.correspondences({k: v[0] for k, v in data.items()})
-        scores = score_correspondences(self.model, [corr], self.autocast_dtype)[0]
+        scores = mgnet_outputs(self.model, [corr], self.autocast_dtype)[0]["scores"]
         return {k: v[None] for k, v in self.select(matches0, idx0, scores).items()}

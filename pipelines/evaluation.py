@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from mgnet_hloc import logger
+from mgnet_hloc.atomic import atomic_path
 from mgnet_hloc.geometry import rotation_angle_deg
 
 from .models import atomic_write_text, read_intrinsics
@@ -141,10 +142,9 @@ def plot_curves(errors: dict[str, dict], conditions: dict[str, str], path: Path)
         row[0].set_ylabel(f"{cond}: % of queries")
     fig.tight_layout()
     path = Path(path)
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=100)
+    with atomic_path(path, keep_extension=True) as tmp:
+        fig.savefig(tmp, dpi=100)
     plt.close(fig)
-    tmp.replace(path)
 
 
 def main(

@@ -26,6 +26,7 @@ import numpy as np
 import pycolmap
 
 from mgnet_hloc import logger
+from mgnet_hloc.atomic import atomic_path
 
 from .models import add_posed_image, atomic_write_text, format_intrinsics, write_intrinsics, write_nvm
 from .results import write_poses
@@ -69,11 +70,9 @@ def make_night(image: np.ndarray, conf: dict, rng: np.random.Generator) -> np.nd
 
 def write_jpeg(path: Path, image: np.ndarray, quality: int = 92) -> None:
     """RGB uint8 -> JPEG, atomically."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".tmp.jpg")
-    if not cv2.imwrite(str(tmp), cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality]):
-        raise OSError(f"cannot write {path}")
-    os.replace(tmp, path)
+    with atomic_path(path, keep_extension=True) as tmp:
+        if not cv2.imwrite(str(tmp), cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality]):
+            raise OSError(f"cannot write {path}")
 
 
 def read_strecha(scene_dir: Path, max_size: int | None = None) -> list[View]:

@@ -20,15 +20,7 @@ import numpy as np
 import pycolmap
 
 from mgnet_hloc import logger
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write a text file under a temporary name, then move it into place."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+from mgnet_hloc.atomic import atomic_write_text  # noqa: F401 (the pipelines import it from here)
 
 
 def camera_from_fields(fields: list[str], camera_id: int, where: str) -> pycolmap.Camera:

@@ -21,7 +21,7 @@ import pycolmap
 from tqdm import tqdm
 
 from mgnet_hloc import logger
-from mgnet_hloc.geometry import skew
+from mgnet_hloc.geometry import epipolar_line_distances, essential_from_pose
 from mgnet_hloc.io import MissingItemError, open_h5, parse_pairs, read_features, read_matches, unique_pairs
 
 from .models import atomic_write_text, read_model
@@ -80,14 +80,8 @@ def epipolar_inliers(
     im0, im1 = rec.images[id0], rec.images[id1]
     cam0, cam1 = rec.cameras[im0.camera_id], rec.cameras[im1.camera_id]
     rel = im1.cam_from_world() * im0.cam_from_world().inverse()
-    E = skew(rel.translation) @ rel.rotation.matrix()
-    x0 = np.c_[cam0.cam_from_img(kp0), np.ones(len(kp0))]
-    x1 = np.c_[cam1.cam_from_img(kp1), np.ones(len(kp1))]
-    line1 = x0 @ E.T  # epipolar lines in image 1
-    line0 = x1 @ E  # and in image 0
-    num = np.abs(np.sum(x1 * line1, 1))
-    d1 = num / np.maximum(np.linalg.norm(line1[:, :2], axis=1), 1e-12)
-    d0 = num / np.maximum(np.linalg.norm(line0[:, :2], axis=1), 1e-12)
+    E = essential_from_pose(rel.rotation.matrix(), rel.translation)
+    d0, d1 = epipolar_line_distances(cam0.cam_from_img(kp0), cam1.cam_from_img(kp1), E)
     ok = (d0 <= cam0.cam_from_img_threshold(max_error)) & (d1 <= cam1.cam_from_img_threshold(max_error))
     return ok, E, rel
 

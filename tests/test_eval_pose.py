@@ -15,9 +15,9 @@ from mgnet_hloc.eval_pose import (
     main,
     pairs_from_gt_file,
     pairs_from_strecha,
-    pixel_epipolar_distance,
     summarize,
 )
+from mgnet_hloc.geometry import epipolar_line_distances, pixel_epipolar_distance
 
 W, H = 480, 360
 K = np.array([[420.0, 0, W / 2 - 0.5], [0, 420.0, H / 2 - 0.5], [0, 0, 1]])
@@ -107,6 +107,11 @@ def test_pixel_epipolar_distance():
     d = pixel_epipolar_distance(np.array([[10.0, 20], [30, 40]]), np.array([[15.0, 20], [30, 43]]), K0, K0,
                                 np.eye(3), np.array([1.0, 0, 0]))
     np.testing.assert_allclose(d, [0, np.sqrt(18)], atol=1e-9)
+    # The same pairs in normalized coordinates: 0.03 from the line in each image.
+    d0, d1 = epipolar_line_distances(np.array([[-0.4, -0.3], [-0.2, -0.1]]), np.array([[-0.35, -0.3], [-0.2, -0.07]]),
+                                     np.array([[0.0, 0, 0], [0, 0, -1], [0, 1, 0]]))
+    np.testing.assert_allclose(d0, [0, 0.03], atol=1e-12)
+    np.testing.assert_allclose(d1, [0, 0.03], atol=1e-12)
 
 
 def test_summarize_counts():
@@ -155,9 +160,9 @@ class _OracleNet(torch.nn.Module):
         self.E, self.dummy = torch.as_tensor(E), torch.nn.Parameter(torch.zeros(1))
         self.conf = {**MGNet.default_conf}
 
-    def forward(self, corr):
+    def forward(self, corr, mask=None):
         ones = torch.ones(corr.shape[:2])
-        return {"scores": ones, "verification": ones, "probabilities": ones,
+        return {"scores": ones, "verification": ones, "probabilities": ones, "epipolar_distance": 0 * ones,
                 "essential": self.E[None].to(corr.dtype)}
 
 

@@ -29,6 +29,7 @@ import h5py
 import numpy as np
 import torch
 
+from ..atomic import atomic_path
 from ..geometry import essential_from_pose
 from ..io import open_h5
 from . import with_guessed_intrinsics
@@ -227,15 +228,11 @@ class OANetWriter:
             self.commit()
 
     def commit(self):
-        """Append the buffered pairs to the file (copy, append, os.replace)."""
+        """Append the buffered pairs to the file (atomic_path: copy, append, replace)."""
         self.last_commit = time.monotonic()
         if not self.buffer:
             return
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        tmp.unlink(missing_ok=True)  # left by a commit that was killed
-        if self.path.exists():
-            shutil.copyfile(self.path, tmp)
-        with h5py.File(tmp, "a") as f:
+        with atomic_path(self.path, copy=True) as tmp, h5py.File(tmp, "a") as f:
             for offset, (name, values) in enumerate(self.buffer):
                 key = str(self.length + offset)
                 for group in WRITE_ORDER:
@@ -243,7 +240,6 @@ class OANetWriter:
                         f.require_group(group).create_dataset(key, data=name, dtype=h5py.string_dtype())
                     elif group in values:
                         f.require_group(group).create_dataset(key, data=values[group])
-        os.replace(tmp, self.path)
         self.length += len(self.buffer)
         self.buffer = []
 
