@@ -1,14 +1,15 @@
 """Inference speed of MGNet and of matching end to end.
 
-    python -m mgnet_hloc.benchmark [--device cpu|cuda] [--sizes 1000 2048 4096] [--repeats 5]
+    python -m mgnet_hloc.benchmark [--device cpu|cuda] [--sizes 1000 2048 4096] [--repeats 5] \\
+        [--scene path/to/strecha/fountain-P11]
     python -m mgnet_hloc.benchmark --compare_plain   # the fast beside the plain implementation
 
 One run prints: a 10-GFLOP matrix product in fp32 and in the reduced precision (bf16 on the
 CPU and on CUDA cards that have it, else fp16) as yardsticks of the machine; then, for each N,
 milliseconds per pair and pairs per second of MGNet (default weights) for one pair in fp32,
 one pair in reduced precision and batches of B = 8 and 32 pairs in the precision that
-match_features uses ("auto"); then on Strecha's fountain-P11 (../shared/data/strecha; SIFT
-4096 extracted into --outputs if missing), the 27 pairs i-(i+1..i+3): the share of matches
+match_features uses ("auto"); then, with --scene path/to/strecha/fountain-P11 (SIFT 4096
+extracted into --outputs if missing), on its 27 pairs i-(i+1..i+3): the share of matches
 whose keep / reject decision in reduced precision and in a batch equals fp32 alone, and the
 end-to-end pairs per second of match_features with "mgnet" against "NN-mutual" alone.
 Times are medians of --repeats after a warm-up. --compare_plain prints, per N, the fast and
@@ -82,7 +83,6 @@ def measure_in_subprocess(n: int, implementation: str, device: str, repeats: int
     return json.loads(result.stdout.splitlines()[-1])
 
 
-SHARED_FOUNTAIN = Path(__file__).resolve().parents[2] / "shared" / "data" / "strecha" / "fountain-P11"
 
 
 def reduced_dtype(device: torch.device) -> torch.dtype:
@@ -130,21 +130,20 @@ def speed(model, device: torch.device, sizes, repeats: int) -> None:
             print(f"  {n:>5} {name:>9} {b:>3} | {ms:>8.1f} {1000 / ms:>8.1f}")
 
 
-def fountain(device: torch.device, outputs: Path) -> None:
+def fountain(device: torch.device, scene: Path, outputs: Path) -> None:
     """Agreement of reduced precision and batches with fp32 alone, and match_features end
     to end against NN-mutual, on the 27 fountain-P11 pairs i-(i+1..i+3)."""
     from . import extract_features, logger, match_features
     from .io import parse_pairs
     from .matcher import MGNetMatcher, mgnet_outputs
 
-    if not SHARED_FOUNTAIN.exists():
-        print(f"  skipped: {SHARED_FOUNTAIN} not found")
-        return
+    if not (scene / "images").is_dir():
+        raise FileNotFoundError(f"Strecha scene folder {scene} has no images/ (--scene).")
     outputs.mkdir(parents=True, exist_ok=True)
     features = outputs / "feats-sift-n4096.h5"
     if not features.exists():
-        extract_features.main(extract_features.confs["sift-4096"], SHARED_FOUNTAIN / "images", feature_path=features)
-    names = sorted(p.name for p in (SHARED_FOUNTAIN / "images").glob("*.jpg"))
+        extract_features.main(extract_features.confs["sift-4096"], scene / "images", feature_path=features)
+    names = sorted(p.name for p in (scene / "images").glob("*.jpg"))
     pairs_path = outputs / "pairs-fountain.txt"
     pairs_path.write_text("".join(f"{a} {names[j]}\n" for i, a in enumerate(names)
                                   for j in range(i + 1, min(i + 4, len(names)))))
@@ -179,7 +178,8 @@ def fountain(device: torch.device, outputs: Path) -> None:
     print(f"  mgnet / NN-mutual: {rates['mgnet'] / rates['NN-mutual']:.2f}x")
 
 
-def main(device: str = "cpu", sizes=(1000, 2048, 4096), repeats: int = 5, outputs: Path = Path("outputs/benchmark")):
+def main(device: str = "cpu", sizes=(1000, 2048, 4096), repeats: int = 5, outputs: Path = Path("outputs/benchmark"),
+         scene: Path | None = None):
     from .checkpoint import load_model
 
     dev = torch.device(device)
@@ -190,8 +190,9 @@ def main(device: str = "cpu", sizes=(1000, 2048, 4096), repeats: int = 5, output
     print("MGNet, default weights, random correspondences:")
     model = load_model("default", device)
     speed(model, dev, sizes, repeats)
-    print("fountain-P11, 27 pairs, SIFT 4096:")
-    fountain(dev, Path(outputs))
+    if scene is not None:
+        print(f"{Path(scene).name}, pairs i-(i+1..i+3), SIFT 4096:")
+        fountain(dev, Path(scene), Path(outputs))
 
 
 def compare_plain(sizes=(1000, 2048, 4096), repeats: int = 5, devices=None) -> list[dict]:
@@ -230,9 +231,10 @@ if __name__ == "__main__":
     parser.add_argument("--sizes", type=int, nargs="+", default=[1000, 2048, 4096])
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--outputs", type=Path, default=Path("outputs/benchmark"))
+    parser.add_argument("--scene", type=Path, help="the Strecha fountain-P11 folder (images/): agreement and end to end")
     parser.add_argument("--compare_plain", action="store_true")
     args = parser.parse_args()
     if args.compare_plain:
         compare_plain(args.sizes, args.repeats, [args.device])
     else:
-        main(args.device, args.sizes, args.repeats, args.outputs)
+        main(args.device, args.sizes, args.repeats, args.outputs, args.scene)

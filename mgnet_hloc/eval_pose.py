@@ -54,7 +54,7 @@ from .match_features import confs as match_confs
 from .matcher import mgnet_input, mgnet_outputs, putative_matches
 from .nearest_neighbor import match_nearest_neighbor, matches0_to_pairs
 from .data import reconstruct
-from .data.build import feature_cache_path, read_manifest, resolve_strecha_scene
+from .data.build import feature_cache_path, read_manifest, resolve_strecha_scene, scene_features
 from .data.scenes import load_colmap_scene, load_strecha_scene, select_pairs
 
 METHODS = ("NN-ratio", "NN-mutual", "MGNet", "MGNet+RANSAC")
@@ -403,9 +403,7 @@ def evaluate_set(name: str, pairs: list[PosedPair], image_dir: Path, output: Pat
     for n in names:
         if not (image_dir / n).exists():
             raise FileNotFoundError(f"Image {n} of {name} not found in {image_dir}")
-    feature_path = feature_cache_path(output, name, conf)
-    extract_features.main(extract_features.confs[conf["features"]], image_dir, feature_path=feature_path,
-                          image_list=names)
+    feature_path = scene_features(image_dir, names, feature_cache_path(output, name, conf), conf)
     results = []
     with open_h5(feature_path) as features:
         cache = {n: read_features(features, n) for n in names}
@@ -444,6 +442,7 @@ def main(
     colmap: Sequence[tuple[Path, Path]] = (),
     manifest: Optional[Path] = None,
     root: Optional[Path] = None,
+    strecha_dir: Optional[Path] = None,
 ) -> list[dict]:
     """Evaluate on each Strecha scene, COLMAP (model, images) pair, pairs file and the
     sources of a data manifest (mgnet_hloc.data.build.read_manifest); print per-scene and
@@ -474,7 +473,7 @@ def main(
     evaluations = []
     for name, kind, path, images, exclude in sources:
         if kind == "strecha":
-            scene = resolve_strecha_scene(path)
+            scene = resolve_strecha_scene(path, strecha_dir)
             pairs = pairs_from_strecha(scene, conf["max_rotation_deg"])
             pairs = [p for p in pairs if p.name0 not in exclude and p.name1 not in exclude]
             images = scene / "images"
@@ -506,7 +505,9 @@ def main(
 
 def _parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--strecha", nargs="*", type=Path, default=[], help="Strecha-format scene directories")
+    parser.add_argument("--strecha", nargs="*", type=Path, default=[],
+                        help="Strecha-format scene folders, or names under --strecha_dir")
+    parser.add_argument("--strecha_dir", type=Path, help="the folder of Strecha scenes that scene names refer to")
     parser.add_argument("--colmap", type=Path, action="append", default=[], help="COLMAP model folder (repeatable)")
     parser.add_argument("--images", type=Path, action="append", default=[], help="the images of each --colmap model")
     parser.add_argument("--manifest", type=Path, help="data manifest of scenes to evaluate (configs/data-val.json)")
@@ -540,4 +541,4 @@ if __name__ == "__main__":
         raise SystemExit(f"--colmap given {len(args.colmap)} times but --images {len(args.images)} times")
     main(args.output, args.strecha, args.pairs, args.image_dir,
          None if args.weights.lower() == "none" else args.weights, args.methods, overrides,
-         list(zip(args.colmap, args.images)), args.manifest, args.root)
+         list(zip(args.colmap, args.images)), args.manifest, args.root, args.strecha_dir)

@@ -13,7 +13,7 @@ One iteration f(C) of the network (channels S = 128, N correspondences):
 Two iterations, a weighted eight-point solve on iteration 2 and the verification of
 every correspondence against the estimated essential matrix give the final scores.
 
-Decisions the paper leaves open (see ../shared/docs/model.md), and why:
+Decisions the paper leaves open, and why:
 - GSDA softmax axis: softmax over the first index (each column of A sums to 1). A row-wise
   softmax makes every degree equal (D = 2I) and GSDA an identity; normalizing columns gives
   node i the degree 1 + sum_j A_ij, large where p_i is large and agrees with confident

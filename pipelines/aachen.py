@@ -5,10 +5,10 @@ from the reference poses, localization of the day and night queries, accuracy re
 --matcher mgnet NN-ratio NN-mutual`. The dataset is Aachen v1.0 (3D-models/*.nvm +
 database_intrinsics.txt) or v1.1 (a COLMAP model in 3D-models/aachen_v_1_1/), detected.
 Without --dataset it runs on the built-in demo scene (pipelines.demo); `--scene
-fountain-P11` runs on pipelines.make_aachen_like of ../shared/data/strecha/fountain-P11.
+path/to/strecha/fountain-P11` runs on pipelines.make_aachen_like of that Strecha scene.
 Every stage keeps what exists in --outputs, so a re-run recomputes nothing done. What each
 kept artefact was made from (dataset, input files, counts, options, weights) is part of its
-name (the query pairs: `pairs-query-given{num_loc}-{digest of --query-pairs}.txt`) or is
+name (the query pairs: `pairs-query-given{num_loc}-{digest of --query_pairs}.txt`) or is
 recorded next to it (`<artefact>.provenance.json`): a re-run with other input refuses to
 reuse it and names it (delete it or use a new --outputs).
 """
@@ -25,14 +25,13 @@ import pycolmap
 from mgnet_hloc import extract_features, load_model, logger, match_features
 from mgnet_hloc.checkpoint import DEFAULT_WEIGHTS
 from mgnet_hloc.io import parse_pairs
-from mgnet_hloc.validation import check_positive_int, positive_int
+from mgnet_hloc.validation import add_option, check_positive_int, positive_int
 
 from . import demo, evaluation, localization, make_aachen_like, pairs, triangulation
 from .models import add_posed_image, atomic_write_text, read_model, read_nvm
 from .results import read_poses
 
 MATCHERS = ("mgnet", "NN-ratio", "NN-mutual")
-STRECHA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "strecha"
 
 
 def digest(value) -> str:
@@ -164,10 +163,10 @@ def run(
     if not dataset.is_dir():
         raise FileNotFoundError(f"Dataset folder {dataset} does not exist (--dataset)"
                                 if not dataset.exists() else f"Dataset {dataset} is not a folder (--dataset)")
-    num_covis = check_positive_int(num_covis, "num_covis (--num-covis)")
-    num_loc = check_positive_int(num_loc, "num_loc (--num-loc)")
+    num_covis = check_positive_int(num_covis, "num_covis (--num_covis)")
+    num_loc = check_positive_int(num_loc, "num_loc (--num_loc)")
     if query_pairs is not None and not Path(query_pairs).is_file():
-        raise FileNotFoundError(f"Query pairs file {query_pairs} does not exist (--query-pairs).")
+        raise FileNotFoundError(f"Query pairs file {query_pairs} does not exist (--query_pairs).")
     if "mgnet" in matchers:  # a missing or broken checkpoint fails now, not after extraction
         model_conf = matcher_conf("mgnet", weights, device)["model"]
         load_model(model_conf["weights"], model_conf.get("device"))
@@ -235,7 +234,7 @@ def evaluation_of_retrieval(reference, queries, gt: Path, loc_pairs: Path) -> di
     return {"pairs": loc_pairs.name, "recall_of_5_nearest": recall}
 
 
-def prepare_dataset(dataset: Path | None, scene: str | None, outputs: Path, scene_max_size: int | None = None,
+def prepare_dataset(dataset: Path | None, scene: Path | None, outputs: Path, scene_max_size: int | None = None,
                     demo_conf: str = "default") -> Path:
     """The dataset folder: given, the demo scene, or a Strecha scene made Aachen-like."""
     if dataset is not None:
@@ -246,32 +245,32 @@ def prepare_dataset(dataset: Path | None, scene: str | None, outputs: Path, scen
         return demo.main(outputs / "dataset", demo_conf)
     target = outputs / "dataset"
     if not (target / make_aachen_like.GT_NAME).exists():
-        source = STRECHA / scene
-        if not source.is_dir():
-            raise FileNotFoundError(f"Strecha scene {source} not found (../shared/data/strecha is needed)")
-        make_aachen_like.main(source, target, max_size=scene_max_size)
+        if not Path(scene).is_dir():
+            raise FileNotFoundError(f"Strecha scene folder {scene} does not exist (--scene).")
+        make_aachen_like.main(Path(scene), target, max_size=scene_max_size)
     return target
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--dataset", type=Path, help="Aachen v1.0 / v1.1 folder (default: the built-in demo)")
-    parser.add_argument("--scene", help="instead of --dataset: a Strecha scene made Aachen-like, e.g. fountain-P11")
-    parser.add_argument("--scene-max-size", type=int, help="downscale the scene's images to this longer side")
+    parser.add_argument("--scene", type=Path,
+                        help="instead of --dataset: a Strecha scene folder made Aachen-like, e.g. strecha/fountain-P11")
+    add_option(parser, "--scene_max_size", "--scene-max-size", type=int, help="downscale the scene's images to this longer side")
     parser.add_argument("--demo", default="default", choices=list(demo.confs), help="demo scene variant (no --dataset)")
     parser.add_argument("--outputs", type=Path, default=Path("outputs/aachen"))
     parser.add_argument("--matcher", nargs="+", default=["mgnet"], choices=MATCHERS)
-    parser.add_argument("--query-pairs", type=Path, help="retrieval pairs, e.g. pairs-query-netvlad50.txt")
-    parser.add_argument("--num-covis", type=positive_int, default=20, help="covisibility pairs per database image")
-    parser.add_argument("--num-loc", type=positive_int, default=50, help="retrieved database images per query")
+    add_option(parser, "--query_pairs", "--query-pairs", type=Path, help="retrieval pairs, e.g. pairs-query-netvlad50.txt")
+    add_option(parser, "--num_covis", "--num-covis", type=positive_int, default=20, help="covisibility pairs per database image")
+    add_option(parser, "--num_loc", "--num-loc", type=positive_int, default=50, help="retrieved database images per query")
     parser.add_argument("--gt", type=Path, help="ground-truth poses in the results format")
     parser.add_argument("--device", help="MGNet's device (default: CUDA when available)")
     parser.add_argument("--weights", help="MGNet checkpoint path ('random': untrained; default: the package's)")
     parser.add_argument("--features", default="sift-4096", choices=list(extract_features.confs))
     parser.add_argument("--verification", default="poses", choices=list(triangulation.confs),
                         help="two-view verification before triangulation (default: epipolar, known poses)")
-    parser.add_argument("--ransac-thresh", type=float, default=12.0, help="absolute pose RANSAC max error (px)")
-    parser.add_argument("--covisibility-clustering", action="store_true",
+    add_option(parser, "--ransac_thresh", "--ransac-thresh", type=float, default=12.0, help="absolute pose RANSAC max error (px)")
+    add_option(parser, "--covisibility_clustering", "--covisibility-clustering", action="store_true",
                         help="localize against each cluster of co-visible retrieved images, keep the best")
     args = parser.parse_args(argv)
     dataset = prepare_dataset(args.dataset, args.scene, args.outputs, args.scene_max_size, args.demo)

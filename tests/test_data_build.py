@@ -6,9 +6,9 @@ import pytest
 from mgnet_hloc.data import INLIER_THRESHOLD
 from mgnet_hloc.data.build import main as build_main, pair_correspondences
 from mgnet_hloc.data.oanet import OANetDataset, confs as oanet_confs
-from mgnet_hloc.data.scenes import (View, load_colmap_scene, load_strecha_scene, read_strecha_camera, select_pairs,
-                                    strecha_root)
+from mgnet_hloc.data.scenes import View, load_colmap_scene, load_strecha_scene, read_strecha_camera, select_pairs
 from mgnet_hloc.geometry import normalize_keypoints
+from shared_data import strecha_scene
 
 CAMERA = """2759.48 0 1520.69
 0 2764.16 1006.81
@@ -127,9 +127,7 @@ def test_colmap_scene(tmp_path):
 @pytest.mark.slow
 @pytest.mark.shared_data
 def test_build_strecha_two_images(tmp_path):
-    scene = strecha_root() / "entry-P10"
-    if not scene.exists():
-        pytest.skip(f"Strecha data not found at {scene}")
+    scene = strecha_scene("entry-P10")
     tiny = tmp_path / "entry-P10"
     for sub, suffix in (("images", ""), ("gt_dense_cameras", ".camera")):
         (tiny / sub).mkdir(parents=True)

@@ -8,11 +8,11 @@ import h5py
 import numpy as np
 import pytest
 
+from shared_data import strecha_scene
 from mgnet_hloc import extract_features as ef
 from mgnet_hloc import io
 from mgnet_hloc.geometry import relative_pose, skew
 
-STRECHA = Path(__file__).resolve().parents[2] / "shared" / "data" / "strecha"
 
 
 def _textured(h, w, seed=0):
@@ -97,9 +97,7 @@ def test_cli(tmp_path):
 
 @pytest.mark.shared_data
 def test_strecha_matches_agree_with_ground_truth():
-    scene = STRECHA / "fountain-P11"
-    if not scene.exists():
-        pytest.skip(f"Strecha data not found at {scene}")
+    scene = strecha_scene("fountain-P11")
     from mgnet_hloc.nearest_neighbor import match_nearest_neighbor
 
     def camera(name):

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from mgnet_hloc import extract_features, load_model, save_checkpoint
+from shared_data import strecha_scene
 from pipelines import aachen, demo, make_aachen_like
 from pipelines.models import read_intrinsics, read_nvm
 from pipelines.results import read_poses
@@ -97,9 +98,7 @@ def test_demo_rerun_recomputes_nothing(demo_run, checkpoint):
 @pytest.mark.slow
 @pytest.mark.shared_data
 def test_fountain_p11_end_to_end(tmp_path, checkpoint):
-    scene = aachen.STRECHA / "fountain-P11"
-    if not scene.is_dir():
-        pytest.skip(f"Strecha data not found at {scene} (../shared/data/strecha)")
+    scene = strecha_scene("fountain-P11")
     dataset = make_aachen_like.main(scene, tmp_path / "dataset", num_queries=2, max_size=640)
     report = aachen.run(dataset, tmp_path / "outputs", ["NN-ratio", "mgnet"], num_covis=5, num_loc=4,
                         weights=str(checkpoint), device="cpu", feature_conf=small_sift(1024))
@@ -113,7 +112,7 @@ def test_fountain_p11_end_to_end(tmp_path, checkpoint):
 def test_cli_on_tiny_demo(tmp_path):
     out = tmp_path / "outputs"
     aachen.main(["--demo", "tiny", "--outputs", str(out), "--matcher", "NN-ratio", "NN-mutual",
-                 "--num-covis", "2", "--num-loc", "2", "--verification", "estimate", "--ransac-thresh", "8"])
+                 "--num_covis", "2", "--num_loc", "2", "--verification", "estimate", "--ransac-thresh", "8"])
     report = json.loads((out / "report.json").read_text())
     assert list(report) == ["NN-ratio", "NN-mutual"] and set(report["NN-ratio"]) == {"day", "night"}
     assert len((out / "pairs-query-bow2.txt").read_text().splitlines()) == 2 * 4
@@ -164,8 +163,8 @@ def test_other_weights_or_options_do_not_reuse_outputs(demo_run, tmp_path):
 
 
 def test_counts_and_dataset_are_checked_first(tmp_path, capsys):
-    """Issue 10 cases 5 and 7: --num-covis 0, --num-loc -3, a missing --dataset."""
-    for flag, value in (("--num-covis", "0"), ("--num-loc", "-3")):
+    """Issue 10 cases 5 and 7: --num_covis 0, --num-loc -3 (the old spelling), a missing --dataset."""
+    for flag, value in (("--num_covis", "0"), ("--num-loc", "-3")):
         with pytest.raises(SystemExit):
             aachen.main(["--outputs", str(tmp_path / "o"), flag, value])
         assert f"argument {flag}: expected an integer >= 1, got {int(value)}" in capsys.readouterr().err
@@ -174,6 +173,21 @@ def test_counts_and_dataset_are_checked_first(tmp_path, capsys):
     with pytest.raises(FileNotFoundError, match=r"Dataset folder .*absent does not exist"):
         aachen.run(tmp_path / "absent", tmp_path / "o", ["NN-ratio"])
     (tmp_path / "d").mkdir()
-    with pytest.raises(ValueError, match=r"num_loc \(--num-loc\) must be an integer >= 1, got -3"):
+    with pytest.raises(ValueError, match=r"num_loc \(--num_loc\) must be an integer >= 1, got -3"):
         aachen.run(tmp_path / "d", tmp_path / "o", ["NN-ratio"], num_loc=-3)
     assert not (tmp_path / "o").exists()
+
+
+def test_old_option_spellings_are_hidden_aliases():
+    import argparse
+
+    from mgnet_hloc.validation import add_option
+
+    parser = argparse.ArgumentParser()
+    add_option(parser, "--num_loc", "--num-loc", type=int, default=50, help="retrieved images")
+    add_option(parser, "--covisibility_clustering", "--covisibility-clustering", action="store_true")
+    assert parser.parse_args([]).num_loc == 50 and not parser.parse_args([]).covisibility_clustering
+    assert parser.parse_args(["--num-loc", "3", "--covisibility-clustering"]).num_loc == 3
+    assert parser.parse_args(["--covisibility-clustering"]).covisibility_clustering
+    assert parser.parse_args(["--num_loc", "4"]).num_loc == 4
+    assert "--num_loc" in parser.format_help() and "--num-loc" not in parser.format_help()

@@ -8,7 +8,7 @@ Read the result with mgnet_hloc.data.oanet.OANetDataset (conf "mutual" gives the
 mutual nearest neighbours that mgnet_hloc's matcher feeds MGNet).
 
   python -m mgnet_hloc.data.build --strecha Herz-Jesus-P25 Herz-Jesus-P8 entry-P10 \\
-      --output train.h5
+      --strecha_dir data/strecha --output train.h5
   python -m mgnet_hloc.data.build --colmap MODEL_DIR IMAGE_DIR --output mine.h5
 
 Features are cached in --cache_dir (default: next to the output) and pairs already in
@@ -40,7 +40,7 @@ from . import INLIER_THRESHOLD
 from . import reconstruct
 from .augment import augment_image, invert_affine, map_points
 from .oanet import OANetWriter
-from .scenes import STRECHA_SPLIT, View, load_colmap_scene, load_strecha_scene, select_pairs, strecha_root
+from .scenes import STRECHA_SPLIT, View, load_colmap_scene, load_strecha_scene, select_pairs
 
 confs = {
     "sift-nn": {
@@ -133,10 +133,11 @@ def feature_cache_path(cache_dir: Path, scene_name: str, conf: dict) -> Path:
     return Path(cache_dir) / f"{scene_name}-{conf['features']}-{digest}.h5"
 
 
-def _scene_features(views: list[View], image_dir: Path, feature_path: Path, conf: dict) -> Path:
-    names = [v.image_path.relative_to(image_dir).as_posix() for v in views]
+def scene_features(image_dir: Path, names: Sequence[str], feature_path: Path, conf: dict) -> Path:
+    """SIFT (conf["features"]) of the images `names` in image_dir, cached in feature_path
+    (`feature_cache_path`; images already there are not extracted again)."""
     extract_features.main(extract_features.confs[conf["features"]], image_dir,
-                          feature_path=feature_path, image_list=names)
+                          feature_path=feature_path, image_list=list(names))
     return feature_path
 
 
@@ -165,7 +166,7 @@ def build_scene(
                "new": 0, "skipped": 0, "inlier_ratio": [], "mutual_inlier_ratio": []}
     if not todo:
         return summary
-    _scene_features(views, image_dir, feature_path, conf)
+    scene_features(image_dir, [v.image_path.relative_to(image_dir).as_posix() for v in views], feature_path, conf)
     augmented_path = feature_path.with_name(feature_path.stem + "-augmented.h5")
     if conf["augmentations"]:
         _augmented_scene_features(views, image_dir, augmented_path, conf, range(1, conf["augmentations"] + 1))
@@ -191,20 +192,20 @@ def build_scene(
     return summary
 
 
-def resolve_strecha_scene(scene: str | Path) -> Path:
-    """A scene directory, or a scene name under ../shared/data/strecha."""
+def resolve_strecha_scene(scene: str | Path, strecha_dir: Optional[Path] = None) -> Path:
+    """A scene directory, or a scene name under strecha_dir (the folder of Strecha scenes)."""
     path = Path(scene)
     if path.is_dir():
         return path
-    shared = strecha_root() / str(scene)
-    if shared.is_dir():
-        return shared
-    raise FileNotFoundError(f"Strecha scene {scene!r} not found (neither a directory nor in {strecha_root()})")
+    if strecha_dir is not None and (Path(strecha_dir) / str(scene)).is_dir():
+        return Path(strecha_dir) / str(scene)
+    where = f"nor in {strecha_dir}" if strecha_dir is not None else "and no --strecha_dir is given"
+    raise FileNotFoundError(f"Strecha scene {scene!r} not found: not a directory {where}")
 
 
 def read_manifest(path: Path, root: Optional[Path] = None) -> list[dict]:
     """Sources of a manifest: a JSON list of {"kind": "strecha" | "colmap" | "photos",
-    "path": Strecha scene (a name under ../shared/data/strecha or a folder) / model dir /
+    "path": Strecha scene (a folder, or a name under strecha_dir) / model dir /
     photo folder, "images": image folder (colmap), "name", "exclude": [image names],
     "matching" (photos)}; other relative paths start at `root` (default: the manifest's
     folder). Keys starting with "_" are comments."""
@@ -246,6 +247,7 @@ def main(
     photos: Sequence[Path] = (),
     manifest: Optional[Path] = None,
     root: Optional[Path] = None,
+    strecha_dir: Optional[Path] = None,
 ) -> Path:
     """Build (or complete) `output` from Strecha scenes, COLMAP (model, images) pairs,
     folders of unposed photos (reconstructed by mgnet_hloc.data.reconstruct into the cache)
@@ -267,7 +269,7 @@ def main(
             kind = source["kind"]
             covisible = None
             if kind == "strecha":
-                scene_dir = resolve_strecha_scene(source["path"])
+                scene_dir = resolve_strecha_scene(source["path"], strecha_dir)
                 if scene_dir.name in STRECHA_SPLIT["validation"]:
                     logger.warning(f"{scene_dir.name} is the Strecha validation scene: never train or tune on it.")
                 name, image_dir = source.get("name", scene_dir.name), scene_dir / "images"
@@ -312,7 +314,8 @@ def main(
 
 def _parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--strecha", nargs="*", default=[], help="scene directories or names under ../shared/data/strecha")
+    parser.add_argument("--strecha", nargs="*", default=[], help="Strecha scene folders, or names under --strecha_dir")
+    parser.add_argument("--strecha_dir", type=Path, help="the folder of Strecha scenes that scene names refer to")
     parser.add_argument("--colmap", nargs=2, action="append", default=[], metavar=("MODEL_DIR", "IMAGE_DIR"))
     parser.add_argument("--photos", action="append", type=Path, default=[],
                         help="a folder of unposed photos of one scene, reconstructed with pycolmap (repeatable)")
@@ -337,4 +340,4 @@ if __name__ == "__main__":
     if args.one_direction:
         overrides["both_directions"] = False
     main(args.output, args.strecha, [tuple(map(Path, c)) for c in args.colmap], args.cache_dir,
-         {**confs[args.conf], **overrides}, args.photos, args.manifest, args.root)
+         {**confs[args.conf], **overrides}, args.photos, args.manifest, args.root, args.strecha_dir)

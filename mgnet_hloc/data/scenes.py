@@ -39,17 +39,11 @@ class View:
         return normalize_keypoints(kpts, self.K)
 
 
-def strecha_root(project_root: Optional[Path] = None) -> Path:
-    """../shared/data/strecha relative to the project root (the repository checkout)."""
-    root = Path(project_root) if project_root else Path(__file__).resolve().parents[2]
-    return root.parent / "shared" / "data" / "strecha"
-
-
 def read_strecha_camera(path: Path, image_size: Optional[tuple[int, int]] = None):
     """Parse a Strecha .camera file: returns (K, R, t, size), R, t world-to-camera.
 
     The file holds K for its own image size (line 9), the camera-to-world rotation and the
-    camera CENTER. For images of another size (the shared copy is halved to 1536x1024), K
+    camera CENTER. For images of another size (e.g. a copy halved to 1536x1024), K
     is scaled to `image_size` with the pixel-center convention u' = (u + 0.5) s - 0.5.
     """
     path = Path(path)
