@@ -276,21 +276,27 @@ class ExplicitGraph(nn.Module):
             return own[:, :, None, :] - neighbour
         return torch.sub(own[:, :, None, :], neighbour, out=neighbour)  # in place: no copy
 
+    def edges_with_batch_norms(self, x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        """Training (and the plain implementation): batch norms as modules on the (B N k, C)
+        edges. (B, C, N), (B, N, k) -> max over neighbours (B, N, C), before the last ReLU."""
+        b, c, n = x.shape
+        h = self.first_edge_layer(x, idx, self.edge1.weight, self.edge1.bias)  # (B, N, k, C)
+        h = torch.relu(self.bn1(h.reshape(-1, c)))
+        return self.bn2(self.edge2(h)).reshape(b, n, idx.shape[-1], c).amax(2)
+
+    def edges_folded(self, x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        """Inference: both batch norms folded into the linear layers (running statistics).
+        (B, C, N), (B, N, k) -> max over neighbours (B, N, C), before the last ReLU."""
+        w1, b1 = fold_batch_norm(self.edge1, self.bn1)
+        w2, b2 = fold_batch_norm(self.edge2, self.bn2)
+        h = self.first_edge_layer(x, idx, w1, b1).relu_()  # (B, N, k, C)
+        # max_j (W h_ij + b) = max_j (W h_ij) + b: the bias is added after the max.
+        return (h @ w2.T).amax(2) + b2
+
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         # (B, C, N), mask (B, N) or None -> (B, C, N)
-        b, c, n = x.shape
-        idx = knn_indices(x, self.k, mask)
-        if self.training or self.plain:  # batch norms as modules on (B N k, C) edges
-            h = self.first_edge_layer(x, idx, self.edge1.weight, self.edge1.bias)
-            k = h.shape[2]
-            h = torch.relu(self.bn1(h.reshape(-1, c)))
-            h = self.bn2(self.edge2(h)).reshape(b, n, k, c).amax(2)
-        else:  # eval: both batch norms folded into the linear layers
-            w1, b1 = fold_batch_norm(self.edge1, self.bn1)
-            w2, b2 = fold_batch_norm(self.edge2, self.bn2)
-            h = self.first_edge_layer(x, idx, w1, b1).relu_()
-            # max_j (W h_ij + b) = max_j (W h_ij) + b: the bias is added after the max.
-            h = (h @ w2.T).amax(2) + b2  # (B, N, C)
+        idx = knn_indices(x, self.k, mask)  # (B, N, k)
+        h = self.edges_with_batch_norms(x, idx) if self.training or self.plain else self.edges_folded(x, idx)
         # max_j relu(h_ij) = relu(max_j h_ij): the last ReLU runs on (B, N, C) only.
         x = torch.relu(h).transpose(1, 2)  # (B, C, N)
         for block in self.post:
