@@ -1,4 +1,5 @@
 """MGNet: shapes, the properties of model.md, exact small cases, checkpoints."""
+import itertools
 import math
 import os
 import subprocess
@@ -123,6 +124,28 @@ def test_ablation_variants_build_and_run(conf):
     with torch.no_grad():
         out = model(correspondences(1, 50))
     assert out["scores"].shape == (1, 50) and torch.isfinite(out["scores"]).all()
+
+
+def test_ablation_variants_differ_with_the_same_weights():
+    """Each global graph computes something else from one set of weights (the shipped
+    ones), and dropping the explicit local graph changes the output of the rest."""
+    trained = load_model("default", "cpu")
+    state, conf = trained.state_dict(), dict(trained.conf)
+    side = torch.rand(2, 200, trained.input_channels - 4, generator=torch.Generator().manual_seed(4))
+    x = torch.cat([correspondences(2, 200, seed=3), side], -1)  # side information, if the weights take it
+    logits = {}
+    for kind in ("gsda", "gcn", "gaa", "gaia"):
+        variant = MGNet({**conf, "global_graph": kind}).eval()
+        variant.load_state_dict(state)  # strict: the global graphs have no parameters of their own
+        with torch.no_grad():
+            logits[kind] = variant(x)["logits"][-1]
+    for a, b in itertools.combinations(logits, 2):
+        assert (logits[a] - logits[b]).abs().max() > 1e-2, (a, b)
+    implicit_only = MGNet({**conf, "local_graphs": ["implicit"]}).eval()
+    unexpected = implicit_only.load_state_dict(state, strict=False).unexpected_keys
+    assert unexpected  # the explicit graph's parameters, left out
+    with torch.no_grad():
+        assert (implicit_only(x)["logits"][-1] - logits["gsda"]).abs().max() > 1e-2
 
 
 @pytest.mark.parametrize("bad", [{"global_graph": "gat"}, {"local_graphs": ["knn"]}, {"implementation": "cuda"}])
