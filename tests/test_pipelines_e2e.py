@@ -7,9 +7,12 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import pycolmap
 import pytest
 
 from mgnet_hloc import extract_features, load_model, save_checkpoint
+from mgnet_hloc.geometry import pixel_epipolar_distance, relative_pose
+from mgnet_hloc.io import parse_pairs, read_features, read_matches
 from shared_data import strecha_scene
 from pipelines import aachen, demo, make_aachen_like
 from pipelines.models import read_intrinsics, read_nvm
@@ -107,6 +110,39 @@ def test_fountain_p11_end_to_end(tmp_path, checkpoint):
     assert nn["day"]["median_position_m"] < 0.1
     assert report["triangulation"]["NN-ratio"]["num_points3D"] > 500
     assert set(report["accuracy"]["mgnet"]) == {"day", "night"}
+
+
+def kept_match_precision(outputs, matcher: str, threshold_px: float = 4.0) -> float:
+    """Share of the matches `matcher` kept between database images whose symmetric
+    epipolar distance under the reference poses is below threshold_px (eval_pose's
+    inlier_threshold_px)."""
+    reference = pycolmap.Reconstruction(outputs / "sfm_reference")
+    images = {im.name: im for im in reference.images.values()}
+    K = aachen.intrinsics_matrices(reference, {})
+    correct = total = 0
+    for name0, name1 in parse_pairs(next(outputs.glob("pairs-db-covis*.txt"))):
+        m, _ = read_matches(outputs / matcher / "matches-db.h5", name0, name1)
+        kp0, kp1 = (read_features(outputs / "feats-sift-n4096.h5", n)["keypoints"] for n in (name0, name1))
+        pose0, pose1 = (images[n].cam_from_world() for n in (name0, name1))
+        R, t = relative_pose(pose0.rotation.matrix(), pose0.translation, pose1.rotation.matrix(), pose1.translation)
+        d = pixel_epipolar_distance(kp0[m[:, 0]], kp1[m[:, 1]], K[name0], K[name1], R, t)
+        correct, total = correct + int((d < threshold_px).sum()), total + len(m)
+    return correct / total
+
+
+@pytest.mark.slow
+@pytest.mark.shared_data
+def test_fountain_p11_default_weights(tmp_path):
+    """The shipped weights on fountain-P11 made Aachen-like, through the CLI: every day
+    query within (0.5 m, 5 deg), and the matches MGNet keeps at least as precise as
+    NN-ratio's (up to 0.02)."""
+    out = tmp_path / "outputs"
+    aachen.main(["--scene", str(strecha_scene("fountain-P11")), "--scene_max_size", "640", "--outputs", str(out),
+                 "--matcher", "NN-ratio", "mgnet", "--num_covis", "5", "--num_loc", "4", "--device", "cpu"])
+    report = json.loads((out / "report_full.json").read_text())
+    assert report["accuracy"]["mgnet"]["day"]["recall"]["0.5m,5deg"] == 100.0
+    precision = {m: kept_match_precision(out, m) for m in ("NN-ratio", "mgnet")}
+    assert precision["mgnet"] >= precision["NN-ratio"] - 0.02, precision
 
 
 def test_cli_on_tiny_demo(tmp_path):
