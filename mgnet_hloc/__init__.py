@@ -1,4 +1,5 @@
 """MGNet (AAAI 2024) outlier filtering of SIFT + nearest-neighbour matches for HLoc and COLMAP."""
+import importlib
 import logging
 
 __version__ = "0.1.0"
@@ -13,6 +14,13 @@ if not logger.handlers:
     logger.setLevel(logging.INFO)
     logger.propagate = False
 
-from .model import MGNet  # noqa: E402
-from .checkpoint import load_model, save_checkpoint  # noqa: E402
-from .filter import filter_matches  # noqa: E402
+# Imported on first use, so that `import mgnet_hloc.hloc_plugin` (run at interpreter start
+# by the .start entry point) imports no torch.
+_PUBLIC = {"MGNet": "model", "load_model": "checkpoint", "save_checkpoint": "checkpoint", "filter_matches": "filter"}
+__all__ = ["logger", *_PUBLIC]
+
+
+def __getattr__(name: str):
+    if name in _PUBLIC:
+        return getattr(importlib.import_module(f".{_PUBLIC[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

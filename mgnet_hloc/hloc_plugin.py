@@ -8,8 +8,12 @@ imported (HLoc's `dynamic_load(matchers, "mgnet")`) does the finder import this 
 ask `find_spec`, which loads mgnet_hloc/hloc_matcher.py under HLoc's name. The finder comes
 after HLoc's own path search, so a `hloc/matchers/mgnet.py` inside HLoc would win.
 
-This module imports only the standard library: setup.py reads PTH_NAME and PTH_LINE from
-it at build time without importing the package.
+Python 3.15 (PEP 829) reads `<name>.start` files of entry points beside `<name>.pth` and
+then skips the .pth's import lines; later versions ignore import lines altogether. So the
+package also installs START_NAME, whose entry point `register` registers the same finder.
+Both files lie in mgnet_hloc/startup/ and the build puts them at the wheel's root
+(pyproject.toml, force-include); tests/test_hloc_plugin.py checks they equal PTH_LINE and
+START_LINE. This module and the package's __init__ import only the standard library.
 """
 from __future__ import annotations
 
@@ -33,9 +37,14 @@ PTH_LINE = (
 )
 
 
+START_NAME = "mgnet_hloc-hloc.start"
+START_LINE = "mgnet_hloc.hloc_plugin:register\n"
+
+
 def register() -> None:
-    """Register the finder by hand, where site-packages' .pth files are not read (python -S,
-    some embedded interpreters); the same code as the .pth, so registering twice is harmless."""
+    """Register the finder: the .start entry point, or by hand where site-packages' startup
+    files are not read (python -S, some embedded interpreters); the same code as the .pth,
+    so registering twice is harmless."""
     exec(PTH_LINE)
 
 

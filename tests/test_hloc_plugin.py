@@ -261,64 +261,64 @@ def test_installed_pth_is_current_and_active(tmp_path):
     assert stderr == ""
 
 
-def _setuptools_can_build():
-    try:
-        import setuptools
-    except ImportError:
-        return "setuptools is not installed"
-    version = tuple(int(x) for x in setuptools.__version__.split(".")[:2])
-    if version < (64, 0):
-        return f"setuptools {setuptools.__version__} < 64 has no editable wheels"
-    if version < (70, 1) and importlib.util.find_spec("wheel") is None:
-        return f"setuptools {setuptools.__version__} needs the 'wheel' package to build wheels"
-    return None
+def test_startup_files_are_current():
+    """The files the build puts at the wheel root hold exactly PTH_LINE and START_LINE."""
+    startup = ROOT / "mgnet_hloc" / "startup"
+    assert (startup / hloc_plugin.PTH_NAME).read_text(encoding="utf-8") == hloc_plugin.PTH_LINE
+    assert (startup / hloc_plugin.START_NAME).read_text(encoding="utf-8") == hloc_plugin.START_LINE
+
+
+def test_start_entry_point_registers_the_finder(tmp_path):
+    """The .start entry point (PEP 829) resolved and called as site.py does it."""
+    out, _ = _run(
+        f"""
+        import json, pkgutil, sys
+        pkgutil.resolve_name({hloc_plugin.START_LINE.strip()!r})()
+        no_torch = "torch" not in sys.modules
+        import hloc.matchers.mgnet as m
+        print(json.dumps([no_torch, m.__name__, sum(type(f).__name__ == "MGNetHlocFinder" for f in sys.meta_path)]))
+        """,
+        tmp_path, pth=False,
+    )
+    assert out == [True, "hloc.matchers.mgnet", 1]
 
 
 def _project_copy(tmp_path):
     """The files a build reads, copied so that the build leaves the checkout untouched."""
     src = tmp_path / "src"
     src.mkdir()
-    for name in ("pyproject.toml", "setup.py", "README.md"):
+    for name in ("pyproject.toml", "README.md"):
         shutil.copy(ROOT / name, src)
     for name in ("mgnet_hloc", "pipelines"):
         shutil.copytree(ROOT / name, src / name, ignore=shutil.ignore_patterns("__pycache__"))
     return src
 
 
-def test_build_py_puts_the_pth_at_the_wheel_root(tmp_path):
-    """setup.py's build_py writes PTH_LINE at the root of build_lib (the wheel's root)."""
-    if importlib.util.find_spec("setuptools") is None:
-        pytest.skip("setuptools is not installed")
-    src = _project_copy(tmp_path)
-    result = subprocess.run(
-        [sys.executable, "setup.py", "-q", "build_py", "--build-lib", str(tmp_path / "lib")],
-        cwd=src, capture_output=True, text=True, timeout=120,
-    )
-    assert result.returncode == 0, result.stderr[-3000:]
-    lib = tmp_path / "lib"
-    assert (lib / hloc_plugin.PTH_NAME).read_text(encoding="utf-8") == hloc_plugin.PTH_LINE
-    assert (lib / "mgnet_hloc" / "hloc_matcher.py").is_file()
-
-
 @pytest.mark.parametrize("hook", ["build_wheel", "build_editable"])
-def test_wheels_ship_the_pth(tmp_path, hook):
+def test_wheels_ship_the_startup_files(tmp_path, hook):
     """Both the wheel (pip install .) and the editable wheel (pip install -e .) carry the
-    .pth at their root, listed with its hash in RECORD."""
-    reason = _setuptools_can_build()
-    if reason:
-        pytest.skip(reason)
+    .pth and the .start at their root, listed with their hashes in RECORD; the wheel also
+    the weights."""
+    missing = [m for m in ("hatchling", "editables") if importlib.util.find_spec(m) is None]
+    if missing:
+        pytest.skip(f"{', '.join(missing)} (the build backend's) not installed here; .ci/run installs both ways")
     src = _project_copy(tmp_path)
     out_dir = tmp_path / "dist"
     result = subprocess.run(
-        [sys.executable, "-c", f"import setuptools.build_meta as b; print(b.{hook}({str(out_dir)!r}))"],
+        [sys.executable, "-c", f"import hatchling.build as b; print(b.{hook}({str(out_dir)!r}))"],
         cwd=src, capture_output=True, text=True, timeout=300,
     )
     assert result.returncode == 0, result.stderr[-3000:]
     wheel = out_dir / result.stdout.strip().splitlines()[-1]
     with zipfile.ZipFile(wheel) as zf:
-        data = zf.read(hloc_plugin.PTH_NAME)
-        record = next(n for n in zf.namelist() if n.endswith(".dist-info/RECORD"))
+        names = zf.namelist()
+        record = next(n for n in names if n.endswith(".dist-info/RECORD"))
         rows = [line.split(",") for line in zf.read(record).decode().splitlines()]
-    assert data.decode("utf-8") == hloc_plugin.PTH_LINE
-    digest = base64.urlsafe_b64encode(hashlib.sha256(data).digest()).rstrip(b"=").decode()
-    assert [hloc_plugin.PTH_NAME, f"sha256={digest}", str(len(data))] in rows
+        for name, line in ((hloc_plugin.PTH_NAME, hloc_plugin.PTH_LINE), (hloc_plugin.START_NAME, hloc_plugin.START_LINE)):
+            data = zf.read(name)
+            assert data.decode("utf-8") == line
+            digest = base64.urlsafe_b64encode(hashlib.sha256(data).digest()).rstrip(b"=").decode()
+            assert [name, f"sha256={digest}", str(len(data))] in rows
+    if hook == "build_wheel":
+        assert "mgnet_hloc/weights/mgnet_default.pt" in names
+        assert not any(n.startswith("mgnet_hloc/startup/") for n in names)
