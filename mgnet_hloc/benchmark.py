@@ -110,7 +110,7 @@ def yardstick(device: torch.device, repeats: int) -> None:
     n = 1710  # 2 n^3 = 10.0 GFLOP
     for dtype in (torch.float32, reduced_dtype(device)):
         a, b = (torch.randn(n, n, device=device, dtype=dtype) for _ in range(2))
-        ms = timed(lambda: a @ b, device, repeats)
+        ms = timed(lambda a=a, b=b: a @ b, device, repeats)
         print(f"  {n}^2 matrix product ({2 * n**3 / 1e9:.1f} GFLOP) {str(dtype)[6:]:>8}: {ms:8.1f} ms = "
               f"{2 * n**3 / ms / 1e6:7.0f} GFLOP/s")
 
@@ -125,7 +125,7 @@ def speed(model, device: torch.device, sizes, repeats: int) -> None:
     for n in sizes:
         for name, b, dtype in cases:
             corrs = list(make_inputs(n, b).to(device).unbind(0))
-            ms = timed(lambda: mgnet_outputs(model, corrs, dtype), device,
+            ms = timed(lambda corrs=corrs, dtype=dtype: mgnet_outputs(model, corrs, dtype), device,
                        repeats if b == 1 or device.type == "cuda" else 1) / b
             print(f"  {n:>5} {name:>9} {b:>3} | {ms:>8.1f} {1000 / ms:>8.1f}")
 

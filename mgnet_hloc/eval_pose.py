@@ -416,9 +416,10 @@ def evaluate_set(name: str, pairs: list[PosedPair], image_dir: Path, output: Pat
             matches, keep = result["mgnet_matches"]
             k0, k1 = cache[pair.name0]["keypoints"], cache[pair.name1]["keypoints"]
             correct = result["mgnet_scores"]["correct"]
-            title = (f"{name}: {pair.name0} - {pair.name1} ({min(len(matches), PLOT_LINES)} lines shown)\nMGNet keeps {keep.sum()} of "
-                     f"{len(matches)} mutual NN ({(keep & correct).sum()} correct: green, {(keep & ~correct).sum()} "
-                     f"wrong: red),\nrejects {(~keep & correct).sum()} correct (yellow), {(~keep & ~correct).sum()} wrong (blue)")
+            title = (f"{name}: {pair.name0} - {pair.name1} ({min(len(matches), PLOT_LINES)} lines shown)\n"
+                     f"MGNet keeps {keep.sum()} of {len(matches)} mutual NN ({(keep & correct).sum()} correct: green, "
+                     f"{(keep & ~correct).sum()} wrong: red),\n"
+                     f"rejects {(~keep & correct).sum()} correct (yellow), {(~keep & ~correct).sum()} wrong (blue)")
             stem = f"{pair.name0}-{pair.name1}".replace("/", "-")
             plot_matches(output / "plots" / f"{name}-{stem}.png", extract_features.read_image(image_dir / pair.name0),
                          extract_features.read_image(image_dir / pair.name1), k0, k1, matches, keep, correct, title)

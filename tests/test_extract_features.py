@@ -1,7 +1,6 @@
 """SIFT extraction into features.h5: conventions, resizing, skipping, unreadable images."""
 import subprocess
 import sys
-from pathlib import Path
 
 import cv2
 import h5py

@@ -226,7 +226,8 @@ def test_hloc_own_matcher_module_wins(tmp_path):
     fake = tmp_path / "hloc_copy"
     shutil.copytree(FAKE_HLOC, fake)
     (fake / "hloc" / "matchers" / "mgnet.py").write_text("OWN = True\n")
-    code = f"import sys; sys.path.insert(0, {str(fake)!r}); import json, hloc.matchers.mgnet as m; print(json.dumps(hasattr(m, 'OWN')))"
+    code = (f"import sys; sys.path.insert(0, {str(fake)!r}); import json, hloc.matchers.mgnet as m; "
+            "print(json.dumps(hasattr(m, 'OWN')))")
     out, _ = _run(code, tmp_path, hloc=False)
     assert out is True
 

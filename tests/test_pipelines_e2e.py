@@ -4,7 +4,6 @@ localization, report). Kept small: few images, at most 512 / 1024 keypoints."""
 import json
 import os
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pycolmap

@@ -22,7 +22,6 @@ import os
 from pathlib import Path
 from typing import Optional
 
-import shutil
 import time
 
 import h5py

@@ -1,9 +1,9 @@
 """Pseudo ground truth for a folder of unposed photos of one scene: a pycolmap reconstruction.
 
 SIFT with the options of an mgnet_hloc extraction conf (pycolmap's detector, as in
-mgnet_hloc.extract_features; one camera per image size and EXIF), exhaustive or sequential matching with COLMAP's geometric
-verification, incremental mapping; the largest model is kept. A model that registers too
-few images or points, or whose mean reprojection error is too large, is refused: the poses
+mgnet_hloc.extract_features; one camera per image size and EXIF), exhaustive or sequential
+matching with COLMAP's geometric verification, incremental mapping; the largest model is
+kept. A model that registers too few images or points, or whose mean reprojection error is too large, is refused: the poses
 of a weak model would label correspondences wrongly.
 
   python -m mgnet_hloc.data.reconstruct --images photos/ --output recon/

@@ -3,4 +3,4 @@
 
 def get_matcher(name):
     """HLoc's legacy lookup: the attribute `Model` of `hloc.matchers.<name>`."""
-    return getattr(__import__(f"{__name__}.{name}", fromlist=[""]), "Model")
+    return __import__(f"{__name__}.{name}", fromlist=[""]).Model
