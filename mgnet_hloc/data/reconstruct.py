@@ -3,8 +3,8 @@
 SIFT with the options of an mgnet_hloc extraction conf (pycolmap's detector, as in
 mgnet_hloc.extract_features; one camera per image size and EXIF), exhaustive or sequential
 matching with COLMAP's geometric verification, incremental mapping; the largest model is
-kept. A model that registers too few images or points, or whose mean reprojection error is too large, is refused: the poses
-of a weak model would label correspondences wrongly.
+kept. A model that registers too few images or points, or whose mean reprojection error is
+too large, is refused: the poses of a weak model would label correspondences wrongly.
 
   python -m mgnet_hloc.data.reconstruct --images photos/ --output recon/
   python -m mgnet_hloc.data.build --photos photos/ --output train.h5   # the same, then pairs
