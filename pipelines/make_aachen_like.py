@@ -17,7 +17,6 @@ directly; `write_layout` takes any images with cameras and poses.
 from __future__ import annotations
 
 import argparse
-import os
 from dataclasses import dataclass
 from pathlib import Path
 

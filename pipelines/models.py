@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import mmap
-import os
 import struct
 from pathlib import Path
 

@@ -199,8 +199,8 @@ def sample_pair(
     normalized as mgnet_hloc.data.with_guessed_intrinsics does) and "outlier_kind" (N,) int8:
     -1 for true matches, else the index in OUTLIER_KINDS of the kind of wrong match, which
     the label may still call an inlier when it falls on its epipolar line). t is unit-norm.
-    The labelled inlier ratio is drawn from conf["inlier_ratio"] (it ends higher only when the accidental inliers among the wrong
-    matches already exceed the draw)."""
+    The labelled inlier ratio is drawn from conf["inlier_ratio"] (it ends higher only when
+    the accidental inliers among the wrong matches already exceed the draw)."""
     conf = {**confs["default"], **(conf or {})}
     N = int(num_correspondences)
     if N < 1:
