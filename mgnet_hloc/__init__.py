@@ -1,4 +1,5 @@
 """MGNet (AAAI 2024) outlier filtering of SIFT + nearest-neighbour matches for HLoc and COLMAP."""
+
 import importlib
 import logging
 
@@ -7,9 +8,7 @@ __version__ = "0.1.0"
 logger = logging.getLogger("mgnet_hloc")
 if not logger.handlers:
     _handler = logging.StreamHandler()
-    _handler.setFormatter(
-        logging.Formatter("[%(asctime)s %(name)s %(levelname)s] %(message)s", "%Y/%m/%d %H:%M:%S")
-    )
+    _handler.setFormatter(logging.Formatter("[%(asctime)s %(name)s %(levelname)s] %(message)s", "%Y/%m/%d %H:%M:%S"))
     logger.addHandler(_handler)
     logger.setLevel(logging.INFO)
     logger.propagate = False

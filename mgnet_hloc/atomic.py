@@ -35,4 +35,3 @@ def atomic_write_text(path: Path, text: str) -> None:
     """Write a text file atomically (`atomic_path`)."""
     with atomic_path(path) as tmp:
         tmp.write_text(text)
-

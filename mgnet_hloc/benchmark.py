@@ -18,6 +18,7 @@ neighbours, batch norms as modules, the N x N global adjacency built) with peak 
 their largest output difference; each CPU measurement runs in a fresh process so that its
 peak resident memory is its own; on CUDA, peak memory is torch.cuda.max_memory_allocated.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -72,8 +73,10 @@ def measure(n: int, implementation: str, device: str, repeats: int) -> dict:
     else:  # ru_maxrss is in KiB on Linux: growth of the peak over model + inputs
         peak_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss_before) / 1024
     return {
-        "ms": statistics.median(times), "peak_mb": peak_mb,
-        "logits": out["logits"][-1].cpu().tolist(), "scores": out["scores"].cpu().tolist(),
+        "ms": statistics.median(times),
+        "peak_mb": peak_mb,
+        "logits": out["logits"][-1].cpu().tolist(),
+        "scores": out["scores"].cpu().tolist(),
     }
 
 
@@ -81,8 +84,6 @@ def measure_in_subprocess(n: int, implementation: str, device: str, repeats: int
     cmd = [sys.executable, "-m", "mgnet_hloc.benchmark", "--worker", str(n), implementation, device, str(repeats)]
     result = subprocess.run(cmd, capture_output=True, text=True, check=True)
     return json.loads(result.stdout.splitlines()[-1])
-
-
 
 
 def reduced_dtype(device: torch.device) -> torch.dtype:
@@ -111,8 +112,10 @@ def yardstick(device: torch.device, repeats: int) -> None:
     for dtype in (torch.float32, reduced_dtype(device)):
         a, b = (torch.randn(n, n, device=device, dtype=dtype) for _ in range(2))
         ms = timed(lambda a=a, b=b: a @ b, device, repeats)
-        print(f"  {n}^2 matrix product ({2 * n**3 / 1e9:.1f} GFLOP) {str(dtype)[6:]:>8}: {ms:8.1f} ms = "
-              f"{2 * n**3 / ms / 1e6:7.0f} GFLOP/s")
+        print(
+            f"  {n}^2 matrix product ({2 * n**3 / 1e9:.1f} GFLOP) {str(dtype)[6:]:>8}: {ms:8.1f} ms = "
+            f"{2 * n**3 / ms / 1e6:7.0f} GFLOP/s"
+        )
 
 
 def speed(model, device: torch.device, sizes, repeats: int) -> None:
@@ -125,8 +128,14 @@ def speed(model, device: torch.device, sizes, repeats: int) -> None:
     for n in sizes:
         for name, b, dtype in cases:
             corrs = list(make_inputs(n, b).to(device).unbind(0))
-            ms = timed(lambda corrs=corrs, dtype=dtype: mgnet_outputs(model, corrs, dtype), device,
-                       repeats if b == 1 or device.type == "cuda" else 1) / b
+            ms = (
+                timed(
+                    lambda corrs=corrs, dtype=dtype: mgnet_outputs(model, corrs, dtype),
+                    device,
+                    repeats if b == 1 or device.type == "cuda" else 1,
+                )
+                / b
+            )
             print(f"  {n:>5} {name:>9} {b:>3} | {ms:>8.1f} {1000 / ms:>8.1f}")
 
 
@@ -145,8 +154,9 @@ def fountain(device: torch.device, scene: Path, outputs: Path) -> None:
         extract_features.main(extract_features.confs["sift-4096"], scene / "images", feature_path=features)
     names = sorted(p.name for p in (scene / "images").glob("*.jpg"))
     pairs_path = outputs / "pairs-fountain.txt"
-    pairs_path.write_text("".join(f"{a} {names[j]}\n" for i, a in enumerate(names)
-                                  for j in range(i + 1, min(i + 4, len(names)))))
+    pairs_path.write_text(
+        "".join(f"{a} {names[j]}\n" for i, a in enumerate(names) for j in range(i + 1, min(i + 4, len(names))))
+    )
     pairs = parse_pairs(pairs_path)
     dataset = match_features.FeaturePairsDataset(pairs, features, features)
     matcher = MGNetMatcher({"device": str(device)})
@@ -154,8 +164,11 @@ def fountain(device: torch.device, scene: Path, outputs: Path) -> None:
     corrs = [c for _, _, c in prepared]
     reference = [o["scores"] > 0.5 for c in corrs for o in mgnet_outputs(matcher.model, [c])]
     total = sum(len(c) for c in corrs)
-    for what, dtype, b in (("reduced precision", reduced_dtype(device), 1), ("fp32, B = 8", None, 8),
-                           ("reduced precision, B = 8", reduced_dtype(device), 8)):
+    for what, dtype, b in (
+        ("reduced precision", reduced_dtype(device), 1),
+        ("fp32, B = 8", None, 8),
+        ("reduced precision, B = 8", reduced_dtype(device), 8),
+    ):
         order = sorted(range(len(corrs)), key=lambda i: len(corrs[i]))
         same = 0
         for start in range(0, len(order), b):
@@ -169,8 +182,9 @@ def fountain(device: torch.device, scene: Path, outputs: Path) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for name in ("NN-mutual", "mgnet", "NN-mutual", "mgnet"):  # the second run counts (warm caches)
             start = time.perf_counter()
-            match_features.main(match_features.confs[name], pairs_path, features,
-                                matches=Path(tmp, f"{name}.h5"), overwrite=True)
+            match_features.main(
+                match_features.confs[name], pairs_path, features, matches=Path(tmp, f"{name}.h5"), overwrite=True
+            )
             rates[name] = 1000 * (time.perf_counter() - start) / len(pairs)
     logger.setLevel(level)
     for name, ms in rates.items():
@@ -178,13 +192,20 @@ def fountain(device: torch.device, scene: Path, outputs: Path) -> None:
     print(f"  mgnet / NN-mutual: {rates['mgnet'] / rates['NN-mutual']:.2f}x")
 
 
-def main(device: str = "cpu", sizes=(1000, 2048, 4096), repeats: int = 5, outputs: Path = Path("outputs/benchmark"),
-         scene: Path | None = None):
+def main(
+    device: str = "cpu",
+    sizes=(1000, 2048, 4096),
+    repeats: int = 5,
+    outputs: Path = Path("outputs/benchmark"),
+    scene: Path | None = None,
+):
     from .checkpoint import load_model
 
     dev = torch.device(device)
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} CPU threads, device {device}"
-          + (f" ({torch.cuda.get_device_name(dev)})" if dev.type == "cuda" else ""))
+    print(
+        f"torch {torch.__version__}, {torch.get_num_threads()} CPU threads, device {device}"
+        + (f" ({torch.cuda.get_device_name(dev)})" if dev.type == "cuda" else "")
+    )
     print("Yardstick:")
     yardstick(dev, repeats)
     print("MGNet, default weights, random correspondences:")
@@ -198,10 +219,14 @@ def main(device: str = "cpu", sizes=(1000, 2048, 4096), repeats: int = 5, output
 def compare_plain(sizes=(1000, 2048, 4096), repeats: int = 5, devices=None) -> list[dict]:
     """The fast and the plain implementation side by side (B = 1, fp32)."""
     devices = devices or (["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"])
-    print(f"MGNet inference, B = 1, torch {torch.__version__}, {torch.get_num_threads()} CPU threads"
-          + (f", {torch.cuda.get_device_name()}" if "cuda" in devices else ""))
-    header = (f"{'device':6} {'N':>5} | {'fast ms':>8} {'plain ms':>9} {'speed-up':>8} | "
-              f"{'fast MiB':>8} {'plain MiB':>9} | {'max |d logit|':>13} {'max |d score|':>13}")
+    print(
+        f"MGNet inference, B = 1, torch {torch.__version__}, {torch.get_num_threads()} CPU threads"
+        + (f", {torch.cuda.get_device_name()}" if "cuda" in devices else "")
+    )
+    header = (
+        f"{'device':6} {'N':>5} | {'fast ms':>8} {'plain ms':>9} {'speed-up':>8} | "
+        f"{'fast MiB':>8} {'plain MiB':>9} | {'max |d logit|':>13} {'max |d score|':>13}"
+    )
     print(header)
     print("-" * len(header))
     rows = []
@@ -211,12 +236,21 @@ def compare_plain(sizes=(1000, 2048, 4096), repeats: int = 5, devices=None) -> l
             fast, plain = (run(n, impl, device, repeats) for impl in IMPLEMENTATIONS)
             d_logit = (torch.tensor(fast["logits"]) - torch.tensor(plain["logits"])).abs().max().item()
             d_score = (torch.tensor(fast["scores"]) - torch.tensor(plain["scores"])).abs().max().item()
-            row = {"device": device, "N": n, "fast_ms": fast["ms"], "plain_ms": plain["ms"],
-                   "fast_peak_mb": fast["peak_mb"], "plain_peak_mb": plain["peak_mb"],
-                   "max_logit_diff": d_logit, "max_score_diff": d_score}
+            row = {
+                "device": device,
+                "N": n,
+                "fast_ms": fast["ms"],
+                "plain_ms": plain["ms"],
+                "fast_peak_mb": fast["peak_mb"],
+                "plain_peak_mb": plain["peak_mb"],
+                "max_logit_diff": d_logit,
+                "max_score_diff": d_score,
+            }
             rows.append(row)
-            print(f"{device:6} {n:>5} | {fast['ms']:>8.1f} {plain['ms']:>9.1f} {plain['ms'] / fast['ms']:>7.2f}x | "
-                  f"{fast['peak_mb']:>8.0f} {plain['peak_mb']:>9.0f} | {d_logit:>13.2e} {d_score:>13.2e}")
+            print(
+                f"{device:6} {n:>5} | {fast['ms']:>8.1f} {plain['ms']:>9.1f} {plain['ms'] / fast['ms']:>7.2f}x | "
+                f"{fast['peak_mb']:>8.0f} {plain['peak_mb']:>9.0f} | {d_logit:>13.2e} {d_score:>13.2e}"
+            )
     return rows
 
 
@@ -231,7 +265,9 @@ if __name__ == "__main__":
     parser.add_argument("--sizes", type=int, nargs="+", default=[1000, 2048, 4096])
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--outputs", type=Path, default=Path("outputs/benchmark"))
-    parser.add_argument("--scene", type=Path, help="the Strecha fountain-P11 folder (images/): agreement and end to end")
+    parser.add_argument(
+        "--scene", type=Path, help="the Strecha fountain-P11 folder (images/): agreement and end to end"
+    )
     parser.add_argument("--compare_plain", action="store_true")
     args = parser.parse_args()
     if args.compare_plain:

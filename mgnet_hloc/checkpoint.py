@@ -3,6 +3,7 @@
 Checkpoints are read with torch.load(..., weights_only=True), so an untrusted file cannot
 execute code; anything wrong with a file is reported with its path.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -59,9 +60,7 @@ def read_checkpoint(path: Path) -> dict:
         ) from e
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         found = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
-        raise CheckpointError(
-            f"{path} is not an mgnet-hloc checkpoint (expected format {FORMAT!r}, found {found!r})."
-        )
+        raise CheckpointError(f"{path} is not an mgnet-hloc checkpoint (expected format {FORMAT!r}, found {found!r}).")
     for key in ("conf", "state_dict"):
         if not isinstance(ckpt.get(key), dict):
             raise CheckpointError(f"MGNet checkpoint {path} has no {key!r} dictionary.")

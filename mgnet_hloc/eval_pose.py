@@ -21,6 +21,7 @@ matches kept and rejected for a few pairs.
 SuperGlue's rot0/rot1 (EXIF rotations) are read and not applied: SIFT is rotation
 invariant and K0, K1, T_0to1 describe the images as stored.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -107,8 +108,9 @@ def pairs_from_strecha(scene_dir: Path, max_rotation_deg: float) -> list[PosedPa
     return pairs
 
 
-def pairs_from_colmap(model_dir: Path, image_dir: Path, max_rotation_deg: float,
-                      exclude: Sequence[str] = ()) -> list[PosedPair]:
+def pairs_from_colmap(
+    model_dir: Path, image_dir: Path, max_rotation_deg: float, exclude: Sequence[str] = ()
+) -> list[PosedPair]:
     """Pairs (i < j) of a COLMAP model's registered images within the rotation limit (and
     sharing 3D points where the model has them), normalized through each camera's model."""
     views, covisible = load_colmap_scene(model_dir, image_dir)
@@ -118,8 +120,9 @@ def pairs_from_colmap(model_dir: Path, image_dir: Path, max_rotation_deg: float,
     pairs = []
     for i, j in select_pairs(views, max_rotation_deg, covisible, 1 if covisible else 0):
         v0, v1 = views[i], views[j]
-        pairs.append(PosedPair(v0.name, v1.name, v0.K, v1.K, *relative_pose(v0.R, v0.t, v1.R, v1.t),
-                               v0.normalize, v1.normalize))
+        pairs.append(
+            PosedPair(v0.name, v1.name, v0.K, v1.K, *relative_pose(v0.R, v0.t, v1.R, v1.t), v0.normalize, v1.normalize)
+        )
     return pairs
 
 
@@ -150,16 +153,24 @@ def pairs_from_gt_file(path: Path) -> list[PosedPair]:
         except ValueError:
             raise ValueError(f"{path}:{lineno}: non-numeric value in {line!r}") from None
         T = values[20:36].reshape(4, 4)
-        pairs.append(PosedPair(fields[0], fields[1], values[2:11].reshape(3, 3), values[11:20].reshape(3, 3),
-                               T[:3, :3], T[:3, 3]))
+        pairs.append(
+            PosedPair(
+                fields[0], fields[1], values[2:11].reshape(3, 3), values[11:20].reshape(3, 3), T[:3, :3], T[:3, 3]
+            )
+        )
     if not pairs:
         raise ValueError(f"Pairs file {path} holds no pair.")
     return pairs
 
 
 def _nn(desc0, desc1, model_conf: dict) -> np.ndarray:
-    return match_nearest_neighbor(desc0, desc1, model_conf.get("ratio_threshold"),
-                                  model_conf.get("do_mutual_check", True), model_conf.get("distance_threshold"))
+    return match_nearest_neighbor(
+        desc0,
+        desc1,
+        model_conf.get("ratio_threshold"),
+        model_conf.get("do_mutual_check", True),
+        model_conf.get("distance_threshold"),
+    )
 
 
 def undistorted_pixels(kpts: np.ndarray, K: np.ndarray, normalize) -> np.ndarray:
@@ -171,8 +182,9 @@ def undistorted_pixels(kpts: np.ndarray, K: np.ndarray, normalize) -> np.ndarray
     return x @ K[:2, :2].T + K[:2, 2]
 
 
-def evaluate_pair(pair: PosedPair, feats0: dict, feats1: dict, methods: Sequence[str],
-                  model: Optional[torch.nn.Module], conf: dict) -> dict:
+def evaluate_pair(
+    pair: PosedPair, feats0: dict, feats1: dict, methods: Sequence[str], model: Optional[torch.nn.Module], conf: dict
+) -> dict:
     """Per method: pose errors, kept / correct counts, time; plus the GT-inlier count."""
     K0, K1 = np.asarray(pair.K0, np.float64), np.asarray(pair.K1, np.float64)
     raw0 = np.asarray(feats0["keypoints"], np.float64)
@@ -184,8 +196,10 @@ def evaluate_pair(pair: PosedPair, feats0: dict, feats1: dict, methods: Sequence
     ransac_threshold = conf["ransac_threshold_px"] / np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]])
 
     def is_inlier(matches):
-        return pixel_epipolar_distance(kpts0[matches[:, 0]], kpts1[matches[:, 1]], K0, K1, pair.R, pair.t) \
+        return (
+            pixel_epipolar_distance(kpts0[matches[:, 0]], kpts1[matches[:, 1]], K0, K1, pair.R, pair.t)
             < conf["inlier_threshold_px"]
+        )
 
     all_nn = _nn(desc0, desc1, {"do_mutual_check": False}).numpy()
     result = {"pair": f"{pair.name0} {pair.name1}", "gt_inliers": int(is_inlier(all_nn).sum()), "methods": {}}
@@ -209,9 +223,13 @@ def evaluate_pair(pair: PosedPair, feats0: dict, feats1: dict, methods: Sequence
                 else:
                     raise ValueError(f"mgnet_intrinsics must be 'true' or 'guessed', got {conf['mgnet_intrinsics']!r}")
                 device = next(model.parameters()).device
-                inputs = mgnet_input(model.conf, *(torch.from_numpy(k).to(device) for k in net_kpts),
-                                     matches.to(device), *(torch.from_numpy(K) for K in net_K),
-                                     {k: v.to(device) for k, v in side.items()})
+                inputs = mgnet_input(
+                    model.conf,
+                    *(torch.from_numpy(k).to(device) for k in net_kpts),
+                    matches.to(device),
+                    *(torch.from_numpy(K) for K in net_K),
+                    {k: v.to(device) for k, v in side.items()},
+                )
                 out = mgnet_outputs(model, [inputs])[0]
                 threshold = conf["mgnet_threshold"]
                 if threshold is None:
@@ -226,7 +244,9 @@ def evaluate_pair(pair: PosedPair, feats0: dict, feats1: dict, methods: Sequence
                     "verification": out["verification"].float().cpu().numpy(),
                     "probability": out["probabilities"].float().cpu().numpy(),
                     "correct": is_inlier(matches) if len(matches) else np.zeros(0, bool),
-                    "matches": matches, "kpts0": kpts0, "kpts1": kpts1,
+                    "matches": matches,
+                    "kpts0": kpts0,
+                    "kpts1": kpts1,
                 }
                 start = time.perf_counter()
             matches, keep, E_net, extra_time = mgnet_putative
@@ -235,8 +255,11 @@ def evaluate_pair(pair: PosedPair, feats0: dict, feats1: dict, methods: Sequence
         x1 = normalize_keypoints(kpts1[kept[:, 1]], K1)
         if method == "MGNet":
             # MGNet's E relates its own input coordinates: bring it to the true cameras.
-            E_cam = E_net if conf["mgnet_intrinsics"] == "true" else \
-                K1.T @ np.linalg.inv(net_K[1]).T @ E_net @ np.linalg.inv(net_K[0]) @ K0
+            E_cam = (
+                E_net
+                if conf["mgnet_intrinsics"] == "true"
+                else K1.T @ np.linalg.inv(net_K[1]).T @ E_net @ np.linalg.inv(net_K[0]) @ K0
+            )
             pose = recover_pose(E_cam, x0, x1)
             poses = [pose]
         else:
@@ -245,18 +268,25 @@ def evaluate_pair(pair: PosedPair, feats0: dict, feats1: dict, methods: Sequence
                 estimate = estimate_pose_ransac(x0, x1, ransac_threshold, conf["ransac_confidence"])
                 poses.append(None if estimate is None else estimate[:2])
         elapsed = time.perf_counter() - start + extra_time
-        errors = [(float("inf"), float("inf")) if pose is None else relative_pose_error(pose[0], pose[1], pair.R, pair.t)
-                  for pose in poses]
+        errors = [
+            (float("inf"), float("inf")) if pose is None else relative_pose_error(pose[0], pose[1], pair.R, pair.t)
+            for pose in poses
+        ]
         correct = is_inlier(kept) if len(kept) else np.zeros(0, bool)
         result["methods"][method] = {
-            "error_R": errors[0][0], "error_t": errors[0][1], "errors": [max(e) for e in errors],
-            "kept": int(len(kept)), "correct": int(correct.sum()), "time": elapsed,
+            "error_R": errors[0][0],
+            "error_t": errors[0][1],
+            "errors": [max(e) for e in errors],
+            "kept": int(len(kept)),
+            "correct": int(correct.sum()),
+            "time": elapsed,
         }
     return result
 
 
-def sweep_keep_rules(results: list[dict], pairs: list[PosedPair], conf: dict,
-                     thresholds: Sequence[float] = SWEEP_THRESHOLDS) -> dict:
+def sweep_keep_rules(
+    results: list[dict], pairs: list[PosedPair], conf: dict, thresholds: Sequence[float] = SWEEP_THRESHOLDS
+) -> dict:
     """For each keep score and threshold: precision and recall of the kept matches (over
     the GT inliers among all nearest neighbours, as in the table) and AUC@5/10/20 of the
     pose from RANSAC on them."""
@@ -268,8 +298,11 @@ def sweep_keep_rules(results: list[dict], pairs: list[PosedPair], conf: dict,
             errors, tp, kept_total = [], 0, 0
             for result, pair in zip(results, pairs):
                 s = result["mgnet_scores"]
-                score = {"verification": s["verification"], "probability": s["probability"],
-                         "combined": np.sqrt(s["verification"] * s["probability"])}[rule]
+                score = {
+                    "verification": s["verification"],
+                    "probability": s["probability"],
+                    "combined": np.sqrt(s["verification"] * s["probability"]),
+                }[rule]
                 keep = score > threshold
                 kept = s["matches"][keep]
                 tp += int((keep & s["correct"]).sum())
@@ -279,11 +312,21 @@ def sweep_keep_rules(results: list[dict], pairs: list[PosedPair], conf: dict,
                 x1 = normalize_keypoints(s["kpts1"][kept[:, 1]], K1)
                 focal = np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]])
                 for _ in range(conf["ransac_runs"]):
-                    estimate = estimate_pose_ransac(x0, x1, conf["ransac_threshold_px"] / focal, conf["ransac_confidence"])
-                    errors.append(np.inf if estimate is None else max(relative_pose_error(*estimate[:2], pair.R, pair.t)))
+                    estimate = estimate_pose_ransac(
+                        x0, x1, conf["ransac_threshold_px"] / focal, conf["ransac_confidence"]
+                    )
+                    errors.append(
+                        np.inf if estimate is None else max(relative_pose_error(*estimate[:2], pair.R, pair.t))
+                    )
             gt = sum(r["gt_inliers"] for r in results)
-            rows.append({"threshold": threshold, "precision": tp / max(kept_total, 1), "recall": tp / max(gt, 1),
-                         **{f"AUC{t}": a for t, a in zip(THRESHOLDS, pose_auc(errors, THRESHOLDS))}})
+            rows.append(
+                {
+                    "threshold": threshold,
+                    "precision": tp / max(kept_total, 1),
+                    "recall": tp / max(gt, 1),
+                    **{f"AUC{t}": a for t, a in zip(THRESHOLDS, pose_auc(errors, THRESHOLDS))},
+                }
+            )
         sweep[rule] = rows
     return sweep
 
@@ -300,12 +343,28 @@ def plot_sweep(path: Path, sweeps: dict[str, dict]) -> None:
     for k, (name, sweep) in enumerate(sweeps.items()):
         for rule, style in zip(KEEP_SCORES, ("-", "--", ":")):
             rows = sweep[rule]
-            ax0.plot([r["recall"] for r in rows], [r["precision"] for r in rows], style, marker=".",
-                     color=f"C{k}", label=f"{name} {rule}")
-            ax1.plot([r["threshold"] for r in rows], [r["AUC5"] for r in rows], style, marker=".",
-                     color=f"C{k}", label=f"{name} {rule}")
-    ax0.set_xlabel("recall of GT inliers"); ax0.set_ylabel("precision of kept matches"); ax0.grid(alpha=0.3)
-    ax1.set_xlabel("keep threshold"); ax1.set_ylabel("AUC@5 (RANSAC on kept matches)"); ax1.grid(alpha=0.3)
+            ax0.plot(
+                [r["recall"] for r in rows],
+                [r["precision"] for r in rows],
+                style,
+                marker=".",
+                color=f"C{k}",
+                label=f"{name} {rule}",
+            )
+            ax1.plot(
+                [r["threshold"] for r in rows],
+                [r["AUC5"] for r in rows],
+                style,
+                marker=".",
+                color=f"C{k}",
+                label=f"{name} {rule}",
+            )
+    ax0.set_xlabel("recall of GT inliers")
+    ax0.set_ylabel("precision of kept matches")
+    ax0.grid(alpha=0.3)
+    ax1.set_xlabel("keep threshold")
+    ax1.set_ylabel("AUC@5 (RANSAC on kept matches)")
+    ax1.grid(alpha=0.3)
     ax1.legend(fontsize=7)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -314,11 +373,16 @@ def plot_sweep(path: Path, sweeps: dict[str, dict]) -> None:
 
 
 def format_sweep(name: str, sweep: dict) -> str:
-    lines = [f"{name}: keep rule sweep (precision / recall / AUC@5 after RANSAC)",
-             "| threshold | " + " | ".join(KEEP_SCORES) + " |", "|---" * (len(KEEP_SCORES) + 1) + "|"]
+    lines = [
+        f"{name}: keep rule sweep (precision / recall / AUC@5 after RANSAC)",
+        "| threshold | " + " | ".join(KEEP_SCORES) + " |",
+        "|---" * (len(KEEP_SCORES) + 1) + "|",
+    ]
     for k, threshold in enumerate(sweep[KEEP_SCORES[0]]):
-        cells = [f"{sweep[r][k]['precision']:.3f} / {sweep[r][k]['recall']:.3f} / {sweep[r][k]['AUC5']:.3f}"
-                 for r in KEEP_SCORES]
+        cells = [
+            f"{sweep[r][k]['precision']:.3f} / {sweep[r][k]['recall']:.3f} / {sweep[r][k]['AUC5']:.3f}"
+            for r in KEEP_SCORES
+        ]
         lines.append(f"| {threshold['threshold']:.2f} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -339,8 +403,9 @@ def summarize(results: list[dict], methods: Sequence[str]) -> dict:
             "precision": correct / kept if kept else 0.0,
             "recall": correct / gt_total if gt_total else 0.0,
             "mean_precision": float(np.mean([row["correct"] / row["kept"] if row["kept"] else 0.0 for row in rows])),
-            "mean_recall": float(np.mean([row["correct"] / r["gt_inliers"] if r["gt_inliers"] else 0.0
-                                          for row, r in zip(rows, results)])),
+            "mean_recall": float(
+                np.mean([row["correct"] / r["gt_inliers"] if r["gt_inliers"] else 0.0 for row, r in zip(rows, results)])
+            ),
             "matches_per_pair": kept / max(len(rows), 1),
             "time_per_pair_ms": 1000 * float(np.mean([row["time"] for row in rows])),
             "failures": int(sum(not np.isfinite(e) for e in errors)),
@@ -354,13 +419,25 @@ def format_table(name: str, num_pairs: int, table: dict) -> str:
     for method, row in table.items():
         auc = "/".join(f"{v:.3f}" for v in row["auc"])
         mAP = "/".join(f"{v:.3f}" for v in row["map"])
-        lines.append(f"{method:<14}{auc:<22}{mAP:<22}{row['precision']:>6.2f}{row['recall']:>6.2f}"
-                     f"{row['matches_per_pair']:>9.0f}{row['time_per_pair_ms']:>9.1f}")
+        lines.append(
+            f"{method:<14}{auc:<22}{mAP:<22}{row['precision']:>6.2f}{row['recall']:>6.2f}"
+            f"{row['matches_per_pair']:>9.0f}{row['time_per_pair_ms']:>9.1f}"
+        )
     return "\n".join(lines)
 
 
-def plot_matches(path: Path, image0: np.ndarray, image1: np.ndarray, kpts0, kpts1, matches, keep, correct, title: str,
-                 max_lines: int = PLOT_LINES):
+def plot_matches(
+    path: Path,
+    image0: np.ndarray,
+    image1: np.ndarray,
+    kpts0,
+    kpts1,
+    matches,
+    keep,
+    correct,
+    title: str,
+    max_lines: int = PLOT_LINES,
+):
     """Both images side by side: kept matches green (correct) / red (wrong), rejected
     ones thin blue (wrong) / yellow (correct); a random `max_lines` of them."""
     import matplotlib
@@ -371,7 +448,7 @@ def plot_matches(path: Path, image0: np.ndarray, image1: np.ndarray, kpts0, kpts
     h = max(image0.shape[0], image1.shape[0])
     canvas = np.zeros((h, image0.shape[1] + image1.shape[1]), np.uint8)
     canvas[: image0.shape[0], : image0.shape[1]] = image0
-    canvas[: image1.shape[0], image0.shape[1]:] = image1
+    canvas[: image1.shape[0], image0.shape[1] :] = image1
     fig = plt.figure(figsize=(canvas.shape[1] / 200, canvas.shape[0] / 200 + 0.6), dpi=100)
     ax = fig.add_axes([0, 0, 1, canvas.shape[0] / 200 / (canvas.shape[0] / 200 + 0.6)])
     ax.imshow(canvas, cmap="gray", vmin=0, vmax=255)
@@ -394,8 +471,15 @@ def plot_matches(path: Path, image0: np.ndarray, image1: np.ndarray, kpts0, kpts
     plt.close(fig)
 
 
-def evaluate_set(name: str, pairs: list[PosedPair], image_dir: Path, output: Path, methods: Sequence[str],
-                 model: Optional[torch.nn.Module], conf: dict) -> dict:
+def evaluate_set(
+    name: str,
+    pairs: list[PosedPair],
+    image_dir: Path,
+    output: Path,
+    methods: Sequence[str],
+    model: Optional[torch.nn.Module],
+    conf: dict,
+) -> dict:
     """Features (cached in output), every pair, the summary table and the pictures."""
     cv2.setRNGSeed(conf["seed"])
     image_dir = Path(image_dir)
@@ -410,19 +494,34 @@ def evaluate_set(name: str, pairs: list[PosedPair], image_dir: Path, output: Pat
     for pair in tqdm(pairs, desc=name):
         results.append(evaluate_pair(pair, cache[pair.name0], cache[pair.name1], methods, model, conf))
     table = summarize(results, methods)
-    sweep = sweep_keep_rules(results, pairs, conf) if conf["sweep"] and any(m.startswith("MGNet") for m in methods) else None
+    sweep = (
+        sweep_keep_rules(results, pairs, conf)
+        if conf["sweep"] and any(m.startswith("MGNet") for m in methods)
+        else None
+    )
     if any(m.startswith("MGNet") for m in methods):
         for pair, result in list(zip(pairs, results))[: conf["num_plots"]]:
             matches, keep = result["mgnet_matches"]
             k0, k1 = cache[pair.name0]["keypoints"], cache[pair.name1]["keypoints"]
             correct = result["mgnet_scores"]["correct"]
-            title = (f"{name}: {pair.name0} - {pair.name1} ({min(len(matches), PLOT_LINES)} lines shown)\n"
-                     f"MGNet keeps {keep.sum()} of {len(matches)} mutual NN ({(keep & correct).sum()} correct: green, "
-                     f"{(keep & ~correct).sum()} wrong: red),\n"
-                     f"rejects {(~keep & correct).sum()} correct (yellow), {(~keep & ~correct).sum()} wrong (blue)")
+            title = (
+                f"{name}: {pair.name0} - {pair.name1} ({min(len(matches), PLOT_LINES)} lines shown)\n"
+                f"MGNet keeps {keep.sum()} of {len(matches)} mutual NN ({(keep & correct).sum()} correct: green, "
+                f"{(keep & ~correct).sum()} wrong: red),\n"
+                f"rejects {(~keep & correct).sum()} correct (yellow), {(~keep & ~correct).sum()} wrong (blue)"
+            )
             stem = f"{pair.name0}-{pair.name1}".replace("/", "-")
-            plot_matches(output / "plots" / f"{name}-{stem}.png", extract_features.read_image(image_dir / pair.name0),
-                         extract_features.read_image(image_dir / pair.name1), k0, k1, matches, keep, correct, title)
+            plot_matches(
+                output / "plots" / f"{name}-{stem}.png",
+                extract_features.read_image(image_dir / pair.name0),
+                extract_features.read_image(image_dir / pair.name1),
+                k0,
+                k1,
+                matches,
+                keep,
+                correct,
+                title,
+            )
     for r in results:
         r.pop("mgnet_matches", None)
         r.pop("mgnet_scores", None)
@@ -457,11 +556,13 @@ def main(
     sources += [(Path(m).resolve().parent.name, "colmap", Path(m), Path(i), ()) for m, i in colmap]
     for source in read_manifest(manifest, root) if manifest is not None else []:
         path = Path(source["path"])
-        sources.append((source.get("name", path.name), source["kind"], path, source.get("images"),
-                        source.get("exclude", ())))
+        sources.append(
+            (source.get("name", path.name), source["kind"], path, source.get("images"), source.get("exclude", ()))
+        )
     if not sources and pairs_file is None:
-        raise ValueError("Nothing to evaluate: give Strecha scenes, COLMAP models, a manifest or a pairs file "
-                         "with an image folder.")
+        raise ValueError(
+            "Nothing to evaluate: give Strecha scenes, COLMAP models, a manifest or a pairs file with an image folder."
+        )
     if pairs_file is not None and image_dir is None:
         raise ValueError("A pairs file needs its image folder (image_dir).")
     output = Path(output)
@@ -490,8 +591,12 @@ def main(
         print(format_table(evaluation["name"], evaluation["num_pairs"], evaluation["table"]))
     mean = None
     if len(evaluations) > 1:
-        mean = {m: {k: np.mean([e["table"][m][k] for e in evaluations], axis=0).tolist()
-                    for k in evaluations[0]["table"][m]} for m in evaluations[0]["table"]}
+        mean = {
+            m: {
+                k: np.mean([e["table"][m][k] for e in evaluations], axis=0).tolist() for k in evaluations[0]["table"][m]
+            }
+            for m in evaluations[0]["table"]
+        }
         print(format_table(f"mean over {len(evaluations)} sets", sum(e["num_pairs"] for e in evaluations), mean))
     sweeps = {e["name"]: e["sweep"] for e in evaluations if "sweep" in e}
     if sweeps:
@@ -506,8 +611,9 @@ def main(
 
 def _parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--strecha", nargs="*", type=Path, default=[],
-                        help="Strecha-format scene folders, or names under --strecha_dir")
+    parser.add_argument(
+        "--strecha", nargs="*", type=Path, default=[], help="Strecha-format scene folders, or names under --strecha_dir"
+    )
     parser.add_argument("--strecha_dir", type=Path, help="the folder of Strecha scenes that scene names refer to")
     parser.add_argument("--colmap", type=Path, action="append", default=[], help="COLMAP model folder (repeatable)")
     parser.add_argument("--images", type=Path, action="append", default=[], help="the images of each --colmap model")
@@ -520,26 +626,48 @@ def _parse_args(argv=None):
     parser.add_argument("--weights", default="default", help='"default", a checkpoint path, or "none" (untrained)')
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
     parser.add_argument("--max_rotation_deg", type=float)
-    parser.add_argument("--features", choices=list(extract_features.confs),
-                        help="SIFT settings (default sift-4096; sift: HLoc's)")
+    parser.add_argument(
+        "--features", choices=list(extract_features.confs), help="SIFT settings (default sift-4096; sift: HLoc's)"
+    )
     parser.add_argument("--ransac_runs", type=int, help="RANSAC runs per pair (default 1)")
     parser.add_argument("--num_plots", type=int)
     parser.add_argument("--mgnet_threshold", type=float, help="keep matches with MGNet score above (default 0.5)")
-    parser.add_argument("--mgnet_intrinsics", choices=["true", "guessed"],
-                        help="normalize MGNet's input with the true K (default) or the guessed pinhole, as in HLoc")
+    parser.add_argument(
+        "--mgnet_intrinsics",
+        choices=["true", "guessed"],
+        help="normalize MGNet's input with the true K (default) or the guessed pinhole, as in HLoc",
+    )
     return parser.parse_args(argv)
 
 
 if __name__ == "__main__":
     args = _parse_args()
-    overrides = {k: v for k, v in (("max_rotation_deg", args.max_rotation_deg), ("num_plots", args.num_plots),
-                                   ("mgnet_threshold", args.mgnet_threshold), ("features", args.features),
-                                   ("ransac_runs", args.ransac_runs),
-                                   ("mgnet_intrinsics", args.mgnet_intrinsics)) if v is not None}
+    overrides = {
+        k: v
+        for k, v in (
+            ("max_rotation_deg", args.max_rotation_deg),
+            ("num_plots", args.num_plots),
+            ("mgnet_threshold", args.mgnet_threshold),
+            ("features", args.features),
+            ("ransac_runs", args.ransac_runs),
+            ("mgnet_intrinsics", args.mgnet_intrinsics),
+        )
+        if v is not None
+    }
     if args.sweep:
         overrides["sweep"] = True
     if len(args.colmap) != len(args.images):
         raise SystemExit(f"--colmap given {len(args.colmap)} times but --images {len(args.images)} times")
-    main(args.output, args.strecha, args.pairs, args.image_dir,
-         None if args.weights.lower() == "none" else args.weights, args.methods, overrides,
-         list(zip(args.colmap, args.images)), args.manifest, args.root, args.strecha_dir)
+    main(
+        args.output,
+        args.strecha,
+        args.pairs,
+        args.image_dir,
+        None if args.weights.lower() == "none" else args.weights,
+        args.methods,
+        overrides,
+        list(zip(args.colmap, args.images)),
+        args.manifest,
+        args.root,
+        args.strecha_dir,
+    )

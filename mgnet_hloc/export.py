@@ -6,6 +6,7 @@ the weights were made.
       --output mgnet_hloc/weights/mgnet_default.pt --keep_score verification --keep_threshold 0.5 \
       --made_by "python -m mgnet_hloc.train ..."
 """
+
 from __future__ import annotations
 
 import argparse
@@ -17,8 +18,13 @@ from .checkpoint import model_from_checkpoint, save_checkpoint
 from .model import KEEP_SCORES
 
 
-def main(checkpoint: Path, output: Path, keep_score: str | None = None, keep_threshold: float | None = None,
-         made_by: str | None = None) -> Path:
+def main(
+    checkpoint: Path,
+    output: Path,
+    keep_score: str | None = None,
+    keep_threshold: float | None = None,
+    made_by: str | None = None,
+) -> Path:
     """Write `output` from `checkpoint` (weights_only in both directions)."""
     model, ckpt = model_from_checkpoint(Path(checkpoint))
     if keep_score is not None:
@@ -35,8 +41,10 @@ def main(checkpoint: Path, output: Path, keep_score: str | None = None, keep_thr
     if made_by:
         metadata["made_by"] = made_by
     path = save_checkpoint(Path(output), model, metadata)
-    logger.info(f"Exported {checkpoint} (step {metadata.get('step', '?')}) to {path}: keep_score "
-                f"{model.conf['keep_score']}, keep_threshold {model.conf['keep_threshold']}.")
+    logger.info(
+        f"Exported {checkpoint} (step {metadata.get('step', '?')}) to {path}: keep_score "
+        f"{model.conf['keep_score']}, keep_threshold {model.conf['keep_threshold']}."
+    )
     return path
 
 

@@ -6,6 +6,7 @@ first pixel), so 0.5 is subtracted here; HLoc adds it back when it imports keypo
 a COLMAP database. (HLoc's own "dog" extractor omits this shift: its keypoints are
 0.5 px off its stated convention; ours are not.)
 """
+
 from __future__ import annotations
 
 import argparse
@@ -80,9 +81,7 @@ def _sift_extractor(model_conf: dict):
         with warnings.catch_warnings():  # pycolmap 4 deprecates Sift; HLoc still uses it
             warnings.simplefilter("ignore", DeprecationWarning)
             _extractors[key] = pycolmap.Sift(
-                options=pycolmap.FeatureExtractionOptions(
-                    sift=pycolmap.SiftExtractionOptions(options)
-                ),
+                options=pycolmap.FeatureExtractionOptions(sift=pycolmap.SiftExtractionOptions(options)),
                 device=device,
             )
     return _extractors[key]
@@ -172,9 +171,7 @@ def list_images(image_dir: Path, image_list=None) -> list[str]:
         for pattern in IMAGE_GLOBS:  # rglob: characters such as [ ] in image_dir are literal
             paths.update(p for p in image_dir.rglob(pattern) if p.is_file())
         if not paths:
-            raise ValueError(
-                f"Image folder {image_dir} holds no image ({', '.join(IMAGE_GLOBS)}, in any subfolder)."
-            )
+            raise ValueError(f"Image folder {image_dir} holds no image ({', '.join(IMAGE_GLOBS)}, in any subfolder).")
         return sorted(p.relative_to(image_dir).as_posix() for p in paths)
     if isinstance(image_list, (str, Path)):
         with open(image_list) as f:
@@ -229,9 +226,7 @@ def main(
         if not names:
             logger.info("Skipping the extraction: all images are in %s.", feature_path)
             return feature_path
-        loader = torch.utils.data.DataLoader(
-            _ImageDataset(image_dir, names), batch_size=None, num_workers=1
-        )
+        loader = torch.utils.data.DataLoader(_ImageDataset(image_dir, names), batch_size=None, num_workers=1)
         failed = []
         for name, image, error in tqdm(loader, total=len(names)):
             if error is None:
@@ -249,8 +244,11 @@ def main(
             out.add(name, *features_for_writing(feats, as_half, uncertainty))
     logger.info(
         f"Extracted features of {len(names) - len(failed)} images into {feature_path}"
-        + (f"; {len(failed)} failed: {', '.join(failed[:10])}"
-           + (" ..." if len(failed) > 10 else "") if failed else ".")
+        + (
+            f"; {len(failed)} failed: {', '.join(failed[:10])}" + (" ..." if len(failed) > 10 else "")
+            if failed
+            else "."
+        )
     )
     return feature_path
 
@@ -268,5 +266,4 @@ def _parse_args(argv=None):
 
 if __name__ == "__main__":
     args = _parse_args()
-    main(confs[args.conf], args.image_dir, args.export_dir, args.image_list,
-         args.feature_path, args.overwrite)
+    main(confs[args.conf], args.image_dir, args.export_dir, args.image_list, args.feature_path, args.overwrite)

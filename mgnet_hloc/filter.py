@@ -1,4 +1,5 @@
 """MGNet as a plain function on numpy matches, for users outside HLoc."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -63,7 +64,14 @@ def filter_matches(
                 raise ValueError(f"{name} has {len(values)} values for {len(matches)} matches.")
             side[name] = torch.from_numpy(values)
     device = next(model.parameters()).device
-    inputs = mgnet_input(model.conf, torch.from_numpy(kpts0).to(device), torch.from_numpy(kpts1).to(device),
-                         torch.from_numpy(matches).to(device), K0, K1, {k: v.to(device) for k, v in side.items()})
+    inputs = mgnet_input(
+        model.conf,
+        torch.from_numpy(kpts0).to(device),
+        torch.from_numpy(kpts1).to(device),
+        torch.from_numpy(matches).to(device),
+        K0,
+        K1,
+        {k: v.to(device) for k, v in side.items()},
+    )
     scores = mgnet_outputs(model, [inputs])[0]["scores"].float().cpu().numpy()
     return scores > threshold, scores

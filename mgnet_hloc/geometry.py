@@ -3,6 +3,7 @@
 Conventions (HLoc / COLMAP): keypoints in pixels with pixel centers at integer
 coordinates; poses are world-to-camera, x_cam = R @ X + t.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -19,9 +20,7 @@ def guess_intrinsics(width: float, height: float) -> np.ndarray:
     pixel convention (centers at integer coordinates, so the center is w/2 - 0.5).
     """
     f = DEFAULT_FOCAL_FACTOR * max(width, height)
-    return np.array(
-        [[f, 0.0, width / 2 - 0.5], [0.0, f, height / 2 - 0.5], [0.0, 0.0, 1.0]]
-    )
+    return np.array([[f, 0.0, width / 2 - 0.5], [0.0, f, height / 2 - 0.5], [0.0, 0.0, 1.0]])
 
 
 def normalize_keypoints(kpts: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -77,8 +76,7 @@ def symmetric_epipolar_distance(x0: torch.Tensor, x1: torch.Tensor, E: torch.Ten
 def epipolar_line_distances(x0: np.ndarray, x1: np.ndarray, E: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(N,) distances (float64, in the units of x0 and x1) of x0 to its epipolar line
     E^T x1 in image 0 and of x1 to E x0 in image 1; (N, 2) coordinates, x1^T E x0 = 0."""
-    residual, line0, line1 = _epipolar_terms(
-        *(torch.from_numpy(np.asarray(v, np.float64)) for v in (x0, x1, E)))
+    residual, line0, line1 = _epipolar_terms(*(torch.from_numpy(np.asarray(v, np.float64)) for v in (x0, x1, E)))
     residual = residual.abs()
     return (residual / line0.sqrt().clamp(min=1e-12)).numpy(), (residual / line1.sqrt().clamp(min=1e-12)).numpy()
 

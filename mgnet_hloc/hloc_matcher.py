@@ -5,6 +5,7 @@ as `hloc.matchers.mgnet`, so that HLoc's `dynamic_load(matchers, "mgnet")` finds
 BaseModel subclass below. Its conf is HLoc's `conf["model"]`; every option but HLoc's "name"
 goes to mgnet_hloc.matcher.MGNetMatcher, which holds the defaults and rejects unknown options.
 """
+
 from hloc.utils.base_model import BaseModel
 
 from mgnet_hloc.matcher import MGNetMatcher

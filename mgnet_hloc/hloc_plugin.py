@@ -15,6 +15,7 @@ Both files lie in mgnet_hloc/startup/ and the build puts them at the wheel's roo
 (pyproject.toml, force-include); tests/test_hloc_plugin.py checks they equal PTH_LINE and
 START_LINE. This module and the package's __init__ import only the standard library.
 """
+
 from __future__ import annotations
 
 import importlib.machinery

@@ -20,6 +20,7 @@ part, merging and listing keys hold an exclusive lock on `<file>.lock` (fcntl.fl
 by the system when a process dies), so no process merges into or deletes what another
 is writing.
 """
+
 from __future__ import annotations
 
 import fcntl
@@ -82,9 +83,7 @@ def parse_pairs(path: Path) -> list[tuple[str, str]]:
                 continue
             fields = line.split()
             if len(fields) != 2:
-                raise ValueError(
-                    f"{path}:{lineno}: expected 'name0 name1', got {line!r}."
-                )
+                raise ValueError(f"{path}:{lineno}: expected 'name0 name1', got {line!r}.")
             pairs.append((fields[0], fields[1]))
     return pairs
 
@@ -137,8 +136,7 @@ def _read_group(fd: h5py.File, key: str, what: str, keys=None) -> dict[str, np.n
     try:
         if key not in fd or not isinstance(fd[key], h5py.Group):
             raise MissingItemError(f"{what} not found in {fd.filename}.")
-        return {k: v[()] for k, v in fd[key].items()
-                if isinstance(v, h5py.Dataset) and (keys is None or k in keys)}
+        return {k: v[()] for k, v in fd[key].items() if isinstance(v, h5py.Dataset) and (keys is None or k in keys)}
     except MissingItemError:
         raise
     except H5_ERRORS as error:
@@ -162,16 +160,15 @@ def read_features(fd: h5py.File | Path, name: str, keys=None) -> dict[str, np.nd
     if kpts.ndim != 2 or kpts.shape[1] != 2:
         raise ValueError(f"keypoints of {where} have shape {kpts.shape}, not (N, 2).")
     if desc.ndim != 2 or desc.shape[1] != len(kpts):
-        raise ValueError(
-            f"descriptors of {where} have shape {desc.shape}, not (D, {len(kpts)})."
-        )
+        raise ValueError(f"descriptors of {where} have shape {desc.shape}, not (D, {len(kpts)}).")
     if feats["image_size"].shape != (2,):
         raise ValueError(f"image_size of {where} has shape {feats['image_size'].shape}.")
     return feats
 
 
-def features_for_writing(feats: Mapping[str, np.ndarray], as_half: bool = True,
-                         uncertainty: float = 1.0) -> tuple[dict, dict]:
+def features_for_writing(
+    feats: Mapping[str, np.ndarray], as_half: bool = True, uncertainty: float = 1.0
+) -> tuple[dict, dict]:
     """(datasets, attrs) of an image as HLoc stores them: float arrays -> float16 where
     as_half, except keypoints (float32) and image_size; keypoint `uncertainty` in pixels."""
     datasets = {}
@@ -200,8 +197,7 @@ def find_pair(fd: h5py.File, name0: str, name1: str) -> tuple[str, bool]:
         except H5_ERRORS as error:
             raise _corrupted(fd.filename, f"pair ({name0!r}, {name1!r})", error) from error
     raise MissingItemError(
-        f"Pair ({name0!r}, {name1!r}) not found in {fd.filename}: "
-        "was it matched with another pairs file?"
+        f"Pair ({name0!r}, {name1!r}) not found in {fd.filename}: was it matched with another pairs file?"
     )
 
 
@@ -238,9 +234,7 @@ def matches_for_writing(matches0, scores0, pair: str = "") -> dict[str, np.ndarr
     if matches0.shape != scores0.shape:
         raise ValueError(f"Pair {pair}: matches0 {matches0.shape} vs scores {scores0.shape}.")
     if len(matches0) and matches0.max() > MAX_INT16:
-        raise ValueError(
-            f"Pair {pair}: keypoint index {matches0.max()} does not fit HLoc's int16 matches."
-        )
+        raise ValueError(f"Pair {pair}: keypoint index {matches0.max()} does not fit HLoc's int16 matches.")
     return {"matches0": matches0.astype(np.int16), "matching_scores0": scores0.astype(np.float16)}
 
 
@@ -302,10 +296,7 @@ class H5Appender:
 
     def flush_if_due(self):
         """Flush when flush_items are buffered or flush_seconds have passed since the last."""
-        if (
-            len(self.buffer) >= self.flush_items
-            or time.monotonic() - self.last_flush > self.flush_seconds
-        ):
+        if len(self.buffer) >= self.flush_items or time.monotonic() - self.last_flush > self.flush_seconds:
             self.flush()
 
     def flush(self):
@@ -340,8 +331,7 @@ class H5Appender:
                         if key in dst:
                             del dst[key]
                         parent = key.rpartition("/")[0]
-                        src.copy(src[key], dst.require_group(parent) if parent else dst,
-                                 name=key.rpartition("/")[2])
+                        src.copy(src[key], dst.require_group(parent) if parent else dst, name=key.rpartition("/")[2])
         for part in parts + list(self.parts_dir.glob("part-*.h5.tmp")):  # tmp: killed flushes
             part.unlink()
         try:
@@ -373,8 +363,7 @@ def _item_keys(fd: h5py.File) -> list[str]:
     return sorted(keys)
 
 
-def write_features(path: Path, features: Mapping[str, Mapping[str, np.ndarray]],
-                   as_half: bool = True):
+def write_features(path: Path, features: Mapping[str, Mapping[str, np.ndarray]], as_half: bool = True):
     """Write {image name: feature dict} into features.h5 (replacing those names)."""
     with H5Appender(path) as out:
         for name, feats in features.items():

@@ -9,6 +9,7 @@ temperature on them would silence the many obvious outliers).
 L_e: symmetric epipolar distance of the ground-truth inliers under the estimated essential
 matrix, clamped at `geometric_clamp` (OANet's margin 0.1), averaged over inliers.
 """
+
 from __future__ import annotations
 
 import torch
@@ -25,8 +26,7 @@ default_conf = {
 }
 
 
-def classification_loss(logits: torch.Tensor, distance: torch.Tensor, mask: torch.Tensor,
-                        conf: dict) -> torch.Tensor:
+def classification_loss(logits: torch.Tensor, distance: torch.Tensor, mask: torch.Tensor, conf: dict) -> torch.Tensor:
     """logits, distance (B, N), mask (B, N) bool -> scalar."""
     tau = conf["inlier_threshold"]
     positive = (distance < tau) & mask
@@ -42,8 +42,9 @@ def classification_loss(logits: torch.Tensor, distance: torch.Tensor, mask: torc
     return 0.5 * balanced.mean()
 
 
-def geometric_loss(correspondences: torch.Tensor, essential: torch.Tensor,
-                   distance: torch.Tensor, mask: torch.Tensor, conf: dict) -> torch.Tensor:
+def geometric_loss(
+    correspondences: torch.Tensor, essential: torch.Tensor, distance: torch.Tensor, mask: torch.Tensor, conf: dict
+) -> torch.Tensor:
     """Clamped epipolar distance of GT inliers under the estimated E; (B, N, 4), (B, 3, 3)."""
     positive = ((distance < conf["inlier_threshold"]) & mask).float()
     residual = symmetric_epipolar_distance(correspondences[..., :2], correspondences[..., 2:], essential)

@@ -14,6 +14,7 @@ A pair whose input is unusable (NaN / inf keypoints or descriptors, keypoints fa
 the image or the camera's field of view) is skipped with a warning naming it and counted in
 the final summary; nothing is written for it, so a re-run tries it again.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -32,8 +33,18 @@ from tqdm import tqdm
 
 from . import logger
 from . import validation
-from .io import (H5Appender, check_pair_keys, list_h5_names, matches_for_writing, names_to_pair,
-                 names_to_pair_old, open_h5, parse_pairs, read_features, unique_pairs)
+from .io import (
+    H5Appender,
+    check_pair_keys,
+    list_h5_names,
+    matches_for_writing,
+    names_to_pair,
+    names_to_pair_old,
+    open_h5,
+    parse_pairs,
+    read_features,
+    unique_pairs,
+)
 from .matcher import MGNetMatcher, mgnet_outputs
 from .nearest_neighbor import NearestNeighborMatcher
 
@@ -133,7 +144,8 @@ def check_pairs_have_features(pairs, feature_path_q: Path, feature_path_ref: Pat
     if missing:
         lines = [f"image {name!r} of pair {pair} is not in {path}" for pair, name, path in missing[:5]]
         raise ValueError(
-            f"{len(missing)} pair(s) name images without features: " + "; ".join(lines)
+            f"{len(missing)} pair(s) name images without features: "
+            + "; ".join(lines)
             + (" ..." if len(missing) > 5 else "")
         )
 
@@ -173,8 +185,15 @@ def main(
 
 
 @torch.no_grad()
-def match_from_paths(conf, pairs_path: Path, match_path: Path, feature_path_q: Path,
-                     feature_path_ref: Path, overwrite: bool = False, intrinsics=None):
+def match_from_paths(
+    conf,
+    pairs_path: Path,
+    match_path: Path,
+    feature_path_q: Path,
+    feature_path_ref: Path,
+    overwrite: bool = False,
+    intrinsics=None,
+):
     logger.info(f"Matching local features with configuration:\n{pprint.pformat(conf)}")
     for path, what in ((feature_path_q, "Query"), (feature_path_ref, "Reference")):
         if not Path(path).exists():
@@ -202,8 +221,14 @@ def match_from_paths(conf, pairs_path: Path, match_path: Path, feature_path_q: P
         batch_size = conf.get("batch_size") or BATCH_SIZES.get(device.type, 1)
         if batch_size < 1:
             raise ValueError(f"batch_size must be at least 1, not {batch_size}.")
-        _run(model, device, pairs, out, FeaturePairsDataset(pairs, feature_path_q, feature_path_ref, intrinsics),
-             batch_size if isinstance(model, MGNetMatcher) else 1)
+        _run(
+            model,
+            device,
+            pairs,
+            out,
+            FeaturePairsDataset(pairs, feature_path_q, feature_path_ref, intrinsics),
+            batch_size if isinstance(model, MGNetMatcher) else 1,
+        )
 
 
 def _score_window(model: MGNetMatcher, prepared: list, batch_size: int):
@@ -226,7 +251,10 @@ def _run(model, device, pairs, out: H5Appender, dataset: FeaturePairsDataset, ba
     -> writer thread; the writer's results are kept (flushed and merged) even when an error
     or an interrupt stops the loop."""
     loader = torch.utils.data.DataLoader(
-        dataset, batch_size=1, shuffle=False, num_workers=NUM_WORKERS,
+        dataset,
+        batch_size=1,
+        shuffle=False,
+        num_workers=NUM_WORKERS,
         pin_memory=device.type == "cuda",
     )
     results: queue.Queue = queue.Queue(maxsize=64)
@@ -298,10 +326,16 @@ def _run(model, device, pairs, out: H5Appender, dataset: FeaturePairsDataset, ba
     elapsed = time.time() - start
     logger.info(
         f"Matched {done} pairs in {elapsed:.1f} s ({done / max(elapsed, 1e-9):.1f} pairs/s) "
-        f"on {device}" + (f", {batch_size} pairs per batch" if batch_size > 1 else "")
+        f"on {device}"
+        + (f", {batch_size} pairs per batch" if batch_size > 1 else "")
         + (f"; {len(empty)} image(s) without keypoints" if empty else "")
-        + (f"; {len(skipped)} pair(s) skipped for bad input, e.g. {skipped[0]} (not written: "
-           "fix their features and re-run to match them)" if skipped else "") + "."
+        + (
+            f"; {len(skipped)} pair(s) skipped for bad input, e.g. {skipped[0]} (not written: "
+            "fix their features and re-run to match them)"
+            if skipped
+            else ""
+        )
+        + "."
     )
 
 
@@ -315,8 +349,9 @@ def _parse_args(argv=None):
     parser.add_argument("--conf", default="mgnet", choices=list(confs))
     parser.add_argument("--weights", help="MGNet checkpoint (conf mgnet; default: the package's)")
     parser.add_argument("--batch_size", type=int, help="MGNet pairs per batch (default: by device)")
-    parser.add_argument("--precision", choices=["auto", "fp32", "bf16", "fp16"],
-                        help="MGNet's precision (conf mgnet; default: auto)")
+    parser.add_argument(
+        "--precision", choices=["auto", "fp32", "bf16", "fp16"], help="MGNet's precision (conf mgnet; default: auto)"
+    )
     parser.add_argument("--overwrite", action="store_true")
     return parser.parse_args(argv)
 
@@ -329,5 +364,4 @@ if __name__ == "__main__":
             conf = {**conf, "model": {**conf["model"], key: getattr(args, key)}}
     if args.batch_size:
         conf = {**conf, "batch_size": args.batch_size}
-    main(conf, args.pairs, args.features, args.export_dir, args.matches, args.features_ref,
-         args.overwrite)
+    main(conf, args.pairs, args.features, args.export_dir, args.matches, args.features_ref, args.overwrite)

@@ -19,6 +19,7 @@ AVX-512 BF16 or AMX and in fp32 elsewhere (on CUDA until the agreement with fp32
 measured there; `python -m mgnet_hloc.benchmark` measures it); "fp32", "bf16", "fp16" force
 one. The kNN similarities, the eight-point solve and the verification are always fp32.
 """
+
 from __future__ import annotations
 
 import math
@@ -80,8 +81,9 @@ def mgnet_input(model_conf: dict, kpts0, kpts1, matches, K0, K1, side: dict | No
     return model_input(corr, names, **{k: side.get(k) for k in names})
 
 
-def putative_matches(desc0: torch.Tensor, desc1: torch.Tensor, model_conf: dict, ratio_threshold=None,
-                     distance_threshold=None) -> tuple[torch.Tensor, dict]:
+def putative_matches(
+    desc0: torch.Tensor, desc1: torch.Tensor, model_conf: dict, ratio_threshold=None, distance_threshold=None
+) -> tuple[torch.Tensor, dict]:
     """Nearest-neighbour matches0 (N0,) of (D, N0) and (D, N1) descriptors as the weights
     expect them (model_conf["input_matches"]: "mutual" or "all" nearest neighbours), after
     HLoc's optional ratio and distance tests, and their side information {name: (N0,)}."""
@@ -101,16 +103,19 @@ def putative_matches(desc0: torch.Tensor, desc1: torch.Tensor, model_conf: dict,
 
 
 @torch.no_grad()
-def mgnet_outputs(model: nn.Module, inputs: list[torch.Tensor], dtype: torch.dtype | None = None
-                  ) -> list[dict[str, torch.Tensor]]:
+def mgnet_outputs(
+    model: nn.Module, inputs: list[torch.Tensor], dtype: torch.dtype | None = None
+) -> list[dict[str, torch.Tensor]]:
     """MGNet on each pair's input (M_i, 4 + s) (`mgnet_input`), all in one padded batch on
     the model's device -> per pair its fp32 outputs without padding: scores, probabilities,
     verification, epipolar_distance (M_i,) and essential (3, 3). dtype: autocast dtype of
     the matrix products (None: fp32). A pair without matches gets empty outputs."""
     device = next(model.parameters()).device
     keys = ("scores", "probabilities", "verification", "epipolar_distance")
-    outputs = [{**{k: torch.zeros(0, device=device) for k in keys}, "essential": torch.zeros(3, 3, device=device)}
-               for _ in inputs]
+    outputs = [
+        {**{k: torch.zeros(0, device=device) for k in keys}, "essential": torch.zeros(3, 3, device=device)}
+        for _ in inputs
+    ]
     todo = [i for i, c in enumerate(inputs) if len(c)]
     if not todo:
         return outputs
@@ -161,14 +166,16 @@ class MGNetMatcher(nn.Module):
             raise ValueError(
                 f"MGNet weights {self.conf['weights']!r} were trained on {self.model.conf['input_matches']} "
                 f"nearest-neighbour matches; do_mutual_check={self.conf['do_mutual_check']} would feed them "
-                "another kind. Leave do_mutual_check unset (None).")
+                "another kind. Leave do_mutual_check unset (None)."
+            )
         self.autocast_dtype = autocast_dtype(self.conf["precision"], next(self.model.parameters()).device)
 
     def putative_matches(self, desc0: torch.Tensor, desc1: torch.Tensor) -> tuple[torch.Tensor, dict]:
         """(N0,) NN matches0 of (D, N0) and (D, N1) descriptors as the weights expect them,
         and their side information."""
-        return putative_matches(desc0, desc1, self.model.conf, self.conf["ratio_threshold"],
-                                self.conf["distance_threshold"])
+        return putative_matches(
+            desc0, desc1, self.model.conf, self.conf["ratio_threshold"], self.conf["distance_threshold"]
+        )
 
     @torch.no_grad()
     def correspondences(self, data: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -177,12 +184,17 @@ class MGNetMatcher(nn.Module):
         device = next(self.model.parameters()).device
         kpts0, kpts1 = data["keypoints0"].to(device), data["keypoints1"].to(device)
         matches0, side = self.putative_matches(data["descriptors0"].to(device), data["descriptors1"].to(device))
-        K0, K1 = (intrinsics_or_guess(data.get(f"intrinsics{i}"), data.get(f"image_size{i}"), f"intrinsics{i}")
-                  for i in (0, 1))
+        K0, K1 = (
+            intrinsics_or_guess(data.get(f"intrinsics{i}"), data.get(f"image_size{i}"), f"intrinsics{i}")
+            for i in (0, 1)
+        )
         idx0 = torch.nonzero(matches0 > -1)[:, 0]
         pairs = torch.stack([idx0, matches0[idx0]], -1)
-        return matches0, idx0, mgnet_input(self.model.conf, kpts0, kpts1, pairs, K0, K1,
-                                           {k: v[idx0] for k, v in side.items()})
+        return (
+            matches0,
+            idx0,
+            mgnet_input(self.model.conf, kpts0, kpts1, pairs, K0, K1, {k: v[idx0] for k, v in side.items()}),
+        )
 
     def select(self, matches0: torch.Tensor, idx0: torch.Tensor, scores: torch.Tensor) -> dict[str, torch.Tensor]:
         """matches0 (N0,) and matching_scores0 (N0,) of the matches whose score > threshold."""

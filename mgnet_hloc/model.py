@@ -49,6 +49,7 @@ the largest tensors being the (N, k, C) edge features.
 Reduced precision: under torch.autocast the matrix products run in bf16 / fp16; the kNN
 similarity, the eight-point solve and the verification are computed in fp32.
 """
+
 from __future__ import annotations
 
 import math
@@ -143,9 +144,7 @@ class PointCN(nn.Module):
         self.conv1 = Conv1x1(channels, out_channels)
         self.bn2 = nn.BatchNorm1d(out_channels)
         self.conv2 = Conv1x1(out_channels, out_channels)
-        self.shortcut = (
-            Conv1x1(channels, out_channels) if out_channels != channels else nn.Identity()
-        )
+        self.shortcut = Conv1x1(channels, out_channels) if out_channels != channels else nn.Identity()
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         # (B, C, N), mask (B, N) or None -> (B, C', N)
@@ -255,8 +254,9 @@ class ExplicitGraph(nn.Module):
         self.bn2 = nn.BatchNorm1d(c)
         self.post = nn.ModuleList(PointCN(c, eps=conf["norm_eps"]) for _ in range(conf["blocks_explicit"]))
 
-    def first_edge_layer(self, x: torch.Tensor, idx: torch.Tensor, weight: torch.Tensor,
-                         bias: torch.Tensor) -> torch.Tensor:
+    def first_edge_layer(
+        self, x: torch.Tensor, idx: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor
+    ) -> torch.Tensor:
         """(B, C, N), (B, N, k) -> pre-activations (B, N, k, C) of W [f_i || f_i - f_j] + b."""
         xt = x.transpose(1, 2)  # (B, N, C)
         b, n, c = xt.shape
@@ -436,9 +436,11 @@ class MGNet(nn.Module):
         if conf["input_matches"] not in ("mutual", "all"):
             raise ValueError(f"input_matches must be 'mutual' or 'all', not {conf['input_matches']!r}")
         if any(name not in SIDE_INFORMATION for name in conf["side_information"]) or len(
-                set(conf["side_information"])) != len(conf["side_information"]):
-            raise ValueError(f"side_information must hold distinct names of {SIDE_INFORMATION}, "
-                             f"not {conf['side_information']!r}")
+            set(conf["side_information"])
+        ) != len(conf["side_information"]):
+            raise ValueError(
+                f"side_information must hold distinct names of {SIDE_INFORMATION}, not {conf['side_information']!r}"
+            )
         n_it = conf["iterations"]
         self.input_channels = 4 + len(conf["side_information"])
         # Iteration i > 1 sees the input and relu(tanh(P_g)) of the previous iteration; the
@@ -447,7 +449,9 @@ class MGNet(nn.Module):
             Iteration(conf, self.input_channels + (i > 0), 2 if i == n_it - 1 else 1) for i in range(n_it)
         )
 
-    def forward(self, correspondences: torch.Tensor, mask: torch.Tensor | None = None) -> dict[str, torch.Tensor | list]:
+    def forward(
+        self, correspondences: torch.Tensor, mask: torch.Tensor | None = None
+    ) -> dict[str, torch.Tensor | list]:
         """correspondences (B, N, 4 + s): normalized (x0, y0, x1, y1), then the conf's
         side information (`model_input`) -> dict with scores (B, N) in [0, 1] (the
         conf's keep_score), logits [P_l^1, P_g^1, P_l^2, P_g^2] each (B, N), essential
@@ -458,13 +462,18 @@ class MGNet(nn.Module):
         and distance inf. Outputs are fp32 (or fp64 for fp64 input), also under autocast."""
         b, n, c = correspondences.shape
         if c != self.input_channels:
-            raise ValueError(f"MGNet with side information {self.conf['side_information']} takes "
-                             f"(B, N, {self.input_channels}) inputs, got {tuple(correspondences.shape)}")
+            raise ValueError(
+                f"MGNet with side information {self.conf['side_information']} takes "
+                f"(B, N, {self.input_channels}) inputs, got {tuple(correspondences.shape)}"
+            )
         inputs, corr = correspondences, correspondences[..., :4]
         if n == 0:
             empty = corr.new_zeros(b, 0)
             return {
-                "scores": empty, "probabilities": empty, "verification": empty, "epipolar_distance": empty,
+                "scores": empty,
+                "probabilities": empty,
+                "verification": empty,
+                "epipolar_distance": empty,
                 "logits": [empty] * (2 * len(self.iterations)),
                 "essential": corr.new_zeros(b, 3, 3),
             }
@@ -495,8 +504,11 @@ class MGNet(nn.Module):
                 probabilities = probabilities.masked_fill(~mask, 0)
             if n < 8:
                 return {
-                    "scores": probabilities, "probabilities": probabilities, "verification": probabilities,
-                    "epipolar_distance": corr.new_full((b, n), float("inf"), dtype=dtype), "logits": logits,
+                    "scores": probabilities,
+                    "probabilities": probabilities,
+                    "verification": probabilities,
+                    "epipolar_distance": corr.new_full((b, n), float("inf"), dtype=dtype),
+                    "logits": logits,
                     "essential": corr.new_zeros(b, 3, 3, dtype=dtype),
                 }
             geometry = corr.to(dtype)
@@ -509,10 +521,16 @@ class MGNet(nn.Module):
                 essential = essential.masked_fill(small[:, None, None], 0)
                 distance = distance.masked_fill(small[:, None] | ~mask, float("inf"))
                 verification = torch.where(small[:, None], probabilities, verification.masked_fill(~mask, 0))
-            scores = {"verification": verification, "probability": probabilities,
-                      "combined": torch.sqrt(verification * probabilities)}[self.conf["keep_score"]]
+            scores = {
+                "verification": verification,
+                "probability": probabilities,
+                "combined": torch.sqrt(verification * probabilities),
+            }[self.conf["keep_score"]]
         return {
-            "scores": scores, "probabilities": probabilities, "verification": verification,
+            "scores": scores,
+            "probabilities": probabilities,
+            "verification": verification,
             "epipolar_distance": distance,
-            "logits": logits, "essential": essential,
+            "logits": logits,
+            "essential": essential,
         }

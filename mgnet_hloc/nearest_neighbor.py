@@ -6,6 +6,7 @@ compared squared); distance test: d(nn1)^2 <= threshold^2; mutual check: i -> j 
 the tests applied in both directions; score (s + 1) / 2. The ratio test is skipped when an
 image has a single descriptor, and an image without descriptors matches nothing.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -130,7 +131,10 @@ class NearestNeighborMatcher(torch.nn.Module):
     @torch.no_grad()
     def forward(self, data: dict) -> dict[str, torch.Tensor]:
         matches0, scores0 = nearest_neighbor_matches0(
-            data["descriptors0"], data["descriptors1"], self.conf["ratio_threshold"],
-            self.conf["do_mutual_check"], self.conf["distance_threshold"],
+            data["descriptors0"],
+            data["descriptors1"],
+            self.conf["ratio_threshold"],
+            self.conf["do_mutual_check"],
+            self.conf["distance_threshold"],
         )
         return {"matches0": matches0, "matching_scores0": scores0}

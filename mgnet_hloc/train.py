@@ -11,6 +11,7 @@ last.pt (resumed from when present), best.pt, log.jsonl and loss_curve.png. best
 chosen by the mean AUC@5 of the pose from RANSAC on the kept matches over the real
 validation sets (synthetic mAP@5 when there are none).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -97,8 +98,9 @@ def load_initial_weights(model: MGNet, path: Path) -> None:
             if value.shape[1] > 4:  # iteration 2's prior is the last channel in both
                 target[:, -1] = value[:, -1]
         else:
-            raise ValueError(f"{path}: parameter {key} has shape {tuple(value.shape)}, "
-                             f"this network's {tuple(target.shape)}")
+            raise ValueError(
+                f"{path}: parameter {key} has shape {tuple(value.shape)}, this network's {tuple(target.shape)}"
+            )
 
 
 class RealPairs(torch.utils.data.Dataset):
@@ -107,8 +109,11 @@ class RealPairs(torch.utils.data.Dataset):
 
     def __init__(self, path: Path, file_input: str, intrinsics: str = "true"):
         self.true = OANetDataset(path, oanet_confs[file_input])
-        self.guessed = (OANetDataset(path, {**oanet_confs[file_input], "guessed_intrinsics_probability": 1.0})
-                        if intrinsics == "guessed" else None)
+        self.guessed = (
+            OANetDataset(path, {**oanet_confs[file_input], "guessed_intrinsics_probability": 1.0})
+            if intrinsics == "guessed"
+            else None
+        )
 
     def __len__(self) -> int:
         return len(self.true)
@@ -128,8 +133,15 @@ class MixedPairs(torch.utils.data.IterableDataset):
     (seed offset by its step) does not replay the same items.
     """
 
-    def __init__(self, sources: list[str], weights: list[float] | None, seed: int,
-                 num_correspondences: int, file_input: str = "mutual", guessed_intrinsics_probability: float = 0.0):
+    def __init__(
+        self,
+        sources: list[str],
+        weights: list[float] | None,
+        seed: int,
+        num_correspondences: int,
+        file_input: str = "mutual",
+        guessed_intrinsics_probability: float = 0.0,
+    ):
         super().__init__()
         self.sources, self.seed, self.n = list(sources), seed, num_correspondences
         w = np.asarray(weights if weights is not None else [1.0] * len(sources), np.float64)
@@ -176,7 +188,9 @@ def validate(model: MGNet, dataset, device, batch_size: int = 8, ransac_threshol
         out = model(batch_input(model, batch).to(device))
         keep = (out["scores"] > 0.5).cpu() & batch["mask"]
         label = (batch["epipolar_distance"] < INLIER_THRESHOLD) & batch["mask"]
-        tp += int((keep & label).sum()); fp += int((keep & ~label).sum()); fn += int((~keep & label).sum())
+        tp += int((keep & label).sum())
+        fp += int((keep & ~label).sum())
+        fn += int((~keep & label).sum())
         for b in range(len(keep)):
             corr = batch["correspondences"][b][keep[b]].numpy()
             pose = recover_pose(out["essential"][b].cpu().numpy(), corr[:, :2], corr[:, 2:])
@@ -193,8 +207,15 @@ def validate(model: MGNet, dataset, device, batch_size: int = 8, ransac_threshol
     m = pose_map(errors)
     a = pose_auc(errors)
     results = {
-        "mAP5": m[0], "mAP10": m[1], "mAP20": m[2], "AUC5": a[0], "AUC10": a[1], "AUC20": a[2],
-        "precision": tp / max(tp + fp, 1), "recall": tp / max(tp + fn, 1), "pairs": len(errors),
+        "mAP5": m[0],
+        "mAP10": m[1],
+        "mAP20": m[2],
+        "AUC5": a[0],
+        "AUC10": a[1],
+        "AUC20": a[2],
+        "precision": tp / max(tp + fp, 1),
+        "recall": tp / max(tp + fn, 1),
+        "pairs": len(errors),
     }
     if ransac_errors:
         r = pose_auc(ransac_errors)
@@ -222,22 +243,35 @@ def plot_log(log_path: Path, png_path: Path):
     fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(11, 4))
     for key in ("total", "classification", "geometric"):
         ax0.plot([r["step"] for r in train], [r[key] for r in train], label=key)
-    ax0.set_xlabel("step"); ax0.set_ylabel("loss"); ax0.set_yscale("log"); ax0.legend(); ax0.grid(alpha=0.3)
+    ax0.set_xlabel("step")
+    ax0.set_ylabel("loss")
+    ax0.set_yscale("log")
+    ax0.legend()
+    ax0.grid(alpha=0.3)
     for k, name in enumerate(dict.fromkeys(r["set"] for r in val)):
         rows_set = [r for r in val if r["set"] == name]
         key = "AUC5_ransac" if "AUC5_ransac" in rows_set[0] else "mAP5"
         steps = [r["step"] for r in rows_set]
         ax1.plot(steps, [r[key] for r in rows_set], marker="o", color=f"C{k}", label=f"{name} {key}")
         ax1.plot(steps, [r["precision"] for r in rows_set], ls="--", color=f"C{k}", label=f"{name} precision")
-    ax1.set_xlabel("step"); ax1.set_ylim(0, 1); ax1.legend(fontsize=7); ax1.grid(alpha=0.3)
+    ax1.set_xlabel("step")
+    ax1.set_ylim(0, 1)
+    ax1.legend(fontsize=7)
+    ax1.grid(alpha=0.3)
     ax1.set_title("validation")
     fig.tight_layout()
     fig.savefig(png_path, dpi=100)
     plt.close(fig)
 
 
-def main(conf: dict, data: list[str], output: Path, validation_files: list[Path] = (),
-         device: str | None = None, max_steps: int | None = None) -> Path:
+def main(
+    conf: dict,
+    data: list[str],
+    output: Path,
+    validation_files: list[Path] = (),
+    device: str | None = None,
+    max_steps: int | None = None,
+) -> Path:
     """Train until conf["max_steps"] (or max_steps); returns the path of best.pt."""
     conf = {**default_conf, **conf}
     if max_steps is not None:
@@ -269,8 +303,11 @@ def main(conf: dict, data: list[str], output: Path, validation_files: list[Path]
     # holds each group's initial_lr)
     schedule = {"decays": decays}
     scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda s: lr_factor(s, conf, schedule["decays"]), last_epoch=step - 1)
-    val_sets = {"synthetic": SyntheticValidationSet(conf["validation_pairs"], num_correspondences=conf["num_correspondences"])}
+        optimizer, lambda s: lr_factor(s, conf, schedule["decays"]), last_epoch=step - 1
+    )
+    val_sets = {
+        "synthetic": SyntheticValidationSet(conf["validation_pairs"], num_correspondences=conf["num_correspondences"])
+    }
     if model.conf["side_information"]:  # synthetic pairs have no descriptors
         val_sets = {}
     for path in validation_files:
@@ -278,21 +315,41 @@ def main(conf: dict, data: list[str], output: Path, validation_files: list[Path]
         val_sets[Path(path).stem + "-guessed"] = RealPairs(Path(path), conf["file_input"], "guessed")
     if not val_sets:
         raise ValueError("a network with side information needs real validation pairs (--val)")
-    stream = MixedPairs(data, conf["data_weights"], conf["seed"] + step, conf["num_correspondences"],
-                        conf["file_input"], conf["guessed_intrinsics_probability"])
+    stream = MixedPairs(
+        data,
+        conf["data_weights"],
+        conf["seed"] + step,
+        conf["num_correspondences"],
+        conf["file_input"],
+        conf["guessed_intrinsics_probability"],
+    )
     loader = torch.utils.data.DataLoader(
-        stream, batch_size=conf["batch_size"], num_workers=conf["num_workers"],
-        collate_fn=PairCollator(conf["num_correspondences"]), persistent_workers=conf["num_workers"] > 0,
+        stream,
+        batch_size=conf["batch_size"],
+        num_workers=conf["num_workers"],
+        collate_fn=PairCollator(conf["num_correspondences"]),
+        persistent_workers=conf["num_workers"] > 0,
     )
     metadata = {
-        "conf": conf, "data": list(data), "device": str(device), "torch": str(torch.__version__),
+        "conf": conf,
+        "data": list(data),
+        "device": str(device),
+        "torch": str(torch.__version__),
         "machine": f"{platform.machine()} {platform.processor() or ''} {torch.get_num_threads()} threads".strip(),
     }
 
     def checkpoint(path: Path):
-        save_checkpoint(path, model, {**metadata, "step": step, "elapsed_s": elapsed},
-                        optimizer=optimizer.state_dict(), step=step, best=best, elapsed_s=elapsed,
-                        decays=schedule["decays"], stale=stale)
+        save_checkpoint(
+            path,
+            model,
+            {**metadata, "step": step, "elapsed_s": elapsed},
+            optimizer=optimizer.state_dict(),
+            step=step,
+            best=best,
+            elapsed_s=elapsed,
+            decays=schedule["decays"],
+            stale=stale,
+        )
 
     autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=conf["precision"] == "bf16")
     log = open(output / "log.jsonl", "a")
@@ -322,15 +379,20 @@ def main(conf: dict, data: list[str], output: Path, validation_files: list[Path]
                 raise FloatingPointError(f"training diverged at step {step}: {row}")
             running = []
             row.update(kind="train", step=step, lr=scheduler.get_last_lr()[0], elapsed_s=elapsed)
-            log.write(json.dumps(row) + "\n"); log.flush()
+            log.write(json.dumps(row) + "\n")
+            log.flush()
             progress.set_postfix(loss=f"{row['total']:.3f}", lr=f"{row['lr']:.1e}")
         if step % conf["validation_every"] == 0 or step == conf["max_steps"]:
-            results = {name: validate(model, ds, device, 8 if name == "synthetic" else 1, conf["ransac_threshold_px"])
-                       for name, ds in val_sets.items()}
+            results = {
+                name: validate(model, ds, device, 8 if name == "synthetic" else 1, conf["ransac_threshold_px"])
+                for name, ds in val_sets.items()
+            }
             score = selection_score(results)
             for name, r in results.items():
                 log.write(json.dumps({"kind": "validation", "set": name, "step": step, **r}) + "\n")
-                logger.info(f"step {step} validation {name}: " + ", ".join(f"{k} {v:.3f}" for k, v in r.items() if k != "pairs"))
+                logger.info(
+                    f"step {step} validation {name}: " + ", ".join(f"{k} {v:.3f}" for k, v in r.items() if k != "pairs")
+                )
             log.write(json.dumps({"kind": "selection", "step": step, "score": score}) + "\n")
             log.flush()
             if score > best:
@@ -341,8 +403,10 @@ def main(conf: dict, data: list[str], output: Path, validation_files: list[Path]
                 if conf["schedule"] == "plateau" and stale >= conf["patience"]:
                     schedule["decays"] += 1
                     stale = 0
-                    logger.info(f"step {step}: no better validation for {conf['patience']} rounds, "
-                                f"learning rate x{conf['decay_factor']}")
+                    logger.info(
+                        f"step {step}: no better validation for {conf['patience']} rounds, "
+                        f"learning rate x{conf['decay_factor']}"
+                    )
             plot_log(output / "log.jsonl", output / "loss_curve.png")
         if step % conf["checkpoint_every"] == 0 or step == conf["max_steps"]:
             checkpoint(last)
@@ -350,15 +414,18 @@ def main(conf: dict, data: list[str], output: Path, validation_files: list[Path]
     log.close()
     if not (output / "best.pt").exists():
         checkpoint(output / "best.pt")
-    logger.info(f"Trained {step} steps in {elapsed / 3600:.2f} h; best validation score {best:.3f}; "
-                f"checkpoints in {output}.")
+    logger.info(
+        f"Trained {step} steps in {elapsed / 3600:.2f} h; best validation score {best:.3f}; checkpoints in {output}."
+    )
     return output / "best.pt"
 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", type=Path, help="JSON file of options over the paper's recipe")
-    parser.add_argument("--data", action="append", required=True, help='"synthetic" or an OANet-layout .h5 (repeatable)')
+    parser.add_argument(
+        "--data", action="append", required=True, help='"synthetic" or an OANet-layout .h5 (repeatable)'
+    )
     parser.add_argument("--val", action="append", type=Path, default=[], help="held-out OANet-layout .h5 (repeatable)")
     parser.add_argument("--output", type=Path, required=True)
     parser.add_argument("--device", default=None)

@@ -3,6 +3,7 @@
 `BadInputError` marks input that makes one pair (or image) unusable: a long run
 (match_features) skips that pair with a warning and counts it, direct callers get the error.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -87,8 +88,7 @@ def intrinsics(K, name: str) -> np.ndarray:
     _count_not_finite(K, f"Intrinsics {name}")
     if np.linalg.matrix_rank(K) < 3:
         raise BadInputError(
-            f"Intrinsics {name} are singular ({K.tolist()}): a camera K has focal lengths > 0 "
-            "and last row (0, 0, 1)."
+            f"Intrinsics {name} are singular ({K.tolist()}): a camera K has focal lengths > 0 and last row (0, 0, 1)."
         )
     return K
 
@@ -129,9 +129,7 @@ def pair_features(data: dict) -> None:
         if kpts.ndim != 3 or kpts.shape[0] != 1 or kpts.shape[-1] != 2:
             raise BadInputError(f"keypoints{i} must have shape (1, N, 2), got {tuple(kpts.shape)}.")
         if desc.ndim != 3 or desc.shape[0] != 1 or desc.shape[-1] != kpts.shape[1]:
-            raise BadInputError(
-                f"descriptors{i} must have shape (1, D, {kpts.shape[1]}), got {tuple(desc.shape)}."
-            )
+            raise BadInputError(f"descriptors{i} must have shape (1, D, {kpts.shape[1]}), got {tuple(desc.shape)}.")
         for key, x, what in ((f"keypoints{i}", kpts[0], "keypoint"), (f"descriptors{i}", desc[0].T, "descriptor")):
             if not torch.isfinite(x).all():
                 _count_not_finite(x.cpu().numpy(), key, what)
@@ -141,8 +139,16 @@ def pair_features(data: dict) -> None:
 
 
 # MGNet configuration entries that must be integers >= 1 / finite numbers > 0.
-POSITIVE_INTS = ("iterations", "channels", "clusters", "knn", "blocks_pre_pool", "oa_filters",
-                 "blocks_implicit", "blocks_explicit")
+POSITIVE_INTS = (
+    "iterations",
+    "channels",
+    "clusters",
+    "knn",
+    "blocks_pre_pool",
+    "oa_filters",
+    "blocks_implicit",
+    "blocks_explicit",
+)
 POSITIVE_NUMBERS = ("verification_threshold", "norm_eps")
 
 
@@ -155,8 +161,9 @@ def model_conf_problems(conf: dict) -> list[str]:
             problems.append(f"{key} must be an integer >= 1, not {value!r}")
     for key in POSITIVE_NUMBERS:
         value = conf.get(key)
-        if key in conf and (isinstance(value, bool) or not isinstance(value, (int, float))
-                            or not math.isfinite(value) or value <= 0):
+        if key in conf and (
+            isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0
+        ):
             problems.append(f"{key} must be a finite number > 0, not {value!r}")
     return problems
 

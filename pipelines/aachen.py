@@ -12,6 +12,7 @@ name (the query pairs: `pairs-query-given{num_loc}-{digest of --query_pairs}.txt
 recorded next to it (`<artefact>.provenance.json`): a re-run with other input refuses to
 reuse it and names it (delete it or use a new --outputs).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -36,8 +37,9 @@ MATCHERS = ("mgnet", "NN-ratio", "NN-mutual")
 
 def digest(value) -> str:
     """8 hex digits of the SHA-1 of a file's bytes (a Path) or of a JSON-able value."""
-    data = Path(value).read_bytes() if isinstance(value, Path) else json.dumps(
-        value, sort_keys=True, default=str).encode()
+    data = (
+        Path(value).read_bytes() if isinstance(value, Path) else json.dumps(value, sort_keys=True, default=str).encode()
+    )
     return hashlib.sha1(data).hexdigest()[:8]
 
 
@@ -50,8 +52,11 @@ def check_provenance(artefact: Path, made_from: dict) -> None:
     if record.exists():
         old = json.loads(record.read_text())
         if old != made_from:
-            diff = "; ".join(f"{k}: {old.get(k)!r}, now {made_from.get(k)!r}"
-                             for k in sorted(set(old) | set(made_from)) if old.get(k) != made_from.get(k))
+            diff = "; ".join(
+                f"{k}: {old.get(k)!r}, now {made_from.get(k)!r}"
+                for k in sorted(set(old) | set(made_from))
+                if old.get(k) != made_from.get(k)
+            )
             raise ValueError(
                 f"{artefact} was made from other input ({diff}): delete it (and {record.name}) to "
                 "recompute it, or use a new --outputs."
@@ -102,7 +107,9 @@ def load_reference(dataset: Path, outputs: Path) -> pycolmap.Reconstruction:
     return rec
 
 
-def overlapping_db_images(reference: pycolmap.Reconstruction, queries: dict, gt_poses: dict, num: int = 5) -> dict[str, set[str]]:
+def overlapping_db_images(
+    reference: pycolmap.Reconstruction, queries: dict, gt_poses: dict, num: int = 5
+) -> dict[str, set[str]]:
     """For each query with a GT pose, its `num` nearest database images by pose
     (camera center distance among those viewing within 60 degrees)."""
     rec = triangulation.posed_copy(reference)
@@ -161,8 +168,11 @@ def run(
     recall, triangulation summaries) when ground truth is known, else None."""
     dataset, outputs = Path(dataset), Path(outputs)
     if not dataset.is_dir():
-        raise FileNotFoundError(f"Dataset folder {dataset} does not exist (--dataset)"
-                                if not dataset.exists() else f"Dataset {dataset} is not a folder (--dataset)")
+        raise FileNotFoundError(
+            f"Dataset folder {dataset} does not exist (--dataset)"
+            if not dataset.exists()
+            else f"Dataset {dataset} is not a folder (--dataset)"
+        )
     num_covis = check_positive_int(num_covis, "num_covis (--num_covis)")
     num_loc = check_positive_int(num_loc, "num_loc (--num_loc)")
     if query_pairs is not None and not Path(query_pairs).is_file():
@@ -180,7 +190,9 @@ def run(
     db_names = sorted(im.name for im in reference.images.values())
 
     features = extract_features.main(
-        feature_conf, images, image_list=db_names + list(queries),
+        feature_conf,
+        images,
+        image_list=db_names + list(queries),
         feature_path=outputs / f"{feature_conf['output']}.h5",
     )
     db_pairs = pairs.main(outputs / f"pairs-db-covis{num_covis}.txt", num_covis, model=reference)
@@ -189,39 +201,59 @@ def run(
     else:
         loc_name = f"pairs-query-bow{num_loc}.txt"
         check_provenance(outputs / loc_name, {"features": features.name, "retrieval": pairs.confs["bow-rootsift"]})
-    loc_pairs = pairs.main(outputs / loc_name, num_loc, features=features, query_names=list(queries),
-                           db_names=db_names, pairs_file=query_pairs)
+    loc_pairs = pairs.main(
+        outputs / loc_name,
+        num_loc,
+        features=features,
+        query_names=list(queries),
+        db_names=db_names,
+        pairs_file=query_pairs,
+    )
     intrinsics = intrinsics_matrices(reference, queries)
 
     results = {}
     for name in matchers:
         conf = matcher_conf(name, weights, device)
         run_dir = outputs / name
-        check_provenance(run_dir, {  # the weights by content; the device changes no result
-            "matcher": {k: v for k, v in conf["model"].items() if k not in ("weights", "device")},
-            "weights": weights_digest(conf["model"]["weights"]) if name == "mgnet" else None,
-            "features": features.name})
+        check_provenance(
+            run_dir,
+            {  # the weights by content; the device changes no result
+                "matcher": {k: v for k, v in conf["model"].items() if k not in ("weights", "device")},
+                "weights": weights_digest(conf["model"]["weights"]) if name == "mgnet" else None,
+                "features": features.name,
+            },
+        )
         check_provenance(run_dir / "sfm", {"pairs": db_pairs.name, "triangulation": triangulation_conf})
         results_path = run_dir / f"Aachen_mgnet-hloc_{name}_{loc_name}"
         check_provenance(results_path, {"localization": localization_conf})
-        sfm_matches = match_features.main(conf, db_pairs, features, matches=run_dir / "matches-db.h5",
-                                          intrinsics=intrinsics)
-        sfm = triangulation.main(run_dir / "sfm", reference, images, db_pairs, features, sfm_matches,
-                                 triangulation_conf)
-        loc_matches = match_features.main(conf, loc_pairs, features, matches=run_dir / "matches-query.h5",
-                                          intrinsics=intrinsics)
-        results[name] = localization.main(sfm, query_lists, loc_pairs, features, loc_matches,
-                                          results_path, localization_conf)
+        sfm_matches = match_features.main(
+            conf, db_pairs, features, matches=run_dir / "matches-db.h5", intrinsics=intrinsics
+        )
+        sfm = triangulation.main(
+            run_dir / "sfm", reference, images, db_pairs, features, sfm_matches, triangulation_conf
+        )
+        loc_matches = match_features.main(
+            conf, loc_pairs, features, matches=run_dir / "matches-query.h5", intrinsics=intrinsics
+        )
+        results[name] = localization.main(
+            sfm, query_lists, loc_pairs, features, loc_matches, results_path, localization_conf
+        )
 
     gt = Path(gt) if gt else dataset / make_aachen_like.GT_NAME
     if not gt.exists():
-        logger.info("No ground truth (%s): submit %s to visuallocalization.net.", gt,
-                    ", ".join(str(p) for p in results.values()))
+        logger.info(
+            "No ground truth (%s): submit %s to visuallocalization.net.",
+            gt,
+            ", ".join(str(p) for p in results.values()),
+        )
         return None
     summaries = evaluation.main(results, gt, outputs, query_lists)
     retrieval = evaluation_of_retrieval(reference, queries, gt, loc_pairs)
-    report = {"accuracy": summaries, "retrieval": retrieval,
-              "triangulation": {n: json.loads((outputs / n / "sfm" / "summary.json").read_text()) for n in matchers}}
+    report = {
+        "accuracy": summaries,
+        "retrieval": retrieval,
+        "triangulation": {n: json.loads((outputs / n / "sfm" / "summary.json").read_text()) for n in matchers},
+    }
     atomic_write_text(outputs / "report_full.json", json.dumps(report, indent=2) + "\n")
     return report
 
@@ -234,8 +266,13 @@ def evaluation_of_retrieval(reference, queries, gt: Path, loc_pairs: Path) -> di
     return {"pairs": loc_pairs.name, "recall_of_5_nearest": recall}
 
 
-def prepare_dataset(dataset: Path | None, scene: Path | None, outputs: Path, scene_max_size: int | None = None,
-                    demo_conf: str = "default") -> Path:
+def prepare_dataset(
+    dataset: Path | None,
+    scene: Path | None,
+    outputs: Path,
+    scene_max_size: int | None = None,
+    demo_conf: str = "default",
+) -> Path:
     """The dataset folder: given, the demo scene, or a Strecha scene made Aachen-like."""
     if dataset is not None:
         if not Path(dataset).is_dir():
@@ -254,31 +291,81 @@ def prepare_dataset(dataset: Path | None, scene: Path | None, outputs: Path, sce
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--dataset", type=Path, help="Aachen v1.0 / v1.1 folder (default: the built-in demo)")
-    parser.add_argument("--scene", type=Path,
-                        help="instead of --dataset: a Strecha scene folder made Aachen-like, e.g. strecha/fountain-P11")
-    add_option(parser, "--scene_max_size", "--scene-max-size", type=int, help="downscale the scene's images to this longer side")
+    parser.add_argument(
+        "--scene",
+        type=Path,
+        help="instead of --dataset: a Strecha scene folder made Aachen-like, e.g. strecha/fountain-P11",
+    )
+    add_option(
+        parser,
+        "--scene_max_size",
+        "--scene-max-size",
+        type=int,
+        help="downscale the scene's images to this longer side",
+    )
     parser.add_argument("--demo", default="default", choices=list(demo.confs), help="demo scene variant (no --dataset)")
     parser.add_argument("--outputs", type=Path, default=Path("outputs/aachen"))
     parser.add_argument("--matcher", nargs="+", default=["mgnet"], choices=MATCHERS)
-    add_option(parser, "--query_pairs", "--query-pairs", type=Path, help="retrieval pairs, e.g. pairs-query-netvlad50.txt")
-    add_option(parser, "--num_covis", "--num-covis", type=positive_int, default=20, help="covisibility pairs per database image")
-    add_option(parser, "--num_loc", "--num-loc", type=positive_int, default=50, help="retrieved database images per query")
+    add_option(
+        parser, "--query_pairs", "--query-pairs", type=Path, help="retrieval pairs, e.g. pairs-query-netvlad50.txt"
+    )
+    add_option(
+        parser,
+        "--num_covis",
+        "--num-covis",
+        type=positive_int,
+        default=20,
+        help="covisibility pairs per database image",
+    )
+    add_option(
+        parser, "--num_loc", "--num-loc", type=positive_int, default=50, help="retrieved database images per query"
+    )
     parser.add_argument("--gt", type=Path, help="ground-truth poses in the results format")
     parser.add_argument("--device", help="MGNet's device (default: CUDA when available)")
     parser.add_argument("--weights", help="MGNet checkpoint path ('random': untrained; default: the package's)")
     parser.add_argument("--features", default="sift-4096", choices=list(extract_features.confs))
-    parser.add_argument("--verification", default="poses", choices=list(triangulation.confs),
-                        help="two-view verification before triangulation (default: epipolar, known poses)")
-    add_option(parser, "--ransac_thresh", "--ransac-thresh", type=float, default=12.0, help="absolute pose RANSAC max error (px)")
-    add_option(parser, "--covisibility_clustering", "--covisibility-clustering", action="store_true",
-                        help="localize against each cluster of co-visible retrieved images, keep the best")
+    parser.add_argument(
+        "--verification",
+        default="poses",
+        choices=list(triangulation.confs),
+        help="two-view verification before triangulation (default: epipolar, known poses)",
+    )
+    add_option(
+        parser,
+        "--ransac_thresh",
+        "--ransac-thresh",
+        type=float,
+        default=12.0,
+        help="absolute pose RANSAC max error (px)",
+    )
+    add_option(
+        parser,
+        "--covisibility_clustering",
+        "--covisibility-clustering",
+        action="store_true",
+        help="localize against each cluster of co-visible retrieved images, keep the best",
+    )
     args = parser.parse_args(argv)
     dataset = prepare_dataset(args.dataset, args.scene, args.outputs, args.scene_max_size, args.demo)
-    loc_conf = {**localization.confs["default"], "estimation": {"ransac": {"max_error": args.ransac_thresh}},
-                "covisibility_clustering": args.covisibility_clustering}
-    run(dataset, args.outputs, args.matcher, args.query_pairs, args.num_covis, args.num_loc, args.gt,
-        args.device, args.weights, extract_features.confs[args.features],
-        triangulation.confs[args.verification], loc_conf)
+    loc_conf = {
+        **localization.confs["default"],
+        "estimation": {"ransac": {"max_error": args.ransac_thresh}},
+        "covisibility_clustering": args.covisibility_clustering,
+    }
+    run(
+        dataset,
+        args.outputs,
+        args.matcher,
+        args.query_pairs,
+        args.num_covis,
+        args.num_loc,
+        args.gt,
+        args.device,
+        args.weights,
+        extract_features.confs[args.features],
+        triangulation.confs[args.verification],
+        loc_conf,
+    )
 
 
 if __name__ == "__main__":

@@ -6,6 +6,7 @@ induced homographies, far planes first, into cameras on a path in front of them.
 are held out as day queries; night queries are rendered from nearby viewpoints and darkened
 (pipelines.make_aachen_like). Deterministic for a given seed.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -26,16 +27,39 @@ confs = {
     # facade's windows: look-alike features, so many wrong nearest neighbours); night
     # photos are taken up to 1 m from the day ones, in a darker, noisier night than
     # make_aachen_like's default. NN-ratio keeps ~12-34 2D-3D matches per night query here.
-    "default": {"num_db": 10, "num_queries": 3, "width": 512, "height": 384, "focal": 420.0,
-                "texture_repeat": 4, "night_offset": 1.0,
-                "night": {**layout_confs["night"], "gain": 0.4, "noise": 8.0}, "seed": 0},
+    "default": {
+        "num_db": 10,
+        "num_queries": 3,
+        "width": 512,
+        "height": 384,
+        "focal": 420.0,
+        "texture_repeat": 4,
+        "night_offset": 1.0,
+        "night": {**layout_confs["night"], "gain": 0.4, "noise": 8.0},
+        "seed": 0,
+    },
     # No repetition, night photos up to 0.8 m away in a milder night (every matcher saturates).
-    "easy": {"num_db": 10, "num_queries": 3, "width": 512, "height": 384, "focal": 420.0,
-             "night_offset": 0.8, "night": {**layout_confs["night"], "gain": 0.5, "noise": 6.0},
-             "seed": 0},
+    "easy": {
+        "num_db": 10,
+        "num_queries": 3,
+        "width": 512,
+        "height": 384,
+        "focal": 420.0,
+        "night_offset": 0.8,
+        "night": {**layout_confs["night"], "gain": 0.5, "noise": 6.0},
+        "seed": 0,
+    },
     # For tests: 5 database images, 2 + 2 queries, 320x240.
-    "tiny": {"num_db": 5, "num_queries": 2, "width": 320, "height": 240, "focal": 260.0,
-             "night_offset": 0.5, "night": layout_confs["night"], "seed": 0},
+    "tiny": {
+        "num_db": 5,
+        "num_queries": 2,
+        "width": 320,
+        "height": 240,
+        "focal": 260.0,
+        "night_offset": 0.5,
+        "night": layout_confs["night"],
+        "seed": 0,
+    },
 }
 
 
@@ -76,6 +100,7 @@ def make_planes(rng: np.random.Generator, pixels_per_metre: float = 70.0, repeat
     """A back wall, two side walls at an angle, a ground plane and three boxes' fronts;
     with `repeat` > 1 each texture is a tile repeated repeat x repeat times (like a facade's
     windows: many look-alike features, so more wrong nearest neighbours)."""
+
     def plane(origin, u, v, size):
         u, v = np.asarray(u, float), np.asarray(v, float)
         u, v = u / np.linalg.norm(u), v / np.linalg.norm(v)
@@ -115,16 +140,14 @@ def render(planes: list[Plane], camera: pycolmap.Camera, pose: pycolmap.Rigid3d)
     w, h = camera.width, camera.height
     image = np.full((h, w, 3), 90, np.uint8)
     center = -R.T @ t
-    order = sorted(planes, key=lambda p: -np.linalg.norm(
-        p.origin + p.u * p.size[0] / 2 + p.v * p.size[1] / 2 - center))
+    order = sorted(planes, key=lambda p: -np.linalg.norm(p.origin + p.u * p.size[0] / 2 + p.v * p.size[1] / 2 - center))
     for p in order:
         th, tw = p.texture.shape[:2]
         # Texture pixel (a, b) -> world origin + a * su * u + b * sv * v -> image.
         su, sv = p.size[0] / tw, p.size[1] / th
         H = K @ np.stack([R @ p.u * su, R @ p.v * sv, R @ p.origin + t], 1)
         # COLMAP's K has its origin at the pixel corner; cv2 maps pixel centers.
-        shift = np.array([[1, 0, -0.5], [0, 1, -0.5], [0, 0, 1]]) @ H @ np.array(
-            [[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1]])
+        shift = np.array([[1, 0, -0.5], [0, 1, -0.5], [0, 0, 1]]) @ H @ np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1]])
         warped = cv2.warpPerspective(p.texture, shift, (w, h), flags=cv2.INTER_LINEAR)
         mask = cv2.warpPerspective(np.full((th, tw), 255, np.uint8), shift, (w, h), flags=cv2.INTER_NEAREST) > 0
         # A plane reaching behind the camera: keep only the pixels whose ray meets it in front.
@@ -170,8 +193,9 @@ def main(output_dir: Path, conf: dict | str = "default") -> Path:
         return output_dir
     conf = confs[conf] if isinstance(conf, str) else conf
     views, query_idx, night = make_views(conf)
-    return write_layout(views, query_idx, output_dir, camera_name="demo", night_conf=conf["night"],
-                        night_views=night, seed=conf["seed"])
+    return write_layout(
+        views, query_idx, output_dir, camera_name="demo", night_conf=conf["night"], night_views=night, seed=conf["seed"]
+    )
 
 
 if __name__ == "__main__":

@@ -6,6 +6,7 @@ it failed (HLoc then writes a stand-in pose, which must not count as a success).
 Reports the percentage of queries within each (metres, degrees) threshold, the median errors
 of the localized queries and the failures, as markdown, JSON and cumulative error curves.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -93,9 +94,12 @@ def format_table(summaries: dict[str, dict], thresholds=THRESHOLDS) -> str:
     """Markdown table, one row per run, one column group per condition."""
     conds = sorted({c for s in summaries.values() for c in s}, key=lambda c: (c != "day", c))
     head = "/".join(f"({t[0]:g}m,{t[1]:g}°)" for t in thresholds)
-    header = ["run"] + [f"{c} % {head}" for c in conds] + [f"{c} median (m, °)" for c in conds] + [
-        f"{c} failed" for c in conds
-    ]
+    header = (
+        ["run"]
+        + [f"{c} % {head}" for c in conds]
+        + [f"{c} median (m, °)" for c in conds]
+        + [f"{c} failed" for c in conds]
+    )
     rows = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for run, summary in summaries.items():
         cells = [run]
@@ -122,8 +126,7 @@ def plot_curves(errors: dict[str, dict], conditions: dict[str, str], path: Path)
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    conds = sorted({conditions.get(n, "all") for errs in errors.values() for n in errs},
-                   key=lambda c: (c != "day", c))
+    conds = sorted({conditions.get(n, "all") for errs in errors.values() for n in errs}, key=lambda c: (c != "day", c))
     fig, axes = plt.subplots(len(conds), 2, figsize=(10, 3.5 * len(conds)), squeeze=False)
     limits = ((1e-3, 10.0), (1e-2, 10.0))  # log axes: metres, degrees
     for row, cond in zip(axes, conds):
@@ -174,12 +177,14 @@ def main(
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--results", type=Path, nargs="+", required=True,
-                        help="results files; LABEL=PATH to name a run")
+    parser.add_argument(
+        "--results", type=Path, nargs="+", required=True, help="results files; LABEL=PATH to name a run"
+    )
     parser.add_argument("--gt", type=Path, required=True)
     parser.add_argument("--output_dir", type=Path, required=True)
-    parser.add_argument("--query_lists", type=Path, nargs="*",
-                        help="queries/*_with_intrinsics.txt, for the day / night split")
+    parser.add_argument(
+        "--query_lists", type=Path, nargs="*", help="queries/*_with_intrinsics.txt, for the day / night split"
+    )
     parser.add_argument("--name", default="report")
     args = parser.parse_args()
     runs = {}

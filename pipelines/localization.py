@@ -10,6 +10,7 @@ The log (`<results stem>_log.json`) holds per query the retrieved images used, t
 and 2D-3D matches, the inliers, the time, the pose and why it failed; it is written every
 `save_every` queries, and a re-run localizes only the queries it lacks.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -52,12 +53,17 @@ def point_ids_of(rec: pycolmap.Reconstruction, image_id: int, cache: dict) -> np
     """3D point id of each keypoint of a database image (-1: none), computed once."""
     if image_id not in cache:
         cache[image_id] = np.array(
-            [p.point3D_id if p.has_point3D() else -1 for p in rec.images[image_id].points2D], np.int64)
+            [p.point3D_id if p.has_point3D() else -1 for p in rec.images[image_id].points2D], np.int64
+        )
     return cache[image_id]
 
 
 def correspondences_2d3d(
-    rec: pycolmap.Reconstruction, db_ids: list[int], query: str, features_fd, matches_fd,
+    rec: pycolmap.Reconstruction,
+    db_ids: list[int],
+    query: str,
+    features_fd,
+    matches_fd,
     cache: dict | None = None,
 ) -> tuple[np.ndarray, np.ndarray, dict]:
     """Query keypoint indices and 3D point ids matched through the database images."""
@@ -98,7 +104,7 @@ def covisibility_clusters(rec: pycolmap.Reconstruction, db_ids: list[int], cache
         return i
 
     for a, i in enumerate(db_ids):
-        for j in db_ids[a + 1:]:
+        for j in db_ids[a + 1 :]:
             if points[i] & points[j]:
                 parent[root(j)] = root(i)
     clusters: dict[int, list[int]] = {}
@@ -108,22 +114,35 @@ def covisibility_clusters(rec: pycolmap.Reconstruction, db_ids: list[int], cache
 
 
 def pose_from_images(
-    rec: pycolmap.Reconstruction, query: str, kpq: np.ndarray, camera: pycolmap.Camera,
-    db_ids: list[int], features_fd, matches_fd, conf: dict, cache: dict,
+    rec: pycolmap.Reconstruction,
+    query: str,
+    kpq: np.ndarray,
+    camera: pycolmap.Camera,
+    db_ids: list[int],
+    features_fd,
+    matches_fd,
+    conf: dict,
+    cache: dict,
 ) -> tuple[dict | None, dict]:
     """Absolute pose of the query from its matches to `db_ids`; (pycolmap's result or
     None, counts)."""
     kp_idx, p3d, stats = correspondences_2d3d(rec, db_ids, query, features_fd, matches_fd, cache)
     if stats["missing_pairs"]:
-        logger.warning("Query %s: no matches stored for %d retrieved images, e.g. %s.",
-                       query, len(stats["missing_pairs"]), stats["missing_pairs"][0])
+        logger.warning(
+            "Query %s: no matches stored for %d retrieved images, e.g. %s.",
+            query,
+            len(stats["missing_pairs"]),
+            stats["missing_pairs"][0],
+        )
     if len(kp_idx) and kp_idx.max() >= len(kpq):
         raise ValueError(f"query {query}: match index beyond its keypoints")
     counts = {"num_matches": stats["num_matches"], "num_2d3d": len(kp_idx), "db_with_points": stats["db_with_points"]}
     if len(kp_idx) < 3:
         return None, counts
     ret = pycolmap.estimate_and_refine_absolute_pose(
-        kpq[kp_idx], np.array([rec.points3D[j].xyz for j in p3d]), camera,
+        kpq[kp_idx],
+        np.array([rec.points3D[j].xyz for j in p3d]),
+        camera,
         estimation_options=pycolmap.AbsolutePoseEstimationOptions(conf["estimation"]),
         refinement_options=pycolmap.AbsolutePoseRefinementOptions(conf["refinement"]),
     )
@@ -131,8 +150,14 @@ def pose_from_images(
 
 
 def localize_query(
-    rec: pycolmap.Reconstruction, query: str, camera: pycolmap.Camera, db_ids: list[int],
-    features_fd, matches_fd, conf: dict, cache: dict | None = None,
+    rec: pycolmap.Reconstruction,
+    query: str,
+    camera: pycolmap.Camera,
+    db_ids: list[int],
+    features_fd,
+    matches_fd,
+    conf: dict,
+    cache: dict | None = None,
 ) -> dict:
     """Log entry of one query: success, pose, counts, time, failure reason. With
     conf["covisibility_clustering"], each cluster of the retrieved images is tried and the
@@ -246,6 +271,18 @@ if __name__ == "__main__":
     parser.add_argument("--covisibility_clustering", action="store_true")
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args()
-    conf = {**confs["default"], "estimation": {"ransac": {"max_error": args.ransac_thresh}},
-            "covisibility_clustering": args.covisibility_clustering}
-    main(args.reference_sfm, args.queries, args.retrieval, args.features, args.matches, args.results, conf, args.overwrite)
+    conf = {
+        **confs["default"],
+        "estimation": {"ransac": {"max_error": args.ransac_thresh}},
+        "covisibility_clustering": args.covisibility_clustering,
+    }
+    main(
+        args.reference_sfm,
+        args.queries,
+        args.retrieval,
+        args.features,
+        args.matches,
+        args.results,
+        conf,
+        args.overwrite,
+    )

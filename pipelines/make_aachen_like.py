@@ -14,6 +14,7 @@ OUT/ground_truth.txt                        query poses in the results-file form
 The Strecha format (`SCENE/images/*.jpg` + `SCENE/gt_dense_cameras/*.camera`) is read
 directly; `write_layout` takes any images with cameras and poses.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -41,8 +42,14 @@ confs = {
     # Night: contrast x0.75, gamma 1.25 and exposure x0.65 (dark), sodium-light cast,
     # Gaussian sensor noise of 4 grey levels, JPEG quality 80. SIFT keeps about a third
     # of its day keypoints on the demo scene and on fountain-P11.
-    "night": {"gain": 0.65, "gamma": 1.25, "contrast": 0.75, "cast": (1.25, 0.95, 0.6),
-              "noise": 4.0, "jpeg_quality": 80},
+    "night": {
+        "gain": 0.65,
+        "gamma": 1.25,
+        "contrast": 0.75,
+        "cast": (1.25, 0.95, 0.6),
+        "noise": 4.0,
+        "jpeg_quality": 80,
+    },
 }
 
 
@@ -91,7 +98,12 @@ def read_strecha(scene_dir: Path, max_size: int | None = None) -> list[View]:
             raise FileNotFoundError(f"no camera file {cam_path} for {path}")
         try:
             values = np.array(cam_path.read_text().split(), np.float64)
-            K, R_cw, center, (w0, h0) = values[:9].reshape(3, 3), values[12:21].reshape(3, 3), values[21:24], values[24:26]
+            K, R_cw, center, (w0, h0) = (
+                values[:9].reshape(3, 3),
+                values[12:21].reshape(3, 3),
+                values[21:24],
+                values[24:26],
+            )
         except ValueError:
             raise ValueError(f"{cam_path}: expected K (9), distortion (3), R (9), center (3), size (2)") from None
         image = cv2.imread(str(path), cv2.IMREAD_COLOR)
@@ -105,7 +117,9 @@ def read_strecha(scene_dir: Path, max_size: int | None = None) -> list[View]:
         h, w = image.shape[:2]
         sx, sy = w / w0, h / h0
         camera = pycolmap.Camera(
-            model="PINHOLE", width=w, height=h,
+            model="PINHOLE",
+            width=w,
+            height=h,
             params=[K[0, 0] * sx, K[1, 1] * sy, K[0, 2] * sx, K[1, 2] * sy],
         )
         rotation = pycolmap.Rotation3d(R_cw.T)
@@ -169,7 +183,10 @@ def write_layout(
     write_poses(gt, output_dir / GT_NAME)
     logger.info(
         "Wrote %s: %d database images, %d day and %d night queries.",
-        output_dir, db.num_images(), len(queries), len(night_views),
+        output_dir,
+        db.num_images(),
+        len(queries),
+        len(night_views),
     )
     return output_dir
 
@@ -183,8 +200,9 @@ def main(
 ) -> Path:
     """Strecha scene -> Aachen-like layout with `num_queries` day + night queries."""
     views = read_strecha(scene_dir, max_size)
-    return write_layout(views, spread_queries(len(views), num_queries), output_dir,
-                        camera_name=Path(scene_dir).name, seed=seed)
+    return write_layout(
+        views, spread_queries(len(views), num_queries), output_dir, camera_name=Path(scene_dir).name, seed=seed
+    )
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ x = U + w / 2, y = V + h / 2. Intrinsics come from a list with one line per imag
 `NAME MODEL WIDTH HEIGHT PARAMS...` (Aachen's database_intrinsics.txt and
 queries/*_with_intrinsics.txt).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -27,15 +28,11 @@ def camera_from_fields(fields: list[str], camera_id: int, where: str) -> pycolma
     try:
         model, width, height = fields[0], int(fields[1]), int(fields[2])
         params = [float(p) for p in fields[3:]]
-        camera = pycolmap.Camera(
-            model=model, width=width, height=height, params=params, camera_id=camera_id
-        )
+        camera = pycolmap.Camera(model=model, width=width, height=height, params=params, camera_id=camera_id)
     except (ValueError, IndexError, TypeError) as error:
         raise ValueError(f"{where}: bad camera `{' '.join(fields)}`: {error}") from None
     if not camera.verify_params():
-        raise ValueError(
-            f"{where}: camera model {model} does not take {len(params)} parameters"
-        )
+        raise ValueError(f"{where}: camera model {model} does not take {len(params)} parameters")
     return camera
 
 
@@ -107,9 +104,7 @@ def _nvm_lines(path: Path):
                 yield line_no, line.split()
 
 
-def read_nvm(
-    nvm_path: Path, intrinsics_path: Path, skip_points: bool = False
-) -> pycolmap.Reconstruction:
+def read_nvm(nvm_path: Path, intrinsics_path: Path, skip_points: bool = False) -> pycolmap.Reconstruction:
     """An NVM_V3 model + its intrinsics list -> a pycolmap Reconstruction.
 
     Each image gets its own camera from the intrinsics list (the NVM focal and radial
@@ -153,9 +148,7 @@ def read_nvm(
             obs = np.array(fields[7 : 7 + 4 * num_obs], np.float64).reshape(-1, 4)
             if len(obs) != num_obs:
                 raise ValueError(f"{nvm_path}:{line_no}: point has fewer than {num_obs} observations")
-            point_rows.append(
-                (np.array(fields[:3], np.float64), np.array(fields[3:6], np.float64), obs, line_no)
-            )
+            point_rows.append((np.array(fields[:3], np.float64), np.array(fields[3:6], np.float64), obs, line_no))
     except StopIteration:
         raise ValueError(f"{nvm_path}: file ends early (after line {line_no}): the file is truncated") from None
     except ValueError as error:
@@ -198,12 +191,12 @@ def read_nvm(
         if track.length() > 0:
             reconstruction.add_point3D(xyz, track, rgb.astype(np.uint8))
     if dropped:
-        logger.warning(
-            "%s: dropped %d observations of features already in another point.", nvm_path, dropped
-        )
+        logger.warning("%s: dropped %d observations of features already in another point.", nvm_path, dropped)
     logger.info(
         "Read %d images and %d points from %s.",
-        reconstruction.num_images(), reconstruction.num_points3D(), nvm_path,
+        reconstruction.num_images(),
+        reconstruction.num_points3D(),
+        nvm_path,
     )
     return reconstruction
 
@@ -217,9 +210,7 @@ def radial_for_nvm(camera: pycolmap.Camera) -> float:
 
 def write_nvm(reconstruction: pycolmap.Reconstruction, nvm_path: Path) -> None:
     """A pycolmap Reconstruction -> NVM_V3 (posed images sorted by name, all points)."""
-    images = sorted(
-        (im for im in reconstruction.images.values() if im.has_pose), key=lambda im: im.name
-    )
+    images = sorted((im for im in reconstruction.images.values() if im.has_pose), key=lambda im: im.name)
     index = {im.image_id: i for i, im in enumerate(images)}
     lines = ["NVM_V3", "", str(len(images))]
     for im in images:
@@ -282,8 +273,7 @@ def check_binary_file(path: Path) -> int:
                 )
 
         for record in range(num):
-            head = {"cameras": CAMERA_HEAD, "images": IMAGE_HEAD, "points3D": POINT_HEAD,
-                    "frames": FRAME_HEAD}[kind]
+            head = {"cameras": CAMERA_HEAD, "images": IMAGE_HEAD, "points3D": POINT_HEAD, "frames": FRAME_HEAD}[kind]
             need(struct.calcsize(head), f"{kind} header")
             fields = struct.unpack_from(head, data, pos)
             pos += struct.calcsize(head)
@@ -291,8 +281,9 @@ def check_binary_file(path: Path) -> int:
                 try:
                     n, item = _num_params(fields[1]), 8
                 except (ValueError, TypeError):
-                    raise ValueError(f"{path}: record {record + 1} of {num}: unknown camera model "
-                                     f"{fields[1]}: the file is corrupted") from None
+                    raise ValueError(
+                        f"{path}: record {record + 1} of {num}: unknown camera model {fields[1]}: the file is corrupted"
+                    ) from None
             elif kind == "images":
                 end = data.find(b"\0", pos)
                 if end < 0:
@@ -306,9 +297,7 @@ def check_binary_file(path: Path) -> int:
             need(n * item, f"{kind} id {fields[0]}")
             pos += n * item
         if pos != size:
-            raise ValueError(
-                f"{path}: {size - pos} bytes after its {num} records: the file is corrupted"
-            )
+            raise ValueError(f"{path}: {size - pos} bytes after its {num} records: the file is corrupted")
     return num
 
 

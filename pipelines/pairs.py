@@ -8,6 +8,7 @@ downloaded weights, a bag of visual words on our own RootSIFT: a vocabulary by k
 (numpy) on descriptors sampled from the database images, tf-idf weighted, square-rooted
 and L2-normalized word histograms, cosine similarity.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -62,7 +63,9 @@ def covisibility_pairs(reconstruction: pycolmap.Reconstruction, num_matched: int
 
 
 def pose_pairs(
-    reconstruction: pycolmap.Reconstruction, num_matched: int, max_angle: float = 60.0,
+    reconstruction: pycolmap.Reconstruction,
+    num_matched: int,
+    max_angle: float = 60.0,
     names: list[str] | None = None,
 ) -> list[tuple[str, str]]:
     """Top-`num_matched` nearest camera centers among images viewing within `max_angle`
@@ -108,9 +111,11 @@ def kmeans(x: np.ndarray, k: int, iterations: int, rng: np.random.Generator) -> 
 
 def assign_words(x: np.ndarray, centroids: np.ndarray, chunk: int = 65536) -> np.ndarray:
     """Index of the most similar centroid of each row."""
-    return np.concatenate(
-        [np.argmax(x[i : i + chunk] @ centroids.T, 1) for i in range(0, len(x), chunk)]
-    ) if len(x) else np.zeros(0, np.int64)
+    return (
+        np.concatenate([np.argmax(x[i : i + chunk] @ centroids.T, 1) for i in range(0, len(x), chunk)])
+        if len(x)
+        else np.zeros(0, np.int64)
+    )
 
 
 def unit_descriptors(features: Path, name: str) -> np.ndarray:
@@ -147,7 +152,10 @@ def bow_descriptors(features: Path, db_names: list[str], names: list[str], conf:
 
 
 def retrieval_pairs(
-    features: Path, query_names: list[str], db_names: list[str], num_matched: int,
+    features: Path,
+    query_names: list[str],
+    db_names: list[str],
+    num_matched: int,
     conf: dict = confs["bow-rootsift"],
 ) -> list[tuple[str, str]]:
     """Top-`num_matched` database images per query by bag-of-words similarity."""
@@ -161,7 +169,9 @@ def retrieval_pairs(
     return pairs
 
 
-def pairs_from_file(path: Path, query_names: list[str], db_names: list[str], num_matched: int | None = None) -> list[tuple[str, str]]:
+def pairs_from_file(
+    path: Path, query_names: list[str], db_names: list[str], num_matched: int | None = None
+) -> list[tuple[str, str]]:
     """The pairs of a given retrieval file between our queries and database images
     (the first `num_matched` per query when given); queries it lacks are reported."""
     queries, db = set(query_names), set(db_names)
@@ -251,6 +261,11 @@ if __name__ == "__main__":
     else:
         if args.features is None:
             parser.error("give --model (covisibility) or --features (retrieval)")
-        main(args.output, args.num_matched, features=args.features,
-             query_names=_image_names(args.features, "query/"),
-             db_names=_image_names(args.features, "db/"), pairs_file=args.pairs_file)
+        main(
+            args.output,
+            args.num_matched,
+            features=args.features,
+            query_names=_image_names(args.features, "query/"),
+            db_names=_image_names(args.features, "db/"),
+            pairs_file=args.pairs_file,
+        )

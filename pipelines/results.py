@@ -3,6 +3,7 @@
 One line per query: `name qw qx qy qz tx ty tz`, world-to-camera (COLMAP convention), the
 image's file name without folders for Aachen.
 """
+
 from __future__ import annotations
 
 import json

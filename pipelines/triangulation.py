@@ -8,6 +8,7 @@ geometries (pycolmap 4.2.1 skips geometries of UNDEFINED configuration and would
 triangulate nothing); "estimate" runs pycolmap.verify_matches instead (RANSAC on E / F / H).
 Then pycolmap.triangulate_points, and a summary.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -28,8 +29,11 @@ from .models import atomic_write_text, read_model
 
 confs = {
     "poses": {"verification": "poses", "max_error": 4.0, "min_match_score": None},
-    "estimate": {"verification": "estimate", "min_match_score": None,
-                 "options": {"ransac": {"max_num_trials": 20000, "min_inlier_ratio": 0.1}}},
+    "estimate": {
+        "verification": "estimate",
+        "min_match_score": None,
+        "options": {"ransac": {"max_num_trials": 20000, "min_inlier_ratio": 0.1}},
+    },
 }
 
 
@@ -87,8 +91,12 @@ def epipolar_inliers(
 
 
 def import_into_database(
-    rec: pycolmap.Reconstruction, database: Path, pairs: list[tuple[str, str]],
-    features: Path, matches: Path, conf: dict,
+    rec: pycolmap.Reconstruction,
+    database: Path,
+    pairs: list[tuple[str, str]],
+    features: Path,
+    matches: Path,
+    conf: dict,
 ) -> dict:
     """Keypoints, matches and (for "poses") verified two-view geometries; returns stats."""
     ids = {im.name: im.image_id for im in rec.images.values()}
@@ -117,10 +125,14 @@ def import_into_database(
             stats["matches"] += len(m)
             if conf["verification"] != "poses":
                 continue
-            ok, E, rel = epipolar_inliers(rec, id0, id1, keypoints[id0][m[:, 0]], keypoints[id1][m[:, 1]], conf["max_error"])
+            ok, E, rel = epipolar_inliers(
+                rec, id0, id1, keypoints[id0][m[:, 0]], keypoints[id1][m[:, 1]], conf["max_error"]
+            )
             geometry = pycolmap.TwoViewGeometry(
                 config=pycolmap.TwoViewGeometryConfiguration.CALIBRATED,
-                inlier_matches=m[ok].astype(np.uint32), E=E, cam2_from_cam1=rel,
+                inlier_matches=m[ok].astype(np.uint32),
+                E=E,
+                cam2_from_cam1=rel,
             )
             db.write_two_view_geometry(id0, id1, geometry)
             stats["verified_matches"] += int(ok.sum())
@@ -194,8 +206,12 @@ def main(
     atomic_write_text(summary_path, json.dumps(summary, indent=2) + "\n")
     logger.info(
         "Triangulated %d points (mean track length %.2f, reprojection error %.2f px) in %d "
-        "images; %d images without points.", summary["num_points3D"], summary["mean_track_length"],
-        summary["mean_reprojection_error"], summary["num_images"], len(summary["images_without_points"]),
+        "images; %d images without points.",
+        summary["num_points3D"],
+        summary["mean_track_length"],
+        summary["mean_reprojection_error"],
+        summary["num_images"],
+        len(summary["images_without_points"]),
     )
     return triangulated
 
@@ -212,5 +228,14 @@ if __name__ == "__main__":
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("--verbose", action="store_true")
     args = parser.parse_args()
-    main(args.sfm_dir, args.reference, args.image_dir, args.pairs, args.features, args.matches,
-         confs[args.conf], args.overwrite, args.verbose)
+    main(
+        args.sfm_dir,
+        args.reference,
+        args.image_dir,
+        args.pairs,
+        args.features,
+        args.matches,
+        confs[args.conf],
+        args.overwrite,
+        args.verbose,
+    )

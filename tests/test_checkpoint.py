@@ -1,5 +1,6 @@
 """Checkpoints with a nonsense configuration, or a folder instead of a file, are refused
 by name before anything runs (issue 10 case 9)."""
+
 import pytest
 import torch
 
@@ -10,20 +11,30 @@ from mgnet_hloc.checkpoint import CheckpointError
 @pytest.fixture(scope="module")
 def small_checkpoint(tmp_path_factory):
     torch.manual_seed(0)
-    conf = {"channels": 16, "clusters": 4, "knn": 4, "blocks_pre_pool": 1, "oa_filters": 1,
-            "blocks_implicit": 1, "blocks_explicit": 1}
+    conf = {
+        "channels": 16,
+        "clusters": 4,
+        "knn": 4,
+        "blocks_pre_pool": 1,
+        "oa_filters": 1,
+        "blocks_implicit": 1,
+        "blocks_explicit": 1,
+    }
     return save_checkpoint(tmp_path_factory.mktemp("ckpt") / "small.pt", MGNet(conf))
 
 
-@pytest.mark.parametrize("key, value, message", [
-    ("knn", 0, "knn must be an integer >= 1, not 0"),
-    ("knn", -3, "knn must be an integer >= 1, not -3"),
-    ("knn", 2.5, "knn must be an integer >= 1, not 2.5"),
-    ("iterations", 0, "iterations must be an integer >= 1"),
-    ("verification_threshold", -1e-4, "verification_threshold must be a finite number > 0"),
-    ("verification_threshold", float("nan"), "verification_threshold must be a finite number > 0"),
-    ("norm_eps", 0.0, "norm_eps must be a finite number > 0"),
-])
+@pytest.mark.parametrize(
+    "key, value, message",
+    [
+        ("knn", 0, "knn must be an integer >= 1, not 0"),
+        ("knn", -3, "knn must be an integer >= 1, not -3"),
+        ("knn", 2.5, "knn must be an integer >= 1, not 2.5"),
+        ("iterations", 0, "iterations must be an integer >= 1"),
+        ("verification_threshold", -1e-4, "verification_threshold must be a finite number > 0"),
+        ("verification_threshold", float("nan"), "verification_threshold must be a finite number > 0"),
+        ("norm_eps", 0.0, "norm_eps must be a finite number > 0"),
+    ],
+)
 def test_nonsense_configuration_is_refused_naming_the_file(tmp_path, small_checkpoint, key, value, message):
     ckpt = torch.load(small_checkpoint, weights_only=True)
     ckpt["conf"][key] = value

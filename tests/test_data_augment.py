@@ -1,5 +1,6 @@
 """Build-time augmentation: the similarity maps pixels exactly, SIFT found in an augmented
 image lands back on the original image's keypoints, and the photometric part stays in range."""
+
 import numpy as np
 import pytest
 
@@ -22,8 +23,15 @@ def test_similarity_maps_pixel_centers():
 def test_augmented_image_content_follows_the_map():
     image = np.zeros((60, 80), np.uint8)
     image[20, 50] = 255  # one bright pixel
-    quiet = {"blur_probability": 0, "night_probability": 0, "brightness": (0, 0), "contrast": (1, 1),
-             "gamma": (1, 1), "noise_sigma": (0, 0), "scale": (1, 1)}
+    quiet = {
+        "blur_probability": 0,
+        "night_probability": 0,
+        "brightness": (0, 0),
+        "contrast": (1, 1),
+        "gamma": (1, 1),
+        "noise_sigma": (0, 0),
+        "scale": (1, 1),
+    }
     augmented, A = augment_image(image, np.random.default_rng(3), quiet)
     y, x = np.unravel_index(np.argmax(augmented), augmented.shape)
     np.testing.assert_allclose(map_points(A, [[50, 20]])[0], [x, y], atol=0.75)
@@ -53,8 +61,15 @@ def test_sift_of_a_rotated_scaled_image_maps_back_to_the_original_keypoints():
     image = np.clip(image, 0, 255).astype(np.uint8)
     conf = extract_features.confs["sift-4096"]
     original = extract_features.extract_sift(image, conf)["keypoints"]
-    photometric_off = {"blur_probability": 0, "night_probability": 0, "brightness": (0, 0),
-                       "contrast": (1, 1), "gamma": (1, 1), "noise_sigma": (0, 0), "scale": (0.7, 0.7)}
+    photometric_off = {
+        "blur_probability": 0,
+        "night_probability": 0,
+        "brightness": (0, 0),
+        "contrast": (1, 1),
+        "gamma": (1, 1),
+        "noise_sigma": (0, 0),
+        "scale": (0.7, 0.7),
+    }
     augmented, A = augment_image(image, np.random.default_rng(1), photometric_off)
     found = map_points(invert_affine(A), extract_features.extract_sift(augmented, conf)["keypoints"])
     # most keypoints of the augmented image sit within a pixel of one of the original's

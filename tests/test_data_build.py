@@ -1,4 +1,5 @@
 """Strecha / COLMAP scene parsing and the correspondence builder."""
+
 import numpy as np
 import pycolmap
 import pytest
@@ -85,9 +86,17 @@ def test_pair_correspondences_labels():
     desc /= np.linalg.norm(desc, axis=0)
     decoy = rng.normal(size=(128, 10))
     decoy /= np.linalg.norm(decoy, axis=0)
-    feats0 = {"keypoints": np.concatenate([kp0, rng.uniform(0, 400, (10, 2))]), "descriptors": np.concatenate([desc, decoy], 1), "image_size": np.array([640, 480])}
+    feats0 = {
+        "keypoints": np.concatenate([kp0, rng.uniform(0, 400, (10, 2))]),
+        "descriptors": np.concatenate([desc, decoy], 1),
+        "image_size": np.array([640, 480]),
+    }
     perm = rng.permutation(60)
-    feats1 = {"keypoints": kp1[perm], "descriptors": desc[:, perm] + 0.01 * rng.normal(size=(128, 60)), "image_size": np.array([640, 480])}
+    feats1 = {
+        "keypoints": kp1[perm],
+        "descriptors": desc[:, perm] + 0.01 * rng.normal(size=(128, 60)),
+        "image_size": np.array([640, 480]),
+    }
     item = pair_correspondences(views[0], views[1], feats0, feats1)
     assert item["correspondences"].shape == (70, 4)
     np.testing.assert_allclose(item["correspondences"][:60, :2], normalize_keypoints(kp0, views[0].K), atol=1e-6)
@@ -135,7 +144,10 @@ def test_build_strecha_two_images(tmp_path):
             (tiny / sub / (name + suffix)).symlink_to(scene / sub / (name + suffix))
     out = build_main(tmp_path / "tiny.h5", [tiny], cache_dir=tmp_path / "cache")
     ds = OANetDataset(out, oanet_confs["mutual"])
-    assert len(ds) == 2 and {ds[0]["name"], ds[1]["name"]} == {"entry-P10:0003.jpg 0004.jpg", "entry-P10:0004.jpg 0003.jpg"}
+    assert len(ds) == 2 and {ds[0]["name"], ds[1]["name"]} == {
+        "entry-P10:0003.jpg 0004.jpg",
+        "entry-P10:0004.jpg 0003.jpg",
+    }
     item = ds[0]
     assert len(item["correspondences"]) > 300
     inlier = item["epipolar_distance"] < INLIER_THRESHOLD
@@ -167,8 +179,14 @@ def test_build_colmap_model_matches_strecha_build(tmp_path):
     rec.write(str(tmp_path / "model"))
     conf = {"min_covisible": 0, "both_directions": False}
     a = OANetDataset(build_main(tmp_path / "strecha.h5", [scene], cache_dir=tmp_path / "cache", conf=conf))
-    b = OANetDataset(build_main(tmp_path / "colmap.h5", colmap=[(tmp_path / "model", scene / "images")],
-                                cache_dir=tmp_path / "cache", conf=conf))
+    b = OANetDataset(
+        build_main(
+            tmp_path / "colmap.h5",
+            colmap=[(tmp_path / "model", scene / "images")],
+            cache_dir=tmp_path / "cache",
+            conf=conf,
+        )
+    )
     assert len(a) == len(b) == 3
     for i in range(3):
         assert a[i]["name"].split(":")[1] == b[i]["name"].split(":")[1]

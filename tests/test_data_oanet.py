@@ -1,4 +1,5 @@
 """OANet-layout HDF5: write / read round trip, the community dumps' exact layout, resume."""
+
 import h5py
 import numpy as np
 import pytest
@@ -14,9 +15,19 @@ def _write_pairs(path, items):
     with OANetWriter(path) as writer:
         for i, item in enumerate(items):
             n = len(item["correspondences"])
-            writer.write(f"pair{i}", item["correspondences"], item["epipolar_distance"], item["R"], 3.0 * item["t"],
-                         item["K0"], item["K1"], ratios=np.linspace(0.1, 1, n), mutuals=np.arange(n) % 2,
-                         size0=item["image_size0"], size1=item["image_size1"])
+            writer.write(
+                f"pair{i}",
+                item["correspondences"],
+                item["epipolar_distance"],
+                item["R"],
+                3.0 * item["t"],
+                item["K0"],
+                item["K1"],
+                ratios=np.linspace(0.1, 1, n),
+                mutuals=np.arange(n) % 2,
+                size0=item["image_size0"],
+                size1=item["image_size1"],
+            )
 
 
 def test_round_trip(tmp_path):
@@ -68,9 +79,20 @@ def test_reads_oanet_dump_layout(tmp_path):
     xs = np.concatenate([x0, x1], 1).reshape(1, 5, 4)
     ys = ((x1[:, 1] - x0[:, 1]) ** 2 * 2).reshape(5, 1)
     with h5py.File(tmp_path / "yfcc-sift-2000-train.hdf5", "w") as f:
-        values = {"xs": xs, "ys": ys, "Rs": R, "ts": t, "ratios": np.full(5, 0.7), "mutuals": np.ones(5),
-                  "cx1s": np.array([319.5]), "cy1s": np.array([239.5]), "cx2s": np.array([319.5]),
-                  "cy2s": np.array([239.5]), "f1s": np.array([[500.0, 510.0]]), "f2s": np.array([[600.0, 600.0]])}
+        values = {
+            "xs": xs,
+            "ys": ys,
+            "Rs": R,
+            "ts": t,
+            "ratios": np.full(5, 0.7),
+            "mutuals": np.ones(5),
+            "cx1s": np.array([319.5]),
+            "cy1s": np.array([239.5]),
+            "cx2s": np.array([319.5]),
+            "cy2s": np.array([239.5]),
+            "f1s": np.array([[500.0, 510.0]]),
+            "f2s": np.array([[600.0, 600.0]]),
+        }
         for group, value in values.items():
             f.create_group(group).create_dataset("0", value.shape, dtype=np.float32)[:] = value.astype(np.float32)
     item = OANetDataset(tmp_path / "yfcc-sift-2000-train.hdf5")[0]
@@ -85,6 +107,7 @@ def test_reads_oanet_dump_layout(tmp_path):
     np.testing.assert_allclose(guessed["correspondences"][:, 0], xs[0, :, 0] * 500 / 768, atol=1e-6)
     # Our distance convention is the dump's: recomputing from geometry gives ys back.
     from mgnet_hloc.geometry import symmetric_epipolar_distance_np
+
     d = symmetric_epipolar_distance_np(item["correspondences"][:, :2], item["correspondences"][:, 2:], item["E"])
     np.testing.assert_allclose(d, item["epipolar_distance"], atol=1e-7)
 
@@ -96,13 +119,31 @@ def test_killed_build_keeps_file_and_resumes(tmp_path):
     writer = OANetWriter(path, flush_items=10)
     assert writer.length == 2 and writer.names == {"pair0", "pair1"}
     with pytest.raises(ValueError, match="pair0"):
-        writer.write("pair0", items[0]["correspondences"], items[0]["epipolar_distance"], np.eye(3), np.ones(3), np.eye(3), np.eye(3))
-    writer.write("pair2", items[2]["correspondences"], items[2]["epipolar_distance"], np.eye(3), np.ones(3), np.eye(3), np.eye(3))
+        writer.write(
+            "pair0",
+            items[0]["correspondences"],
+            items[0]["epipolar_distance"],
+            np.eye(3),
+            np.ones(3),
+            np.eye(3),
+            np.eye(3),
+        )
+    writer.write(
+        "pair2", items[2]["correspondences"], items[2]["epipolar_distance"], np.eye(3), np.ones(3), np.eye(3), np.eye(3)
+    )
     del writer  # killed before committing: the file still holds the two first pairs, intact
     assert len(OANetDataset(path)) == 2
     with OANetWriter(path, flush_items=1) as writer:
         assert "pair2" not in writer.names
-        writer.write("pair2", items[2]["correspondences"], items[2]["epipolar_distance"], np.eye(3), np.ones(3), np.eye(3), np.eye(3))
+        writer.write(
+            "pair2",
+            items[2]["correspondences"],
+            items[2]["epipolar_distance"],
+            np.eye(3),
+            np.ones(3),
+            np.eye(3),
+            np.eye(3),
+        )
         assert len(OANetDataset(path)) == 3  # committed at once with flush_items=1
     ds = OANetDataset(path)
     assert ds[2]["name"] == "pair2"

@@ -1,5 +1,6 @@
 """Unposed photos -> pseudo ground truth: weak models are refused with the reason, and
 data manifests resolve their sources."""
+
 import json
 
 import pytest
@@ -21,14 +22,32 @@ def test_weak_models_are_refused_with_every_reason(tmp_path):
 
 def test_manifest_paths_and_errors(tmp_path):
     manifest = tmp_path / "m.json"
-    manifest.write_text(json.dumps({"_comment": "x", "sources": [
-        {"kind": "strecha", "path": "entry-P10"},
-        {"kind": "colmap", "path": "fox/sparse", "images": "fox/images", "exclude": ["a.jpg"], "_note": "y"},
-        {"kind": "photos", "path": "photos"}]}))
+    manifest.write_text(
+        json.dumps(
+            {
+                "_comment": "x",
+                "sources": [
+                    {"kind": "strecha", "path": "entry-P10"},
+                    {
+                        "kind": "colmap",
+                        "path": "fox/sparse",
+                        "images": "fox/images",
+                        "exclude": ["a.jpg"],
+                        "_note": "y",
+                    },
+                    {"kind": "photos", "path": "photos"},
+                ],
+            }
+        )
+    )
     sources = read_manifest(manifest, tmp_path / "root")
     assert sources[0]["path"] == "entry-P10"  # a Strecha name stays a name
-    assert sources[1] == {"kind": "colmap", "path": tmp_path / "root" / "fox/sparse",
-                          "images": tmp_path / "root" / "fox/images", "exclude": ["a.jpg"]}
+    assert sources[1] == {
+        "kind": "colmap",
+        "path": tmp_path / "root" / "fox/sparse",
+        "images": tmp_path / "root" / "fox/images",
+        "exclude": ["a.jpg"],
+    }
     assert read_manifest(manifest)[2]["path"] == tmp_path / "photos"  # default root: the manifest's folder
     manifest.write_text(json.dumps([{"kind": "video", "path": "x"}]))
     with pytest.raises(ValueError, match="m.json: source 0"):

@@ -1,4 +1,5 @@
 """Synthetic training pairs and the shared collate."""
+
 import numpy as np
 import pytest
 import torch
@@ -86,14 +87,24 @@ def test_stream_is_worker_independent():
 
 
 def test_validation_set_fixed():
-    a, b = SyntheticValidationSet(3, seed=9, num_correspondences=50), SyntheticValidationSet(3, seed=9, num_correspondences=50)
+    a, b = (
+        SyntheticValidationSet(3, seed=9, num_correspondences=50),
+        SyntheticValidationSet(3, seed=9, num_correspondences=50),
+    )
     assert len(a) == 3 and a[2]["name"] == "synthetic-9-2"
     np.testing.assert_array_equal(a[1]["correspondences"], b[1]["correspondences"])
 
 
 def _item(n, value=0.0):
     corr = np.arange(4 * n, dtype=np.float32).reshape(n, 4) + value
-    return {"correspondences": corr, "epipolar_distance": corr[:, 0] * 1e-6, "E": np.eye(3), "R": np.eye(3), "t": np.ones(3), "name": f"p{n}"}
+    return {
+        "correspondences": corr,
+        "epipolar_distance": corr[:, 0] * 1e-6,
+        "E": np.eye(3),
+        "R": np.eye(3),
+        "t": np.ones(3),
+        "name": f"p{n}",
+    }
 
 
 def test_collate_exact_size():
@@ -104,20 +115,26 @@ def test_collate_exact_size():
     rows = batch["correspondences"][0]
     assert len({tuple(r.tolist()) for r in rows}) == 6  # subsampled without repeats
     assert set(rows[:, 0].tolist()) <= set(range(0, 40, 4))
-    assert {tuple(r.tolist()) for r in batch["correspondences"][1]} == {tuple(r) for r in _item(3)["correspondences"].tolist()}
+    assert {tuple(r.tolist()) for r in batch["correspondences"][1]} == {
+        tuple(r) for r in _item(3)["correspondences"].tolist()
+    }
     # Distances travel with their correspondences.
     np.testing.assert_allclose(batch["epipolar_distance"][:2], batch["correspondences"][:2, :, 0] * 1e-6)
     assert batch["mask"][0].all() and not batch["mask"][2].any()
     # Repeats are masked out: each of the 3 correspondences of pair 1 counts once.
     assert batch["mask"][1].sum() == 3
-    assert {tuple(r.tolist()) for r in batch["correspondences"][1][batch["mask"][1]]} == {tuple(r) for r in _item(3)["correspondences"].tolist()}
+    assert {tuple(r.tolist()) for r in batch["correspondences"][1][batch["mask"][1]]} == {
+        tuple(r) for r in _item(3)["correspondences"].tolist()
+    }
     assert (batch["epipolar_distance"][2] > INLIER_THRESHOLD).all()
 
 
 def test_collate_default_size_and_loader():
     batch = collate_pairs([_item(5), _item(2)])
     assert batch["correspondences"].shape == (2, 5, 4)
-    loader = torch.utils.data.DataLoader(SyntheticPairs(seed=0, num_correspondences=40, length=4), batch_size=2, collate_fn=PairCollator(32))
+    loader = torch.utils.data.DataLoader(
+        SyntheticPairs(seed=0, num_correspondences=40, length=4), batch_size=2, collate_fn=PairCollator(32)
+    )
     batches = list(loader)
     assert len(batches) == 2 and batches[0]["correspondences"].shape == (2, 32, 4)
     assert batches[0]["K0"].shape == (2, 3, 3)

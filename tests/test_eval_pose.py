@@ -1,4 +1,5 @@
 """eval_pose on a tiny rendered scene (Strecha format and SuperGlue pairs_with_gt)."""
+
 import json
 
 import cv2
@@ -62,8 +63,11 @@ def _render_scene(root):
     texture = (255 * (texture - texture.min()) / np.ptp(texture)).astype(np.uint8)
     (root / "images").mkdir()
     (root / "gt_dense_cameras").mkdir()
-    poses = [(np.eye(3), np.zeros(3)), (_rotation([0.2, 1, 0], 12), np.array([-0.6, 0.05, 0.1])),
-             (_rotation([0, 1, 0.1], -10), np.array([0.5, -0.1, 0.0]))]
+    poses = [
+        (np.eye(3), np.zeros(3)),
+        (_rotation([0.2, 1, 0], 12), np.array([-0.6, 0.05, 0.1])),
+        (_rotation([0, 1, 0.1], -10), np.array([0.5, -0.1, 0.0])),
+    ]
     for k, (R, t) in enumerate(poses):
         cv2.imwrite(str(root / "images" / f"{k:04d}.jpg"), _render(texture, R, t), [cv2.IMWRITE_JPEG_QUALITY, 95])
         center = -R.T @ t  # Strecha: camera-to-world rotation and camera center
@@ -76,7 +80,12 @@ def _render_scene(root):
         R = poses[j][0] @ poses[i][0].T
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = R, poses[j][1] - R @ poses[i][1]
-        rows.append(" ".join([f"{i:04d}.jpg", f"{j:04d}.jpg", "0", "0"] + [f"{v:.12g}" for v in np.r_[K.ravel(), K.ravel(), T.ravel()]]))
+        rows.append(
+            " ".join(
+                [f"{i:04d}.jpg", f"{j:04d}.jpg", "0", "0"]
+                + [f"{v:.12g}" for v in np.r_[K.ravel(), K.ravel(), T.ravel()]]
+            )
+        )
     (root / "pairs_with_gt.txt").write_text("\n".join(rows) + "\n")
     return root
 
@@ -104,19 +113,25 @@ def test_pixel_epipolar_distance():
     K0 = np.array([[100.0, 0, 50], [0, 100, 50], [0, 0, 1]])
     # Pure x-translation: epipolar lines are image rows; a 3 px vertical offset is 3 px
     # from the line in each image: sqrt(3^2 + 3^2).
-    d = pixel_epipolar_distance(np.array([[10.0, 20], [30, 40]]), np.array([[15.0, 20], [30, 43]]), K0, K0,
-                                np.eye(3), np.array([1.0, 0, 0]))
+    d = pixel_epipolar_distance(
+        np.array([[10.0, 20], [30, 40]]), np.array([[15.0, 20], [30, 43]]), K0, K0, np.eye(3), np.array([1.0, 0, 0])
+    )
     np.testing.assert_allclose(d, [0, np.sqrt(18)], atol=1e-9)
     # The same pairs in normalized coordinates: 0.03 from the line in each image.
-    d0, d1 = epipolar_line_distances(np.array([[-0.4, -0.3], [-0.2, -0.1]]), np.array([[-0.35, -0.3], [-0.2, -0.07]]),
-                                     np.array([[0.0, 0, 0], [0, 0, -1], [0, 1, 0]]))
+    d0, d1 = epipolar_line_distances(
+        np.array([[-0.4, -0.3], [-0.2, -0.1]]),
+        np.array([[-0.35, -0.3], [-0.2, -0.07]]),
+        np.array([[0.0, 0, 0], [0, 0, -1], [0, 1, 0]]),
+    )
     np.testing.assert_allclose(d0, [0, 0.03], atol=1e-12)
     np.testing.assert_allclose(d1, [0, 0.03], atol=1e-12)
 
 
 def test_summarize_counts():
-    rows = [{"gt_inliers": 10, "methods": {"NN-ratio": {"errors": [1.0], "kept": 8, "correct": 6, "time": 0.1}}},
-            {"gt_inliers": 30, "methods": {"NN-ratio": {"errors": [float("inf")], "kept": 2, "correct": 1, "time": 0.3}}}]
+    rows = [
+        {"gt_inliers": 10, "methods": {"NN-ratio": {"errors": [1.0], "kept": 8, "correct": 6, "time": 0.1}}},
+        {"gt_inliers": 30, "methods": {"NN-ratio": {"errors": [float("inf")], "kept": 2, "correct": 1, "time": 0.3}}},
+    ]
     table = summarize(rows, ["NN-ratio"])["NN-ratio"]
     assert table["precision"] == pytest.approx(7 / 10) and table["recall"] == pytest.approx(7 / 40)
     assert table["failures"] == 1 and table["time_per_pair_ms"] == pytest.approx(200)
@@ -133,8 +148,14 @@ def test_summarize_counts():
 def test_eval_pose_end_to_end(scene, tmp_path, capsys):
     torch.manual_seed(0)
     weights = save_checkpoint(tmp_path / "random.pt", load_model(None, "cpu"), metadata={"note": "random init"})
-    evaluations = main(tmp_path / "out", strecha=[scene], pairs_file=scene / "pairs_with_gt.txt",
-                       image_dir=scene / "images", weights=str(weights), conf={"num_plots": 1})
+    evaluations = main(
+        tmp_path / "out",
+        strecha=[scene],
+        pairs_file=scene / "pairs_with_gt.txt",
+        image_dir=scene / "images",
+        weights=str(weights),
+        conf={"num_plots": 1},
+    )
     assert [e["num_pairs"] for e in evaluations] == [3, 3]
     for evaluation in evaluations:
         table = evaluation["table"]
@@ -162,8 +183,13 @@ class _OracleNet(torch.nn.Module):
 
     def forward(self, corr, mask=None):
         ones = torch.ones(corr.shape[:2])
-        return {"scores": ones, "verification": ones, "probabilities": ones, "epipolar_distance": 0 * ones,
-                "essential": self.E[None].to(corr.dtype)}
+        return {
+            "scores": ones,
+            "verification": ones,
+            "probabilities": ones,
+            "epipolar_distance": 0 * ones,
+            "essential": self.E[None].to(corr.dtype),
+        }
 
 
 @pytest.mark.parametrize("intrinsics", ["true", "guessed"])

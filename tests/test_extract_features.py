@@ -1,4 +1,5 @@
 """SIFT extraction into features.h5: conventions, resizing, skipping, unreadable images."""
+
 import subprocess
 import sys
 
@@ -11,7 +12,6 @@ from shared_data import strecha_scene
 from mgnet_hloc import extract_features as ef
 from mgnet_hloc import io
 from mgnet_hloc.geometry import relative_pose, skew
-
 
 
 def _textured(h, w, seed=0):
@@ -87,8 +87,19 @@ def test_cli(tmp_path):
     (tmp_path / "images").mkdir()
     cv2.imwrite(str(tmp_path / "images" / "a.png"), _textured(200, 300))
     proc = subprocess.run(
-        [sys.executable, "-m", "mgnet_hloc.extract_features", "--conf", "sift", "--image_dir",
-         str(tmp_path / "images"), "--export_dir", str(tmp_path / "out")], capture_output=True, text=True,
+        [
+            sys.executable,
+            "-m",
+            "mgnet_hloc.extract_features",
+            "--conf",
+            "sift",
+            "--image_dir",
+            str(tmp_path / "images"),
+            "--export_dir",
+            str(tmp_path / "out"),
+        ],
+        capture_output=True,
+        text=True,
     )
     assert proc.returncode == 0, proc.stderr
     assert io.list_h5_names(tmp_path / "out" / "feats-sift.h5") == ["a.png"]
@@ -105,8 +116,9 @@ def test_strecha_matches_agree_with_ground_truth():
         K[:2] /= 2  # ground truth is for 3072x2048, images are 1536x1024
         return K, rows[4:7].T, -rows[4:7].T @ rows[7]
 
-    feats = [ef.extract_sift(ef.read_image(scene / "images" / n), ef.confs["sift-4096"])
-             for n in ("0003.jpg", "0005.jpg")]
+    feats = [
+        ef.extract_sift(ef.read_image(scene / "images" / n), ef.confs["sift-4096"]) for n in ("0003.jpg", "0005.jpg")
+    ]
     assert all(len(f["keypoints"]) == 4096 for f in feats)
     m = match_nearest_neighbor(feats[0]["descriptors"], feats[1]["descriptors"], ratio_threshold=0.8)
     (K0, R0, t0), (K1, R1, t1) = camera("0003.jpg"), camera("0005.jpg")

@@ -1,5 +1,6 @@
 """filter_matches and MGNetMatcher: one normalization + scoring path, HLoc's outputs.
 A randomly initialised network (load_model(None)) stands in for trained weights."""
+
 import numpy as np
 import pytest
 import torch
@@ -29,8 +30,11 @@ def _problem(n0=40, n1=30, m=20, seed=0):
 def test_normalization_is_geometrys():
     kpts0, kpts1, matches = _problem()
     corr = normalized_correspondences(
-        torch.from_numpy(kpts0), torch.from_numpy(kpts1), torch.from_numpy(matches),
-        torch.from_numpy(K0), torch.from_numpy(K1),
+        torch.from_numpy(kpts0),
+        torch.from_numpy(kpts1),
+        torch.from_numpy(matches),
+        torch.from_numpy(K0),
+        torch.from_numpy(K1),
     )
     np.testing.assert_allclose(corr[:, :2].numpy(), normalize_keypoints(kpts0[matches[:, 0]], K0), atol=1e-6)
     np.testing.assert_allclose(corr[:, 2:].numpy(), normalize_keypoints(kpts1[matches[:, 1]], K1), atol=1e-6)
@@ -52,10 +56,12 @@ def test_filter_matches_shapes_threshold_and_empty(model):
 def test_guessed_intrinsics_need_the_image_size(model):
     kpts0, kpts1, matches = _problem(m=12)
     size = (640, 480)
-    guessed = filter_matches(kpts0, kpts1, matches, None, None, model=model, threshold=-1,
-                             image_size0=size, image_size1=size)[1]
-    explicit = filter_matches(kpts0, kpts1, matches, guess_intrinsics(*size), guess_intrinsics(*size),
-                              model=model, threshold=-1)[1]
+    guessed = filter_matches(
+        kpts0, kpts1, matches, None, None, model=model, threshold=-1, image_size0=size, image_size1=size
+    )[1]
+    explicit = filter_matches(
+        kpts0, kpts1, matches, guess_intrinsics(*size), guess_intrinsics(*size), model=model, threshold=-1
+    )[1]
     np.testing.assert_allclose(guessed, explicit, atol=1e-6)
     with pytest.raises(ValueError, match="image size"):
         filter_matches(kpts0, kpts1, matches, None, K1, model=model)
@@ -65,8 +71,9 @@ def test_guessed_intrinsics_need_the_image_size(model):
 
 def test_matcher_outputs_hloc_format_and_agrees_with_filter(model, tmp_path):
     weights = save_checkpoint(tmp_path / "random.pt", model, metadata={"note": "random init"})
-    matcher = MGNetMatcher({"weights": str(weights), "threshold": -1.0, "device": "cpu",
-                            "precision": "fp32"})  # filter_matches scores in fp32
+    matcher = MGNetMatcher(
+        {"weights": str(weights), "threshold": -1.0, "device": "cpu", "precision": "fp32"}
+    )  # filter_matches scores in fp32
     rs = np.random.RandomState(1)
     n0, n1 = 25, 20
     desc1 = rs.randn(16, n1).astype(np.float32)
@@ -91,8 +98,9 @@ def test_matcher_outputs_hloc_format_and_agrees_with_filter(model, tmp_path):
     assert valid.sum() == n1  # threshold -1 keeps every mutual NN match (the n1 permuted ones)
     pairs = np.stack([np.nonzero(valid.numpy())[0], m0[0][valid].numpy()], 1)
     assert (desc0[:, pairs[:, 0]] * desc1[:, pairs[:, 1]]).sum(0).min() > 0.999
-    _, scores = filter_matches(kpts0.astype(np.float32), kpts1.astype(np.float32), pairs, K0, K1,
-                               model=matcher.model, threshold=-1)
+    _, scores = filter_matches(
+        kpts0.astype(np.float32), kpts1.astype(np.float32), pairs, K0, K1, model=matcher.model, threshold=-1
+    )
     np.testing.assert_allclose(s0[0][valid].numpy(), scores, atol=1e-5)
     assert (s0[0][~valid] == 0).all()
     # a threshold above every score keeps nothing
@@ -134,8 +142,7 @@ def test_non_finite_and_far_keypoints_are_named(model):
     with pytest.raises(ValueError, match="correspondence.*focal lengths off the optical axis.*#3"):
         filter_matches(bad, kpts1, matches, K0, K1, model=model)
     with pytest.raises(ValueError, match="kpts0: 1 keypoint.*far outside the 640x480 image"):
-        filter_matches(bad, kpts1, matches, None, None, model=model, image_size0=(640, 480),
-                       image_size1=(640, 480))
+        filter_matches(bad, kpts1, matches, None, None, model=model, image_size0=(640, 480), image_size1=(640, 480))
 
 
 def test_singular_intrinsics_are_named(model):
@@ -154,9 +161,12 @@ def test_matcher_refuses_bad_input_naming_the_key(model, tmp_path):
     matcher = MGNetMatcher({"weights": None, "device": "cpu"})
     rs = np.random.RandomState(0)
     data = {
-        "keypoints0": torch.rand(1, 20, 2) * 100, "keypoints1": torch.rand(1, 20, 2) * 100,
-        "descriptors0": torch.randn(1, 8, 20), "descriptors1": torch.randn(1, 8, 20),
-        "image_size0": torch.tensor([[100, 100]]), "image_size1": torch.tensor([[100, 100]]),
+        "keypoints0": torch.rand(1, 20, 2) * 100,
+        "keypoints1": torch.rand(1, 20, 2) * 100,
+        "descriptors0": torch.randn(1, 8, 20),
+        "descriptors1": torch.randn(1, 8, 20),
+        "image_size0": torch.tensor([[100, 100]]),
+        "image_size1": torch.tensor([[100, 100]]),
     }
     assert matcher(data)["matches0"].shape == (1, 20)
     bad = {**data, "keypoints1": data["keypoints1"].clone()}

@@ -1,10 +1,11 @@
-""""mgnet" as an HLoc matcher: the .pth import hook, against a stand-in `hloc` (tests/fake_hloc).
+""" "mgnet" as an HLoc matcher: the .pth import hook, against a stand-in `hloc` (tests/fake_hloc).
 
 Every check runs in a fresh interpreter, so that neither the stand-in `hloc` nor the finder
 leaks into this process. `_run(code, pth=True)` starts Python with -S (no site-packages
 processing, so no installed copy of our .pth), gives it this interpreter's sys.path, and
 processes a temporary site directory holding exactly PTH_LINE the way site.py does.
 """
+
 import base64
 import hashlib
 import importlib.metadata
@@ -41,7 +42,11 @@ def _run(code, tmp_path, hloc=True, pth=True, flags=("-S",)):
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(path)}
     result = subprocess.run(
         [sys.executable, *flags, "-c", prelude + textwrap.dedent(code)],
-        capture_output=True, text=True, env=env, cwd=tmp_path, timeout=120,
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+        timeout=120,
     )
     assert result.returncode == 0, result.stderr
     return json.loads(result.stdout.strip().splitlines()[-1]), result.stderr
@@ -59,7 +64,8 @@ def test_pth_registers_one_finder_and_imports_nothing(tmp_path):
                                if m in sys.modules),
         }))
         """,
-        tmp_path, hloc=False,
+        tmp_path,
+        hloc=False,
     )
     assert out == {"finders": 1, "other": "None", "imported": []}
     assert stderr == ""
@@ -76,7 +82,8 @@ def test_without_hloc_the_module_is_missing_as_usual(tmp_path):
         except ModuleNotFoundError as e:
             print(json.dumps({"missing": e.name, "torch": "torch" in sys.modules}))
         """,
-        tmp_path, hloc=False,
+        tmp_path,
+        hloc=False,
     )
     assert out == {"missing": "hloc", "torch": False}
 
@@ -110,8 +117,11 @@ def test_dynamic_load_finds_exactly_one_basemodel(tmp_path):
         tmp_path,
     )
     assert out == {
-        "name": "MGNet", "module": "hloc.matchers.mgnet", "basemodel": True,
-        "file": str(ROOT / "mgnet_hloc" / "hloc_matcher.py"), "attr": True,
+        "name": "MGNet",
+        "module": "hloc.matchers.mgnet",
+        "basemodel": True,
+        "file": str(ROOT / "mgnet_hloc" / "hloc_matcher.py"),
+        "attr": True,
     }
     assert stderr == ""
 
@@ -216,7 +226,8 @@ def test_register_by_hand(tmp_path):
         print(json.dumps([sum(type(f).__name__ == "MGNetHlocFinder" for f in sys.meta_path),
                           dynamic_load(matchers, "mgnet").__module__]))
         """,
-        tmp_path, pth=False,
+        tmp_path,
+        pth=False,
     )
     assert out == [1, "hloc.matchers.mgnet"]
 
@@ -226,8 +237,10 @@ def test_hloc_own_matcher_module_wins(tmp_path):
     fake = tmp_path / "hloc_copy"
     shutil.copytree(FAKE_HLOC, fake)
     (fake / "hloc" / "matchers" / "mgnet.py").write_text("OWN = True\n")
-    code = (f"import sys; sys.path.insert(0, {str(fake)!r}); import json, hloc.matchers.mgnet as m; "
-            "print(json.dumps(hasattr(m, 'OWN')))")
+    code = (
+        f"import sys; sys.path.insert(0, {str(fake)!r}); import json, hloc.matchers.mgnet as m; "
+        "print(json.dumps(hasattr(m, 'OWN')))"
+    )
     out, _ = _run(code, tmp_path, hloc=False)
     assert out is True
 
@@ -256,7 +269,10 @@ def test_installed_pth_is_current_and_active(tmp_path):
             "torch": "torch" in sys.modules, "mgnet_hloc": "mgnet_hloc" in sys.modules,
         }))
         """,
-        tmp_path, hloc=False, pth=False, flags=(),
+        tmp_path,
+        hloc=False,
+        pth=False,
+        flags=(),
     )
     assert out == {"finders": 1, "torch": False, "mgnet_hloc": False}
     assert stderr == ""
@@ -279,7 +295,8 @@ def test_start_entry_point_registers_the_finder(tmp_path):
         import hloc.matchers.mgnet as m
         print(json.dumps([no_torch, m.__name__, sum(type(f).__name__ == "MGNetHlocFinder" for f in sys.meta_path)]))
         """,
-        tmp_path, pth=False,
+        tmp_path,
+        pth=False,
     )
     assert out == [True, "hloc.matchers.mgnet", 1]
 
@@ -307,7 +324,10 @@ def test_wheels_ship_the_startup_files(tmp_path, hook):
     out_dir = tmp_path / "dist"
     result = subprocess.run(
         [sys.executable, "-c", f"import hatchling.build as b; print(b.{hook}({str(out_dir)!r}))"],
-        cwd=src, capture_output=True, text=True, timeout=300,
+        cwd=src,
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert result.returncode == 0, result.stderr[-3000:]
     wheel = out_dir / result.stdout.strip().splitlines()[-1]
@@ -315,7 +335,10 @@ def test_wheels_ship_the_startup_files(tmp_path, hook):
         names = zf.namelist()
         record = next(n for n in names if n.endswith(".dist-info/RECORD"))
         rows = [line.split(",") for line in zf.read(record).decode().splitlines()]
-        for name, line in ((hloc_plugin.PTH_NAME, hloc_plugin.PTH_LINE), (hloc_plugin.START_NAME, hloc_plugin.START_LINE)):
+        for name, line in (
+            (hloc_plugin.PTH_NAME, hloc_plugin.PTH_LINE),
+            (hloc_plugin.START_NAME, hloc_plugin.START_LINE),
+        ):
             data = zf.read(name)
             assert data.decode("utf-8") == line
             digest = base64.urlsafe_b64encode(hashlib.sha256(data).digest()).rstrip(b"=").decode()

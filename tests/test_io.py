@@ -1,4 +1,5 @@
 """features.h5 / matches.h5 / pairs files in HLoc's layout (read back the way HLoc reads)."""
+
 import os
 import subprocess
 import sys
@@ -160,8 +161,9 @@ def test_two_processes_writing_one_file_lose_nothing(tmp_path):
                 if i % 4 == 3:
                     out.commit()
     """)
-    procs = [subprocess.Popen([sys.executable, "-c", script, who], stderr=subprocess.PIPE, text=True)
-             for who in ("a", "b")]
+    procs = [
+        subprocess.Popen([sys.executable, "-c", script, who], stderr=subprocess.PIPE, text=True) for who in ("a", "b")
+    ]
     time.sleep(1.5)  # both imported and waiting
     start.touch()
     errors = [p.communicate(timeout=120)[1] for p in procs]
@@ -181,7 +183,7 @@ def test_h5_corrupted_in_the_middle_is_named(tmp_path):
     for frac in (0.5, 0.9):
         middle = int(len(data) * frac)
         corrupted = tmp_path / f"corrupted{frac}.h5"
-        corrupted.write_bytes(data[:middle] + b"\xff" * 512 + data[middle + 512:])
+        corrupted.write_bytes(data[:middle] + b"\xff" * 512 + data[middle + 512 :])
         with pytest.raises(ValueError, match=f"from HDF5 file {corrupted}.*truncated or corrupted"):
             io.list_h5_names(corrupted)
         with pytest.raises(ValueError, match=f"{corrupted}"):

@@ -1,5 +1,6 @@
 """match_features: HLoc's semantics (keys, skip done, (a, b) once), resume after a kill,
 errors naming the bad file / image / pair."""
+
 import logging
 import re
 import subprocess
@@ -59,8 +60,10 @@ def _keys(path):
 
 def test_hloc_naming_each_pair_once_and_skip_done(tmp_path, caplog):
     _write_features(tmp_path / "feats-sift.h5")
-    pairs = _pairs(tmp_path / "pairs-test.txt", [("query/day/q1.jpg", "db/a.jpg"), ("db/a.jpg", "query/day/q1.jpg"),
-                                                ("db/a.jpg", "db/b.jpg")])
+    pairs = _pairs(
+        tmp_path / "pairs-test.txt",
+        [("query/day/q1.jpg", "db/a.jpg"), ("db/a.jpg", "query/day/q1.jpg"), ("db/a.jpg", "db/b.jpg")],
+    )
     with caplog.at_level(logging.INFO, logger="mgnet_hloc"):
         path = mf.main(mf.confs["NN-mutual"], pairs, "feats-sift", tmp_path)
     assert path == tmp_path / "feats-sift_matches-NN-mutual_pairs-test.h5"
@@ -87,8 +90,13 @@ def test_overwrite_keeps_the_stored_orientation(tmp_path):
     strict = {"output": "strict", "model": {"name": "nearest_neighbor", "distance_threshold": 0.01}}
     mf.main(strict, _pairs(tmp_path / "p.txt", [("db/b.jpg", "db/a.jpg")]), feats, matches=path)
     first = io.read_matches(path, "db/a.jpg", "db/b.jpg")[0]
-    mf.main(mf.confs["NN-mutual"], _pairs(tmp_path / "p.txt", [("db/a.jpg", "db/b.jpg")]), feats,
-            matches=path, overwrite=True)
+    mf.main(
+        mf.confs["NN-mutual"],
+        _pairs(tmp_path / "p.txt", [("db/a.jpg", "db/b.jpg")]),
+        feats,
+        matches=path,
+        overwrite=True,
+    )
     assert _keys(path) == {"db-b.jpg/db-a.jpg"}
     mutual = io.read_matches(path, "db/a.jpg", "db/b.jpg")[0]
     assert len(first) == 0 and len(mutual) > 40
@@ -107,6 +115,7 @@ def test_ratio_baseline_keeps_fewer_and_features_ref(tmp_path):
     ref_desc = io.read_features(ref, "db/b.jpg")["descriptors"].astype(np.float32)
     q_desc = io.read_features(feats, "db/a.jpg")["descriptors"].astype(np.float32)
     from mgnet_hloc.nearest_neighbor import match_nearest_neighbor
+
     np.testing.assert_array_equal(m_mutual, match_nearest_neighbor(q_desc, ref_desc))
     with pytest.raises(ValueError, match="matches as Path"):
         mf.main(mf.confs["NN-mutual"], pairs, feats)
@@ -180,10 +189,13 @@ def test_mgnet_conf_with_intrinsics_scores_the_nn_matches(tmp_path, caplog):
     torch.manual_seed(0)
     weights = tmp_path / "random.pt"
     from mgnet_hloc import load_model, save_checkpoint
+
     save_checkpoint(weights, load_model(None, device="cpu"))
     K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
-    conf = {"output": "matches-mgnet", "model": {**mf.confs["mgnet"]["model"], "weights": str(weights),
-                                                "threshold": -1.0, "device": "cpu"}}
+    conf = {
+        "output": "matches-mgnet",
+        "model": {**mf.confs["mgnet"]["model"], "weights": str(weights), "threshold": -1.0, "device": "cpu"},
+    }
     with caplog.at_level(logging.WARNING, logger="mgnet_hloc"):
         out = mf.main(conf, pairs, feats, matches=tmp_path / "mgnet.h5", intrinsics={"db/a.jpg": K})
     assert "No intrinsics for 1 image(s) (e.g. db/b.jpg)" in caplog.text
@@ -199,8 +211,19 @@ def test_cli(tmp_path):
     _write_features(tmp_path / "feats-sift-n4096.h5")
     pairs = _pairs(tmp_path / "pairs.txt", [("db/a.jpg", "db/b.jpg")])
     proc = subprocess.run(
-        [sys.executable, "-m", "mgnet_hloc.match_features", "--conf", "NN-ratio", "--pairs", str(pairs),
-         "--export_dir", str(tmp_path)], capture_output=True, text=True,
+        [
+            sys.executable,
+            "-m",
+            "mgnet_hloc.match_features",
+            "--conf",
+            "NN-ratio",
+            "--pairs",
+            str(pairs),
+            "--export_dir",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
     )
     assert proc.returncode == 0, proc.stderr
     out = tmp_path / "feats-sift-n4096_matches-NN-mutual-ratio.8_pairs.h5"
@@ -222,9 +245,12 @@ def _write_scene(path, sizes, seed=0):
         kpts = 768 * p[:, :2] / p[:, 2:] + [320, 240] + 0.3 * rs.randn(len(keep), 2)
         outliers = rs.rand(len(keep)) < 0.3
         kpts[outliers] = rs.rand(outliers.sum(), 2) * [640, 480]
-        feats[name] = {"keypoints": kpts.astype(np.float32),
-                       "descriptors": (desc / np.linalg.norm(desc, axis=0)).astype(np.float32),
-                       "scores": np.zeros(len(keep), np.float32), "image_size": np.array([640, 480])}
+        feats[name] = {
+            "keypoints": kpts.astype(np.float32),
+            "descriptors": (desc / np.linalg.norm(desc, axis=0)).astype(np.float32),
+            "scores": np.zeros(len(keep), np.float32),
+            "image_size": np.array([640, 480]),
+        }
     io.write_features(path, feats)
     return path
 
@@ -239,8 +265,11 @@ def test_mgnet_batches_give_the_unbatched_matches(tmp_path, monkeypatch, caplog)
     monkeypatch.setattr(mf, "SORT_WINDOW", 1)  # several windows, the last one short
     out = {}
     for batch_size in (1, 3):
-        conf = {**mf.confs["mgnet"], "batch_size": batch_size,
-                "model": {**mf.confs["mgnet"]["model"], "device": "cpu", "precision": "fp32"}}
+        conf = {
+            **mf.confs["mgnet"],
+            "batch_size": batch_size,
+            "model": {**mf.confs["mgnet"]["model"], "device": "cpu", "precision": "fp32"},
+        }
         with caplog.at_level(logging.INFO, logger="mgnet_hloc"):
             out[batch_size] = mf.main(conf, pairs, feats, matches=tmp_path / f"b{batch_size}.h5")
     assert "Matched 10 pairs" in caplog.text and "3 pairs per batch" in caplog.text
@@ -268,8 +297,13 @@ MGNET_RANDOM = {"output": "m", "model": {**mf.confs["mgnet"]["model"], "weights"
 
 
 @pytest.mark.parametrize("conf", [mf.confs["NN-mutual"], MGNET_RANDOM], ids=["NN-mutual", "mgnet"])
-@pytest.mark.parametrize("value, reason", [(np.nan, "keypoints0 holds 1 NaN or inf keypoint"),
-                                           (1e30, "keypoints0: 1 keypoint.*far outside the 640x480 image")])
+@pytest.mark.parametrize(
+    "value, reason",
+    [
+        (np.nan, "keypoints0 holds 1 NaN or inf keypoint"),
+        (1e30, "keypoints0: 1 keypoint.*far outside the 640x480 image"),
+    ],
+)
 def test_bad_keypoint_skips_its_pairs_only_named_and_counted(tmp_path, caplog, value, reason, conf):
     """Issue 10 case 2: the run goes on (MGNet used to stop at linalg.eigh), the bad pairs
     are named, counted, and not written."""
@@ -291,8 +325,11 @@ def test_colliding_pair_keys_are_refused_naming_both(tmp_path):
     """Issue 10 case 8: 'db/a.jpg' and 'db-a.jpg' map to one HLoc key; refused before writing."""
     feats = _write_features(tmp_path / "f.h5")
     pairs = _pairs(tmp_path / "p.txt", [("db/a.jpg", "db/b.jpg"), ("db-b.jpg", "db/a.jpg")])
-    with pytest.raises(ValueError, match=r"\('db/a.jpg', 'db/b.jpg'\) and \('db-b.jpg', 'db/a.jpg'\) of .*p.txt"
-                       r" would be stored under the same matches.h5 key 'db-a.jpg/db-b.jpg'"):
+    with pytest.raises(
+        ValueError,
+        match=r"\('db/a.jpg', 'db/b.jpg'\) and \('db-b.jpg', 'db/a.jpg'\) of .*p.txt"
+        r" would be stored under the same matches.h5 key 'db-a.jpg/db-b.jpg'",
+    ):
         mf.main(mf.confs["NN-mutual"], pairs, feats, matches=tmp_path / "m.h5")
     assert not (tmp_path / "m.h5").exists()
 
@@ -302,8 +339,13 @@ def test_singular_intrinsics_are_named_before_matching(tmp_path):
     feats = _write_features(tmp_path / "f.h5")
     pairs = _pairs(tmp_path / "p.txt", [("db/a.jpg", "db/b.jpg")])
     with pytest.raises(ValueError, match="Intrinsics of image 'db/b.jpg' are singular"):
-        mf.main(mf.confs["NN-mutual"], pairs, feats, matches=tmp_path / "m.h5",
-                intrinsics={"db/a.jpg": np.eye(3), "db/b.jpg": np.zeros((3, 3))})
+        mf.main(
+            mf.confs["NN-mutual"],
+            pairs,
+            feats,
+            matches=tmp_path / "m.h5",
+            intrinsics={"db/a.jpg": np.eye(3), "db/b.jpg": np.zeros((3, 3))},
+        )
     assert not (tmp_path / "m.h5").exists()
 
 

@@ -1,4 +1,5 @@
 """Nearest-neighbour matching: exact small cases of HLoc's NN semantics."""
+
 import numpy as np
 import pytest
 import torch
@@ -18,12 +19,8 @@ D1 = _unit([1, 0.05, 0], [0, 1, 0.3], [0, 0.2, 1])
 
 def test_plain_nn_and_mutual():
     # 0 -> 0, 1 -> 1, 2 -> 0; 1's nearest from image 1's side: 0 -> 0 (0 is closer than 2)
-    np.testing.assert_array_equal(
-        match_nearest_neighbor(D0, D1, mutual_check=False), [[0, 0], [1, 1], [2, 0]]
-    )
-    np.testing.assert_array_equal(
-        match_nearest_neighbor(D0, D1, mutual_check=True), [[0, 0], [1, 1]]
-    )
+    np.testing.assert_array_equal(match_nearest_neighbor(D0, D1, mutual_check=False), [[0, 0], [1, 1], [2, 0]])
+    np.testing.assert_array_equal(match_nearest_neighbor(D0, D1, mutual_check=True), [[0, 0], [1, 1]])
 
 
 def test_ratio_test_on_distances():
@@ -58,9 +55,7 @@ def test_empty_and_single_descriptor():
     m0, s0 = nearest_neighbor_matches0(torch.from_numpy(D0), torch.from_numpy(empty))
     assert m0.tolist() == [-1, -1, -1] and s0.tolist() == [0, 0, 0]
     # a single descriptor in image 1: the ratio test is skipped (as HLoc does)
-    np.testing.assert_array_equal(
-        match_nearest_neighbor(D0, D1[:, :1], ratio_threshold=0.8), [[0, 0]]
-    )
+    np.testing.assert_array_equal(match_nearest_neighbor(D0, D1[:, :1], ratio_threshold=0.8), [[0, 0]])
 
 
 def test_torch_in_torch_out_and_scores():

@@ -1,4 +1,5 @@
 """MGNet: shapes, the properties of model.md, exact small cases, checkpoints."""
+
 import itertools
 import math
 import os
@@ -114,9 +115,14 @@ def test_gradients_reach_every_parameter():
 @pytest.mark.parametrize(
     "conf",
     [
-        {"global_graph": "gcn"}, {"global_graph": "gaa"}, {"global_graph": "gaia"}, {"global_graph": "gsda"},
-        {"local_graphs": ["explicit", "implicit"]}, {"local_graphs": ["implicit", "implicit"]},
-        {"local_graphs": ["explicit", "explicit"]}, {"local_graphs": ["implicit"]},
+        {"global_graph": "gcn"},
+        {"global_graph": "gaa"},
+        {"global_graph": "gaia"},
+        {"global_graph": "gsda"},
+        {"local_graphs": ["explicit", "implicit"]},
+        {"local_graphs": ["implicit", "implicit"]},
+        {"local_graphs": ["explicit", "explicit"]},
+        {"local_graphs": ["implicit"]},
     ],
 )
 def test_ablation_variants_build_and_run(conf):
@@ -169,7 +175,8 @@ def test_fast_implementation_equals_plain(global_graph):
         torch.testing.assert_close(la, lb, atol=2e-3, rtol=1e-3)
     assert ((a["logits"][-1] - b["logits"][-1]).abs() < 2e-3).float().mean() > 0.98
     # training mode (batch statistics) takes the same path for the edges
-    fast.train(); plain.train()
+    fast.train()
+    plain.train()
     torch.testing.assert_close(fast(x)["logits"][1], plain(x)["logits"][1], atol=2e-3, rtol=1e-3)
 
 
@@ -299,7 +306,9 @@ def test_default_weights_are_shipped_and_trained():
         with torch.no_grad():
             keep = model(torch.from_numpy(item["correspondences"])[None])["scores"][0] > 0.5
         label = torch.from_numpy(item["epipolar_distance"]) < INLIER_THRESHOLD
-        kept += int(keep.sum()); correct += int((keep & label).sum()); inliers += int(label.sum())
+        kept += int(keep.sum())
+        correct += int((keep & label).sum())
+        inliers += int(label.sum())
     # an untrained network keeps matches at about the inlier ratio; these weights separate them
     assert correct / kept > 0.75 and correct / inliers > 0.6
 
@@ -372,7 +381,8 @@ def test_fifty_thousand_correspondences_within_two_gib():
         assert out["scores"].shape == (1, 50_000) and torch.isfinite(out["scores"]).all()
         print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
     """)
-    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                         env={**os.environ, "OMP_NUM_THREADS": "1"})
+    run = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"}
+    )
     assert run.returncode == 0, run.stderr
     assert int(run.stdout.split()[-1]) < 2 * 2**20  # KiB: 1.6 GiB measured

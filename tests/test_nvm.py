@@ -1,4 +1,5 @@
 """NVM_V3 / intrinsics reading and writing (pipelines.models)."""
+
 import numpy as np
 import pycolmap
 import pytest
@@ -77,17 +78,13 @@ def test_nvm_round_trip(nvm_files, tmp_path):
     assert back.num_points3D() == rec.num_points3D()
     for image in rec.images.values():
         other = back.find_image_with_name(image.name)
-        np.testing.assert_allclose(
-            other.cam_from_world().matrix(), image.cam_from_world().matrix(), atol=1e-12
-        )
+        np.testing.assert_allclose(other.cam_from_world().matrix(), image.cam_from_world().matrix(), atol=1e-12)
         for idx, p2d in enumerate(image.points2D):
             if p2d.has_point3D():
                 q = other.points2D[idx]
                 assert q.has_point3D()
                 np.testing.assert_allclose(q.xy, p2d.xy, atol=1e-6)
-                np.testing.assert_allclose(
-                    back.points3D[q.point3D_id].xyz, rec.points3D[p2d.point3D_id].xyz
-                )
+                np.testing.assert_allclose(back.points3D[q.point3D_id].xyz, rec.points3D[p2d.point3D_id].xyz)
 
 
 def test_colmap_to_nvm_cli_round_trip(tmp_path):
@@ -113,7 +110,8 @@ def test_colmap_to_nvm_cli_round_trip(tmp_path):
     for image in rec.images.values():
         np.testing.assert_allclose(
             back.find_image_with_name(image.name).projection_center(),
-            image.projection_center(), atol=1e-12,
+            image.projection_center(),
+            atol=1e-12,
         )
 
 
@@ -162,14 +160,17 @@ def _binary_model(path):
     return path
 
 
-@pytest.mark.parametrize("name, keep, message", [
-    ("images.bin", -3, r"record 3 of 3 \(images id 3\) ends beyond"),  # pycolmap loads it silently
-    ("images.bin", 305, r"record 2 of 3 \(.*\) ends beyond"),  # pycolmap: unordered_map::at
-    ("images.bin", 4, "4 bytes, not even the record count"),  # pycolmap hangs
-    ("points3D.bin", -10, r"record 4 of 4 \(points3D id 4\) ends beyond"),
-    ("cameras.bin", -1, r"record 3 of 3 \(cameras id 3\)"),
-    ("frames.bin", -20, r"record 3 of 3 \(frames"),
-])
+@pytest.mark.parametrize(
+    "name, keep, message",
+    [
+        ("images.bin", -3, r"record 3 of 3 \(images id 3\) ends beyond"),  # pycolmap loads it silently
+        ("images.bin", 305, r"record 2 of 3 \(.*\) ends beyond"),  # pycolmap: unordered_map::at
+        ("images.bin", 4, "4 bytes, not even the record count"),  # pycolmap hangs
+        ("points3D.bin", -10, r"record 4 of 4 \(points3D id 4\) ends beyond"),
+        ("cameras.bin", -1, r"record 3 of 3 \(cameras id 3\)"),
+        ("frames.bin", -20, r"record 3 of 3 \(frames"),
+    ],
+)
 def test_truncated_binary_model_is_named_with_its_record(tmp_path, name, keep, message):
     """Issue 10 case 6: a truncated COLMAP .bin is refused naming the file and record."""
     model = _binary_model(tmp_path / "model")

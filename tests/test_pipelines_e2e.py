@@ -1,6 +1,7 @@
 """End to end: the built-in demo scene and fountain-P11 made Aachen-like, through
 pipelines.aachen (SIFT, NN-ratio and MGNet with an untrained test checkpoint, triangulation,
 localization, report). Kept small: few images, at most 512 / 1024 keypoints."""
+
 import json
 import os
 import shutil
@@ -35,8 +36,16 @@ def demo_run(tmp_path_factory, checkpoint):
     root = tmp_path_factory.mktemp("demo")
     dataset = demo.main(root / "dataset", "tiny")
     outputs = root / "outputs"
-    report = aachen.run(dataset, outputs, ["NN-ratio", "mgnet"], num_covis=4, num_loc=3,
-                        weights=str(checkpoint), device="cpu", feature_conf=small_sift(512))
+    report = aachen.run(
+        dataset,
+        outputs,
+        ["NN-ratio", "mgnet"],
+        num_covis=4,
+        num_loc=3,
+        weights=str(checkpoint),
+        device="cpu",
+        feature_conf=small_sift(512),
+    )
     return dataset, outputs, report
 
 
@@ -44,7 +53,8 @@ def test_demo_layout(demo_run):
     dataset, _, _ = demo_run
     db = read_nvm(dataset / "3D-models" / make_aachen_like.NVM_NAME, dataset / "3D-models" / "database_intrinsics.txt")
     assert sorted(im.name for im in db.images.values()) == sorted(
-        f"db/{p.name}" for p in (dataset / "images_upright" / "db").glob("*.jpg"))
+        f"db/{p.name}" for p in (dataset / "images_upright" / "db").glob("*.jpg")
+    )
     assert db.num_images() == demo.confs["tiny"]["num_db"]
     day = read_intrinsics(dataset / make_aachen_like.QUERY_LISTS["day"])
     night = read_intrinsics(dataset / make_aachen_like.QUERY_LISTS["night"])
@@ -61,14 +71,17 @@ def test_demo_end_to_end(demo_run):
     tri = report["triangulation"]["NN-ratio"]
     assert tri["num_points3D"] > 50 and tri["mean_reprojection_error"] < 2.0
     # Untrained MGNet keeps few matches; its run must still give a complete results file.
-    assert report["triangulation"]["mgnet"]["verified_matches"] < report["triangulation"]["NN-ratio"]["verified_matches"]
+    assert (
+        report["triangulation"]["mgnet"]["verified_matches"] < report["triangulation"]["NN-ratio"]["verified_matches"]
+    )
     for name in ("NN-ratio", "mgnet"):
         results = outputs / name / "Aachen_mgnet-hloc_{}_pairs-query-bow3.txt".format(name)
         lines = results.read_text().splitlines()
         assert len(lines) == 4 and all(len(line.split()) == 8 and "/" not in line.split()[0] for line in lines)
         log = json.loads(results.with_name(results.stem + "_log.json").read_text())
         assert set(log) == set(read_intrinsics(dataset / make_aachen_like.QUERY_LISTS["day"])) | set(
-            read_intrinsics(dataset / make_aachen_like.QUERY_LISTS["night"]))
+            read_intrinsics(dataset / make_aachen_like.QUERY_LISTS["night"])
+        )
         assert all({"success", "num_inliers", "num_2d3d", "time_s"} <= set(e) for e in log.values())
     acc = report["accuracy"]["NN-ratio"]
     assert acc["day"]["recall"]["0.25m,2deg"] == 100.0
@@ -87,12 +100,23 @@ def test_demo_rerun_recomputes_nothing(demo_run, checkpoint):
     dataset, outputs, report = demo_run
     done = [outputs / "feats-sift-n512.h5", outputs / "pairs-db-covis4.txt", outputs / "pairs-query-bow3.txt"]
     for name in ("NN-ratio", "mgnet"):
-        done += [outputs / name / "matches-db.h5", outputs / name / "matches-query.h5",
-                 outputs / name / "sfm" / "summary.json",
-                 outputs / name / f"Aachen_mgnet-hloc_{name}_pairs-query-bow3_log.json"]
+        done += [
+            outputs / name / "matches-db.h5",
+            outputs / name / "matches-query.h5",
+            outputs / name / "sfm" / "summary.json",
+            outputs / name / f"Aachen_mgnet-hloc_{name}_pairs-query-bow3_log.json",
+        ]
     before = {p: os.stat(p).st_mtime_ns for p in done}
-    again = aachen.run(dataset, outputs, ["NN-ratio", "mgnet"], num_covis=4, num_loc=3,
-                       weights=str(checkpoint), device="cpu", feature_conf=small_sift(512))
+    again = aachen.run(
+        dataset,
+        outputs,
+        ["NN-ratio", "mgnet"],
+        num_covis=4,
+        num_loc=3,
+        weights=str(checkpoint),
+        device="cpu",
+        feature_conf=small_sift(512),
+    )
     assert {p: os.stat(p).st_mtime_ns for p in done} == before
     assert again["accuracy"] == report["accuracy"]
 
@@ -102,8 +126,16 @@ def test_demo_rerun_recomputes_nothing(demo_run, checkpoint):
 def test_fountain_p11_end_to_end(tmp_path, checkpoint):
     scene = strecha_scene("fountain-P11")
     dataset = make_aachen_like.main(scene, tmp_path / "dataset", num_queries=2, max_size=640)
-    report = aachen.run(dataset, tmp_path / "outputs", ["NN-ratio", "mgnet"], num_covis=5, num_loc=4,
-                        weights=str(checkpoint), device="cpu", feature_conf=small_sift(1024))
+    report = aachen.run(
+        dataset,
+        tmp_path / "outputs",
+        ["NN-ratio", "mgnet"],
+        num_covis=5,
+        num_loc=4,
+        weights=str(checkpoint),
+        device="cpu",
+        feature_conf=small_sift(1024),
+    )
     nn = report["accuracy"]["NN-ratio"]
     assert nn["day"]["recall"]["0.5m,5deg"] == 100.0
     assert nn["day"]["median_position_m"] < 0.1
@@ -136,8 +168,25 @@ def test_fountain_p11_default_weights(tmp_path):
     query within (0.5 m, 5 deg), and the matches MGNet keeps at least as precise as
     NN-ratio's (up to 0.02)."""
     out = tmp_path / "outputs"
-    aachen.main(["--scene", str(strecha_scene("fountain-P11")), "--scene_max_size", "640", "--outputs", str(out),
-                 "--matcher", "NN-ratio", "mgnet", "--num_covis", "5", "--num_loc", "4", "--device", "cpu"])
+    aachen.main(
+        [
+            "--scene",
+            str(strecha_scene("fountain-P11")),
+            "--scene_max_size",
+            "640",
+            "--outputs",
+            str(out),
+            "--matcher",
+            "NN-ratio",
+            "mgnet",
+            "--num_covis",
+            "5",
+            "--num_loc",
+            "4",
+            "--device",
+            "cpu",
+        ]
+    )
     report = json.loads((out / "report_full.json").read_text())
     assert report["accuracy"]["mgnet"]["day"]["recall"]["0.5m,5deg"] == 100.0
     precision = {m: kept_match_precision(out, m) for m in ("NN-ratio", "mgnet")}
@@ -146,8 +195,25 @@ def test_fountain_p11_default_weights(tmp_path):
 
 def test_cli_on_tiny_demo(tmp_path):
     out = tmp_path / "outputs"
-    aachen.main(["--demo", "tiny", "--outputs", str(out), "--matcher", "NN-ratio", "NN-mutual",
-                 "--num_covis", "2", "--num_loc", "2", "--verification", "estimate", "--ransac-thresh", "8"])
+    aachen.main(
+        [
+            "--demo",
+            "tiny",
+            "--outputs",
+            str(out),
+            "--matcher",
+            "NN-ratio",
+            "NN-mutual",
+            "--num_covis",
+            "2",
+            "--num_loc",
+            "2",
+            "--verification",
+            "estimate",
+            "--ransac-thresh",
+            "8",
+        ]
+    )
     report = json.loads((out / "report.json").read_text())
     assert list(report) == ["NN-ratio", "NN-mutual"] and set(report["NN-ratio"]) == {"day", "night"}
     assert len((out / "pairs-query-bow2.txt").read_text().splitlines()) == 2 * 4
@@ -165,8 +231,12 @@ def test_query_pairs_are_keyed_on_the_given_file(demo_run, tmp_path):
     and the corrected file is then used (not an empty cache)."""
     dataset, outputs = _copy_outputs(demo_run, tmp_path)
     queries = sorted(read_intrinsics(dataset / make_aachen_like.QUERY_LISTS["day"]))
-    db = sorted(im.name for im in read_nvm(dataset / "3D-models" / make_aachen_like.NVM_NAME,
-                                           dataset / "3D-models" / "database_intrinsics.txt").images.values())
+    db = sorted(
+        im.name
+        for im in read_nvm(
+            dataset / "3D-models" / make_aachen_like.NVM_NAME, dataset / "3D-models" / "database_intrinsics.txt"
+        ).images.values()
+    )
     wrong = tmp_path / "netvlad-wrong.txt"
     wrong.write_text("".join(f"{q.split('/')[-1]} {d.split('/')[-1]}\n" for q in queries for d in db[:2]))
     kwargs = dict(num_covis=4, num_loc=2, feature_conf=small_sift(512))
@@ -186,10 +256,14 @@ def test_other_weights_or_options_do_not_reuse_outputs(demo_run, tmp_path):
     """Issue 10 case 5: matches, model and results are kept only for what made them."""
     dataset, outputs = _copy_outputs(demo_run, tmp_path)
     kwargs = dict(num_covis=4, num_loc=3, device="cpu", feature_conf=small_sift(512))
-    with pytest.raises(ValueError, match=r"outputs/mgnet was made from other input \(weights: '[0-9a-f]{8}', now 'random'"):
+    with pytest.raises(
+        ValueError, match=r"outputs/mgnet was made from other input \(weights: '[0-9a-f]{8}', now 'random'"
+    ):
         aachen.run(dataset, outputs, ["mgnet"], weights="random", **kwargs)
     loc = {**aachen.localization.confs["default"], "estimation": {"ransac": {"max_error": 3.0}}}
-    with pytest.raises(ValueError, match=r"Aachen_mgnet-hloc_NN-ratio_pairs-query-bow3.txt was made from other input \(localization"):
+    with pytest.raises(
+        ValueError, match=r"Aachen_mgnet-hloc_NN-ratio_pairs-query-bow3.txt was made from other input \(localization"
+    ):
         aachen.run(dataset, outputs, ["NN-ratio"], localization_conf=loc, **kwargs)
     other = tmp_path / "other-dataset"
     shutil.copytree(dataset, other)

@@ -1,4 +1,5 @@
 """Results-file format and localization-accuracy maths on hand-made poses."""
+
 import json
 
 import numpy as np
@@ -60,7 +61,9 @@ def test_pose_errors_and_recall():
 
 
 def test_main_two_runs_side_by_side(tmp_path):
-    (tmp_path / "day.txt").write_text("query/day/cam/d0.jpg PINHOLE 10 10 5 5 5 5\nquery/day/cam/d1.jpg PINHOLE 10 10 5 5 5 5\n")
+    (tmp_path / "day.txt").write_text(
+        "query/day/cam/d0.jpg PINHOLE 10 10 5 5 5 5\nquery/day/cam/d1.jpg PINHOLE 10 10 5 5 5 5\n"
+    )
     (tmp_path / "night.txt").write_text("query/night/cam/n0.jpg PINHOLE 10 10 5 5 5 5\n")
     gt = {n: pose([1, 1, 1]) for n in ("d0.jpg", "d1.jpg", "n0.jpg")}
     write_poses(gt, tmp_path / "gt.txt")
@@ -68,11 +71,18 @@ def test_main_two_runs_side_by_side(tmp_path):
     write_poses({"d0.jpg": pose([1, 1, 1.2]), "d1.jpg": pose([1, 1, 1]), "n0.jpg": pose([9, 9, 9])}, tmp_path / "b.txt")
     log_path(tmp_path / "b.txt").write_text(json.dumps({"query/day/cam/d1.jpg": {"success": False}}))
     summaries = main(
-        {"A": tmp_path / "a.txt", "B": tmp_path / "b.txt"}, tmp_path / "gt.txt", tmp_path / "out",
+        {"A": tmp_path / "a.txt", "B": tmp_path / "b.txt"},
+        tmp_path / "gt.txt",
+        tmp_path / "out",
         query_lists=[tmp_path / "day.txt", tmp_path / "night.txt"],
     )
     assert summaries["A"]["day"]["recall"]["0.25m,2deg"] == 100.0
-    assert summaries["B"]["day"]["recall"] == {"0.25m,2deg": 50.0, "0.5m,5deg": 50.0, "1m,10deg": 50.0, "5m,10deg": 50.0}
+    assert summaries["B"]["day"]["recall"] == {
+        "0.25m,2deg": 50.0,
+        "0.5m,5deg": 50.0,
+        "1m,10deg": 50.0,
+        "5m,10deg": 50.0,
+    }
     assert summaries["B"]["day"]["failures"] == 1
     assert summaries["B"]["night"]["recall"]["5m,10deg"] == 0.0
     assert summaries["B"]["night"]["failures"] == 0

@@ -1,4 +1,5 @@
 """make_aachen_like on a hand-made Strecha-format scene; localization's failure log."""
+
 import json
 
 import cv2
@@ -69,19 +70,34 @@ def test_localization_exact_and_failure_reasons(tmp_path):
     q_pose = pycolmap.Rigid3d(pycolmap.Rotation3d(np.array([0, 0.1, 0])), np.array([0.3, 0, 0.2]))
     q_kp = cam.img_from_cam((X @ q_pose.rotation.matrix().T) + q_pose.translation)
     names = ["query/day/c/q.jpg", "query/day/c/nopoints.jpg", "query/night/c/alone.jpg"]
-    feats = {n: {"keypoints": q_kp - 0.5, "descriptors": np.zeros((4, 30)), "image_size": np.array([640, 480])}
-             for n in names}
+    feats = {
+        n: {"keypoints": q_kp - 0.5, "descriptors": np.zeros((4, 30)), "image_size": np.array([640, 480])}
+        for n in names
+    }
     feats["db/a.jpg"] = {"keypoints": db_kp - 0.5, "descriptors": np.zeros((4, 30)), "image_size": np.array([640, 480])}
-    feats["db/empty.jpg"] = {"keypoints": db_kp[:5] - 0.5, "descriptors": np.zeros((4, 5)), "image_size": np.array([640, 480])}
+    feats["db/empty.jpg"] = {
+        "keypoints": db_kp[:5] - 0.5,
+        "descriptors": np.zeros((4, 5)),
+        "image_size": np.array([640, 480]),
+    }
     write_features(tmp_path / "f.h5", feats, as_half=False)
-    write_matches(tmp_path / "m.h5", {
-        (names[0], "db/a.jpg"): (np.arange(30), np.ones(30)),
-        (names[1], "db/empty.jpg"): (np.r_[np.arange(5), -np.ones(25, int)], np.ones(30)),
-    })
+    write_matches(
+        tmp_path / "m.h5",
+        {
+            (names[0], "db/a.jpg"): (np.arange(30), np.ones(30)),
+            (names[1], "db/empty.jpg"): (np.r_[np.arange(5), -np.ones(25, int)], np.ones(30)),
+        },
+    )
     (tmp_path / "pairs.txt").write_text(f"{names[0]} db/a.jpg\n{names[1]} db/empty.jpg\n")
     (tmp_path / "q.txt").write_text("".join(f"{n} SIMPLE_RADIAL 640 480 500 320 240 0\n" for n in names))
-    results = localization.main(rec, [tmp_path / "q.txt"], tmp_path / "pairs.txt", tmp_path / "f.h5",
-                                tmp_path / "m.h5", tmp_path / "results.txt")
+    results = localization.main(
+        rec,
+        [tmp_path / "q.txt"],
+        tmp_path / "pairs.txt",
+        tmp_path / "f.h5",
+        tmp_path / "m.h5",
+        tmp_path / "results.txt",
+    )
     log = json.loads((tmp_path / "results_log.json").read_text())
     assert log[names[0]]["success"] and log[names[0]]["num_inliers"] == 30
     assert log[names[1]] == {**log[names[1]], "success": False, "reason": "no retrieved database image has 3D points"}
@@ -133,20 +149,42 @@ def test_localization_covisibility_clustering(tmp_path):
             rec.add_point3D(x, track)
     assert [sorted(c) for c in localization.covisibility_clusters(rec, [1, 2], {})] == [[1], [2]]
     q = "query/day/c/q.jpg"
-    write_features(tmp_path / "f.h5", {
-        q: {"keypoints": kp - 0.5, "descriptors": np.zeros((4, 50)), "image_size": np.array([640, 480])},
-        "db/a.jpg": {"keypoints": kp[:30] - 0.5, "descriptors": np.zeros((4, 30)), "image_size": np.array([640, 480])},
-        "db/b.jpg": {"keypoints": kp[30:] - 0.5, "descriptors": np.zeros((4, 20)), "image_size": np.array([640, 480])},
-    }, as_half=False)
-    write_matches(tmp_path / "m.h5", {
-        (q, "db/a.jpg"): (np.r_[np.arange(30), -np.ones(20, int)], np.ones(50)),
-        (q, "db/b.jpg"): (np.r_[-np.ones(30, int), np.arange(20)], np.ones(50)),
-    })
+    write_features(
+        tmp_path / "f.h5",
+        {
+            q: {"keypoints": kp - 0.5, "descriptors": np.zeros((4, 50)), "image_size": np.array([640, 480])},
+            "db/a.jpg": {
+                "keypoints": kp[:30] - 0.5,
+                "descriptors": np.zeros((4, 30)),
+                "image_size": np.array([640, 480]),
+            },
+            "db/b.jpg": {
+                "keypoints": kp[30:] - 0.5,
+                "descriptors": np.zeros((4, 20)),
+                "image_size": np.array([640, 480]),
+            },
+        },
+        as_half=False,
+    )
+    write_matches(
+        tmp_path / "m.h5",
+        {
+            (q, "db/a.jpg"): (np.r_[np.arange(30), -np.ones(20, int)], np.ones(50)),
+            (q, "db/b.jpg"): (np.r_[-np.ones(30, int), np.arange(20)], np.ones(50)),
+        },
+    )
     (tmp_path / "pairs.txt").write_text(f"{q} db/b.jpg\n{q} db/a.jpg\n")
     (tmp_path / "q.txt").write_text(f"{q} PINHOLE 640 480 500 500 320 240\n")
     conf = {**localization.confs["default"], "covisibility_clustering": True}
-    localization.main(rec, [tmp_path / "q.txt"], tmp_path / "pairs.txt", tmp_path / "f.h5",
-                      tmp_path / "m.h5", tmp_path / "results.txt", conf)
+    localization.main(
+        rec,
+        [tmp_path / "q.txt"],
+        tmp_path / "pairs.txt",
+        tmp_path / "f.h5",
+        tmp_path / "m.h5",
+        tmp_path / "results.txt",
+        conf,
+    )
     entry = json.loads((tmp_path / "results_log.json").read_text())[q]
     assert entry["success"] and entry["num_clusters"] == 2 and entry["cluster"] == ["db/a.jpg"]
     assert entry["num_2d3d"] == 30 and entry["num_inliers"] == 30 and entry["db_with_points"] == 2

@@ -1,12 +1,20 @@
 """Covisibility, pose and retrieval pairs (pipelines.pairs)."""
+
 import numpy as np
 import pycolmap
 import pytest
 
 from mgnet_hloc.io import write_features
 from pipelines.models import add_posed_image
-from pipelines.pairs import (covisibility_pairs, main, pairs_from_file, pose_pairs, reference_pairs,
-                             retrieval_pairs, retrieval_recall)
+from pipelines.pairs import (
+    covisibility_pairs,
+    main,
+    pairs_from_file,
+    pose_pairs,
+    reference_pairs,
+    retrieval_pairs,
+    retrieval_recall,
+)
 
 
 def model_with_points():
@@ -32,13 +40,21 @@ def test_covisibility_pairs_top_k():
     rec = model_with_points()
     pairs = covisibility_pairs(rec, 2)
     assert pairs == [
-        ("db/a.jpg", "db/b.jpg"), ("db/a.jpg", "db/c.jpg"),  # 5 and 3 shared (d: 1)
-        ("db/b.jpg", "db/a.jpg"), ("db/b.jpg", "db/c.jpg"),
-        ("db/c.jpg", "db/a.jpg"), ("db/c.jpg", "db/b.jpg"),  # a and b tie at 3: by name
-        ("db/d.jpg", "db/a.jpg"), ("db/d.jpg", "db/c.jpg"),
+        ("db/a.jpg", "db/b.jpg"),
+        ("db/a.jpg", "db/c.jpg"),  # 5 and 3 shared (d: 1)
+        ("db/b.jpg", "db/a.jpg"),
+        ("db/b.jpg", "db/c.jpg"),
+        ("db/c.jpg", "db/a.jpg"),
+        ("db/c.jpg", "db/b.jpg"),  # a and b tie at 3: by name
+        ("db/d.jpg", "db/a.jpg"),
+        ("db/d.jpg", "db/c.jpg"),
     ]
     assert reference_pairs(rec, 2) == pairs
-    assert covisibility_pairs(rec, 10)[:3] == [("db/a.jpg", "db/b.jpg"), ("db/a.jpg", "db/c.jpg"), ("db/a.jpg", "db/d.jpg")]
+    assert covisibility_pairs(rec, 10)[:3] == [
+        ("db/a.jpg", "db/b.jpg"),
+        ("db/a.jpg", "db/c.jpg"),
+        ("db/a.jpg", "db/d.jpg"),
+    ]
 
 
 def test_pose_pairs_distance_and_direction():
@@ -77,16 +93,24 @@ def test_bow_retrieval_finds_the_image_with_the_same_words(tmp_path):
         desc = own[rng.integers(0, 10, 200)] + 0.05 * rng.normal(size=(200, 128))
         name = f"db/{i}.jpg"
         db.append(name)
-        feats[name] = {"keypoints": rng.uniform(0, 99, (200, 2)), "descriptors": desc.T,
-                       "image_size": np.array([100, 100])}
+        feats[name] = {
+            "keypoints": rng.uniform(0, 99, (200, 2)),
+            "descriptors": desc.T,
+            "image_size": np.array([100, 100]),
+        }
         if i in (2, 4):  # the query re-draws from the same words as db image i
             q = own[rng.integers(0, 10, 150)] + 0.05 * rng.normal(size=(150, 128))
-            feats[f"query/{i}.jpg"] = {"keypoints": rng.uniform(0, 99, (150, 2)), "descriptors": q.T,
-                                       "image_size": np.array([100, 100])}
+            feats[f"query/{i}.jpg"] = {
+                "keypoints": rng.uniform(0, 99, (150, 2)),
+                "descriptors": q.T,
+                "image_size": np.array([100, 100]),
+            }
     write_features(tmp_path / "f.h5", feats, as_half=False)
     conf = {"num_words": 40, "samples_per_image": 100, "max_samples": 10_000, "iterations": 10, "seed": 0}
     pairs = retrieval_pairs(tmp_path / "f.h5", ["query/2.jpg", "query/4.jpg"], db, 1, conf)
     assert pairs == [("query/2.jpg", "db/2.jpg"), ("query/4.jpg", "db/4.jpg")]
-    out = main(tmp_path / "pairs.txt", 2, features=tmp_path / "f.h5", query_names=["query/2.jpg"], db_names=db, conf=conf)
+    out = main(
+        tmp_path / "pairs.txt", 2, features=tmp_path / "f.h5", query_names=["query/2.jpg"], db_names=db, conf=conf
+    )
     lines = out.read_text().splitlines()
     assert len(lines) == 2 and lines[0] == "query/2.jpg db/2.jpg"

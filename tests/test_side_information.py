@@ -1,5 +1,6 @@
 """Side information (descriptor ratio, mutual flag) as input channels, and the input that
 weights declare: the matcher and filter_matches build exactly what the weights expect."""
+
 import numpy as np
 import pytest
 import torch
@@ -77,9 +78,14 @@ def test_zero_initialised_side_channels_reproduce_the_starting_weights(tmp_path)
 
 
 def test_collate_gathers_side_information_with_the_correspondences():
-    items = [{"correspondences": np.arange(12, dtype=np.float32).reshape(3, 4),
-              "epipolar_distance": np.zeros(3, np.float32), "ratio": np.array([0.1, 0.2, 0.3], np.float32),
-              "mutual": np.array([1, 0, 1], np.float32)}]
+    items = [
+        {
+            "correspondences": np.arange(12, dtype=np.float32).reshape(3, 4),
+            "epipolar_distance": np.zeros(3, np.float32),
+            "ratio": np.array([0.1, 0.2, 0.3], np.float32),
+            "mutual": np.array([1, 0, 1], np.float32),
+        }
+    ]
     batch = collate_pairs(items, 3, torch.Generator().manual_seed(0))
     for b in range(3):  # the ratio of each row belongs to its correspondence
         row = int(batch["correspondences"][0, b, 0]) // 4
@@ -92,13 +98,21 @@ def _pair(seed=0):
     kpts0, kpts1 = rng.uniform(0, 640, (40, 2)), rng.uniform(0, 640, (30, 2))
     d0, d1 = _descriptors(seed)
     size = torch.tensor([[640.0, 480.0]])
-    return {"keypoints0": torch.from_numpy(kpts0)[None].float(), "keypoints1": torch.from_numpy(kpts1)[None].float(),
-            "descriptors0": d0[None], "descriptors1": d1[None], "image_size0": size, "image_size1": size}
+    return {
+        "keypoints0": torch.from_numpy(kpts0)[None].float(),
+        "keypoints1": torch.from_numpy(kpts1)[None].float(),
+        "descriptors0": d0[None],
+        "descriptors1": d1[None],
+        "image_size0": size,
+        "image_size1": size,
+    }
 
 
 def test_matcher_builds_the_input_the_weights_declare(tmp_path):
     torch.manual_seed(0)
-    weights = save_checkpoint(tmp_path / "all.pt", MGNet({"side_information": ["ratio", "mutual"], "input_matches": "all"}))
+    weights = save_checkpoint(
+        tmp_path / "all.pt", MGNet({"side_information": ["ratio", "mutual"], "input_matches": "all"})
+    )
     matcher = MGNetMatcher({"weights": str(weights), "threshold": -1.0, "device": "cpu"})
     out = matcher(_pair())
     # every keypoint of image 0 has a nearest neighbour: all NN were scored and kept

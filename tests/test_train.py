@@ -1,4 +1,5 @@
 """Training: schedule, loss terms on small exact cases, a tiny resumable run."""
+
 import json
 import math
 
@@ -11,9 +12,17 @@ from mgnet_hloc.losses import classification_loss, default_conf as loss_conf, ge
 from mgnet_hloc.train import lr_factor, main as train
 
 TINY = {
-    "batch_size": 2, "num_correspondences": 48, "warmup_steps": 2, "decay_every": 2,
-    "max_steps": 3, "geometric_loss_start": 1, "validation_every": 3, "validation_pairs": 2,
-    "checkpoint_every": 1, "log_every": 1, "num_workers": 0,
+    "batch_size": 2,
+    "num_correspondences": 48,
+    "warmup_steps": 2,
+    "decay_every": 2,
+    "max_steps": 3,
+    "geometric_loss_start": 1,
+    "validation_every": 3,
+    "validation_pairs": 2,
+    "checkpoint_every": 1,
+    "log_every": 1,
+    "num_workers": 0,
 }
 
 
@@ -69,8 +78,11 @@ def test_geometric_loss_is_zero_for_the_true_essential_and_clamped():
 
 def test_total_loss_has_beta_half():
     out = {"logits": [torch.zeros(1, 3)], "essential": torch.tensor([[[0.0, 0, 1], [0, 0, 0], [-1, 0, 0]]])}
-    batch = {"correspondences": torch.tensor([[[0.1, 0.2, 0.3, 0.2]] * 3]),
-             "epipolar_distance": torch.zeros(1, 3), "mask": torch.ones(1, 3, dtype=torch.bool)}
+    batch = {
+        "correspondences": torch.tensor([[[0.1, 0.2, 0.3, 0.2]] * 3]),
+        "epipolar_distance": torch.zeros(1, 3),
+        "mask": torch.ones(1, 3, dtype=torch.bool),
+    }
     losses = mgnet_loss(out, batch, {})
     assert losses["total"].item() == pytest.approx(losses["classification"].item() + 0.5 * losses["geometric"].item())
 
@@ -122,8 +134,19 @@ def _real_file(path, pairs=6, n=60, seed=0):
             item = sample_pair(pair_rng(seed, k), n)
             inlier = item["epipolar_distance"] < 1e-4
             ratios = np.where(inlier, rng.uniform(0.3, 0.8, n), rng.uniform(0.7, 1.0, n))
-            writer.write(f"pair{k}", item["correspondences"], item["epipolar_distance"], item["R"], item["t"],
-                         item["K0"], item["K1"], ratios, np.ones(n), (640, 480), (640, 480))
+            writer.write(
+                f"pair{k}",
+                item["correspondences"],
+                item["epipolar_distance"],
+                item["R"],
+                item["t"],
+                item["K0"],
+                item["K1"],
+                ratios,
+                np.ones(n),
+                (640, 480),
+                (640, 480),
+            )
     return path
 
 
@@ -135,9 +158,17 @@ def test_tiny_real_run_bf16_side_information_from_initial_weights(tmp_path):
     data, val = _real_file(tmp_path / "train.h5"), _real_file(tmp_path / "val.h5", pairs=3, seed=1)
     torch.manual_seed(0)
     init = save_checkpoint(tmp_path / "init.pt", MGNet())
-    conf = {**TINY, "precision": "bf16", "model": {"side_information": ["ratio"]}, "init_weights": str(init),
-            "schedule": "plateau", "patience": 1, "validation_every": 1, "warmup_steps": 0,
-            "guessed_intrinsics_probability": 0.5}
+    conf = {
+        **TINY,
+        "precision": "bf16",
+        "model": {"side_information": ["ratio"]},
+        "init_weights": str(init),
+        "schedule": "plateau",
+        "patience": 1,
+        "validation_every": 1,
+        "warmup_steps": 0,
+        "guessed_intrinsics_probability": 0.5,
+    }
     train(conf, [str(data)], tmp_path / "out", [val], device="cpu")
     rows = [json.loads(line) for line in (tmp_path / "out" / "log.jsonl").read_text().splitlines()]
     sets = {r["set"] for r in rows if r["kind"] == "validation"}

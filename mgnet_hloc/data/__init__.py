@@ -13,6 +13,7 @@ Every dataset yields items as dicts of numpy arrays:
 `with_guessed_intrinsics` re-expresses an item as MGNet sees a pair inside HLoc, where
 no intrinsics are passed and the matcher normalizes with geometry.guess_intrinsics.
 """
+
 from __future__ import annotations
 
 from typing import Optional
@@ -109,9 +110,7 @@ def collate_pairs(
         c = torch.as_tensor(np.asarray(item["correspondences"], np.float32)).reshape(-1, 4)
         d = torch.as_tensor(np.asarray(item["epipolar_distance"], np.float32)).reshape(-1)
         if len(c) != len(d):
-            raise ValueError(
-                f"item {item.get('name', b)}: {len(c)} correspondences but {len(d)} distances"
-            )
+            raise ValueError(f"item {item.get('name', b)}: {len(c)} correspondences but {len(d)} distances")
         idx, first = subsample_indices(len(c), n, generator)
         corr[b, : len(idx)] = c[idx]
         dist[b, : len(idx)] = d[idx]
@@ -122,9 +121,7 @@ def collate_pairs(
     batch = {"correspondences": corr, "epipolar_distance": dist, "mask": mask, **side}
     for key in STACKED_KEYS:
         if all(key in item for item in items):
-            batch[key] = torch.stack(
-                [torch.as_tensor(np.asarray(item[key], np.float32)) for item in items]
-            )
+            batch[key] = torch.stack([torch.as_tensor(np.asarray(item[key], np.float32)) for item in items])
     if any("name" in item for item in items):
         batch["name"] = [item.get("name", "") for item in items]
     return batch

@@ -10,6 +10,7 @@ original image still normalizes it.
 Coordinates follow HLoc's convention (pixel centers at integers), which is also OpenCV's
 for warpAffine and for resize: resizing by s maps x to (x + 0.5) s - 0.5.
 """
+
 from __future__ import annotations
 
 import cv2
@@ -78,7 +79,9 @@ def photometric(gray: np.ndarray, rng: np.random.Generator, conf: dict) -> np.nd
     return np.clip(x, 0, 1)
 
 
-def augment_image(image: np.ndarray, rng: np.random.Generator, conf: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
+def augment_image(
+    image: np.ndarray, rng: np.random.Generator, conf: dict | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """uint8 grayscale (H, W) image -> (augmented uint8 image, A (2, 3) from original to
     augmented pixels). Pixels outside the original image are black."""
     conf = {**default_conf, **(conf or {})}
@@ -94,7 +97,8 @@ def augment_image(image: np.ndarray, rng: np.random.Generator, conf: dict | None
         sx, sy = w1 / w, h1 / h  # the exact factors of the rounded size
         resize = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]])
         rest = np.vstack([A, [0, 0, 1]]) @ np.linalg.inv(
-            np.array([[scale, 0, 0.5 * scale - 0.5], [0, scale, 0.5 * scale - 0.5], [0, 0, 1]]))
+            np.array([[scale, 0, 0.5 * scale - 0.5], [0, scale, 0.5 * scale - 0.5], [0, 0, 1]])
+        )
         A = (rest @ resize)[:2]
         warped = cv2.warpAffine(small, rest[:2], (w2, h2), flags=cv2.INTER_LINEAR, borderValue=0)
     else:

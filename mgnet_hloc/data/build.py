@@ -14,6 +14,7 @@ mutual nearest neighbours that mgnet_hloc's matcher feeds MGNet).
 Features are cached in --cache_dir (default: next to the output) and pairs already in
 the output are skipped, so an interrupted build resumes.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -70,11 +71,11 @@ def pair_correspondences(view0: View, view1: View, feats0: dict, feats1: dict) -
     for view, feats in ((view0, feats0), (view1, feats1)):
         if tuple(np.asarray(feats["image_size"]).tolist()) != tuple(view.size):
             raise ValueError(
-                f"Image {view.name}: features are for size {tuple(feats['image_size'])}, "
-                f"the camera for {view.size}"
+                f"Image {view.name}: features are for size {tuple(feats['image_size'])}, the camera for {view.size}"
             )
-    nn, ratios, is_mutual = (v.numpy() for v in nearest_neighbors_with_side_information(
-        torch.from_numpy(desc0), torch.from_numpy(desc1)))
+    nn, ratios, is_mutual = (
+        v.numpy() for v in nearest_neighbors_with_side_information(torch.from_numpy(desc0), torch.from_numpy(desc1))
+    )
     matches = np.stack([np.arange(len(nn)), nn], 1)
     R, t = relative_pose(view0.R, view0.t, view1.R, view1.t)
     x0 = view0.normalized(kpts0[matches[:, 0]])
@@ -109,13 +110,15 @@ def augmented_features(view: View, image_dir: Path, index: int, conf: dict) -> d
     return feats
 
 
-def _augmented_scene_features(views: list[View], image_dir: Path, path: Path, conf: dict,
-                              indices: Sequence[int]) -> None:
+def _augmented_scene_features(
+    views: list[View], image_dir: Path, path: Path, conf: dict, indices: Sequence[int]
+) -> None:
     """Cache augmented features in `path` under "<index>/<image name>" (resumable)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     with h5py.File(path, "a") as f:
-        todo = [(a, v) for a in indices for v in views
-                if f"{a}/{v.image_path.relative_to(image_dir).as_posix()}" not in f]
+        todo = [
+            (a, v) for a in indices for v in views if f"{a}/{v.image_path.relative_to(image_dir).as_posix()}" not in f
+        ]
         for a, view in tqdm(todo, desc="augmented SIFT", disable=not todo):
             feats = augmented_features(view, image_dir, a, conf)
             group = f.create_group(f"{a}/{view.image_path.relative_to(image_dir).as_posix()}")
@@ -136,8 +139,9 @@ def feature_cache_path(cache_dir: Path, scene_name: str, conf: dict) -> Path:
 def scene_features(image_dir: Path, names: Sequence[str], feature_path: Path, conf: dict) -> Path:
     """SIFT (conf["features"]) of the images `names` in image_dir, cached in feature_path
     (`feature_cache_path`; images already there are not extracted again)."""
-    extract_features.main(extract_features.confs[conf["features"]], image_dir,
-                          feature_path=feature_path, image_list=list(names))
+    extract_features.main(
+        extract_features.confs[conf["features"]], image_dir, feature_path=feature_path, image_list=list(names)
+    )
     return feature_path
 
 
@@ -162,8 +166,16 @@ def build_scene(
         pairs = pairs + [(j, i) for i, j in pairs]
     sets = [(a, i, j) for a in range(conf["augmentations"] + 1) for i, j in pairs]
     todo = [(a, i, j) for a, i, j in sets if pair_name(scene_name, views[i], views[j], a) not in writer.names]
-    summary = {"scene": scene_name, "images": len(views), "pairs": len(pairs), "sets": len(sets),
-               "new": 0, "skipped": 0, "inlier_ratio": [], "mutual_inlier_ratio": []}
+    summary = {
+        "scene": scene_name,
+        "images": len(views),
+        "pairs": len(pairs),
+        "sets": len(sets),
+        "new": 0,
+        "skipped": 0,
+        "inlier_ratio": [],
+        "mutual_inlier_ratio": [],
+    }
     if not todo:
         return summary
     scene_features(image_dir, [v.image_path.relative_to(image_dir).as_posix() for v in views], feature_path, conf)
@@ -171,14 +183,15 @@ def build_scene(
     if conf["augmentations"]:
         _augmented_scene_features(views, image_dir, augmented_path, conf, range(1, conf["augmentations"] + 1))
     cache = {}
-    with open_h5(feature_path) as features, \
-            (open_h5(augmented_path) if conf["augmentations"] else nullcontext()) as augmented:
+    with (
+        open_h5(feature_path) as features,
+        open_h5(augmented_path) if conf["augmentations"] else nullcontext() as augmented,
+    ):
         for a, i, j in tqdm(todo, desc=scene_name):
             for k in (i, j):
                 if (a, k) not in cache:
                     name = views[k].image_path.relative_to(image_dir).as_posix()
-                    cache[(a, k)] = read_features(features if a == 0 else augmented,
-                                                  name if a == 0 else f"{a}/{name}")
+                    cache[(a, k)] = read_features(features if a == 0 else augmented, name if a == 0 else f"{a}/{name}")
             item = pair_correspondences(views[i], views[j], cache[(a, i)], cache[(a, j)])
             inlier = item["epipolar_distance"] < INLIER_THRESHOLD
             mutual = item["mutuals"] > 0
@@ -221,7 +234,11 @@ def read_manifest(path: Path, root: Optional[Path] = None) -> list[dict]:
     root = Path(root) if root else path.parent
     out = []
     for k, source in enumerate(sources):
-        if not isinstance(source, dict) or source.get("kind") not in ("strecha", "colmap", "photos") or "path" not in source:
+        if (
+            not isinstance(source, dict)
+            or source.get("kind") not in ("strecha", "colmap", "photos")
+            or "path" not in source
+        ):
             raise ValueError(f"Data manifest {path}: source {k} needs a kind (strecha, colmap, photos) and a path")
         source = {key: v for key, v in source.items() if not key.startswith("_")}
         for key in ("path", "images"):
@@ -279,8 +296,11 @@ def main(
                     image_dir = Path(source["path"])
                     name = source.get("name", image_dir.resolve().as_posix().strip("/").replace("/", "-"))
                     try:
-                        model_dir = reconstruct.main(image_dir, cache_dir / f"{name}-reconstruction",
-                                                     {"matching": source.get("matching", "exhaustive")})
+                        model_dir = reconstruct.main(
+                            image_dir,
+                            cache_dir / f"{name}-reconstruction",
+                            {"matching": source.get("matching", "exhaustive")},
+                        )
                     except reconstruct.WeakReconstructionError as error:  # the other sources go on
                         logger.warning(f"Source {name} left out: {error}")
                         refused.append(name)
@@ -293,8 +313,10 @@ def main(
                 kept = _without(views, source["exclude"], f"source {name}")
                 if covisible is not None:
                     index = {id(v): k for k, v in enumerate(views)}
-                    covisible = {(a, b): covisible[(index[id(kept[a])], index[id(kept[b])])]
-                                 for a, b in itertools.combinations(range(len(kept)), 2)}
+                    covisible = {
+                        (a, b): covisible[(index[id(kept[a])], index[id(kept[b])])]
+                        for a, b in itertools.combinations(range(len(kept)), 2)
+                    }
                 views = kept
             feature_path = feature_cache_path(cache_dir, name, conf)
             summaries.append(build_scene(writer, name, views, image_dir, feature_path, conf, covisible))
@@ -304,11 +326,16 @@ def main(
         logger.info(
             f"{s['scene']}: {s['images']} images, {s['pairs']} pairs, {s['sets']} sets ({s['new']} new, "
             f"{s['skipped']} with fewer than {conf['min_inliers']} mutual inliers skipped)"
-            + (f", inlier ratio of all NN {np.mean(ratios):.3f}, of mutual NN {np.mean(s['mutual_inlier_ratio']):.3f}"
-               if ratios else "")
+            + (
+                f", inlier ratio of all NN {np.mean(ratios):.3f}, of mutual NN {np.mean(s['mutual_inlier_ratio']):.3f}"
+                if ratios
+                else ""
+            )
         )
-    logger.info(f"{output} holds {total} pairs." + (f" Left out (weak reconstructions): {', '.join(refused)}."
-                                                    if refused else ""))
+    logger.info(
+        f"{output} holds {total} pairs."
+        + (f" Left out (weak reconstructions): {', '.join(refused)}." if refused else "")
+    )
     return output
 
 
@@ -317,8 +344,13 @@ def _parse_args(argv=None):
     parser.add_argument("--strecha", nargs="*", default=[], help="Strecha scene folders, or names under --strecha_dir")
     parser.add_argument("--strecha_dir", type=Path, help="the folder of Strecha scenes that scene names refer to")
     parser.add_argument("--colmap", nargs=2, action="append", default=[], metavar=("MODEL_DIR", "IMAGE_DIR"))
-    parser.add_argument("--photos", action="append", type=Path, default=[],
-                        help="a folder of unposed photos of one scene, reconstructed with pycolmap (repeatable)")
+    parser.add_argument(
+        "--photos",
+        action="append",
+        type=Path,
+        default=[],
+        help="a folder of unposed photos of one scene, reconstructed with pycolmap (repeatable)",
+    )
     parser.add_argument("--manifest", type=Path, help="JSON list of sources (see read_manifest)")
     parser.add_argument("--root", type=Path, help="folder that the manifest's relative paths start from")
     parser.add_argument("--output", type=Path, required=True)
@@ -339,5 +371,14 @@ if __name__ == "__main__":
         overrides["augmentations"] = args.augmentations
     if args.one_direction:
         overrides["both_directions"] = False
-    main(args.output, args.strecha, [tuple(map(Path, c)) for c in args.colmap], args.cache_dir,
-         {**confs[args.conf], **overrides}, args.photos, args.manifest, args.root, args.strecha_dir)
+    main(
+        args.output,
+        args.strecha,
+        [tuple(map(Path, c)) for c in args.colmap],
+        args.cache_dir,
+        {**confs[args.conf], **overrides},
+        args.photos,
+        args.manifest,
+        args.root,
+        args.strecha_dir,
+    )

@@ -16,6 +16,7 @@ ignores: "names" (one string per pair), "size1s", "size2s" ((1, 2) image width, 
 "pixels" ((N, 4) the matched keypoints in pixels, which re-normalize exactly with other
 intrinsics even for cameras with distortion).
 """
+
 from __future__ import annotations
 
 import os
@@ -77,8 +78,10 @@ class OANetDataset(torch.utils.data.Dataset):
             if self.conf["ratio_threshold"] is not None and "ratios" not in f:
                 raise ValueError(f"{self.path} has no 'ratios' group, needed by ratio_threshold")
             if not 0.0 <= self.conf["guessed_intrinsics_probability"] <= 1.0:
-                raise ValueError("guessed_intrinsics_probability must be in [0, 1], got "
-                                 f"{self.conf['guessed_intrinsics_probability']}")
+                raise ValueError(
+                    "guessed_intrinsics_probability must be in [0, 1], got "
+                    f"{self.conf['guessed_intrinsics_probability']}"
+                )
             if self.conf["guessed_intrinsics_probability"] > 0 and not all(g in f for g in INTRINSICS_GROUPS):
                 raise ValueError(f"{self.path} has no intrinsics ({INTRINSICS_GROUPS}), needed to guess them")
         self._file, self._pid = None, None
@@ -210,8 +213,12 @@ class OANetWriter:
             "ts": (t / np.linalg.norm(t)).reshape(3, 1),
             "ratios": ratios,
             "mutuals": mutuals,
-            "cx1s": K0[0, 2:3], "cy1s": K0[1, 2:3], "f1s": np.array([[K0[0, 0], K0[1, 1]]]),
-            "cx2s": K1[0, 2:3], "cy2s": K1[1, 2:3], "f2s": np.array([[K1[0, 0], K1[1, 1]]]),
+            "cx1s": K0[0, 2:3],
+            "cy1s": K0[1, 2:3],
+            "f1s": np.array([[K0[0, 0], K0[1, 1]]]),
+            "cx2s": K1[0, 2:3],
+            "cy2s": K1[1, 2:3],
+            "f2s": np.array([[K1[0, 0], K1[1, 1]]]),
             "xs": corr.reshape(1, n, 4),
         }
         if pixels is not None:

@@ -12,6 +12,7 @@ too large, is refused: the poses of a weak model would label correspondences wro
 The model goes to OUTPUT/sparse (binary COLMAP files), a summary to OUTPUT/summary.json;
 an existing OUTPUT/sparse is reused.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -64,11 +65,14 @@ def check_model(summary: dict, conf: dict, image_dir: Path) -> None:
     if summary["points"] < conf["min_points"]:
         problems.append(f"{summary['points']} points (at least {conf['min_points']} needed)")
     if not summary["mean_reprojection_error_px"] <= conf["max_reprojection_error"]:
-        problems.append(f"mean reprojection error {summary['mean_reprojection_error_px']:.2f} px "
-                        f"(at most {conf['max_reprojection_error']} px allowed)")
+        problems.append(
+            f"mean reprojection error {summary['mean_reprojection_error_px']:.2f} px "
+            f"(at most {conf['max_reprojection_error']} px allowed)"
+        )
     if problems:
-        raise WeakReconstructionError(f"Reconstruction of {image_dir} is too weak for ground truth: "
-                                      + "; ".join(problems) + ".")
+        raise WeakReconstructionError(
+            f"Reconstruction of {image_dir} is too weak for ground truth: " + "; ".join(problems) + "."
+        )
 
 
 def main(image_dir: Path, output: Path, conf: dict | None = None) -> Path:
@@ -90,9 +94,15 @@ def main(image_dir: Path, output: Path, conf: dict | None = None) -> Path:
         extraction.num_threads = 2
         reader = pycolmap.ImageReaderOptions()
         reader.camera_model = "SIMPLE_RADIAL"
-        pycolmap.extract_features(database, image_dir, image_names=names,
-                                  camera_mode=pycolmap.CameraMode.AUTO, reader_options=reader,
-                                  extraction_options=extraction, device=pycolmap.Device.cpu)
+        pycolmap.extract_features(
+            database,
+            image_dir,
+            image_names=names,
+            camera_mode=pycolmap.CameraMode.AUTO,
+            reader_options=reader,
+            extraction_options=extraction,
+            device=pycolmap.Device.cpu,
+        )
         if conf["matching"] == "exhaustive":
             pycolmap.match_exhaustive(database, device=pycolmap.Device.cpu)
         elif conf["matching"] == "sequential":
@@ -116,8 +126,10 @@ def main(image_dir: Path, output: Path, conf: dict | None = None) -> Path:
         rec.write(str(sparse))
     summary = summarize(rec, len(names))
     (output / "summary.json").write_text(json.dumps(summary, indent=1))
-    logger.info(f"Reconstruction of {image_dir}: {summary['registered']}/{summary['images']} images, "
-                f"{summary['points']} points, mean reprojection error {summary['mean_reprojection_error_px']:.2f} px.")
+    logger.info(
+        f"Reconstruction of {image_dir}: {summary['registered']}/{summary['images']} images, "
+        f"{summary['points']} points, mean reprojection error {summary['mean_reprojection_error_px']:.2f} px."
+    )
     check_model(summary, conf, image_dir)
     return sparse
 

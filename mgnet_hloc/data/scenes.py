@@ -3,6 +3,7 @@
 A scene is a list of `View`s with world-to-camera poses (x_cam = R X + t) and pinhole
 intrinsics in HLoc's pixel convention (pixel centers at integer coordinates).
 """
+
 from __future__ import annotations
 
 import itertools
@@ -63,9 +64,7 @@ def read_strecha_camera(path: Path, image_size: Optional[tuple[int, int]] = None
     if image_size is not None and tuple(image_size) != size:
         sx, sy = image_size[0] / size[0], image_size[1] / size[1]
         if abs(sx - sy) > 1e-3 * max(sx, sy):
-            raise ValueError(
-                f"{path}: image size {tuple(image_size)} is not a uniform scaling of the camera's {size}"
-            )
+            raise ValueError(f"{path}: image size {tuple(image_size)} is not a uniform scaling of the camera's {size}")
         S = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]])
         K = S @ K
         size = tuple(int(v) for v in image_size)
@@ -129,20 +128,27 @@ def load_colmap_scene(model_dir: Path, image_dir: Path) -> tuple[list[View], dic
         def normalize(kpts, camera=camera):
             return np.asarray(camera.cam_from_img(np.asarray(kpts, np.float64) + 0.5), np.float64)
 
-        views.append(View(image.name, path, K, pose.rotation.matrix(), np.asarray(pose.translation),
-                          (camera.width, camera.height), normalize))
+        views.append(
+            View(
+                image.name,
+                path,
+                K,
+                pose.rotation.matrix(),
+                np.asarray(pose.translation),
+                (camera.width, camera.height),
+                normalize,
+            )
+        )
         point_sets.append({p.point3D_id for p in image.points2D if p.has_point3D()})
     if not reconstruction.num_points3D():
         return views, None
-    covisible = {
-        (i, j): len(point_sets[i] & point_sets[j])
-        for i, j in itertools.combinations(range(len(views)), 2)
-    }
+    covisible = {(i, j): len(point_sets[i] & point_sets[j]) for i, j in itertools.combinations(range(len(views)), 2)}
     return views, covisible
 
 
-def select_pairs(views: list[View], max_rotation_deg: float = 60.0, covisible: Optional[dict] = None,
-                 min_covisible: int = 0) -> list[tuple[int, int]]:
+def select_pairs(
+    views: list[View], max_rotation_deg: float = 60.0, covisible: Optional[dict] = None, min_covisible: int = 0
+) -> list[tuple[int, int]]:
     """Index pairs (i < j) whose relative rotation is at most max_rotation_deg (and that
     share at least min_covisible 3D points, when covisibility is known)."""
     pairs = []

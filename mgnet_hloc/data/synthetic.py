@@ -14,6 +14,7 @@ mimic what SIFT + nearest neighbours get wrong:
 Labels come from the geometry (epipolar distance under the GT essential matrix), so an
 outlier that happens to fall on its epipolar line is labelled an inlier, as in real data.
 """
+
 from __future__ import annotations
 
 from typing import Optional
@@ -190,9 +191,7 @@ def _outlier_targets(rng, kind, X, plane_ids, periods, uv1_true, size1, vis_uv1,
     raise ValueError(f"unknown outlier kind {kind!r}; expected one of {OUTLIER_KINDS}")
 
 
-def sample_pair(
-    rng: np.random.Generator, num_correspondences: int = 2000, conf: Optional[dict] = None
-) -> dict:
+def sample_pair(rng: np.random.Generator, num_correspondences: int = 2000, conf: Optional[dict] = None) -> dict:
     """One random pair with exactly `num_correspondences` correspondences (see
     mgnet_hloc.data for the item layout; extra keys: "K0", "K1", "image_size0/1",
     "intrinsics" ("true", or "guessed" for the share conf["guessed_intrinsics_probability"]
@@ -320,9 +319,7 @@ class SyntheticValidationSet(torch.utils.data.Dataset):
         num_correspondences: int = 2000,
         conf: Optional[dict] = None,
     ):
-        self.items = [
-            sample_pair(pair_rng(seed, i), num_correspondences, conf) for i in range(size)
-        ]
+        self.items = [sample_pair(pair_rng(seed, i), num_correspondences, conf) for i in range(size)]
         for i, item in enumerate(self.items):
             item["name"] = f"synthetic-{seed}-{i}"
 

@@ -1,4 +1,5 @@
 """Stand-in for HLoc's top-level package: a version and the "hloc" logger."""
+
 import logging
 
 __version__ = "0.0-test"

@@ -1,4 +1,5 @@
 """Stand-in for `hloc.utils.base_model`: HLoc's BaseModel and its dynamic_load lookup."""
+
 import inspect
 import sys
 from abc import ABCMeta, abstractmethod
