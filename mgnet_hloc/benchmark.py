@@ -1,14 +1,15 @@
 """Inference speed of MGNet and of matching end to end.
 
-    python -m mgnet_hloc.benchmark [--device cpu|cuda] [--sizes 1000 2048 4096] [--repeats 5]
+    python -m mgnet_hloc.benchmark [--device cpu|cuda] [--sizes 1000 2048 4096] [--repeats 5] \\
+        [--scene path/to/strecha/fountain-P11]
     python -m mgnet_hloc.benchmark --compare_plain   # the fast beside the plain implementation
 
 One run prints: a 10-GFLOP matrix product in fp32 and in the reduced precision (bf16 on the
 CPU and on CUDA cards that have it, else fp16) as yardsticks of the machine; then, for each N,
 milliseconds per pair and pairs per second of MGNet (default weights) for one pair in fp32,
 one pair in reduced precision and batches of B = 8 and 32 pairs in the precision that
-match_features uses ("auto"); then on Strecha's fountain-P11 (../shared/data/strecha; SIFT
-4096 extracted into --outputs if missing), the 27 pairs i-(i+1..i+3): the share of matches
+match_features uses ("auto"); then, with --scene path/to/strecha/fountain-P11 (SIFT 4096
+extracted into --outputs if missing), on its 27 pairs i-(i+1..i+3): the share of matches
 whose keep / reject decision in reduced precision and in a batch equals fp32 alone, and the
 end-to-end pairs per second of match_features with "mgnet" against "NN-mutual" alone.
 Times are medians of --repeats after a warm-up. --compare_plain prints, per N, the fast and
@@ -17,6 +18,7 @@ neighbours, batch norms as modules, the N x N global adjacency built) with peak 
 their largest output difference; each CPU measurement runs in a fresh process so that its
 peak resident memory is its own; on CUDA, peak memory is torch.cuda.max_memory_allocated.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -71,8 +73,10 @@ def measure(n: int, implementation: str, device: str, repeats: int) -> dict:
     else:  # ru_maxrss is in KiB on Linux: growth of the peak over model + inputs
         peak_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss_before) / 1024
     return {
-        "ms": statistics.median(times), "peak_mb": peak_mb,
-        "logits": out["logits"][-1].cpu().tolist(), "scores": out["scores"].cpu().tolist(),
+        "ms": statistics.median(times),
+        "peak_mb": peak_mb,
+        "logits": out["logits"][-1].cpu().tolist(),
+        "scores": out["scores"].cpu().tolist(),
     }
 
 
@@ -80,9 +84,6 @@ def measure_in_subprocess(n: int, implementation: str, device: str, repeats: int
     cmd = [sys.executable, "-m", "mgnet_hloc.benchmark", "--worker", str(n), implementation, device, str(repeats)]
     result = subprocess.run(cmd, capture_output=True, text=True, check=True)
     return json.loads(result.stdout.splitlines()[-1])
-
-
-SHARED_FOUNTAIN = Path(__file__).resolve().parents[2] / "shared" / "data" / "strecha" / "fountain-P11"
 
 
 def reduced_dtype(device: torch.device) -> torch.dtype:
@@ -110,13 +111,15 @@ def yardstick(device: torch.device, repeats: int) -> None:
     n = 1710  # 2 n^3 = 10.0 GFLOP
     for dtype in (torch.float32, reduced_dtype(device)):
         a, b = (torch.randn(n, n, device=device, dtype=dtype) for _ in range(2))
-        ms = timed(lambda: a @ b, device, repeats)
-        print(f"  {n}^2 matrix product ({2 * n**3 / 1e9:.1f} GFLOP) {str(dtype)[6:]:>8}: {ms:8.1f} ms = "
-              f"{2 * n**3 / ms / 1e6:7.0f} GFLOP/s")
+        ms = timed(lambda a=a, b=b: a @ b, device, repeats)
+        print(
+            f"  {n}^2 matrix product ({2 * n**3 / 1e9:.1f} GFLOP) {str(dtype)[6:]:>8}: {ms:8.1f} ms = "
+            f"{2 * n**3 / ms / 1e6:7.0f} GFLOP/s"
+        )
 
 
 def speed(model, device: torch.device, sizes, repeats: int) -> None:
-    from .matcher import autocast_dtype, score_correspondences
+    from .matcher import autocast_dtype, mgnet_outputs
 
     auto = autocast_dtype("auto", device)
     cases = [("fp32", 1, None), (str(reduced_dtype(device))[6:], 1, reduced_dtype(device))]
@@ -125,44 +128,53 @@ def speed(model, device: torch.device, sizes, repeats: int) -> None:
     for n in sizes:
         for name, b, dtype in cases:
             corrs = list(make_inputs(n, b).to(device).unbind(0))
-            ms = timed(lambda: score_correspondences(model, corrs, dtype), device,
-                       repeats if b == 1 or device.type == "cuda" else 1) / b
+            ms = (
+                timed(
+                    lambda corrs=corrs, dtype=dtype: mgnet_outputs(model, corrs, dtype),
+                    device,
+                    repeats if b == 1 or device.type == "cuda" else 1,
+                )
+                / b
+            )
             print(f"  {n:>5} {name:>9} {b:>3} | {ms:>8.1f} {1000 / ms:>8.1f}")
 
 
-def fountain(device: torch.device, outputs: Path) -> None:
+def fountain(device: torch.device, scene: Path, outputs: Path) -> None:
     """Agreement of reduced precision and batches with fp32 alone, and match_features end
     to end against NN-mutual, on the 27 fountain-P11 pairs i-(i+1..i+3)."""
     from . import extract_features, logger, match_features
     from .io import parse_pairs
-    from .matcher import MGNetMatcher, score_correspondences
+    from .matcher import MGNetMatcher, mgnet_outputs
 
-    if not SHARED_FOUNTAIN.exists():
-        print(f"  skipped: {SHARED_FOUNTAIN} not found")
-        return
+    if not (scene / "images").is_dir():
+        raise FileNotFoundError(f"Strecha scene folder {scene} has no images/ (--scene).")
     outputs.mkdir(parents=True, exist_ok=True)
     features = outputs / "feats-sift-n4096.h5"
     if not features.exists():
-        extract_features.main(extract_features.confs["sift-4096"], SHARED_FOUNTAIN / "images", feature_path=features)
-    names = sorted(p.name for p in (SHARED_FOUNTAIN / "images").glob("*.jpg"))
+        extract_features.main(extract_features.confs["sift-4096"], scene / "images", feature_path=features)
+    names = sorted(p.name for p in (scene / "images").glob("*.jpg"))
     pairs_path = outputs / "pairs-fountain.txt"
-    pairs_path.write_text("".join(f"{a} {names[j]}\n" for i, a in enumerate(names)
-                                  for j in range(i + 1, min(i + 4, len(names)))))
+    pairs_path.write_text(
+        "".join(f"{a} {names[j]}\n" for i, a in enumerate(names) for j in range(i + 1, min(i + 4, len(names))))
+    )
     pairs = parse_pairs(pairs_path)
     dataset = match_features.FeaturePairsDataset(pairs, features, features)
     matcher = MGNetMatcher({"device": str(device)})
     prepared = [matcher.correspondences(dataset[i]) for i in range(len(pairs))]
     corrs = [c for _, _, c in prepared]
-    reference = [s > 0.5 for c in corrs for s in score_correspondences(matcher.model, [c])]
+    reference = [o["scores"] > 0.5 for c in corrs for o in mgnet_outputs(matcher.model, [c])]
     total = sum(len(c) for c in corrs)
-    for what, dtype, b in (("reduced precision", reduced_dtype(device), 1), ("fp32, B = 8", None, 8),
-                           ("reduced precision, B = 8", reduced_dtype(device), 8)):
+    for what, dtype, b in (
+        ("reduced precision", reduced_dtype(device), 1),
+        ("fp32, B = 8", None, 8),
+        ("reduced precision, B = 8", reduced_dtype(device), 8),
+    ):
         order = sorted(range(len(corrs)), key=lambda i: len(corrs[i]))
         same = 0
         for start in range(0, len(order), b):
             group = order[start : start + b]
-            for i, s in zip(group, score_correspondences(matcher.model, [corrs[i] for i in group], dtype)):
-                same += int(((s > 0.5) == reference[i]).sum())
+            for i, o in zip(group, mgnet_outputs(matcher.model, [corrs[i] for i in group], dtype)):
+                same += int(((o["scores"] > 0.5) == reference[i]).sum())
         print(f"  kept / rejected as fp32 alone, {what:>24}: {same / total:.4%} of {total} matches")
     level = logger.level
     logger.setLevel("WARNING")
@@ -170,8 +182,9 @@ def fountain(device: torch.device, outputs: Path) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for name in ("NN-mutual", "mgnet", "NN-mutual", "mgnet"):  # the second run counts (warm caches)
             start = time.perf_counter()
-            match_features.main(match_features.confs[name], pairs_path, features,
-                                matches=Path(tmp, f"{name}.h5"), overwrite=True)
+            match_features.main(
+                match_features.confs[name], pairs_path, features, matches=Path(tmp, f"{name}.h5"), overwrite=True
+            )
             rates[name] = 1000 * (time.perf_counter() - start) / len(pairs)
     logger.setLevel(level)
     for name, ms in rates.items():
@@ -179,28 +192,41 @@ def fountain(device: torch.device, outputs: Path) -> None:
     print(f"  mgnet / NN-mutual: {rates['mgnet'] / rates['NN-mutual']:.2f}x")
 
 
-def main(device: str = "cpu", sizes=(1000, 2048, 4096), repeats: int = 5, outputs: Path = Path("outputs/benchmark")):
+def main(
+    device: str = "cpu",
+    sizes=(1000, 2048, 4096),
+    repeats: int = 5,
+    outputs: Path = Path("outputs/benchmark"),
+    scene: Path | None = None,
+):
     from .checkpoint import load_model
 
     dev = torch.device(device)
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} CPU threads, device {device}"
-          + (f" ({torch.cuda.get_device_name(dev)})" if dev.type == "cuda" else ""))
+    print(
+        f"torch {torch.__version__}, {torch.get_num_threads()} CPU threads, device {device}"
+        + (f" ({torch.cuda.get_device_name(dev)})" if dev.type == "cuda" else "")
+    )
     print("Yardstick:")
     yardstick(dev, repeats)
     print("MGNet, default weights, random correspondences:")
     model = load_model("default", device)
     speed(model, dev, sizes, repeats)
-    print("fountain-P11, 27 pairs, SIFT 4096:")
-    fountain(dev, Path(outputs))
+    if scene is not None:
+        print(f"{Path(scene).name}, pairs i-(i+1..i+3), SIFT 4096:")
+        fountain(dev, Path(scene), Path(outputs))
 
 
 def compare_plain(sizes=(1000, 2048, 4096), repeats: int = 5, devices=None) -> list[dict]:
     """The fast and the plain implementation side by side (B = 1, fp32)."""
     devices = devices or (["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"])
-    print(f"MGNet inference, B = 1, torch {torch.__version__}, {torch.get_num_threads()} CPU threads"
-          + (f", {torch.cuda.get_device_name()}" if "cuda" in devices else ""))
-    header = (f"{'device':6} {'N':>5} | {'fast ms':>8} {'plain ms':>9} {'speed-up':>8} | "
-              f"{'fast MiB':>8} {'plain MiB':>9} | {'max |d logit|':>13} {'max |d score|':>13}")
+    print(
+        f"MGNet inference, B = 1, torch {torch.__version__}, {torch.get_num_threads()} CPU threads"
+        + (f", {torch.cuda.get_device_name()}" if "cuda" in devices else "")
+    )
+    header = (
+        f"{'device':6} {'N':>5} | {'fast ms':>8} {'plain ms':>9} {'speed-up':>8} | "
+        f"{'fast MiB':>8} {'plain MiB':>9} | {'max |d logit|':>13} {'max |d score|':>13}"
+    )
     print(header)
     print("-" * len(header))
     rows = []
@@ -210,12 +236,21 @@ def compare_plain(sizes=(1000, 2048, 4096), repeats: int = 5, devices=None) -> l
             fast, plain = (run(n, impl, device, repeats) for impl in IMPLEMENTATIONS)
             d_logit = (torch.tensor(fast["logits"]) - torch.tensor(plain["logits"])).abs().max().item()
             d_score = (torch.tensor(fast["scores"]) - torch.tensor(plain["scores"])).abs().max().item()
-            row = {"device": device, "N": n, "fast_ms": fast["ms"], "plain_ms": plain["ms"],
-                   "fast_peak_mb": fast["peak_mb"], "plain_peak_mb": plain["peak_mb"],
-                   "max_logit_diff": d_logit, "max_score_diff": d_score}
+            row = {
+                "device": device,
+                "N": n,
+                "fast_ms": fast["ms"],
+                "plain_ms": plain["ms"],
+                "fast_peak_mb": fast["peak_mb"],
+                "plain_peak_mb": plain["peak_mb"],
+                "max_logit_diff": d_logit,
+                "max_score_diff": d_score,
+            }
             rows.append(row)
-            print(f"{device:6} {n:>5} | {fast['ms']:>8.1f} {plain['ms']:>9.1f} {plain['ms'] / fast['ms']:>7.2f}x | "
-                  f"{fast['peak_mb']:>8.0f} {plain['peak_mb']:>9.0f} | {d_logit:>13.2e} {d_score:>13.2e}")
+            print(
+                f"{device:6} {n:>5} | {fast['ms']:>8.1f} {plain['ms']:>9.1f} {plain['ms'] / fast['ms']:>7.2f}x | "
+                f"{fast['peak_mb']:>8.0f} {plain['peak_mb']:>9.0f} | {d_logit:>13.2e} {d_score:>13.2e}"
+            )
     return rows
 
 
@@ -230,9 +265,12 @@ if __name__ == "__main__":
     parser.add_argument("--sizes", type=int, nargs="+", default=[1000, 2048, 4096])
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--outputs", type=Path, default=Path("outputs/benchmark"))
+    parser.add_argument(
+        "--scene", type=Path, help="the Strecha fountain-P11 folder (images/): agreement and end to end"
+    )
     parser.add_argument("--compare_plain", action="store_true")
     args = parser.parse_args()
     if args.compare_plain:
         compare_plain(args.sizes, args.repeats, [args.device])
     else:
-        main(args.device, args.sizes, args.repeats, args.outputs)
+        main(args.device, args.sizes, args.repeats, args.outputs, args.scene)

@@ -12,19 +12,19 @@ also accept the reversed pair (matches flipped) and the old "_"-joined key.
 
 Writes are atomic per item and never leave a broken file behind: an HDF5 file held
 open for writing is unreadable after a kill, so new items go first to small part files
-(`<file>.parts/part-*.h5`, each written under a temporary name then os.replace'd) and are
-merged into a copy of the main file that replaces it with os.replace. A killed run
+(`<file>.parts/part-*.h5`, each written by mgnet_hloc.atomic.atomic_path) and are
+merged into a copy of the main file that replaces it (atomic_path again). A killed run
 leaves the main file intact plus the parts written so far; the next write merges them.
 Several processes may write one file: part names are unique per process, and writing a
 part, merging and listing keys hold an exclusive lock on `<file>.lock` (fcntl.flock, released
 by the system when a process dies), so no process merges into or deletes what another
 is writing.
 """
+
 from __future__ import annotations
 
 import fcntl
 import os
-import shutil
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -34,6 +34,7 @@ import h5py
 import numpy as np
 
 from . import logger
+from .atomic import atomic_path
 
 MAX_INT16 = np.iinfo(np.int16).max
 
@@ -82,9 +83,7 @@ def parse_pairs(path: Path) -> list[tuple[str, str]]:
                 continue
             fields = line.split()
             if len(fields) != 2:
-                raise ValueError(
-                    f"{path}:{lineno}: expected 'name0 name1', got {line!r}."
-                )
+                raise ValueError(f"{path}:{lineno}: expected 'name0 name1', got {line!r}.")
             pairs.append((fields[0], fields[1]))
     return pairs
 
@@ -137,8 +136,7 @@ def _read_group(fd: h5py.File, key: str, what: str, keys=None) -> dict[str, np.n
     try:
         if key not in fd or not isinstance(fd[key], h5py.Group):
             raise MissingItemError(f"{what} not found in {fd.filename}.")
-        return {k: v[()] for k, v in fd[key].items()
-                if isinstance(v, h5py.Dataset) and (keys is None or k in keys)}
+        return {k: v[()] for k, v in fd[key].items() if isinstance(v, h5py.Dataset) and (keys is None or k in keys)}
     except MissingItemError:
         raise
     except H5_ERRORS as error:
@@ -162,16 +160,15 @@ def read_features(fd: h5py.File | Path, name: str, keys=None) -> dict[str, np.nd
     if kpts.ndim != 2 or kpts.shape[1] != 2:
         raise ValueError(f"keypoints of {where} have shape {kpts.shape}, not (N, 2).")
     if desc.ndim != 2 or desc.shape[1] != len(kpts):
-        raise ValueError(
-            f"descriptors of {where} have shape {desc.shape}, not (D, {len(kpts)})."
-        )
+        raise ValueError(f"descriptors of {where} have shape {desc.shape}, not (D, {len(kpts)}).")
     if feats["image_size"].shape != (2,):
         raise ValueError(f"image_size of {where} has shape {feats['image_size'].shape}.")
     return feats
 
 
-def features_for_writing(feats: Mapping[str, np.ndarray], as_half: bool = True,
-                         uncertainty: float = 1.0) -> tuple[dict, dict]:
+def features_for_writing(
+    feats: Mapping[str, np.ndarray], as_half: bool = True, uncertainty: float = 1.0
+) -> tuple[dict, dict]:
     """(datasets, attrs) of an image as HLoc stores them: float arrays -> float16 where
     as_half, except keypoints (float32) and image_size; keypoint `uncertainty` in pixels."""
     datasets = {}
@@ -200,8 +197,7 @@ def find_pair(fd: h5py.File, name0: str, name1: str) -> tuple[str, bool]:
         except H5_ERRORS as error:
             raise _corrupted(fd.filename, f"pair ({name0!r}, {name1!r})", error) from error
     raise MissingItemError(
-        f"Pair ({name0!r}, {name1!r}) not found in {fd.filename}: "
-        "was it matched with another pairs file?"
+        f"Pair ({name0!r}, {name1!r}) not found in {fd.filename}: was it matched with another pairs file?"
     )
 
 
@@ -238,9 +234,7 @@ def matches_for_writing(matches0, scores0, pair: str = "") -> dict[str, np.ndarr
     if matches0.shape != scores0.shape:
         raise ValueError(f"Pair {pair}: matches0 {matches0.shape} vs scores {scores0.shape}.")
     if len(matches0) and matches0.max() > MAX_INT16:
-        raise ValueError(
-            f"Pair {pair}: keypoint index {matches0.max()} does not fit HLoc's int16 matches."
-        )
+        raise ValueError(f"Pair {pair}: keypoint index {matches0.max()} does not fit HLoc's int16 matches.")
     return {"matches0": matches0.astype(np.int16), "matching_scores0": scores0.astype(np.float16)}
 
 
@@ -261,7 +255,7 @@ class H5Appender:
     `add(key, datasets, attrs)` buffers; every `flush_items` items or `flush_seconds` the
     buffer is written to a part file next to the target; `commit()` (also on leaving the
     `with` block, even after an error) merges all parts into the target by
-    copy + os.replace. Parts left by a killed run are merged on the next open.
+    atomic_path. Parts left by a killed run are merged on the next open.
     `keys()` are the keys in the target plus those already in parts.
     """
 
@@ -302,25 +296,20 @@ class H5Appender:
 
     def flush_if_due(self):
         """Flush when flush_items are buffered or flush_seconds have passed since the last."""
-        if (
-            len(self.buffer) >= self.flush_items
-            or time.monotonic() - self.last_flush > self.flush_seconds
-        ):
+        if len(self.buffer) >= self.flush_items or time.monotonic() - self.last_flush > self.flush_seconds:
             self.flush()
 
     def flush(self):
-        """Write the buffered items to a new part file (tmp name, then os.replace)."""
+        """Write the buffered items to a new part file (atomic_path)."""
         self.last_flush = time.monotonic()
         if not self.buffer:
             return
         with self._locked():  # a merge neither removes the folder nor reads a half part
             self.parts_dir.mkdir(exist_ok=True)
             part = self.parts_dir / f"part-{time.time_ns():020d}-{os.getpid()}.h5"
-            tmp = part.with_suffix(".tmp")
-            with h5py.File(str(tmp), "w", libver="latest") as fd:
+            with atomic_path(part) as tmp, h5py.File(str(tmp), "w", libver="latest") as fd:
                 for key, datasets, attrs in self.buffer:
                     _write_group(fd, key, datasets, attrs)
-            os.replace(tmp, part)
         self.buffer = []
 
     def commit(self):
@@ -333,22 +322,17 @@ class H5Appender:
         parts = self._parts()
         if not parts:
             return
-        tmp = self.path.with_name(self.path.name + ".merge.tmp")
-        tmp.unlink(missing_ok=True)  # left by a merge that was killed (the lock is ours)
         if self.path.exists():
             open_h5(self.path).close()  # a broken target is reported, not copied
-            shutil.copyfile(self.path, tmp)
-        with h5py.File(str(tmp), "a", libver="latest") as dst:
+        with atomic_path(self.path, copy=True) as tmp, h5py.File(str(tmp), "a", libver="latest") as dst:
             for part in parts:
                 with open_h5(part) as src:
                     for key in _item_keys(src):
                         if key in dst:
                             del dst[key]
                         parent = key.rpartition("/")[0]
-                        src.copy(src[key], dst.require_group(parent) if parent else dst,
-                                 name=key.rpartition("/")[2])
-        os.replace(tmp, self.path)
-        for part in parts + list(self.parts_dir.glob("part-*.tmp")):  # tmp: killed flushes
+                        src.copy(src[key], dst.require_group(parent) if parent else dst, name=key.rpartition("/")[2])
+        for part in parts + list(self.parts_dir.glob("part-*.h5.tmp")):  # tmp: killed flushes
             part.unlink()
         try:
             self.parts_dir.rmdir()
@@ -379,8 +363,7 @@ def _item_keys(fd: h5py.File) -> list[str]:
     return sorted(keys)
 
 
-def write_features(path: Path, features: Mapping[str, Mapping[str, np.ndarray]],
-                   as_half: bool = True):
+def write_features(path: Path, features: Mapping[str, Mapping[str, np.ndarray]], as_half: bool = True):
     """Write {image name: feature dict} into features.h5 (replacing those names)."""
     with H5Appender(path) as out:
         for name, feats in features.items():

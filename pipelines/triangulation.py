@@ -8,6 +8,7 @@ geometries (pycolmap 4.2.1 skips geometries of UNDEFINED configuration and would
 triangulate nothing); "estimate" runs pycolmap.verify_matches instead (RANSAC on E / F / H).
 Then pycolmap.triangulate_points, and a summary.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -21,15 +22,18 @@ import pycolmap
 from tqdm import tqdm
 
 from mgnet_hloc import logger
-from mgnet_hloc.geometry import skew
+from mgnet_hloc.geometry import epipolar_line_distances, essential_from_pose
 from mgnet_hloc.io import MissingItemError, open_h5, parse_pairs, read_features, read_matches, unique_pairs
 
 from .models import atomic_write_text, read_model
 
 confs = {
     "poses": {"verification": "poses", "max_error": 4.0, "min_match_score": None},
-    "estimate": {"verification": "estimate", "min_match_score": None,
-                 "options": {"ransac": {"max_num_trials": 20000, "min_inlier_ratio": 0.1}}},
+    "estimate": {
+        "verification": "estimate",
+        "min_match_score": None,
+        "options": {"ransac": {"max_num_trials": 20000, "min_inlier_ratio": 0.1}},
+    },
 }
 
 
@@ -80,21 +84,19 @@ def epipolar_inliers(
     im0, im1 = rec.images[id0], rec.images[id1]
     cam0, cam1 = rec.cameras[im0.camera_id], rec.cameras[im1.camera_id]
     rel = im1.cam_from_world() * im0.cam_from_world().inverse()
-    E = skew(rel.translation) @ rel.rotation.matrix()
-    x0 = np.c_[cam0.cam_from_img(kp0), np.ones(len(kp0))]
-    x1 = np.c_[cam1.cam_from_img(kp1), np.ones(len(kp1))]
-    line1 = x0 @ E.T  # epipolar lines in image 1
-    line0 = x1 @ E  # and in image 0
-    num = np.abs(np.sum(x1 * line1, 1))
-    d1 = num / np.maximum(np.linalg.norm(line1[:, :2], axis=1), 1e-12)
-    d0 = num / np.maximum(np.linalg.norm(line0[:, :2], axis=1), 1e-12)
+    E = essential_from_pose(rel.rotation.matrix(), rel.translation)
+    d0, d1 = epipolar_line_distances(cam0.cam_from_img(kp0), cam1.cam_from_img(kp1), E)
     ok = (d0 <= cam0.cam_from_img_threshold(max_error)) & (d1 <= cam1.cam_from_img_threshold(max_error))
     return ok, E, rel
 
 
 def import_into_database(
-    rec: pycolmap.Reconstruction, database: Path, pairs: list[tuple[str, str]],
-    features: Path, matches: Path, conf: dict,
+    rec: pycolmap.Reconstruction,
+    database: Path,
+    pairs: list[tuple[str, str]],
+    features: Path,
+    matches: Path,
+    conf: dict,
 ) -> dict:
     """Keypoints, matches and (for "poses") verified two-view geometries; returns stats."""
     ids = {im.name: im.image_id for im in rec.images.values()}
@@ -123,10 +125,14 @@ def import_into_database(
             stats["matches"] += len(m)
             if conf["verification"] != "poses":
                 continue
-            ok, E, rel = epipolar_inliers(rec, id0, id1, keypoints[id0][m[:, 0]], keypoints[id1][m[:, 1]], conf["max_error"])
+            ok, E, rel = epipolar_inliers(
+                rec, id0, id1, keypoints[id0][m[:, 0]], keypoints[id1][m[:, 1]], conf["max_error"]
+            )
             geometry = pycolmap.TwoViewGeometry(
                 config=pycolmap.TwoViewGeometryConfiguration.CALIBRATED,
-                inlier_matches=m[ok].astype(np.uint32), E=E, cam2_from_cam1=rel,
+                inlier_matches=m[ok].astype(np.uint32),
+                E=E,
+                cam2_from_cam1=rel,
             )
             db.write_two_view_geometry(id0, id1, geometry)
             stats["verified_matches"] += int(ok.sum())
@@ -200,8 +206,12 @@ def main(
     atomic_write_text(summary_path, json.dumps(summary, indent=2) + "\n")
     logger.info(
         "Triangulated %d points (mean track length %.2f, reprojection error %.2f px) in %d "
-        "images; %d images without points.", summary["num_points3D"], summary["mean_track_length"],
-        summary["mean_reprojection_error"], summary["num_images"], len(summary["images_without_points"]),
+        "images; %d images without points.",
+        summary["num_points3D"],
+        summary["mean_track_length"],
+        summary["mean_reprojection_error"],
+        summary["num_images"],
+        len(summary["images_without_points"]),
     )
     return triangulated
 
@@ -218,5 +228,14 @@ if __name__ == "__main__":
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("--verbose", action="store_true")
     args = parser.parse_args()
-    main(args.sfm_dir, args.reference, args.image_dir, args.pairs, args.features, args.matches,
-         confs[args.conf], args.overwrite, args.verbose)
+    main(
+        args.sfm_dir,
+        args.reference,
+        args.image_dir,
+        args.pairs,
+        args.features,
+        args.matches,
+        confs[args.conf],
+        args.overwrite,
+        args.verbose,
+    )

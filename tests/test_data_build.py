@@ -1,4 +1,5 @@
 """Strecha / COLMAP scene parsing and the correspondence builder."""
+
 import numpy as np
 import pycolmap
 import pytest
@@ -6,9 +7,9 @@ import pytest
 from mgnet_hloc.data import INLIER_THRESHOLD
 from mgnet_hloc.data.build import main as build_main, pair_correspondences
 from mgnet_hloc.data.oanet import OANetDataset, confs as oanet_confs
-from mgnet_hloc.data.scenes import (View, load_colmap_scene, load_strecha_scene, read_strecha_camera, select_pairs,
-                                    strecha_root)
+from mgnet_hloc.data.scenes import View, load_colmap_scene, load_strecha_scene, read_strecha_camera, select_pairs
 from mgnet_hloc.geometry import normalize_keypoints
+from shared_data import strecha_scene
 
 CAMERA = """2759.48 0 1520.69
 0 2764.16 1006.81
@@ -85,9 +86,17 @@ def test_pair_correspondences_labels():
     desc /= np.linalg.norm(desc, axis=0)
     decoy = rng.normal(size=(128, 10))
     decoy /= np.linalg.norm(decoy, axis=0)
-    feats0 = {"keypoints": np.concatenate([kp0, rng.uniform(0, 400, (10, 2))]), "descriptors": np.concatenate([desc, decoy], 1), "image_size": np.array([640, 480])}
+    feats0 = {
+        "keypoints": np.concatenate([kp0, rng.uniform(0, 400, (10, 2))]),
+        "descriptors": np.concatenate([desc, decoy], 1),
+        "image_size": np.array([640, 480]),
+    }
     perm = rng.permutation(60)
-    feats1 = {"keypoints": kp1[perm], "descriptors": desc[:, perm] + 0.01 * rng.normal(size=(128, 60)), "image_size": np.array([640, 480])}
+    feats1 = {
+        "keypoints": kp1[perm],
+        "descriptors": desc[:, perm] + 0.01 * rng.normal(size=(128, 60)),
+        "image_size": np.array([640, 480]),
+    }
     item = pair_correspondences(views[0], views[1], feats0, feats1)
     assert item["correspondences"].shape == (70, 4)
     np.testing.assert_allclose(item["correspondences"][:60, :2], normalize_keypoints(kp0, views[0].K), atol=1e-6)
@@ -127,9 +136,7 @@ def test_colmap_scene(tmp_path):
 @pytest.mark.slow
 @pytest.mark.shared_data
 def test_build_strecha_two_images(tmp_path):
-    scene = strecha_root() / "entry-P10"
-    if not scene.exists():
-        pytest.skip(f"Strecha data not found at {scene}")
+    scene = strecha_scene("entry-P10")
     tiny = tmp_path / "entry-P10"
     for sub, suffix in (("images", ""), ("gt_dense_cameras", ".camera")):
         (tiny / sub).mkdir(parents=True)
@@ -137,7 +144,10 @@ def test_build_strecha_two_images(tmp_path):
             (tiny / sub / (name + suffix)).symlink_to(scene / sub / (name + suffix))
     out = build_main(tmp_path / "tiny.h5", [tiny], cache_dir=tmp_path / "cache")
     ds = OANetDataset(out, oanet_confs["mutual"])
-    assert len(ds) == 2 and {ds[0]["name"], ds[1]["name"]} == {"entry-P10:0003.jpg 0004.jpg", "entry-P10:0004.jpg 0003.jpg"}
+    assert len(ds) == 2 and {ds[0]["name"], ds[1]["name"]} == {
+        "entry-P10:0003.jpg 0004.jpg",
+        "entry-P10:0004.jpg 0003.jpg",
+    }
     item = ds[0]
     assert len(item["correspondences"]) > 300
     inlier = item["epipolar_distance"] < INLIER_THRESHOLD
@@ -169,8 +179,14 @@ def test_build_colmap_model_matches_strecha_build(tmp_path):
     rec.write(str(tmp_path / "model"))
     conf = {"min_covisible": 0, "both_directions": False}
     a = OANetDataset(build_main(tmp_path / "strecha.h5", [scene], cache_dir=tmp_path / "cache", conf=conf))
-    b = OANetDataset(build_main(tmp_path / "colmap.h5", colmap=[(tmp_path / "model", scene / "images")],
-                                cache_dir=tmp_path / "cache", conf=conf))
+    b = OANetDataset(
+        build_main(
+            tmp_path / "colmap.h5",
+            colmap=[(tmp_path / "model", scene / "images")],
+            cache_dir=tmp_path / "cache",
+            conf=conf,
+        )
+    )
     assert len(a) == len(b) == 3
     for i in range(3):
         assert a[i]["name"].split(":")[1] == b[i]["name"].split(":")[1]
@@ -197,8 +213,13 @@ def test_colmap_camera_with_distortion_normalizes_through_its_model(tmp_path):
     r2 = (x**2).sum(1, keepdims=True)
     k1, k2, p1, p2 = 0.058, -0.081, 0.001, -0.002
     radial = 1 + k1 * r2 + k2 * r2**2
-    xd = x * radial + np.c_[2 * p1 * x[:, 0] * x[:, 1] + p2 * (r2[:, 0] + 2 * x[:, 0] ** 2),
-                            p1 * (r2[:, 0] + 2 * x[:, 1] ** 2) + 2 * p2 * x[:, 0] * x[:, 1]]
+    xd = (
+        x * radial
+        + np.c_[
+            2 * p1 * x[:, 0] * x[:, 1] + p2 * (r2[:, 0] + 2 * x[:, 0] ** 2),
+            p1 * (r2[:, 0] + 2 * x[:, 1] ** 2) + 2 * p2 * x[:, 0] * x[:, 1],
+        ]
+    )
     pixels = xd * [500.0, 505.0] + [270.0, 480.0] - 0.5  # HLoc's convention: centers at integers
     np.testing.assert_allclose(view.normalized(pixels), x, atol=1e-6)
     assert not np.allclose(normalize_keypoints(pixels, view.K), x, atol=1e-3)  # K alone is wrong here
@@ -208,9 +229,7 @@ def test_colmap_camera_with_distortion_normalizes_through_its_model(tmp_path):
 @pytest.mark.slow
 @pytest.mark.shared_data
 def test_build_with_augmentations_labels_every_set(tmp_path):
-    scene = strecha_root() / "entry-P10"
-    if not scene.exists():
-        pytest.skip(f"Strecha data not found at {scene}")
+    scene = strecha_scene("entry-P10")
     tiny = tmp_path / "entry-P10"
     for sub, suffix in (("images", ""), ("gt_dense_cameras", ".camera")):
         (tiny / sub).mkdir(parents=True)
@@ -220,8 +239,11 @@ def test_build_with_augmentations_labels_every_set(tmp_path):
     out = build_main(tmp_path / "aug.h5", [tiny], cache_dir=tmp_path / "cache", conf=conf)
     ds = OANetDataset(out, oanet_confs["mutual"])
     names = sorted(ds[i]["name"] for i in range(len(ds)))
-    assert names == ["entry-P10:0003.jpg 0004.jpg", "entry-P10:0003.jpg 0004.jpg aug1",
-                     "entry-P10:0003.jpg 0004.jpg aug2"]
+    assert names == [
+        "entry-P10:0003.jpg 0004.jpg",
+        "entry-P10:0003.jpg 0004.jpg aug1",
+        "entry-P10:0003.jpg 0004.jpg aug2",
+    ]
     items = [ds[i] for i in range(3)]
     assert len({len(item["correspondences"]) for item in items}) > 1  # different SIFT sets
     for item in items:  # each labelled from the same ground truth, and the labels hold
@@ -229,5 +251,6 @@ def test_build_with_augmentations_labels_every_set(tmp_path):
         confident = (item["ratio"] < 0.7) & inlier
         assert inlier.mean() > 0.3
         assert np.median(np.sqrt(item["epipolar_distance"][confident] / 2)) * item["K0"][0, 0] < 1.0
-        np.testing.assert_allclose(normalize_keypoints(item["pixels"][:, :2], item["K0"]),
-                                   item["correspondences"][:, :2], atol=1e-5)
+        np.testing.assert_allclose(
+            normalize_keypoints(item["pixels"][:, :2], item["K0"]), item["correspondences"][:, :2], atol=1e-5
+        )

@@ -1,4 +1,6 @@
 """MGNet: shapes, the properties of model.md, exact small cases, checkpoints."""
+
+import itertools
 import math
 import os
 import subprocess
@@ -113,9 +115,14 @@ def test_gradients_reach_every_parameter():
 @pytest.mark.parametrize(
     "conf",
     [
-        {"global_graph": "gcn"}, {"global_graph": "gaa"}, {"global_graph": "gaia"}, {"global_graph": "gsda"},
-        {"local_graphs": ["explicit", "implicit"]}, {"local_graphs": ["implicit", "implicit"]},
-        {"local_graphs": ["explicit", "explicit"]}, {"local_graphs": ["implicit"]},
+        {"global_graph": "gcn"},
+        {"global_graph": "gaa"},
+        {"global_graph": "gaia"},
+        {"global_graph": "gsda"},
+        {"local_graphs": ["explicit", "implicit"]},
+        {"local_graphs": ["implicit", "implicit"]},
+        {"local_graphs": ["explicit", "explicit"]},
+        {"local_graphs": ["implicit"]},
     ],
 )
 def test_ablation_variants_build_and_run(conf):
@@ -123,6 +130,28 @@ def test_ablation_variants_build_and_run(conf):
     with torch.no_grad():
         out = model(correspondences(1, 50))
     assert out["scores"].shape == (1, 50) and torch.isfinite(out["scores"]).all()
+
+
+def test_ablation_variants_differ_with_the_same_weights():
+    """Each global graph computes something else from one set of weights (the shipped
+    ones), and dropping the explicit local graph changes the output of the rest."""
+    trained = load_model("default", "cpu")
+    state, conf = trained.state_dict(), dict(trained.conf)
+    side = torch.rand(2, 200, trained.input_channels - 4, generator=torch.Generator().manual_seed(4))
+    x = torch.cat([correspondences(2, 200, seed=3), side], -1)  # side information, if the weights take it
+    logits = {}
+    for kind in ("gsda", "gcn", "gaa", "gaia"):
+        variant = MGNet({**conf, "global_graph": kind}).eval()
+        variant.load_state_dict(state)  # strict: the global graphs have no parameters of their own
+        with torch.no_grad():
+            logits[kind] = variant(x)["logits"][-1]
+    for a, b in itertools.combinations(logits, 2):
+        assert (logits[a] - logits[b]).abs().max() > 1e-2, (a, b)
+    implicit_only = MGNet({**conf, "local_graphs": ["implicit"]}).eval()
+    unexpected = implicit_only.load_state_dict(state, strict=False).unexpected_keys
+    assert unexpected  # the explicit graph's parameters, left out
+    with torch.no_grad():
+        assert (implicit_only(x)["logits"][-1] - logits["gsda"]).abs().max() > 1e-2
 
 
 @pytest.mark.parametrize("bad", [{"global_graph": "gat"}, {"local_graphs": ["knn"]}, {"implementation": "cuda"}])
@@ -146,7 +175,8 @@ def test_fast_implementation_equals_plain(global_graph):
         torch.testing.assert_close(la, lb, atol=2e-3, rtol=1e-3)
     assert ((a["logits"][-1] - b["logits"][-1]).abs() < 2e-3).float().mean() > 0.98
     # training mode (batch statistics) takes the same path for the edges
-    fast.train(); plain.train()
+    fast.train()
+    plain.train()
     torch.testing.assert_close(fast(x)["logits"][1], plain(x)["logits"][1], atol=2e-3, rtol=1e-3)
 
 
@@ -276,7 +306,9 @@ def test_default_weights_are_shipped_and_trained():
         with torch.no_grad():
             keep = model(torch.from_numpy(item["correspondences"])[None])["scores"][0] > 0.5
         label = torch.from_numpy(item["epipolar_distance"]) < INLIER_THRESHOLD
-        kept += int(keep.sum()); correct += int((keep & label).sum()); inliers += int(label.sum())
+        kept += int(keep.sum())
+        correct += int((keep & label).sum())
+        inliers += int(label.sum())
     # an untrained network keeps matches at about the inlier ratio; these weights separate them
     assert correct / kept > 0.75 and correct / inliers > 0.6
 
@@ -349,7 +381,8 @@ def test_fifty_thousand_correspondences_within_two_gib():
         assert out["scores"].shape == (1, 50_000) and torch.isfinite(out["scores"]).all()
         print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
     """)
-    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                         env={**os.environ, "OMP_NUM_THREADS": "1"})
+    run = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"}
+    )
     assert run.returncode == 0, run.stderr
     assert int(run.stdout.split()[-1]) < 2 * 2**20  # KiB: 1.6 GiB measured

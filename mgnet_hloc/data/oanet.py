@@ -16,19 +16,20 @@ ignores: "names" (one string per pair), "size1s", "size2s" ((1, 2) image width, 
 "pixels" ((N, 4) the matched keypoints in pixels, which re-normalize exactly with other
 intrinsics even for cameras with distortion).
 """
+
 from __future__ import annotations
 
 import os
 from pathlib import Path
 from typing import Optional
 
-import shutil
 import time
 
 import h5py
 import numpy as np
 import torch
 
+from ..atomic import atomic_path
 from ..geometry import essential_from_pose
 from ..io import open_h5
 from . import with_guessed_intrinsics
@@ -77,8 +78,10 @@ class OANetDataset(torch.utils.data.Dataset):
             if self.conf["ratio_threshold"] is not None and "ratios" not in f:
                 raise ValueError(f"{self.path} has no 'ratios' group, needed by ratio_threshold")
             if not 0.0 <= self.conf["guessed_intrinsics_probability"] <= 1.0:
-                raise ValueError("guessed_intrinsics_probability must be in [0, 1], got "
-                                 f"{self.conf['guessed_intrinsics_probability']}")
+                raise ValueError(
+                    "guessed_intrinsics_probability must be in [0, 1], got "
+                    f"{self.conf['guessed_intrinsics_probability']}"
+                )
             if self.conf["guessed_intrinsics_probability"] > 0 and not all(g in f for g in INTRINSICS_GROUPS):
                 raise ValueError(f"{self.path} has no intrinsics ({INTRINSICS_GROUPS}), needed to guess them")
         self._file, self._pid = None, None
@@ -210,8 +213,12 @@ class OANetWriter:
             "ts": (t / np.linalg.norm(t)).reshape(3, 1),
             "ratios": ratios,
             "mutuals": mutuals,
-            "cx1s": K0[0, 2:3], "cy1s": K0[1, 2:3], "f1s": np.array([[K0[0, 0], K0[1, 1]]]),
-            "cx2s": K1[0, 2:3], "cy2s": K1[1, 2:3], "f2s": np.array([[K1[0, 0], K1[1, 1]]]),
+            "cx1s": K0[0, 2:3],
+            "cy1s": K0[1, 2:3],
+            "f1s": np.array([[K0[0, 0], K0[1, 1]]]),
+            "cx2s": K1[0, 2:3],
+            "cy2s": K1[1, 2:3],
+            "f2s": np.array([[K1[0, 0], K1[1, 1]]]),
             "xs": corr.reshape(1, n, 4),
         }
         if pixels is not None:
@@ -227,15 +234,11 @@ class OANetWriter:
             self.commit()
 
     def commit(self):
-        """Append the buffered pairs to the file (copy, append, os.replace)."""
+        """Append the buffered pairs to the file (atomic_path: copy, append, replace)."""
         self.last_commit = time.monotonic()
         if not self.buffer:
             return
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        tmp.unlink(missing_ok=True)  # left by a commit that was killed
-        if self.path.exists():
-            shutil.copyfile(self.path, tmp)
-        with h5py.File(tmp, "a") as f:
+        with atomic_path(self.path, copy=True) as tmp, h5py.File(tmp, "a") as f:
             for offset, (name, values) in enumerate(self.buffer):
                 key = str(self.length + offset)
                 for group in WRITE_ORDER:
@@ -243,7 +246,6 @@ class OANetWriter:
                         f.require_group(group).create_dataset(key, data=name, dtype=h5py.string_dtype())
                     elif group in values:
                         f.require_group(group).create_dataset(key, data=values[group])
-        os.replace(tmp, self.path)
         self.length += len(self.buffer)
         self.buffer = []
 
