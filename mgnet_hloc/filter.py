@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from . import validation
+from . import logger, validation
 from .checkpoint import load_model
 from .matcher import intrinsics_or_guess, mgnet_input, mgnet_outputs
 
@@ -56,6 +56,15 @@ def filter_matches(
         threshold = model.conf["keep_threshold"]
     if len(matches) == 0:
         return np.zeros(0, bool), np.zeros(0, np.float32)
+    if model.conf["input_matches"] == "mutual":
+        repeated = len(matches) - min(len(np.unique(matches[:, 0])), len(np.unique(matches[:, 1])))
+        if repeated:
+            logger.warning(
+                f"filter_matches: {repeated} of {len(matches)} matches share a keypoint with another match, but "
+                "these MGNet weights were trained on mutual nearest neighbours (one-to-one); their scores "
+                "are reliable only for such input (mgnet_hloc.nearest_neighbor.match_nearest_neighbor, "
+                "mutual_check=True)."
+            )
     side = {}
     for name, values in (("ratio", ratio), ("mutual", mutual)):
         if values is not None:

@@ -159,3 +159,19 @@ def test_export_writes_the_keep_rule_and_drops_training_state(tmp_path):
     assert matcher.conf["threshold"] == 0.3  # the weights' threshold unless one is given
     with pytest.raises(ValueError, match="keep_threshold"):
         export(ckpt, tmp_path / "bad.pt", keep_threshold=1.5)
+
+
+def test_filter_matches_warns_when_mutual_weights_get_many_to_one_matches(caplog):
+    torch.manual_seed(0)
+    model = MGNet().eval()
+    rng = np.random.default_rng(0)
+    kpts = rng.uniform(0, 100, (20, 2))
+    K = np.array([[100.0, 0, 50], [0, 100, 50], [0, 0, 1]])
+    one_to_one = np.stack([np.arange(20), np.arange(20)], 1)
+    with caplog.at_level("WARNING", logger="mgnet_hloc"):
+        filter_matches(kpts, kpts, one_to_one, K, K, model=model)
+        assert "mutual" not in caplog.text
+        many_to_one = one_to_one.copy()
+        many_to_one[:5, 1] = 0  # five keypoints of image 0 all matched to keypoint 0 of image 1
+        filter_matches(kpts, kpts, many_to_one, K, K, model=model)
+    assert "4 of 20 matches share a keypoint" in caplog.text and "mutual nearest neighbours" in caplog.text
