@@ -3,6 +3,7 @@
     python -m mgnet_hloc.benchmark [--device cpu|cuda] [--sizes 1000 2048 4096] [--repeats 5] \\
         [--scene path/to/strecha/fountain-P11]
     python -m mgnet_hloc.benchmark --compare_plain   # the fast beside the plain implementation
+    python -m mgnet_hloc.benchmark --training configs/train-cpu-real-ratio.json  # steps per second
 
 One run prints: a 10-GFLOP matrix product in fp32 and in the reduced precision (bf16 on the
 CPU and on CUDA cards that have it, else fp16) as yardsticks of the machine; then, for each N,
@@ -17,6 +18,9 @@ the plain implementation (edge features [f_i || f_i - f_j] materialised for all 
 neighbours, batch norms as modules, the N x N global adjacency built) with peak memory and
 their largest output difference; each CPU measurement runs in a fresh process so that its
 peak resident memory is its own; on CUDA, peak memory is torch.cuda.max_memory_allocated.
+--training CONFIG prints training steps per second (forward, loss, backward, Adam) of the
+config's network, batch size and N in fp32 and under bf16 autocast, on the same batches of
+synthetic pairs, with the loss of each.
 """
 
 from __future__ import annotations
@@ -216,6 +220,49 @@ def main(
         fountain(dev, Path(scene), Path(outputs))
 
 
+def training_speed(config: Path, device: str = "cpu", steps: int = 10) -> dict:
+    """Training steps per second in fp32 and bf16 on one fixed batch, side by side."""
+    from .data import collate_pairs
+    from .data.synthetic import pair_rng, sample_pair
+    from .losses import mgnet_loss
+    from .train import batch_input, default_conf
+
+    conf = {**default_conf, **{k: v for k, v in json.loads(Path(config).read_text()).items() if not k.startswith("_")}}
+    dev = torch.device(device)
+    items = [sample_pair(pair_rng(0, i), conf["num_correspondences"]) for i in range(conf["batch_size"])]
+    batch = collate_pairs(items, conf["num_correspondences"], torch.Generator().manual_seed(0))
+    generator = torch.Generator().manual_seed(0)
+    for key in ("ratio", "mutual"):  # synthetic pairs have no descriptors: plausible stand-ins
+        batch[key] = torch.rand(batch["mask"].shape, generator=generator)
+    batch = {k: v.to(dev) if torch.is_tensor(v) else v for k, v in batch.items()}
+    results = {}
+    print(
+        f"Training steps, {Path(config).name}: batch {conf['batch_size']}, N = {conf['num_correspondences']}, "
+        f"{torch.get_num_threads()} threads, {device}"
+    )
+    for precision in ("fp32", "bf16"):
+        torch.manual_seed(0)
+        model = MGNet(conf["model"]).to(dev).train()
+        optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
+        times = []
+        for _ in range(steps + 2):
+            start = time.perf_counter()
+            with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
+                out = model(batch_input(model, batch))
+            loss = mgnet_loss(out, batch, conf["loss"])["total"]
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            if dev.type == "cuda":
+                torch.cuda.synchronize()
+            times.append(time.perf_counter() - start)
+        rate = 1 / statistics.median(times[2:])
+        results[precision] = {"steps_per_s": rate, "loss": float(loss.detach())}
+        print(f"  {precision}: {rate:.2f} steps/s, loss after {steps + 2} steps {float(loss.detach()):.4f}")
+    print(f"  bf16 / fp32: {results['bf16']['steps_per_s'] / results['fp32']['steps_per_s']:.2f}x")
+    return results
+
+
 def compare_plain(sizes=(1000, 2048, 4096), repeats: int = 5, devices=None) -> list[dict]:
     """The fast and the plain implementation side by side (B = 1, fp32)."""
     devices = devices or (["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"])
@@ -269,8 +316,11 @@ if __name__ == "__main__":
         "--scene", type=Path, help="the Strecha fountain-P11 folder (images/): agreement and end to end"
     )
     parser.add_argument("--compare_plain", action="store_true")
+    parser.add_argument("--training", type=Path, metavar="CONFIG", help="training steps per second, fp32 and bf16")
     args = parser.parse_args()
-    if args.compare_plain:
+    if args.training:
+        training_speed(args.training, args.device, args.repeats)
+    elif args.compare_plain:
         compare_plain(args.sizes, args.repeats, [args.device])
     else:
         main(args.device, args.sizes, args.repeats, args.outputs, args.scene)

@@ -182,3 +182,15 @@ def test_tiny_real_run_bf16_side_information_from_initial_weights(tmp_path):
     assert {"decays", "stale"} <= set(last)  # the plateau schedule's state resumes with the run
     with pytest.raises(ValueError, match="real validation"):
         train(conf, [str(data)], tmp_path / "out2", [], device="cpu")
+
+
+def test_training_speed_benchmark_runs_both_precisions(tmp_path):
+    from mgnet_hloc.benchmark import training_speed
+
+    config = tmp_path / "c.json"
+    config.write_text(
+        json.dumps({"batch_size": 2, "num_correspondences": 32, "model": {"side_information": ["ratio"]}})
+    )
+    results = training_speed(config, "cpu", steps=1)
+    assert set(results) == {"fp32", "bf16"}
+    assert all(r["steps_per_s"] > 0 and math.isfinite(r["loss"]) for r in results.values())
