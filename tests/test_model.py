@@ -293,24 +293,33 @@ def test_bad_checkpoints_name_the_file(tmp_path, model, kind):
         load_model(path, device="cpu")
 
 
+@pytest.mark.slow
+@pytest.mark.shared_data
 def test_default_weights_are_shipped_and_trained():
-    from mgnet_hloc.checkpoint import DEFAULT_WEIGHTS, read_checkpoint
-    from mgnet_hloc.data import INLIER_THRESHOLD
-    from mgnet_hloc.data.synthetic import SyntheticValidationSet
+    """The shipped weights are the trained ones, declare their input, and separate true
+    from wrong matches on a real validation pair (fountain-P11, never trained on)."""
+    from shared_data import strecha_scene
 
-    metadata = read_checkpoint(DEFAULT_WEIGHTS)["metadata"]
-    assert metadata["step"] == 5000 and "configs/train-cpu.json" in metadata["made_by"]
-    model = load_model("default", device="cpu")
-    kept = correct = inliers = 0
-    for item in SyntheticValidationSet(size=4, seed=777, num_correspondences=500):
-        with torch.no_grad():
-            keep = model(torch.from_numpy(item["correspondences"])[None])["scores"][0] > 0.5
-        label = torch.from_numpy(item["epipolar_distance"]) < INLIER_THRESHOLD
-        kept += int(keep.sum())
-        correct += int((keep & label).sum())
-        inliers += int(label.sum())
-    # an untrained network keeps matches at about the inlier ratio; these weights separate them
-    assert correct / kept > 0.75 and correct / inliers > 0.6
+    from mgnet_hloc import extract_features
+    from mgnet_hloc.checkpoint import DEFAULT_WEIGHTS, read_checkpoint
+    from mgnet_hloc.eval_pose import confs, evaluate_pair, pairs_from_strecha
+
+    ckpt = read_checkpoint(DEFAULT_WEIGHTS)
+    assert "configs/train-cpu-real-ratio.json" in ckpt["metadata"]["made_by"]
+    assert ckpt["conf"]["side_information"] == ["ratio"] and ckpt["conf"]["input_matches"] == "mutual"
+    scene = strecha_scene("fountain-P11")
+    pair = next(p for p in pairs_from_strecha(scene, 60.0) if (p.name0, p.name1) == ("0004.jpg", "0005.jpg"))
+    feats = [
+        extract_features.extract_sift(
+            extract_features.read_image(scene / "images" / n), extract_features.confs["sift-4096"]
+        )
+        for n in (pair.name0, pair.name1)
+    ]
+    result = evaluate_pair(pair, *feats, ["MGNet+RANSAC"], load_model("default", device="cpu"), confs["default"])
+    row = result["methods"]["MGNet+RANSAC"]
+    # an untrained network keeps 7 % of the true matches here, at about the same precision
+    assert row["correct"] / row["kept"] > 0.93 and row["correct"] / result["gt_inliers"] > 0.8
+    assert max(row["errors"]) < 2.0  # degrees
 
 
 def pad(pairs):
