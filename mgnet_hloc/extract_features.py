@@ -51,6 +51,7 @@ confs = {
     },
 }
 
+CHUNK_IMAGES = 32  # images per task on a Dask cluster
 IMAGE_GLOBS = ["*.jpg", "*.png", "*.jpeg", "*.JPG", "*.PNG"]
 EPS = 1e-6
 _extractors: dict[tuple, object] = {}
@@ -202,6 +203,49 @@ class _ImageDataset(torch.utils.data.Dataset):
             return name, None, f"{type(error).__name__}: {error}"
 
 
+def features_for_file(image: np.ndarray, conf: dict, as_half: bool = True) -> tuple[dict, dict]:
+    """(datasets, attrs) of an image's features as features.h5 stores them, with HLoc's
+    keypoint uncertainty (1 px of detection noise, in original pixels)."""
+    feats = extract_sift(image, conf)
+    size = feats["image_size"]
+    uncertainty = float(np.mean(size / resized_size(size, conf["preprocessing"])))
+    return features_for_writing(feats, as_half, uncertainty)
+
+
+def extract_chunk(conf: dict, image_dir: Path, names: list[str], feature_path: Path,
+                  as_half: bool = True) -> list[tuple[str, str]]:
+    """A Dask worker's task: the features of `names` as one part file of `feature_path`
+    (merged by the process that owns the run); returns the (name, error) of the failures."""
+    failed = []
+    with H5Appender(feature_path, flush_items=len(names) + 1, flush_seconds=float("inf"), merge=False) as out:
+        for name in names:
+            try:
+                datasets, attrs = features_for_file(read_image(Path(image_dir) / name), conf, as_half)
+            except Exception as error:  # reported by name by the owner, the run goes on
+                failed.append((name, f"{type(error).__name__}: {error}"))
+                continue
+            out.add(name, datasets, attrs)
+    return failed
+
+
+def _extract_all(conf: dict, image_dir: Path, names: list[str], out: H5Appender, as_half: bool) -> list[tuple[str, str]]:
+    """Features of `names` into `out` in this process (images read in a background
+    worker); returns the (name, error) of the failures."""
+    loader = torch.utils.data.DataLoader(_ImageDataset(image_dir, names), batch_size=None, num_workers=1)
+    failed = []
+    for name, image, error in tqdm(loader, total=len(names)):
+        if error is None:
+            try:
+                datasets, attrs = features_for_file(image, conf, as_half)
+            except Exception as extract_error:
+                error = f"{type(extract_error).__name__}: {extract_error}"
+        if error is not None:
+            failed.append((name, error))
+            continue
+        out.add(name, datasets, attrs)
+    return failed
+
+
 def main(
     conf: dict,
     image_dir: Path,
@@ -210,10 +254,13 @@ def main(
     feature_path: Path | None = None,
     overwrite: bool = False,
     as_half: bool = True,
+    scheduler=None,
 ) -> Path:
     """Extract features of the images in image_dir into `feature_path` (default
     export_dir / conf["output"].h5); images already there are skipped unless overwrite.
-    An unreadable image is logged by name and skipped; the others are written."""
+    An unreadable image is logged by name and skipped; the others are written.
+    scheduler: chunks of CHUNK_IMAGES images on a Dask cluster (mgnet_hloc.distributed.client:
+    an address, "local:N" or a Client), each worker on its own device; the same file."""
     logger.info(f"Extracting local features with configuration:\n{pprint.pformat(conf)}")
     image_dir = check_image_dir(image_dir)
     if feature_path is None:
@@ -229,24 +276,17 @@ def main(
         if not names:
             logger.info("Skipping the extraction: all images are in %s.", feature_path)
             return feature_path
-        loader = torch.utils.data.DataLoader(
-            _ImageDataset(image_dir, names), batch_size=None, num_workers=1
-        )
-        failed = []
-        for name, image, error in tqdm(loader, total=len(names)):
-            if error is None:
-                try:
-                    feats = extract_sift(image, conf)
-                except Exception as extract_error:
-                    error = f"{type(extract_error).__name__}: {extract_error}"
-            if error is not None:
-                logger.error(f"Image {name}: {error}")
-                failed.append(name)
-                continue
-            # HLoc's keypoint uncertainty: 1 px of detection noise, in original pixels
-            size = feats["image_size"]
-            uncertainty = float(np.mean(size / resized_size(size, conf["preprocessing"])))
-            out.add(name, *features_for_writing(feats, as_half, uncertainty))
+        if scheduler is not None:
+            from . import distributed
+
+            tasks = [(conf, image_dir, chunk, feature_path, as_half)
+                     for chunk in distributed.chunks(names, CHUNK_IMAGES)]
+            errors = sorted(e for r in distributed.run_tasks(scheduler, extract_chunk, tasks, "image chunks") for e in r)
+        else:
+            errors = _extract_all(conf, image_dir, names, out, as_half)
+        for name, error in errors:
+            logger.error(f"Image {name}: {error}")
+        failed = [name for name, _ in errors]
     logger.info(
         f"Extracted features of {len(names) - len(failed)} images into {feature_path}"
         + (f"; {len(failed)} failed: {', '.join(failed[:10])}"
@@ -263,10 +303,12 @@ def _parse_args(argv=None):
     parser.add_argument("--image_list", type=Path)
     parser.add_argument("--feature_path", type=Path)
     parser.add_argument("--overwrite", action="store_true")
+    parser.add_argument("--scheduler", help="a Dask scheduler's address (tcp://host:8786) or local:N "
+                        "(N local worker processes): chunks of images go to its workers")
     return parser.parse_args(argv)
 
 
 if __name__ == "__main__":
     args = _parse_args()
     main(confs[args.conf], args.image_dir, args.export_dir, args.image_list,
-         args.feature_path, args.overwrite)
+         args.feature_path, args.overwrite, scheduler=args.scheduler)

@@ -26,6 +26,7 @@ import fcntl
 import os
 import shutil
 import time
+import uuid
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterable, Mapping
@@ -262,18 +263,21 @@ class H5Appender:
     buffer is written to a part file next to the target; `commit()` (also on leaving the
     `with` block, even after an error) merges all parts into the target by
     copy + os.replace. Parts left by a killed run are merged on the next open.
-    `keys()` are the keys in the target plus those already in parts.
+    `keys()` are the keys in the target plus those already in parts. With merge=False
+    (a worker of mgnet_hloc.distributed) it only writes parts: nothing is merged on opening
+    or committing, the process that owns the run merges them.
     """
 
-    def __init__(self, path: Path, flush_items: int = 256, flush_seconds: float = 30.0):
+    def __init__(self, path: Path, flush_items: int = 256, flush_seconds: float = 30.0,
+                 merge: bool = True):
         self.path = Path(path)
         self.parts_dir = self.path.with_name(self.path.name + ".parts")
         self.lock_path = self.path.with_name(self.path.name + ".lock")
-        self.flush_items, self.flush_seconds = flush_items, flush_seconds
+        self.flush_items, self.flush_seconds, self.merge = flush_items, flush_seconds, merge
         self.buffer: list[tuple[str, dict, dict]] = []
         self.last_flush = time.monotonic()
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        if self._parts():
+        if merge and self._parts():
             logger.info(f"Merging {len(self._parts())} part files left in {self.parts_dir}.")
             self.commit()
 
@@ -315,7 +319,8 @@ class H5Appender:
             return
         with self._locked():  # a merge neither removes the folder nor reads a half part
             self.parts_dir.mkdir(exist_ok=True)
-            part = self.parts_dir / f"part-{time.time_ns():020d}-{os.getpid()}.h5"
+            # unique among processes and machines sharing the folder
+            part = self.parts_dir / f"part-{time.time_ns():020d}-{os.getpid()}-{uuid.uuid4().hex[:8]}.h5"
             tmp = part.with_suffix(".tmp")
             with h5py.File(str(tmp), "w", libver="latest") as fd:
                 for key, datasets, attrs in self.buffer:
@@ -324,8 +329,10 @@ class H5Appender:
         self.buffer = []
 
     def commit(self):
-        """Flush, then merge all part files into the target file."""
+        """Flush, then merge all part files into the target file (unless merge=False)."""
         self.flush()
+        if not self.merge:
+            return
         with self._locked():
             self._merge_parts()
 

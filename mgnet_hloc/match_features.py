@@ -9,7 +9,9 @@ GPU only computes. MGNet scores `batch_size` pairs at once (conf; unset: BATCH_S
 device), padded to the largest with a mask that keeps each pair's scores as alone (up to
 float rounding); pairs are sorted by their number of putative matches within windows of
 SORT_WINDOW batches, so that little is padded. A killed run resumes where it stopped (see
-mgnet_hloc.io.H5Appender).
+mgnet_hloc.io.H5Appender). With a Dask scheduler, chunks of CHUNK_PAIRS pairs (whole sort
+windows) go to the workers (mgnet_hloc.distributed), each on its own device: the matches
+equal a single-process run's with the same batch size.
 A pair whose input is unusable (NaN / inf keypoints or descriptors, keypoints far outside
 the image or the camera's field of view) is skipped with a warning naming it and counted in
 the final summary; nothing is written for it, so a re-run tries it again.
@@ -17,6 +19,7 @@ the final summary; nothing is written for it, so a re-run tries it again.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import pprint
 import queue
@@ -62,6 +65,8 @@ CACHE_IMAGES = 32  # features kept per loader worker (pairs files group pairs by
 # faster per pair than one pair (python -m mgnet_hloc.benchmark); a GPU needs many.
 BATCH_SIZES = {"cpu": 1, "cuda": 32}
 SORT_WINDOW = 4  # batches whose pairs are sorted by size together
+CHUNK_PAIRS = 256  # pairs per task on a Dask cluster (a multiple of the default windows)
+_models: dict[str, torch.nn.Module] = {}  # a Dask worker's matcher, built on its first chunk
 
 
 def build_matcher(model_conf: dict) -> torch.nn.Module:
@@ -147,6 +152,7 @@ def main(
     features_ref: Path | None = None,
     overwrite: bool = False,
     intrinsics: dict | None = None,
+    scheduler=None,
 ) -> Path:
     """Match the pairs of `pairs` with conf; returns the matches file.
 
@@ -154,7 +160,8 @@ def main(
     export_dir (then matches default to export_dir/{features}_{conf output}_{pairs stem}.h5,
     as in HLoc). features_ref: features of the second image of each pair (default:
     features). intrinsics: optional {image name: 3x3 K} used to normalize keypoints
-    (others use the pinhole guessed from the image size).
+    (others use the pinhole guessed from the image size). scheduler: chunks of pairs on a
+    Dask cluster (mgnet_hloc.distributed.client: an address, "local:N" or a Client).
     """
     pairs = Path(pairs)
     if isinstance(features, Path) or Path(features).exists():
@@ -168,13 +175,13 @@ def main(
         if matches is None:
             matches = Path(export_dir, f"{features}_{conf['output']}_{pairs.stem}.h5")
     features_ref = features_q if features_ref is None else Path(features_ref)
-    match_from_paths(conf, pairs, Path(matches), features_q, features_ref, overwrite, intrinsics)
+    match_from_paths(conf, pairs, Path(matches), features_q, features_ref, overwrite, intrinsics, scheduler)
     return Path(matches)
 
 
 @torch.no_grad()
 def match_from_paths(conf, pairs_path: Path, match_path: Path, feature_path_q: Path,
-                     feature_path_ref: Path, overwrite: bool = False, intrinsics=None):
+                     feature_path_ref: Path, overwrite: bool = False, intrinsics=None, scheduler=None):
     logger.info(f"Matching local features with configuration:\n{pprint.pformat(conf)}")
     for path, what in ((feature_path_q, "Query"), (feature_path_ref, "Reference")):
         if not Path(path).exists():
@@ -196,14 +203,60 @@ def match_from_paths(conf, pairs_path: Path, match_path: Path, feature_path_q: P
                     f"No intrinsics for {len(guessed)} image(s) (e.g. {', '.join(guessed[:3])}): "
                     "their keypoints are normalized with the pinhole guessed from the image size."
                 )
-        model = build_matcher(conf["model"])
-        params = list(model.parameters())  # MGNet sits on its conf's device; NN has none
-        device = params[0].device if params else torch.device("cuda" if torch.cuda.is_available() else "cpu")
-        batch_size = conf.get("batch_size") or BATCH_SIZES.get(device.type, 1)
-        if batch_size < 1:
-            raise ValueError(f"batch_size must be at least 1, not {batch_size}.")
-        _run(model, device, pairs, out, FeaturePairsDataset(pairs, feature_path_q, feature_path_ref, intrinsics),
-             batch_size if isinstance(model, MGNetMatcher) else 1)
+        if conf.get("batch_size") is not None and conf["batch_size"] < 1:
+            raise ValueError(f"batch_size must be at least 1, not {conf['batch_size']}.")
+        if scheduler is None:
+            model = build_matcher(conf["model"])
+            device, batch_size = _device_and_batch_size(model, conf)
+            _run(model, device, pairs, out, FeaturePairsDataset(pairs, feature_path_q, feature_path_ref, intrinsics),
+                 batch_size)
+            return
+        from . import distributed
+
+        size = CHUNK_PAIRS
+        if conf.get("batch_size"):  # chunks of whole windows: the batches of a single process
+            window = conf["batch_size"] * SORT_WINDOW
+            size = -(-size // window) * window
+        tasks = [(conf, chunk, feature_path_q, feature_path_ref, match_path,
+                  None if intrinsics is None else {n: intrinsics[n] for p in chunk for n in p if n in intrinsics})
+                 for chunk in distributed.chunks(pairs, size)]
+        start = time.time()
+        stats = distributed.run_tasks(scheduler, match_chunk, tasks, "pair chunks")
+        done, elapsed = sum(s["done"] for s in stats), time.time() - start
+        skipped = [p for s in stats for p in s["skipped"]]
+        logger.info(
+            f"Matched {done} pairs in {elapsed:.1f} s ({done / max(elapsed, 1e-9):.1f} pairs/s) on "
+            f"{len({s['device'] for s in stats})} kind(s) of device ({', '.join(sorted({s['device'] for s in stats}))})"
+            + (f"; {len(skipped)} pair(s) skipped for bad input, e.g. {skipped[0]}" if skipped else "") + "."
+        )
+
+
+def _device_and_batch_size(model: torch.nn.Module, conf: dict) -> tuple[torch.device, int]:
+    """The matcher's device (MGNet sits on its conf's; NN follows CUDA's availability) and
+    the MGNet pairs per batch (conf, else BATCH_SIZES of the device; 1 for NN)."""
+    params = list(model.parameters())
+    device = params[0].device if params else torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if not isinstance(model, MGNetMatcher):
+        return device, 1
+    return device, conf.get("batch_size") or BATCH_SIZES.get(device.type, 1)
+
+
+@torch.no_grad()
+def match_chunk(conf: dict, pairs: list[tuple[str, str]], feature_path_q: Path, feature_path_ref: Path,
+                match_path: Path, intrinsics: dict | None = None) -> dict:
+    """A Dask worker's task: match `pairs` (new, checked by the owner of the run) on this
+    worker's device into one part file of `match_path` (merged by the owner); returns the
+    counts of _run."""
+    key = json.dumps(conf["model"], sort_keys=True, default=str)
+    if key not in _models:
+        _models.clear()
+        _models[key] = build_matcher(conf["model"])
+    model = _models[key]
+    device, batch_size = _device_and_batch_size(model, conf)
+    with H5Appender(match_path, flush_items=len(pairs) + 1, flush_seconds=float("inf"), merge=False) as out:
+        stats = _run(model, device, pairs, out, FeaturePairsDataset(pairs, feature_path_q, feature_path_ref, intrinsics),
+                     batch_size, num_workers=0)  # a Dask worker process may not start others
+    return {**stats, "device": str(device)}
 
 
 def _score_window(model: MGNetMatcher, prepared: list, batch_size: int):
@@ -221,12 +274,14 @@ def _score_window(model: MGNetMatcher, prepared: list, batch_size: int):
             yield pair, model.select(matches0, idx0, s)
 
 
-def _run(model, device, pairs, out: H5Appender, dataset: FeaturePairsDataset, batch_size: int = 1):
-    """Loader workers -> model on device (batch_size > 1: MGNetMatcher's pairs in batches)
-    -> writer thread; the writer's results are kept (flushed and merged) even when an error
-    or an interrupt stops the loop."""
+def _run(model, device, pairs, out: H5Appender, dataset: FeaturePairsDataset, batch_size: int = 1,
+         num_workers: int | None = None) -> dict:
+    """Loader workers (NUM_WORKERS unless given) -> model on device (batch_size > 1:
+    MGNetMatcher's pairs in batches) -> writer thread; the writer's results are kept (flushed
+    and merged) even when an error or an interrupt stops the loop. Returns the number of
+    pairs `done` and the pairs `skipped` for bad input."""
     loader = torch.utils.data.DataLoader(
-        dataset, batch_size=1, shuffle=False, num_workers=NUM_WORKERS,
+        dataset, batch_size=1, shuffle=False, num_workers=NUM_WORKERS if num_workers is None else num_workers,
         pin_memory=device.type == "cuda",
     )
     results: queue.Queue = queue.Queue(maxsize=64)
@@ -303,6 +358,7 @@ def _run(model, device, pairs, out: H5Appender, dataset: FeaturePairsDataset, ba
         + (f"; {len(skipped)} pair(s) skipped for bad input, e.g. {skipped[0]} (not written: "
            "fix their features and re-run to match them)" if skipped else "") + "."
     )
+    return {"done": done, "skipped": skipped}
 
 
 def _parse_args(argv=None):
@@ -318,6 +374,8 @@ def _parse_args(argv=None):
     parser.add_argument("--precision", choices=["auto", "fp32", "bf16", "fp16"],
                         help="MGNet's precision (conf mgnet; default: auto)")
     parser.add_argument("--overwrite", action="store_true")
+    parser.add_argument("--scheduler", help="a Dask scheduler's address (tcp://host:8786) or local:N "
+                        "(N local worker processes): chunks of pairs go to its workers")
     return parser.parse_args(argv)
 
 
@@ -330,4 +388,4 @@ if __name__ == "__main__":
     if args.batch_size:
         conf = {**conf, "batch_size": args.batch_size}
     main(conf, args.pairs, args.features, args.export_dir, args.matches, args.features_ref,
-         args.overwrite)
+         args.overwrite, scheduler=args.scheduler)

@@ -15,9 +15,11 @@ reuse it and names it (delete it or use a new --outputs).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import json
 from pathlib import Path
+from typing import Callable, ContextManager
 
 import numpy as np
 import pycolmap
@@ -157,9 +159,24 @@ def run(
     feature_conf: dict = extract_features.confs["sift-4096"],
     triangulation_conf: dict = triangulation.confs["poses"],
     localization_conf: dict = localization.confs["default"],
+    scheduler=None,
+    stage: Callable[[str], ContextManager] | None = None,
 ) -> dict | None:
     """The whole pipeline; returns the report (accuracy per matcher and condition, retrieval
-    recall, triangulation summaries) when ground truth is known, else None."""
+    recall, triangulation summaries) when ground truth is known, else None.
+
+    scheduler: extraction and matching on a Dask cluster (mgnet_hloc.distributed.client's
+    argument: an address, "local:N" or a Client). stage(name): a context manager entered
+    around each stage ("extraction", "covisibility", "retrieval", "matching-db/MATCHER",
+    "triangulation/MATCHER", "matching-query/MATCHER", "localization/MATCHER",
+    "evaluation"), e.g. pipelines.scale's timer."""
+    if isinstance(scheduler, (str, Path)):  # one cluster for every stage
+        from mgnet_hloc import distributed
+
+        with distributed.client(scheduler) as client:
+            return run(dataset, outputs, matchers, query_pairs, num_covis, num_loc, gt, device, weights,
+                       feature_conf, triangulation_conf, localization_conf, client, stage)
+    stage = stage or (lambda name: contextlib.nullcontext())
     dataset, outputs = Path(dataset), Path(outputs)
     if not dataset.is_dir():
         raise FileNotFoundError(f"Dataset folder {dataset} does not exist (--dataset)"
@@ -180,18 +197,21 @@ def run(
     reference = load_reference(dataset, outputs)
     db_names = sorted(im.name for im in reference.images.values())
 
-    features = extract_features.main(
-        feature_conf, images, image_list=db_names + list(queries),
-        feature_path=outputs / f"{feature_conf['output']}.h5",
-    )
-    db_pairs = pairs.main(outputs / f"pairs-db-covis{num_covis}.txt", num_covis, model=reference)
+    with stage("extraction"):
+        features = extract_features.main(
+            feature_conf, images, image_list=db_names + list(queries),
+            feature_path=outputs / f"{feature_conf['output']}.h5", scheduler=scheduler,
+        )
+    with stage("covisibility"):
+        db_pairs = pairs.main(outputs / f"pairs-db-covis{num_covis}.txt", num_covis, model=reference)
     if query_pairs:
         loc_name = f"pairs-query-given{num_loc}-{digest(Path(query_pairs))}.txt"
     else:
         loc_name = f"pairs-query-bow{num_loc}.txt"
         check_provenance(outputs / loc_name, {"features": features.name, "retrieval": pairs.confs["bow-rootsift"]})
-    loc_pairs = pairs.main(outputs / loc_name, num_loc, features=features, query_names=list(queries),
-                           db_names=db_names, pairs_file=query_pairs)
+    with stage("retrieval"):
+        loc_pairs = pairs.main(outputs / loc_name, num_loc, features=features, query_names=list(queries),
+                               db_names=db_names, pairs_file=query_pairs)
     intrinsics = intrinsics_matrices(reference, queries)
 
     results = {}
@@ -205,22 +225,27 @@ def run(
         check_provenance(run_dir / "sfm", {"pairs": db_pairs.name, "triangulation": triangulation_conf})
         results_path = run_dir / f"Aachen_mgnet-hloc_{name}_{loc_name}"
         check_provenance(results_path, {"localization": localization_conf})
-        sfm_matches = match_features.main(conf, db_pairs, features, matches=run_dir / "matches-db.h5",
-                                          intrinsics=intrinsics)
-        sfm = triangulation.main(run_dir / "sfm", reference, images, db_pairs, features, sfm_matches,
-                                 triangulation_conf)
-        loc_matches = match_features.main(conf, loc_pairs, features, matches=run_dir / "matches-query.h5",
-                                          intrinsics=intrinsics)
-        results[name] = localization.main(sfm, query_lists, loc_pairs, features, loc_matches,
-                                          results_path, localization_conf)
+        with stage(f"matching-db/{name}"):
+            sfm_matches = match_features.main(conf, db_pairs, features, matches=run_dir / "matches-db.h5",
+                                              intrinsics=intrinsics, scheduler=scheduler)
+        with stage(f"triangulation/{name}"):
+            sfm = triangulation.main(run_dir / "sfm", reference, images, db_pairs, features, sfm_matches,
+                                     triangulation_conf)
+        with stage(f"matching-query/{name}"):
+            loc_matches = match_features.main(conf, loc_pairs, features, matches=run_dir / "matches-query.h5",
+                                              intrinsics=intrinsics, scheduler=scheduler)
+        with stage(f"localization/{name}"):
+            results[name] = localization.main(sfm, query_lists, loc_pairs, features, loc_matches,
+                                              results_path, localization_conf)
 
     gt = Path(gt) if gt else dataset / make_aachen_like.GT_NAME
     if not gt.exists():
         logger.info("No ground truth (%s): submit %s to visuallocalization.net.", gt,
                     ", ".join(str(p) for p in results.values()))
         return None
-    summaries = evaluation.main(results, gt, outputs, query_lists)
-    retrieval = evaluation_of_retrieval(reference, queries, gt, loc_pairs)
+    with stage("evaluation"):
+        summaries = evaluation.main(results, gt, outputs, query_lists)
+        retrieval = evaluation_of_retrieval(reference, queries, gt, loc_pairs)
     report = {"accuracy": summaries, "retrieval": retrieval,
               "triangulation": {n: json.loads((outputs / n / "sfm" / "summary.json").read_text()) for n in matchers}}
     atomic_write_text(outputs / "report_full.json", json.dumps(report, indent=2) + "\n")
@@ -273,13 +298,15 @@ def main(argv=None):
     parser.add_argument("--ransac-thresh", type=float, default=12.0, help="absolute pose RANSAC max error (px)")
     parser.add_argument("--covisibility-clustering", action="store_true",
                         help="localize against each cluster of co-visible retrieved images, keep the best")
+    parser.add_argument("--scheduler", help="extraction and matching on a Dask cluster: the scheduler's "
+                        "address (tcp://host:8786) or local:N for N local worker processes")
     args = parser.parse_args(argv)
     dataset = prepare_dataset(args.dataset, args.scene, args.outputs, args.scene_max_size, args.demo)
     loc_conf = {**localization.confs["default"], "estimation": {"ransac": {"max_error": args.ransac_thresh}},
                 "covisibility_clustering": args.covisibility_clustering}
     run(dataset, args.outputs, args.matcher, args.query_pairs, args.num_covis, args.num_loc, args.gt,
         args.device, args.weights, extract_features.confs[args.features],
-        triangulation.confs[args.verification], loc_conf)
+        triangulation.confs[args.verification], loc_conf, scheduler=args.scheduler)
 
 
 if __name__ == "__main__":

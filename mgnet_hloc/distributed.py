@@ -1,0 +1,80 @@
+"""Extraction and matching spread over the workers of a Dask cluster (optional extra:
+`pip install "mgnet-hloc[distributed]"`).
+
+The process that owns a run splits the images or pairs to do into chunks and submits one
+task per chunk; a worker computes its chunk and writes it as one part file of the output
+(mgnet_hloc.io.H5Appender with merge=False), the owner merges the parts into the HLoc-format
+file at the end, as a single-process run merges its own. A worker that dies loses only its
+unfinished chunk, which the scheduler gives to another worker; a chunk done twice writes the
+same items twice. Workers and owner need the same files at the same paths (a shared file
+system) and the same package installed.
+"""
+from __future__ import annotations
+
+from contextlib import contextmanager
+from typing import Callable, Iterable, Sequence
+
+from tqdm import tqdm
+
+from . import logger
+
+INSTALL = 'pip install "mgnet-hloc[distributed]"  (or: pip install "dask[distributed]")'
+
+
+def import_distributed():
+    """dask.distributed, or ImportError saying how to install it."""
+    try:
+        import distributed
+    except ImportError as error:
+        raise ImportError(f"A Dask scheduler was given but dask.distributed is not installed: {INSTALL}") from error
+    return distributed
+
+
+@contextmanager
+def client(scheduler):
+    """A dask Client for `scheduler`: an existing Client (kept open), "local:N" (a
+    LocalCluster of N single-threaded worker processes on this machine, closed afterwards)
+    or a scheduler address such as tcp://host:8786."""
+    distributed = import_distributed()
+    if isinstance(scheduler, distributed.Client):
+        yield scheduler
+        return
+    scheduler = str(scheduler)
+    if scheduler.startswith("local:"):
+        try:
+            n = int(scheduler.split(":", 1)[1])
+            if n < 1:
+                raise ValueError
+        except ValueError:
+            raise ValueError(f"--scheduler {scheduler!r}: local:N needs a positive number of workers N") from None
+        with distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                      dashboard_address=":0") as cluster, distributed.Client(cluster) as c:
+            yield c
+        return
+    with distributed.Client(scheduler) as c:
+        yield c
+
+
+def chunks(items: Sequence, size: int) -> list[Sequence]:
+    """Consecutive slices of `size` items (the last may be shorter)."""
+    return [items[i : i + size] for i in range(0, len(items), size)]
+
+
+def run_tasks(scheduler, function: Callable, tasks: Iterable[tuple], desc: str = "chunks") -> list:
+    """function(*task) for each task on the cluster's workers; their results, in the order
+    they finish. A task is retried on another worker when its worker dies (up to the
+    scheduler's allowed-failures); a task's own error stops the run and is raised."""
+    distributed = import_distributed()
+    tasks = list(tasks)
+    with client(scheduler) as c:
+        workers = len(c.scheduler_info().get("workers", {}))
+        logger.info(f"Sending {len(tasks)} {desc} to the Dask scheduler {c.scheduler.address} ({workers} workers).")
+        futures = [c.submit(function, *task, pure=False) for task in tasks]
+        results = []
+        try:
+            for future in tqdm(distributed.as_completed(futures), total=len(futures), desc=desc):
+                results.append(future.result())
+        finally:
+            for future in futures:
+                future.cancel()
+    return results

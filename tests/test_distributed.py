@@ -1,0 +1,125 @@
+"""Extraction and matching on a Dask LocalCluster of 2 workers: the same files as one
+process, also when a worker is killed mid-run (its chunk is redone by another)."""
+import os
+import signal
+import threading
+import time
+
+import h5py
+import numpy as np
+import pytest
+
+distributed = pytest.importorskip(
+    "distributed", reason='dask.distributed is not installed (pip install -e ".[distributed]")')
+
+from mgnet_hloc import extract_features, match_features  # noqa: E402
+from mgnet_hloc import distributed as mdist  # noqa: E402
+from mgnet_hloc.io import names_to_pair  # noqa: E402
+from pipelines import demo  # noqa: E402
+
+FEATURES = {**extract_features.confs["sift-4096"],
+            "model": {**extract_features.confs["sift-4096"]["model"], "max_keypoints": 256}}
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=":0") as c, distributed.Client(c) as client:
+        yield client
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    """The tiny demo's 9 images, their features (one process) and all 36 pairs."""
+    root = tmp_path_factory.mktemp("scene")
+    images = demo.main(root / "dataset", "tiny") / "images_upright"
+    features = extract_features.main(FEATURES, images, feature_path=root / "features.h5")
+    names = extract_features.list_images(images)
+    pairs = root / "pairs.txt"
+    pairs.write_text("".join(f"{a} {b}\n" for i, a in enumerate(names) for b in names[i + 1:]))
+    return images, features, pairs
+
+
+def contents(path):
+    """{item/dataset: (dtype, bytes)} and {item/dataset/attr: value} of an h5 file."""
+    out = {}
+
+    def visit(name, obj):
+        if isinstance(obj, h5py.Dataset):
+            out[name] = (obj.dtype.str, obj.shape, obj[()].tobytes())
+            out.update({f"{name}@{k}": v for k, v in obj.attrs.items()})
+
+    with h5py.File(path, "r") as fd:
+        fd.visititems(visit)
+    return out
+
+
+def test_distributed_extraction_equals_one_process(cluster, scene, tmp_path, monkeypatch):
+    images, features, _ = scene
+    monkeypatch.setattr(extract_features, "CHUNK_IMAGES", 2)
+    out = extract_features.main(FEATURES, images, feature_path=tmp_path / "features.h5", scheduler=cluster)
+    assert contents(out) == contents(features)
+    assert len(contents(out)) > 9 * 5
+    assert not (tmp_path / "features.h5.parts").exists()
+
+
+@pytest.mark.parametrize("conf", ["NN-mutual", "mgnet"])
+def test_distributed_matching_equals_one_process(cluster, scene, tmp_path, monkeypatch, conf):
+    _, features, pairs = scene
+    conf = {**match_features.confs[conf]}
+    if "weights" in conf["model"]:
+        conf["model"] = {**conf["model"], "device": "cpu"}
+    single = match_features.main(conf, pairs, features, matches=tmp_path / "single.h5")
+    monkeypatch.setattr(match_features, "CHUNK_PAIRS", 5)
+    spread = match_features.main(conf, pairs, features, matches=tmp_path / "spread.h5", scheduler=cluster)
+    assert contents(spread) == contents(single)
+    with h5py.File(spread) as fd:
+        assert names_to_pair(*pairs.read_text().split("\n")[0].split()) in fd
+
+
+def test_killed_worker_chunk_is_redone_and_files_equal(cluster, scene, tmp_path, monkeypatch):
+    _, features, pairs = scene
+    conf = {**match_features.confs["mgnet"]}
+    conf["model"] = {**conf["model"], "device": "cpu"}
+    single = match_features.main(conf, pairs, features, matches=tmp_path / "single.h5")
+    monkeypatch.setattr(match_features, "CHUNK_PAIRS", 2)  # 18 chunks
+    match_path = tmp_path / "spread.h5"
+    parts = tmp_path / "spread.h5.parts"
+    killed = {}
+
+    def kill_one_worker_mid_run():
+        deadline = time.time() + 60
+        while time.time() < deadline:
+            busy = [w for w, tasks in cluster.processing().items() if tasks]
+            if parts.exists() and len(list(parts.glob("part-*.h5"))) >= 1 and busy:
+                pid = cluster.run(os.getpid, workers=[busy[0]])[busy[0]]
+                killed["parts_before"] = len(list(parts.glob("part-*.h5")))
+                os.kill(pid, signal.SIGKILL)
+                killed["pid"] = pid
+                return
+            time.sleep(0.02)
+
+    killer = threading.Thread(target=kill_one_worker_mid_run)
+    killer.start()
+    match_features.main(conf, pairs, features, matches=match_path, scheduler=cluster)
+    killer.join()
+    assert "pid" in killed, "no worker was killed while chunks were left"
+    assert killed["parts_before"] < 18
+    assert contents(match_path) == contents(single)
+    assert not parts.exists()
+
+
+def test_local_scheduler_argument_and_errors(scene, tmp_path):
+    _, features, pairs = scene
+    with pytest.raises(ValueError, match="local:N"):
+        with mdist.client("local:0"):
+            pass
+    single = match_features.main(match_features.confs["NN-mutual"], pairs, features, matches=tmp_path / "a.h5")
+    spread = match_features.main(match_features.confs["NN-mutual"], pairs, features, matches=tmp_path / "b.h5",
+                                 scheduler="local:1")
+    assert contents(spread) == contents(single)
+
+
+def test_chunks():
+    assert mdist.chunks(list(range(5)), 2) == [[0, 1], [2, 3], [4]]
+    assert mdist.chunks([], 3) == []
