@@ -18,6 +18,11 @@ from tqdm import tqdm
 
 from . import logger
 
+# Dask's nannies start workers with MALLOC_TRIM_THRESHOLD_=65536, which turns off glibc's
+# adaptive mmap threshold: every large tensor is then a fresh mmap, and MGNet on a CPU
+# worker ran 2-3x slower than in one process. Unset here (on a cluster: the environment
+# variable DASK_DISTRIBUTED__NANNY__PRE_SPAWN_ENVIRON__MALLOC_TRIM_THRESHOLD_=None).
+WORKER_CONFIG = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
 INSTALL = 'pip install "mgnet-hloc[distributed]"  (or: pip install "dask[distributed]")'
 
 
@@ -33,8 +38,8 @@ def import_distributed():
 @contextmanager
 def client(scheduler):
     """A dask Client for `scheduler`: an existing Client (kept open), "local:N" (a
-    LocalCluster of N single-threaded worker processes on this machine, closed afterwards)
-    or a scheduler address such as tcp://host:8786."""
+    LocalCluster of N single-threaded worker processes on this machine with WORKER_CONFIG,
+    closed afterwards) or a scheduler address such as tcp://host:8786."""
     distributed = import_distributed()
     if isinstance(scheduler, distributed.Client):
         yield scheduler
@@ -47,8 +52,11 @@ def client(scheduler):
                 raise ValueError
         except ValueError:
             raise ValueError(f"--scheduler {scheduler!r}: local:N needs a positive number of workers N") from None
-        with distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                      dashboard_address=":0") as cluster, distributed.Client(cluster) as c:
+        import dask
+
+        with dask.config.set(WORKER_CONFIG), distributed.LocalCluster(
+                n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster, \
+                distributed.Client(cluster) as c:
             yield c
         return
     with distributed.Client(scheduler) as c:
@@ -58,6 +66,14 @@ def client(scheduler):
 def chunks(items: Sequence, size: int) -> list[Sequence]:
     """Consecutive slices of `size` items (the last may be shorter)."""
     return [items[i : i + size] for i in range(0, len(items), size)]
+
+
+def chunk_size(c, num_items: int, largest: int, multiple: int = 1) -> int:
+    """Items per task: at most `largest`, small enough for 4 tasks per worker of client `c`
+    (so that no worker waits long for the last), a multiple of `multiple`."""
+    workers = max(len(c.scheduler_info().get("workers", {})), 1)
+    size = min(largest, max(-(-num_items // (4 * workers)), 1))
+    return -(-size // multiple) * multiple
 
 
 def run_tasks(scheduler, function: Callable, tasks: Iterable[tuple], desc: str = "chunks") -> list:

@@ -51,7 +51,7 @@ confs = {
     },
 }
 
-CHUNK_IMAGES = 32  # images per task on a Dask cluster
+CHUNK_IMAGES = 32  # at most this many images per task on a Dask cluster
 IMAGE_GLOBS = ["*.jpg", "*.png", "*.jpeg", "*.JPG", "*.PNG"]
 EPS = 1e-6
 _extractors: dict[tuple, object] = {}
@@ -279,9 +279,10 @@ def main(
         if scheduler is not None:
             from . import distributed
 
-            tasks = [(conf, image_dir, chunk, feature_path, as_half)
-                     for chunk in distributed.chunks(names, CHUNK_IMAGES)]
-            errors = sorted(e for r in distributed.run_tasks(scheduler, extract_chunk, tasks, "image chunks") for e in r)
+            with distributed.client(scheduler) as client:
+                size = distributed.chunk_size(client, len(names), CHUNK_IMAGES)
+                tasks = [(conf, image_dir, chunk, feature_path, as_half) for chunk in distributed.chunks(names, size)]
+                errors = sorted(e for r in distributed.run_tasks(client, extract_chunk, tasks, "image chunks") for e in r)
         else:
             errors = _extract_all(conf, image_dir, names, out, as_half)
         for name, error in errors:

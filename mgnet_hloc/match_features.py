@@ -65,7 +65,7 @@ CACHE_IMAGES = 32  # features kept per loader worker (pairs files group pairs by
 # faster per pair than one pair (python -m mgnet_hloc.benchmark); a GPU needs many.
 BATCH_SIZES = {"cpu": 1, "cuda": 32}
 SORT_WINDOW = 4  # batches whose pairs are sorted by size together
-CHUNK_PAIRS = 256  # pairs per task on a Dask cluster (a multiple of the default windows)
+CHUNK_PAIRS = 256  # at most this many pairs per task on a Dask cluster
 _models: dict[str, torch.nn.Module] = {}  # a Dask worker's matcher, built on its first chunk
 
 
@@ -213,15 +213,17 @@ def match_from_paths(conf, pairs_path: Path, match_path: Path, feature_path_q: P
             return
         from . import distributed
 
-        size = CHUNK_PAIRS
-        if conf.get("batch_size"):  # chunks of whole windows: the batches of a single process
-            window = conf["batch_size"] * SORT_WINDOW
-            size = -(-size // window) * window
-        tasks = [(conf, chunk, feature_path_q, feature_path_ref, match_path,
-                  None if intrinsics is None else {n: intrinsics[n] for p in chunk for n in p if n in intrinsics})
-                 for chunk in distributed.chunks(pairs, size)]
+        # chunks of whole sort windows (of the largest default batch when the conf has none,
+        # a worker choosing its own), so that a worker batches as a single process would
+        window = 1 if conf["model"].get("name") != "mgnet" else SORT_WINDOW * (
+            conf.get("batch_size") or max(BATCH_SIZES.values()))
         start = time.time()
-        stats = distributed.run_tasks(scheduler, match_chunk, tasks, "pair chunks")
+        with distributed.client(scheduler) as client:
+            size = distributed.chunk_size(client, len(pairs), CHUNK_PAIRS, window)
+            tasks = [(conf, chunk, feature_path_q, feature_path_ref, match_path,
+                      None if intrinsics is None else {n: intrinsics[n] for p in chunk for n in p if n in intrinsics})
+                     for chunk in distributed.chunks(pairs, size)]
+            stats = distributed.run_tasks(client, match_chunk, tasks, "pair chunks")
         done, elapsed = sum(s["done"] for s in stats), time.time() - start
         skipped = [p for s in stats for p in s["skipped"]]
         logger.info(

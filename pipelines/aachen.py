@@ -115,11 +115,10 @@ def overlapping_db_images(reference: pycolmap.Reconstruction, queries: dict, gt_
         if base in gt_poses:
             add_posed_image(rec, name, camera, gt_poses[base])
             names.append(name)
-    db_names = {im.name for im in reference.images.values()}
+    db_names = [im.name for im in reference.images.values()]
     overlap: dict[str, set[str]] = {}
-    for q, d in pairs.pose_pairs(rec, len(rec.images), names=names):
-        if d in db_names and len(overlap.setdefault(q, set())) < num:
-            overlap[q].add(d)
+    for q, d in pairs.pose_pairs(rec, num, names=names, candidates=db_names):
+        overlap.setdefault(q, set()).add(d)
     return overlap
 
 

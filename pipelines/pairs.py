@@ -11,6 +11,7 @@ and L2-normalized word histograms, cosine similarity.
 from __future__ import annotations
 
 import argparse
+import itertools
 from collections import Counter
 from pathlib import Path
 
@@ -19,7 +20,7 @@ import pycolmap
 from tqdm import tqdm
 
 from mgnet_hloc import logger
-from mgnet_hloc.io import list_h5_names, parse_pairs, read_features
+from mgnet_hloc.io import list_h5_names, open_h5, parse_pairs, read_features
 from mgnet_hloc.validation import check_positive_int, positive_int
 
 from .models import atomic_write_text, read_model
@@ -63,24 +64,73 @@ def covisibility_pairs(reconstruction: pycolmap.Reconstruction, num_matched: int
 
 def pose_pairs(
     reconstruction: pycolmap.Reconstruction, num_matched: int, max_angle: float = 60.0,
-    names: list[str] | None = None,
+    names: list[str] | None = None, candidates: list[str] | None = None,
 ) -> list[tuple[str, str]]:
     """Top-`num_matched` nearest camera centers among images viewing within `max_angle`
-    degrees of each image's direction (for models without points)."""
+    degrees of each image's direction (for models without points), ties by name; for the
+    images `names` (default: all) among the images `candidates` (default: all)."""
     images = sorted((im for im in reconstruction.images.values() if im.has_pose), key=lambda im: im.name)
     centers = np.array([im.projection_center() for im in images]).reshape(-1, 3)
     dirs = np.array([im.viewing_direction() for im in images]).reshape(-1, 3)
     cos_max = np.cos(np.radians(max_angle))
-    pairs = []
     wanted = set(names) if names is not None else None
+    allowed = set(candidates) if candidates is not None else None
+    cand = np.array([j for j, im in enumerate(images) if allowed is None or im.name in allowed], np.int64)
+    grid = _Grid(centers[cand], num_matched)
+    pairs = []
     for i, image in enumerate(images):
         if wanted is not None and image.name not in wanted:
             continue
-        dist = np.linalg.norm(centers - centers[i], axis=1)
-        ok = (dirs @ dirs[i] >= cos_max) & (np.arange(len(images)) != i)
-        order = [j for j in np.lexsort((np.arange(len(images)), dist)) if ok[j]]
+        found: list[np.ndarray] = []
+        num_ok = 0
+        for radius, members in grid.shells(centers[i]):
+            members = cand[members]
+            members = members[(dirs[members] @ dirs[i] >= cos_max) & (members != i)]
+            found.append(members)
+            num_ok += len(members)
+            if num_ok >= num_matched:
+                near = np.concatenate(found)
+                dist = np.linalg.norm(centers[near] - centers[i], axis=1)
+                if np.partition(dist, num_matched - 1)[num_matched - 1] <= radius:
+                    break  # every image not yet seen is farther than `radius`
+        near = np.concatenate(found) if found else np.zeros(0, np.int64)
+        dist = np.linalg.norm(centers[near] - centers[i], axis=1)
+        order = near[np.lexsort((near, dist))]
         pairs += [(image.name, images[j].name) for j in order[:num_matched]]
     return pairs
+
+
+class _Grid:
+    """Points in cubic cells of about `per_cell` points each (exact nearest neighbours in
+    time about linear in the points, unlike all-pairs distances): `shells(q)` yields
+    (r, indices of the points in the cells at Chebyshev distance r from q's cell) for
+    r = 0, 1, ...; every point of a later shell is farther than r from q."""
+
+    def __init__(self, points: np.ndarray, per_cell: int):
+        self.lo = points.min(0) if len(points) else np.zeros(3)
+        extent = (points.max(0) - self.lo) if len(points) else np.zeros(3)
+        spread = extent > 1e-9 * max(float(extent.max()), 1e-300)
+        volume = float(np.prod(extent[spread])) if spread.any() else 1.0
+        dims = max(int(spread.sum()), 1)
+        self.size = (volume * max(per_cell, 1) / max(len(points), 1)) ** (1.0 / dims) or 1.0
+        cells = np.floor((points - self.lo) / self.size).astype(np.int64)
+        self.shape = cells.max(0) + 1 if len(points) else np.ones(3, np.int64)
+        self.cells: dict[tuple, np.ndarray] = {}
+        if len(points):
+            keys, inverse = np.unique(cells, axis=0, return_inverse=True)
+            order = np.argsort(inverse.reshape(-1), kind="stable")
+            starts = np.searchsorted(inverse.reshape(-1)[order], np.arange(len(keys)))
+            for key, members in zip(map(tuple, keys), np.split(order, starts[1:])):
+                self.cells[key] = members
+
+    def shells(self, q: np.ndarray):
+        c = np.floor((q - self.lo) / self.size).astype(np.int64)
+        last = int(np.max(np.maximum(c, self.shape - 1 - c)))  # beyond it, no cell
+        for r in range(max(last, 0) + 1):
+            ranges = [range(max(c[a] - r, 0), min(c[a] + r, self.shape[a] - 1) + 1) for a in range(3)]
+            members = [self.cells[key] for key in itertools.product(*ranges)
+                       if max(abs(key[a] - c[a]) for a in range(3)) == r and key in self.cells]
+            yield r * self.size, np.concatenate(members) if members else np.zeros(0, np.int64)
 
 
 def reference_pairs(reconstruction: pycolmap.Reconstruction, num_matched: int) -> list[tuple[str, str]]:
@@ -113,14 +163,19 @@ def assign_words(x: np.ndarray, centroids: np.ndarray, chunk: int = 65536) -> np
     ) if len(x) else np.zeros(0, np.int64)
 
 
-def unit_descriptors(features: Path, name: str) -> np.ndarray:
-    """(N, D) L2-normalized float32 descriptors of an image."""
+def unit_descriptors(features, name: str) -> np.ndarray:
+    """(N, D) L2-normalized float32 descriptors of an image (features: a path or an open file)."""
     desc = read_features(features, name)["descriptors"].T.astype(np.float32)
     return desc / np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-12)
 
 
 def bow_descriptors(features: Path, db_names: list[str], names: list[str], conf: dict) -> dict[str, np.ndarray]:
     """Global tf-idf bag-of-words descriptors of `names`, vocabulary from `db_names`."""
+    with open_h5(features) as fd:  # once, not per image
+        return _bow_descriptors(fd, db_names, names, conf)
+
+
+def _bow_descriptors(features, db_names: list[str], names: list[str], conf: dict) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(conf["seed"])
     samples = []
     for name in db_names:

@@ -100,7 +100,8 @@ def import_into_database(
     ids = {im.name: im.image_id for im in rec.images.values()}
     stats = {"pairs": 0, "matches": 0, "verified_matches": 0, "missing_pairs": 0}
     missing = []
-    with pycolmap.Database.open(database) as db, open_h5(features) as ffd, open_h5(matches) as mfd:
+    with pycolmap.Database.open(database) as db, open_h5(features) as ffd, open_h5(matches) as mfd, \
+            pycolmap.DatabaseTransaction(db):  # one SQLite transaction, not one per write
         keypoints = {}
         for name, image_id in tqdm(sorted(ids.items()), desc="keypoints"):
             kp = read_features(ffd, name)["keypoints"].astype(np.float64) + 0.5

@@ -63,14 +63,15 @@ def test_distributed_extraction_equals_one_process(cluster, scene, tmp_path, mon
     assert not (tmp_path / "features.h5.parts").exists()
 
 
-@pytest.mark.parametrize("conf", ["NN-mutual", "mgnet"])
-def test_distributed_matching_equals_one_process(cluster, scene, tmp_path, monkeypatch, conf):
+@pytest.mark.parametrize("conf,batch_size", [("NN-mutual", None), ("mgnet", 1), ("mgnet", 3)])
+def test_distributed_matching_equals_one_process(cluster, scene, tmp_path, monkeypatch, conf, batch_size):
+    """Chunks of whole sort windows: batches of 3 pairs give a single process's matches too."""
     _, features, pairs = scene
     conf = {**match_features.confs[conf]}
-    if "weights" in conf["model"]:
-        conf["model"] = {**conf["model"], "device": "cpu"}
+    if conf["model"]["name"] == "mgnet":
+        conf = {**conf, "batch_size": batch_size, "model": {**conf["model"], "device": "cpu"}}
     single = match_features.main(conf, pairs, features, matches=tmp_path / "single.h5")
-    monkeypatch.setattr(match_features, "CHUNK_PAIRS", 5)
+    monkeypatch.setattr(match_features, "CHUNK_PAIRS", 5)  # mgnet: 8 (4 x 1) or 12 (4 x 3)
     spread = match_features.main(conf, pairs, features, matches=tmp_path / "spread.h5", scheduler=cluster)
     assert contents(spread) == contents(single)
     with h5py.File(spread) as fd:
@@ -79,10 +80,10 @@ def test_distributed_matching_equals_one_process(cluster, scene, tmp_path, monke
 
 def test_killed_worker_chunk_is_redone_and_files_equal(cluster, scene, tmp_path, monkeypatch):
     _, features, pairs = scene
-    conf = {**match_features.confs["mgnet"]}
+    conf = {**match_features.confs["mgnet"], "batch_size": 1}
     conf["model"] = {**conf["model"], "device": "cpu"}
     single = match_features.main(conf, pairs, features, matches=tmp_path / "single.h5")
-    monkeypatch.setattr(match_features, "CHUNK_PAIRS", 2)  # 18 chunks
+    monkeypatch.setattr(match_features, "CHUNK_PAIRS", 4)  # 9 chunks
     match_path = tmp_path / "spread.h5"
     parts = tmp_path / "spread.h5.parts"
     killed = {}
@@ -104,7 +105,7 @@ def test_killed_worker_chunk_is_redone_and_files_equal(cluster, scene, tmp_path,
     match_features.main(conf, pairs, features, matches=match_path, scheduler=cluster)
     killer.join()
     assert "pid" in killed, "no worker was killed while chunks were left"
-    assert killed["parts_before"] < 18
+    assert killed["parts_before"] < 9
     assert contents(match_path) == contents(single)
     assert not parts.exists()
 
@@ -120,6 +121,10 @@ def test_local_scheduler_argument_and_errors(scene, tmp_path):
     assert contents(spread) == contents(single)
 
 
-def test_chunks():
+def test_chunks_and_their_size(cluster):
     assert mdist.chunks(list(range(5)), 2) == [[0, 1], [2, 3], [4]]
     assert mdist.chunks([], 3) == []
+    assert mdist.chunk_size(cluster, 1000, 256) == 125  # 4 per worker of 2
+    assert mdist.chunk_size(cluster, 10**6, 256) == 256
+    assert mdist.chunk_size(cluster, 1000, 256, multiple=128) == 128
+    assert mdist.chunk_size(cluster, 3, 256) == 1

@@ -90,3 +90,37 @@ def test_bow_retrieval_finds_the_image_with_the_same_words(tmp_path):
     out = main(tmp_path / "pairs.txt", 2, features=tmp_path / "f.h5", query_names=["query/2.jpg"], db_names=db, conf=conf)
     lines = out.read_text().splitlines()
     assert len(lines) == 2 and lines[0] == "query/2.jpg db/2.jpg"
+
+
+def brute_force_pose_pairs(rec, num, max_angle=60.0, names=None, candidates=None):
+    """All distances from each image, sorted by (distance, name): the definition."""
+    images = sorted(rec.images.values(), key=lambda im: im.name)
+    pairs = []
+    for a in images:
+        if names is not None and a.name not in names:
+            continue
+        near = [(float(np.linalg.norm(b.projection_center() - a.projection_center())), b.name) for b in images
+                if b.name != a.name and (candidates is None or b.name in candidates)
+                and a.viewing_direction() @ b.viewing_direction() >= np.cos(np.radians(max_angle))]
+        pairs += [(a.name, b) for _, b in sorted(near)[:num]]
+    return pairs
+
+
+@pytest.mark.parametrize("layout", ["street", "cube", "one place"])
+def test_pose_pairs_equal_all_distances_on_a_grid(layout):
+    """The grid search gives exactly the all-pairs result (ties, far cells, subsets)."""
+    from pipelines.demo import look_at
+
+    rng = np.random.default_rng(1)
+    rec = pycolmap.Reconstruction()
+    cam = pycolmap.Camera(model="PINHOLE", width=100, height=100, params=[100, 100, 50, 50])
+    for i in range(120):
+        c = {"street": [rng.uniform(0, 80), rng.uniform(-0.5, 0.5), 0.0], "cube": np.round(rng.uniform(-3, 3, 3)),
+             "one place": [1.0, 2.0, 3.0]}[layout]
+        c = np.asarray(c, float)
+        add_posed_image(rec, f"{i:03d}", cam, look_at(c, c + [rng.uniform(-8, 8), 0, 10]))
+    for num in (1, 7, 200):
+        assert pose_pairs(rec, num) == brute_force_pose_pairs(rec, num)
+    names, candidates = {f"{i:03d}" for i in range(0, 120, 3)}, {f"{i:03d}" for i in range(1, 120, 2)}
+    assert pose_pairs(rec, 5, names=sorted(names), candidates=sorted(candidates)) == brute_force_pose_pairs(
+        rec, 5, names=names, candidates=candidates)
