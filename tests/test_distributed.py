@@ -6,7 +6,6 @@ import threading
 import time
 
 import h5py
-import numpy as np
 import pytest
 
 distributed = pytest.importorskip(
@@ -15,7 +14,7 @@ distributed = pytest.importorskip(
 from mgnet_hloc import extract_features, match_features  # noqa: E402
 from mgnet_hloc import distributed as mdist  # noqa: E402
 from mgnet_hloc.io import names_to_pair  # noqa: E402
-from pipelines import demo  # noqa: E402
+from pipelines import aachen, demo  # noqa: E402
 
 FEATURES = {**extract_features.confs["sift-4096"],
             "model": {**extract_features.confs["sift-4096"]["model"], "max_keypoints": 256}}
@@ -128,3 +127,16 @@ def test_chunks_and_their_size(cluster):
     assert mdist.chunk_size(cluster, 10**6, 256) == 256
     assert mdist.chunk_size(cluster, 1000, 256, multiple=128) == 128
     assert mdist.chunk_size(cluster, 3, 256) == 1
+
+
+def test_aachen_pipeline_passes_the_scheduler(cluster, tmp_path):
+    """pipelines.aachen.run(scheduler=...): the same features and matches as in one process."""
+    dataset = demo.main(tmp_path / "dataset", "tiny")
+    runs = {}
+    for name, scheduler in (("single", None), ("spread", cluster)):
+        outputs = tmp_path / name
+        aachen.run(dataset, outputs, ["NN-mutual"], num_covis=3, num_loc=2, feature_conf=FEATURES,
+                   scheduler=scheduler)
+        runs[name] = outputs
+    for file in ("feats-sift-n4096.h5", "NN-mutual/matches-db.h5", "NN-mutual/matches-query.h5"):
+        assert contents(runs["spread"] / file) == contents(runs["single"] / file), file
