@@ -151,8 +151,9 @@ class StageMeter:
     VmHWM) plus the largest sum of its child processes' proportional set sizes (feature
     loaders, local Dask workers), sampled every 50 ms."""
 
-    def __init__(self):
+    def __init__(self, record: Path | None = None):
         self.stages: dict[str, dict] = {}
+        self.record = record  # where the stages measured so far are written after each
 
     @contextmanager
     def __call__(self, name: str):
@@ -179,6 +180,8 @@ class StageMeter:
             peak = _memory_kib(os.getpid(), "VmHWM", "status") + children_peak[0]
             cpu_s = sum(cpu_end[k] - cpu[k] for k in range(4))
             self.stages[name] = {"seconds": elapsed, "cpu_seconds": cpu_s, "peak_mib": peak / 1024}
+            if self.record is not None:
+                atomic_write_text(self.record, json.dumps(self.stages, indent=1) + "\n")
 
 
 def size_of(*paths: Path) -> int:
@@ -219,8 +222,10 @@ def items_and_outputs(outputs: Path, stage: str, num_db: int, num_queries: int, 
 
 
 def aachen_items(stage: str, version: str) -> int:
-    """A stage's count of work items on Aachen (pairs: each unordered pair once, about 3/4
-    of the covisibility lists, as measured on our scenes)."""
+    """A stage's count of work items on Aachen. Pairs: the lines of the pairs files (v1.0:
+    86,560 covisibility + 46,100 retrieval = 132,660, the usual ~130k), an upper bound on the
+    pairs matched, since (a, b) and (b, a) are matched once (about half of the covisibility
+    lines on our street)."""
     a = AACHEN[version]
     kind = stage.partition("/")[0]
     return {
@@ -294,7 +299,7 @@ def measure_size(root: Path, num_db: int, matchers: list[str], conf: dict, weigh
     feature_conf = extract_features.confs["sift-4096"]
     feature_conf = {**feature_conf, "output": f"feats-sift-n{conf['max_keypoints']}",
                     "model": {**feature_conf["model"], "max_keypoints": conf["max_keypoints"]}}
-    meter = StageMeter()
+    meter = StageMeter(record.with_name("stages.partial.json"))  # kept if the run is stopped
     aachen.run(dataset, outputs, matchers, num_covis=conf["num_covis"], num_loc=conf["num_loc"],
                weights=weights, device=device, feature_conf=feature_conf, scheduler=scheduler, stage=meter)
     num_queries = sum(len(read_intrinsics(q)) for q in (dataset / "queries").glob("*_with_intrinsics.txt"))
@@ -388,10 +393,11 @@ def plot(measured: list[dict], path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(8, 5.5))
     stages = list(max(measured, key=lambda m: m["num_db"])["stages"])
-    for stage in stages:
+    colours = plt.get_cmap("tab20")
+    for k, stage in enumerate(stages):
         xs = [m["num_db"] for m in measured if stage in m["stages"]]
         ys = [m["stages"][stage]["seconds"] for m in measured if stage in m["stages"]]
-        ax.plot(xs, ys, "o-", label=stage)
+        ax.plot(xs, ys, "o-", label=stage, color=colours(k % 20))
     xs = np.array(sorted(m["num_db"] for m in measured), float)
     ax.plot(xs, xs / xs[0] * 0.1, "k:", label="linear (reference)")
     ax.set(xscale="log", yscale="log", xlabel="database images", ylabel="seconds",
