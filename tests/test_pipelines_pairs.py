@@ -93,13 +93,16 @@ def test_bow_retrieval_finds_the_image_with_the_same_words(tmp_path):
 
 
 def brute_force_pose_pairs(rec, num, max_angle=60.0, names=None, candidates=None):
-    """All distances from each image, sorted by (distance, name): the definition."""
+    """All distances from each image (row norms, as pose_pairs computes them, so that exact
+    ties stay ties), sorted by (distance, name): the definition."""
     images = sorted(rec.images.values(), key=lambda im: im.name)
+    centers = np.array([im.projection_center() for im in images])
     pairs = []
-    for a in images:
+    for i, a in enumerate(images):
         if names is not None and a.name not in names:
             continue
-        near = [(float(np.linalg.norm(b.projection_center() - a.projection_center())), b.name) for b in images
+        dist = np.linalg.norm(centers - centers[i], axis=1)
+        near = [(dist[j], b.name) for j, b in enumerate(images)
                 if b.name != a.name and (candidates is None or b.name in candidates)
                 and a.viewing_direction() @ b.viewing_direction() >= np.cos(np.radians(max_angle))]
         pairs += [(a.name, b) for _, b in sorted(near)[:num]]
