@@ -8,6 +8,7 @@ import time
 
 import h5py
 import pytest
+import torch
 
 distributed = pytest.importorskip(
     "distributed", reason='dask.distributed is not installed (pip install -e ".[distributed]")'
@@ -45,6 +46,17 @@ def scene(tmp_path_factory):
     return images, features, pairs
 
 
+def one_thread_run(conf, pairs, features, path):
+    """match_features in this process with one thread, as each worker runs: float
+    reductions, and so MGNet's scores, depend on the thread count."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return match_features.main(conf, pairs, features, matches=path)
+    finally:
+        torch.set_num_threads(threads)
+
+
 def contents(path):
     """{item/dataset: (dtype, bytes)} and {item/dataset/attr: value} of an h5 file."""
     out = {}
@@ -74,8 +86,9 @@ def test_distributed_matching_equals_one_process(cluster, scene, tmp_path, monke
     _, features, pairs = scene
     conf = {**match_features.confs[conf]}
     if conf["model"]["name"] == "mgnet":
-        conf = {**conf, "batch_size": batch_size, "model": {**conf["model"], "device": "cpu"}}
-    single = match_features.main(conf, pairs, features, matches=tmp_path / "single.h5")
+        # fp32: bf16 kernels' rounding can depend on the process's thread setup
+        conf = {**conf, "batch_size": batch_size, "model": {**conf["model"], "device": "cpu", "precision": "fp32"}}
+    single = one_thread_run(conf, pairs, features, tmp_path / "single.h5")
     monkeypatch.setattr(match_features, "CHUNK_PAIRS", 5)  # mgnet: 8 (4 x 1) or 12 (4 x 3)
     spread = match_features.main(conf, pairs, features, matches=tmp_path / "spread.h5", scheduler=cluster)
     assert contents(spread) == contents(single)
@@ -86,8 +99,8 @@ def test_distributed_matching_equals_one_process(cluster, scene, tmp_path, monke
 def test_killed_worker_chunk_is_redone_and_files_equal(cluster, scene, tmp_path, monkeypatch):
     _, features, pairs = scene
     conf = {**match_features.confs["mgnet"], "batch_size": 1}
-    conf["model"] = {**conf["model"], "device": "cpu"}
-    single = match_features.main(conf, pairs, features, matches=tmp_path / "single.h5")
+    conf["model"] = {**conf["model"], "device": "cpu", "precision": "fp32"}
+    single = one_thread_run(conf, pairs, features, tmp_path / "single.h5")
     monkeypatch.setattr(match_features, "CHUNK_PAIRS", 4)  # 9 chunks
     match_path = tmp_path / "spread.h5"
     parts = tmp_path / "spread.h5.parts"
