@@ -5,8 +5,9 @@ CLNet and MGNet are trained and evaluated on plain nearest-neighbour SIFT matche
 ratio test is at most a side input there): the network is the outlier filter, and a
 ratio test would first throw away inliers it could have kept. The mutual check removes
 many-to-one matches, which can never all be right, and HLoc applies it in all its NN
-baselines. The training data (mgnet_hloc.data, conf "mutual") are built the same way.
-Any HLoc NN setting can be chosen instead (conf).
+baselines. What the weights take is in their conf and the matcher builds exactly that:
+"input_matches" (mutual or all nearest neighbours) and "side_information" (the descriptor
+ratio, the mutual flag); HLoc's ratio and distance tests can be added on top (conf).
 
 Keypoints are normalized with the cameras' intrinsics K when known (the pipelines pass
 them), else with the pinhole of `mgnet_hloc.geometry.guess_intrinsics` (focal 1.2 max(w, h),
