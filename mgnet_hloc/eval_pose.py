@@ -56,7 +56,7 @@ from .matcher import mgnet_input, mgnet_outputs, putative_matches
 from .nearest_neighbor import match_nearest_neighbor, matches0_to_pairs
 from .data import reconstruct
 from .data.build import feature_cache_path, read_manifest, resolve_strecha_scene, scene_features
-from .data.scenes import load_colmap_scene, load_strecha_scene, select_pairs
+from .data.scenes import load_colmap_scene, load_strecha_scene, select_pairs, without_views
 
 METHODS = ("NN-ratio", "NN-mutual", "MGNet", "MGNet+RANSAC")
 KEEP_SCORES = ("verification", "probability", "combined")
@@ -113,10 +113,7 @@ def pairs_from_colmap(
 ) -> list[PosedPair]:
     """Pairs (i < j) of a COLMAP model's registered images within the rotation limit (and
     sharing 3D points where the model has them), normalized through each camera's model."""
-    views, covisible = load_colmap_scene(model_dir, image_dir)
-    views = [v for v in views if v.name not in set(exclude)]
-    if covisible is not None:  # recount on the kept views
-        views, covisible = _kept_covisible(model_dir, image_dir, views)
+    views, covisible = without_views(*load_colmap_scene(model_dir, image_dir), exclude, f"model {model_dir}")
     pairs = []
     for i, j in select_pairs(views, max_rotation_deg, covisible, 1 if covisible else 0):
         v0, v1 = views[i], views[j]
@@ -124,13 +121,6 @@ def pairs_from_colmap(
             PosedPair(v0.name, v1.name, v0.K, v1.K, *relative_pose(v0.R, v0.t, v1.R, v1.t), v0.normalize, v1.normalize)
         )
     return pairs
-
-
-def _kept_covisible(model_dir, image_dir, kept):
-    views, covisible = load_colmap_scene(model_dir, image_dir)
-    index = {v.name: k for k, v in enumerate(views)}
-    ids = [index[v.name] for v in kept]
-    return kept, {(a, b): covisible[(ids[a], ids[b])] for a in range(len(ids)) for b in range(a + 1, len(ids))}
 
 
 def pairs_from_gt_file(path: Path) -> list[PosedPair]:

@@ -254,3 +254,15 @@ def test_build_with_augmentations_labels_every_set(tmp_path):
         np.testing.assert_allclose(
             normalize_keypoints(item["pixels"][:, :2], item["K0"]), item["correspondences"][:, :2], atol=1e-5
         )
+
+
+def test_without_views_reindexes_covisibility():
+    from mgnet_hloc.data.scenes import without_views
+
+    views = _views([0, 10, 20])
+    covisible = {(0, 1): 5, (0, 2): 7, (1, 2): 9}
+    kept, counts = without_views(views, covisible, ["1.jpg"], "scene x")
+    assert [v.name for v in kept] == ["0.jpg", "2.jpg"] and counts == {(0, 1): 7}
+    assert without_views(views, None, [], "scene x") == (views, None)
+    with pytest.raises(ValueError, match=r"scene x: excluded images \['9.jpg'\]"):
+        without_views(views, covisible, ["9.jpg"], "scene x")

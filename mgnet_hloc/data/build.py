@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import itertools
 import json
 import pprint
 import zlib
@@ -41,7 +40,7 @@ from . import INLIER_THRESHOLD
 from . import reconstruct
 from .augment import augment_image, invert_affine, map_points
 from .oanet import OANetWriter
-from .scenes import STRECHA_SPLIT, View, load_colmap_scene, load_strecha_scene, select_pairs
+from .scenes import STRECHA_SPLIT, View, load_colmap_scene, load_strecha_scene, select_pairs, without_views
 
 confs = {
     "sift-nn": {
@@ -247,13 +246,6 @@ def read_manifest(path: Path, root: Optional[Path] = None) -> list[dict]:
     return out
 
 
-def _without(views: list[View], exclude: Sequence[str], source: str) -> list[View]:
-    unknown = set(exclude) - {v.name for v in views}
-    if unknown:
-        raise ValueError(f"{source}: excluded images {sorted(unknown)} are not in the scene")
-    return [v for v in views if v.name not in set(exclude)]
-
-
 def main(
     output: Path,
     strecha: Sequence[str | Path] = (),
@@ -309,14 +301,7 @@ def main(
                     name = source.get("name", model_dir.resolve().as_posix().strip("/").replace("/", "-"))
                 views, covisible = load_colmap_scene(model_dir, image_dir)
             if source.get("exclude"):
-                kept = _without(views, source["exclude"], f"source {name}")
-                if covisible is not None:
-                    index = {id(v): k for k, v in enumerate(views)}
-                    covisible = {
-                        (a, b): covisible[(index[id(kept[a])], index[id(kept[b])])]
-                        for a, b in itertools.combinations(range(len(kept)), 2)
-                    }
-                views = kept
+                views, covisible = without_views(views, covisible, source["exclude"], f"source {name}")
             feature_path = feature_cache_path(cache_dir, name, conf)
             summaries.append(build_scene(writer, name, views, image_dir, feature_path, conf, covisible))
         total = writer.length + len(writer.buffer)

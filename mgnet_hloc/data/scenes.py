@@ -160,3 +160,18 @@ def select_pairs(
             continue
         pairs.append((i, j))
     return pairs
+
+
+def without_views(
+    views: list[View], covisible: Optional[dict], exclude, source: str
+) -> tuple[list[View], Optional[dict]]:
+    """The views whose names are not in `exclude` and their covisibility counts re-indexed
+    (None stays None); an excluded name that is not a view is an error naming `source`."""
+    exclude = set(exclude)
+    unknown = exclude - {v.name for v in views}
+    if unknown:
+        raise ValueError(f"{source}: excluded images {sorted(unknown)} are not in the scene")
+    ids = [k for k, v in enumerate(views) if v.name not in exclude]
+    if covisible is not None:
+        covisible = {(a, b): covisible[(ids[a], ids[b])] for a, b in itertools.combinations(range(len(ids)), 2)}
+    return [views[k] for k in ids], covisible
