@@ -42,9 +42,12 @@ from .model import MGNet
 IMPLEMENTATIONS = ("fast", "plain")
 
 
-def make_inputs(n: int, b: int = 1, seed: int = 0) -> torch.Tensor:
-    """B pairs of N correspondences in normalized coordinates."""
-    return torch.randn(b, n, 4, generator=torch.Generator().manual_seed(seed)) * 0.5
+def make_inputs(n: int, b: int = 1, seed: int = 0, channels: int = 4) -> torch.Tensor:
+    """B pairs of N correspondences in normalized coordinates, then channels - 4 side
+    inputs in [0, 1] (the descriptor ratio, the mutual flag)."""
+    generator = torch.Generator().manual_seed(seed)
+    corr = torch.randn(b, n, 4, generator=generator) * 0.5
+    return torch.cat([corr, torch.rand(b, n, channels - 4, generator=generator)], -1)
 
 
 def make_model(implementation: str, device: torch.device) -> MGNet:
@@ -131,7 +134,7 @@ def speed(model, device: torch.device, sizes, repeats: int) -> None:
     print(f"  {'N':>5} {'precision':>9} {'B':>3} | {'ms/pair':>8} {'pairs/s':>8}")
     for n in sizes:
         for name, b, dtype in cases:
-            corrs = list(make_inputs(n, b).to(device).unbind(0))
+            corrs = list(make_inputs(n, b, channels=model.input_channels).to(device).unbind(0))
             ms = (
                 timed(
                     lambda corrs=corrs, dtype=dtype: mgnet_outputs(model, corrs, dtype),

@@ -395,3 +395,12 @@ def test_fifty_thousand_correspondences_within_two_gib():
     )
     assert run.returncode == 0, run.stderr
     assert int(run.stdout.split()[-1]) < 2 * 2**20  # KiB: 1.6 GiB measured
+
+
+def test_benchmark_speed_runs_the_default_weights(capsys):
+    """The benchmark feeds the shipped weights the input they take (side information too)."""
+    from mgnet_hloc.benchmark import speed
+
+    speed(load_model("default", device="cpu"), torch.device("cpu"), [64], 1)
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.strip().startswith("64 ")]
+    assert len(rows) == 4  # fp32, reduced precision, B = 8, B = 32
