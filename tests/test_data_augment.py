@@ -8,6 +8,17 @@ from mgnet_hloc import extract_features
 from mgnet_hloc.data.augment import augment_image, invert_affine, map_points, photometric, similarity
 
 
+# the similarity alone: every photometric change switched off
+GEOMETRY_ONLY = {
+    "blur_probability": 0,
+    "night_probability": 0,
+    "brightness": (0, 0),
+    "contrast": (1, 1),
+    "gamma": (1, 1),
+    "noise_sigma": (0, 0),
+}
+
+
 def test_similarity_maps_pixel_centers():
     # scale 0.5 of a 4 x 2 image, no rotation: pixel centers 0..3 -> (x + 0.5) / 2 - 0.5
     A, size = similarity(4, 2, 0.0, 0.5)
@@ -23,16 +34,7 @@ def test_similarity_maps_pixel_centers():
 def test_augmented_image_content_follows_the_map():
     image = np.zeros((60, 80), np.uint8)
     image[20, 50] = 255  # one bright pixel
-    quiet = {
-        "blur_probability": 0,
-        "night_probability": 0,
-        "brightness": (0, 0),
-        "contrast": (1, 1),
-        "gamma": (1, 1),
-        "noise_sigma": (0, 0),
-        "scale": (1, 1),
-    }
-    augmented, A = augment_image(image, np.random.default_rng(3), quiet)
+    augmented, A = augment_image(image, np.random.default_rng(3), {**GEOMETRY_ONLY, "scale": (1, 1)})
     y, x = np.unravel_index(np.argmax(augmented), augmented.shape)
     np.testing.assert_allclose(map_points(A, [[50, 20]])[0], [x, y], atol=0.75)
 
@@ -61,16 +63,7 @@ def test_sift_of_a_rotated_scaled_image_maps_back_to_the_original_keypoints():
     image = np.clip(image, 0, 255).astype(np.uint8)
     conf = extract_features.confs["sift-4096"]
     original = extract_features.extract_sift(image, conf)["keypoints"]
-    photometric_off = {
-        "blur_probability": 0,
-        "night_probability": 0,
-        "brightness": (0, 0),
-        "contrast": (1, 1),
-        "gamma": (1, 1),
-        "noise_sigma": (0, 0),
-        "scale": (0.7, 0.7),
-    }
-    augmented, A = augment_image(image, np.random.default_rng(1), photometric_off)
+    augmented, A = augment_image(image, np.random.default_rng(1), {**GEOMETRY_ONLY, "scale": (0.7, 0.7)})
     found = map_points(invert_affine(A), extract_features.extract_sift(augmented, conf)["keypoints"])
     # most keypoints of the augmented image sit within a pixel of one of the original's
     nearest = np.sqrt(((found[:, None] - original[None]) ** 2).sum(-1)).min(1)

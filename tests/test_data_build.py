@@ -133,15 +133,21 @@ def test_colmap_scene(tmp_path):
         load_colmap_scene(tmp_path, tmp_path / "elsewhere")
 
 
-@pytest.mark.slow
-@pytest.mark.shared_data
-def test_build_strecha_two_images(tmp_path):
-    scene = strecha_scene("entry-P10")
-    tiny = tmp_path / "entry-P10"
+def _two_image_scene(scene, tmp_path):
+    """Images 0003 and 0004 of a Strecha scene, linked into tmp_path/<scene name>."""
+    tiny = tmp_path / scene.name
     for sub, suffix in (("images", ""), ("gt_dense_cameras", ".camera")):
         (tiny / sub).mkdir(parents=True)
         for name in ("0003.jpg", "0004.jpg"):
             (tiny / sub / (name + suffix)).symlink_to(scene / sub / (name + suffix))
+    return tiny
+
+
+@pytest.mark.slow
+@pytest.mark.shared_data
+def test_build_strecha_two_images(tmp_path):
+    scene = strecha_scene("entry-P10")
+    tiny = _two_image_scene(scene, tmp_path)
     out = build_main(tmp_path / "tiny.h5", [tiny], cache_dir=tmp_path / "cache")
     ds = OANetDataset(out, oanet_confs["mutual"])
     assert len(ds) == 2 and {ds[0]["name"], ds[1]["name"]} == {
@@ -230,11 +236,7 @@ def test_colmap_camera_with_distortion_normalizes_through_its_model(tmp_path):
 @pytest.mark.shared_data
 def test_build_with_augmentations_labels_every_set(tmp_path):
     scene = strecha_scene("entry-P10")
-    tiny = tmp_path / "entry-P10"
-    for sub, suffix in (("images", ""), ("gt_dense_cameras", ".camera")):
-        (tiny / sub).mkdir(parents=True)
-        for name in ("0003.jpg", "0004.jpg"):
-            (tiny / sub / (name + suffix)).symlink_to(scene / sub / (name + suffix))
+    tiny = _two_image_scene(scene, tmp_path)
     conf = {"augmentations": 2, "both_directions": False, "min_inliers": 15}
     out = build_main(tmp_path / "aug.h5", [tiny], cache_dir=tmp_path / "cache", conf=conf)
     ds = OANetDataset(out, oanet_confs["mutual"])
