@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from . import logger
 from .checkpoint import default_device, read_checkpoint, save_checkpoint
-from .data import INLIER_THRESHOLD, PairCollator
+from .data import INLIER_THRESHOLD, PairCollator, with_guessed_intrinsics
 from .data.oanet import OANetDataset, confs as oanet_confs
 from .data.synthetic import SyntheticValidationSet, sample_pair, pair_rng
 from .geometry import estimate_pose_ransac, pose_auc, pose_map, recover_pose, relative_pose_error
@@ -108,20 +108,16 @@ class RealPairs(torch.utils.data.Dataset):
     the true or the guessed intrinsics, "true_correspondences" always with the true ones."""
 
     def __init__(self, path: Path, file_input: str, intrinsics: str = "true"):
-        self.true = OANetDataset(path, oanet_confs[file_input])
-        self.guessed = (
-            OANetDataset(path, {**oanet_confs[file_input], "guessed_intrinsics_probability": 1.0})
-            if intrinsics == "guessed"
-            else None
-        )
+        self.pairs, self.guessed = OANetDataset(path, oanet_confs[file_input]), intrinsics == "guessed"
 
     def __len__(self) -> int:
-        return len(self.true)
+        return len(self.pairs)
 
     def __getitem__(self, index: int) -> dict:
-        item = self.true[index]
-        if self.guessed is not None:
-            item = {**self.guessed[index], "true_correspondences": item["correspondences"]}
+        item = self.pairs[index]
+        if self.guessed:
+            guessed = with_guessed_intrinsics(item, item["image_size0"], item["image_size1"])
+            item = {**guessed, "true_correspondences": item["correspondences"]}
         return item
 
 
@@ -305,11 +301,11 @@ def main(
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda s: lr_factor(s, conf, schedule["decays"]), last_epoch=step - 1
     )
-    val_sets = {
-        "synthetic": SyntheticValidationSet(conf["validation_pairs"], num_correspondences=conf["num_correspondences"])
-    }
-    if model.conf["side_information"]:  # synthetic pairs have no descriptors
-        val_sets = {}
+    val_sets = {}
+    if not model.conf["side_information"]:  # synthetic pairs have no descriptors
+        val_sets["synthetic"] = SyntheticValidationSet(
+            conf["validation_pairs"], num_correspondences=conf["num_correspondences"]
+        )
     for path in validation_files:
         val_sets[Path(path).stem] = RealPairs(Path(path), conf["file_input"], "true")
         val_sets[Path(path).stem + "-guessed"] = RealPairs(Path(path), conf["file_input"], "guessed")

@@ -8,7 +8,8 @@ Every dataset yields items as dicts of numpy arrays:
   "R" (3, 3), "t" (3,) float32: GT relative pose, x1 = R x0 + t;
   optionally "K0", "K1" (3, 3) float32 (the intrinsics that normalized the
       correspondences), "ratio", "mutual" (N,) float32 (descriptor distance ratio, mutual
-      nearest-neighbour flag), "pixels" (N, 4) (the keypoints in pixels) and "name" (str).
+      nearest-neighbour flag), "pixels" (N, 4) (the keypoints in pixels), "image_size0",
+      "image_size1" (2,) (w, h) and "name" (str).
 `collate_pairs` turns a list of them into a batch with exactly N correspondences per pair.
 `with_guessed_intrinsics` re-expresses an item as MGNet sees a pair inside HLoc, where
 no intrinsics are passed and the matcher normalizes with geometry.guess_intrinsics.

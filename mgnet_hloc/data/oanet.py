@@ -123,14 +123,13 @@ class OANetDataset(torch.utils.data.Dataset):
                     item[side[:-1]] = np.asarray(f[side][key], np.float32).reshape(-1)[keep]
             item["name"] = f["names"][key].asstr()[()] if "names" in f else f"{self.path.stem}/{index}"
             item["intrinsics"] = "true"
+            if "K0" in item:  # (w, h) of both images: stored, else estimated as 2 c + 1
+                for i, (group, K) in enumerate(zip(SIZE_GROUPS, (item["K0"], item["K1"]))):
+                    stored = group in f and key in f[group]
+                    size = f[group][key] if stored else 2 * np.asarray(K, np.float64)[:2, 2] + 1
+                    item[f"image_size{i}"] = np.asarray(size, np.float64).reshape(2)
             if torch.rand(()).item() < self.conf["guessed_intrinsics_probability"]:
-                sizes = []
-                for group, K in zip(SIZE_GROUPS, (item["K0"], item["K1"])):
-                    if group in f:
-                        sizes.append(np.asarray(f[group][key], np.float64).reshape(2))
-                    else:
-                        sizes.append(2 * np.asarray(K, np.float64)[:2, 2] + 1)
-                item = with_guessed_intrinsics(item, *sizes)
+                item = with_guessed_intrinsics(item, item["image_size0"], item["image_size1"])
         except KeyError as error:
             raise KeyError(f"{self.path}: pair {index} is incomplete ({error})") from None
         return item
