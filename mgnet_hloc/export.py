@@ -15,7 +15,8 @@ from pathlib import Path
 
 from . import logger
 from .checkpoint import model_from_checkpoint, save_checkpoint
-from .model import KEEP_SCORES
+from .model import KEEP_SCORES, MGNet
+from .validation import model_conf_problems
 
 
 def main(
@@ -26,15 +27,17 @@ def main(
     made_by: str | None = None,
 ) -> Path:
     """Write `output` from `checkpoint` (weights_only in both directions)."""
-    model, ckpt = model_from_checkpoint(Path(checkpoint))
+    trained, ckpt = model_from_checkpoint(Path(checkpoint))
+    conf = dict(trained.conf)
     if keep_score is not None:
-        if keep_score not in KEEP_SCORES:
-            raise ValueError(f"keep_score must be one of {KEEP_SCORES}, not {keep_score!r}")
-        model.conf["keep_score"] = keep_score
+        conf["keep_score"] = keep_score
     if keep_threshold is not None:
-        if not 0.0 <= keep_threshold < 1.0:
-            raise ValueError(f"keep_threshold must be in [0, 1), not {keep_threshold}")
-        model.conf["keep_threshold"] = float(keep_threshold)
+        conf["keep_threshold"] = float(keep_threshold)
+    problems = model_conf_problems(conf)
+    if problems:
+        raise ValueError(f"Cannot export {checkpoint}: " + "; ".join(problems))
+    model = MGNet(conf)  # checks the keep score
+    model.load_state_dict(trained.state_dict())
     metadata = dict(ckpt.get("metadata", {}))
     metadata["exported"] = datetime.datetime.now().isoformat(timespec="seconds")
     metadata["exported_from"] = str(checkpoint)

@@ -165,6 +165,9 @@ def model_conf_problems(conf: dict) -> list[str]:
             isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0
         ):
             problems.append(f"{key} must be a finite number > 0, not {value!r}")
+    value = conf.get("keep_threshold", 0.5)  # scores are in [0, 1]: a match is kept above it
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < 1:
+        problems.append(f"keep_threshold must be in [0, 1), not {value!r}")
     return problems
 
 

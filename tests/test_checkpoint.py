@@ -33,6 +33,7 @@ def small_checkpoint(tmp_path_factory):
         ("verification_threshold", -1e-4, "verification_threshold must be a finite number > 0"),
         ("verification_threshold", float("nan"), "verification_threshold must be a finite number > 0"),
         ("norm_eps", 0.0, "norm_eps must be a finite number > 0"),
+        ("keep_threshold", 1.5, r"keep_threshold must be in \[0, 1\), not 1.5"),
     ],
 )
 def test_nonsense_configuration_is_refused_naming_the_file(tmp_path, small_checkpoint, key, value, message):
