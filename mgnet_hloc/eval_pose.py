@@ -40,12 +40,13 @@ from tqdm import tqdm
 from . import extract_features, logger
 from .atomic import atomic_write_text
 from .geometry import (
-    estimate_pose_ransac,
     guess_intrinsics,
+    mean_focal,
     normalize_keypoints,
     pixel_epipolar_distance,
     pose_auc,
     pose_map,
+    ransac_pose_errors,
     recover_pose,
     relative_pose,
     relative_pose_error,
@@ -53,13 +54,13 @@ from .geometry import (
 from .io import open_h5, read_features
 from .match_features import confs as match_confs
 from .matcher import mgnet_input, mgnet_outputs, putative_matches
+from .model import KEEP_SCORES, keep_score
 from .nearest_neighbor import match_nearest_neighbor, matches0_to_pairs
 from .data import reconstruct
 from .data.build import feature_cache_path, read_manifest, resolve_strecha_scene, scene_features
 from .data.scenes import load_colmap_scene, load_strecha_scene, select_pairs, without_views
 
 METHODS = ("NN-ratio", "NN-mutual", "MGNet", "MGNet+RANSAC")
-KEEP_SCORES = ("verification", "probability", "combined")
 SWEEP_THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95)
 THRESHOLDS = (5, 10, 20)
 PLOT_LINES = 400  # matches drawn per picture (a random subset)
@@ -183,7 +184,7 @@ def evaluate_pair(
     kpts1 = undistorted_pixels(raw1, K1, pair.normalize1)
     desc0 = torch.from_numpy(np.asarray(feats0["descriptors"], np.float32))
     desc1 = torch.from_numpy(np.asarray(feats1["descriptors"], np.float32))
-    ransac_threshold = conf["ransac_threshold_px"] / np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]])
+    ransac_threshold = conf["ransac_threshold_px"] / mean_focal(K0, K1)
 
     def is_inlier(matches):
         return (
@@ -251,17 +252,12 @@ def evaluate_pair(
                 else K1.T @ np.linalg.inv(net_K[1]).T @ E_net @ np.linalg.inv(net_K[0]) @ K0
             )
             pose = recover_pose(E_cam, x0, x1)
-            poses = [pose]
+            errors = [(np.inf, np.inf) if pose is None else relative_pose_error(*pose, pair.R, pair.t)]
         else:
-            poses = []
-            for _ in range(conf["ransac_runs"]):
-                estimate = estimate_pose_ransac(x0, x1, ransac_threshold, conf["ransac_confidence"])
-                poses.append(None if estimate is None else estimate[:2])
+            errors = ransac_pose_errors(
+                x0, x1, pair.R, pair.t, ransac_threshold, conf["ransac_confidence"], conf["ransac_runs"]
+            )
         elapsed = time.perf_counter() - start + extra_time
-        errors = [
-            (float("inf"), float("inf")) if pose is None else relative_pose_error(pose[0], pose[1], pair.R, pair.t)
-            for pose in poses
-        ]
         correct = is_inlier(kept) if len(kept) else np.zeros(0, bool)
         result["methods"][method] = {
             "error_R": errors[0][0],
@@ -288,26 +284,25 @@ def sweep_keep_rules(
             errors, tp, kept_total = [], 0, 0
             for result, pair in zip(results, pairs):
                 s = result["mgnet_scores"]
-                score = {
-                    "verification": s["verification"],
-                    "probability": s["probability"],
-                    "combined": np.sqrt(s["verification"] * s["probability"]),
-                }[rule]
-                keep = score > threshold
+                keep = keep_score(rule, s["verification"], s["probability"]) > threshold
                 kept = s["matches"][keep]
                 tp += int((keep & s["correct"]).sum())
                 kept_total += int(keep.sum())
                 K0, K1 = np.asarray(pair.K0, np.float64), np.asarray(pair.K1, np.float64)
                 x0 = normalize_keypoints(s["kpts0"][kept[:, 0]], K0)
                 x1 = normalize_keypoints(s["kpts1"][kept[:, 1]], K1)
-                focal = np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]])
-                for _ in range(conf["ransac_runs"]):
-                    estimate = estimate_pose_ransac(
-                        x0, x1, conf["ransac_threshold_px"] / focal, conf["ransac_confidence"]
+                errors += [
+                    max(e)
+                    for e in ransac_pose_errors(
+                        x0,
+                        x1,
+                        pair.R,
+                        pair.t,
+                        conf["ransac_threshold_px"] / mean_focal(K0, K1),
+                        conf["ransac_confidence"],
+                        conf["ransac_runs"],
                     )
-                    errors.append(
-                        np.inf if estimate is None else max(relative_pose_error(*estimate[:2], pair.R, pair.t))
-                    )
+                ]
             gt = sum(r["gt_inliers"] for r in results)
             rows.append(
                 {

@@ -176,3 +176,21 @@ def estimate_pose_ransac(x0: np.ndarray, x1: np.ndarray, threshold: float, confi
 def relative_pose_error(R, t, R_gt, t_gt) -> tuple[float, float]:
     """Rotation and translation-direction errors in degrees."""
     return rotation_angle_deg(R, R_gt), vector_angle_deg(t, t_gt)
+
+
+def mean_focal(K0: np.ndarray, K1: np.ndarray) -> float:
+    """The mean of both cameras' fx and fy: pixels per normalized unit for RANSAC thresholds."""
+    return float(np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]]))
+
+
+def ransac_pose_errors(
+    x0: np.ndarray, x1: np.ndarray, R_gt, t_gt, threshold: float, confidence: float = 0.99999, runs: int = 1
+) -> list[tuple[float, float]]:
+    """(rotation, translation-direction) errors in degrees of `runs` estimate_pose_ransac
+    poses from normalized correspondences (threshold in normalized units); inf where
+    RANSAC finds no pose."""
+    errors = []
+    for _ in range(runs):
+        estimate = estimate_pose_ransac(x0, x1, threshold, confidence)
+        errors.append((np.inf, np.inf) if estimate is None else relative_pose_error(*estimate[:2], R_gt, t_gt))
+    return errors

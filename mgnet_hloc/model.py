@@ -99,6 +99,15 @@ LOCAL_GRAPHS = ("implicit", "explicit")
 SIDE_INFORMATION = ("ratio", "mutual")
 
 
+def keep_score(kind: str, verification, probability):
+    """The score a match is kept by (KEEP_SCORES; torch tensors or numpy arrays)."""
+    if kind == "verification":
+        return verification
+    if kind == "probability":
+        return probability
+    return (verification * probability) ** 0.5  # "combined": the geometric mean
+
+
 def model_input(correspondences: torch.Tensor, side_information=(), **side: torch.Tensor) -> torch.Tensor:
     """(..., N, 4) normalized correspondences and the named side inputs (..., N) ->
     (..., N, 4 + len(side_information)), the input of an MGNet with that conf."""
@@ -521,11 +530,7 @@ class MGNet(nn.Module):
                 essential = essential.masked_fill(small[:, None, None], 0)
                 distance = distance.masked_fill(small[:, None] | ~mask, float("inf"))
                 verification = torch.where(small[:, None], probabilities, verification.masked_fill(~mask, 0))
-            scores = {
-                "verification": verification,
-                "probability": probabilities,
-                "combined": torch.sqrt(verification * probabilities),
-            }[self.conf["keep_score"]]
+            scores = keep_score(self.conf["keep_score"], verification, probabilities)
         return {
             "scores": scores,
             "probabilities": probabilities,

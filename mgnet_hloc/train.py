@@ -30,7 +30,7 @@ from .checkpoint import default_device, read_checkpoint, save_checkpoint
 from .data import INLIER_THRESHOLD, PairCollator, with_guessed_intrinsics
 from .data.oanet import OANetDataset, confs as oanet_confs
 from .data.synthetic import SyntheticValidationSet, sample_pair, pair_rng
-from .geometry import estimate_pose_ransac, pose_auc, pose_map, recover_pose, relative_pose_error
+from .geometry import mean_focal, pose_auc, pose_map, ransac_pose_errors, recover_pose, relative_pose_error
 from .losses import mgnet_loss
 from .model import MGNet, model_input
 
@@ -196,9 +196,10 @@ def validate(model: MGNet, dataset, device, batch_size: int = 8, ransac_threshol
                 continue
             true = batch["true_correspondences"][b] if "true_correspondences" in batch else batch["correspondences"][b]
             true = true[keep[b]].numpy()
-            focal = float(np.mean([batch[k][b, i, i] for k in ("K0", "K1") for i in (0, 1)]))
-            estimate = estimate_pose_ransac(true[:, :2], true[:, 2:], ransac_threshold_px / focal)
-            ransac_errors.append(max(relative_pose_error(*estimate[:2], R_gt, t_gt)) if estimate else np.inf)
+            focal = mean_focal(batch["K0"][b].numpy(), batch["K1"][b].numpy())
+            ransac_errors.append(
+                max(ransac_pose_errors(true[:, :2], true[:, 2:], R_gt, t_gt, ransac_threshold_px / focal)[0])
+            )
     model.train()
     m = pose_map(errors)
     a = pose_auc(errors)
