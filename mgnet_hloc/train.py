@@ -105,7 +105,8 @@ def load_initial_weights(model: MGNet, path: Path) -> None:
 
 class RealPairs(torch.utils.data.Dataset):
     """Real validation pairs of an OANet-layout file: the network's input normalized with
-    the true or the guessed intrinsics, "true_correspondences" always with the true ones."""
+    the true or the guessed intrinsics; "true_correspondences" and "K0", "K1" always the
+    true ones (the pose is estimated in the true cameras)."""
 
     def __init__(self, path: Path, file_input: str, intrinsics: str = "true"):
         self.pairs, self.guessed = OANetDataset(path, oanet_confs[file_input]), intrinsics == "guessed"
@@ -117,7 +118,7 @@ class RealPairs(torch.utils.data.Dataset):
         item = self.pairs[index]
         if self.guessed:
             guessed = with_guessed_intrinsics(item, item["image_size0"], item["image_size1"])
-            item = {**guessed, "true_correspondences": item["correspondences"]}
+            item = {**guessed, "true_correspondences": item["correspondences"], "K0": item["K0"], "K1": item["K1"]}
         return item
 
 
@@ -182,7 +183,7 @@ def validate(model: MGNet, dataset, device, batch_size: int = 8, ransac_threshol
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, collate_fn=PairCollator(None))
     for batch in loader:
         out = model(batch_input(model, batch).to(device))
-        keep = (out["scores"] > 0.5).cpu() & batch["mask"]
+        keep = (out["scores"] > model.conf["keep_threshold"]).cpu() & batch["mask"]
         label = (batch["epipolar_distance"] < INLIER_THRESHOLD) & batch["mask"]
         tp += int((keep & label).sum())
         fp += int((keep & ~label).sum())

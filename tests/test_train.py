@@ -194,3 +194,18 @@ def test_training_speed_benchmark_runs_both_precisions(tmp_path):
     results = training_speed(config, "cpu", steps=1)
     assert set(results) == {"fp32", "bf16"}
     assert all(r["steps_per_s"] > 0 and math.isfinite(r["loss"]) for r in results.values())
+
+
+def test_real_validation_pairs_keep_the_true_cameras(tmp_path):
+    import numpy as np
+
+    from mgnet_hloc.data.oanet import OANetDataset
+    from mgnet_hloc.train import RealPairs
+
+    path = _real_file(tmp_path / "val.h5", pairs=2)
+    true = OANetDataset(path)[1]
+    guessed = RealPairs(path, "all", "guessed")[1]
+    # the network's input in the guessed pinhole, the RANSAC threshold's focal from the true K
+    assert not np.allclose(guessed["correspondences"], true["correspondences"])
+    np.testing.assert_array_equal(guessed["true_correspondences"], true["correspondences"])
+    np.testing.assert_array_equal(guessed["K0"], true["K0"])
