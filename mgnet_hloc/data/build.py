@@ -26,7 +26,6 @@ from contextlib import nullcontext
 from pathlib import Path
 from typing import Optional, Sequence
 
-import h5py
 import numpy as np
 import torch
 from tqdm import tqdm
@@ -34,7 +33,7 @@ from tqdm import tqdm
 from .. import logger
 from .. import extract_features
 from ..geometry import essential_from_pose, relative_pose, symmetric_epipolar_distance_np
-from ..io import read_features, open_h5
+from ..io import H5Appender, features_for_writing, open_h5, read_features
 from ..nearest_neighbor import nearest_neighbors_with_side_information
 from . import INLIER_THRESHOLD
 from . import reconstruct
@@ -112,19 +111,20 @@ def augmented_features(view: View, image_dir: Path, index: int, conf: dict) -> d
 def _augmented_scene_features(
     views: list[View], image_dir: Path, path: Path, conf: dict, indices: Sequence[int]
 ) -> None:
-    """Cache augmented features in `path` under "<index>/<image name>" (resumable)."""
+    """Cache augmented features in `path` (features.h5 layout) under "<index>/<image name>";
+    a killed run keeps what it wrote and resumes."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    with h5py.File(path, "a") as f:
+    with H5Appender(path, flush_items=16) as out:
+        done = out.keys()
         todo = [
-            (a, v) for a in indices for v in views if f"{a}/{v.image_path.relative_to(image_dir).as_posix()}" not in f
+            (a, v)
+            for a in indices
+            for v in views
+            if f"{a}/{v.image_path.relative_to(image_dir).as_posix()}" not in done
         ]
         for a, view in tqdm(todo, desc="augmented SIFT", disable=not todo):
             feats = augmented_features(view, image_dir, a, conf)
-            group = f.create_group(f"{a}/{view.image_path.relative_to(image_dir).as_posix()}")
-            group.create_dataset("keypoints", data=feats["keypoints"])
-            group.create_dataset("descriptors", data=feats["descriptors"].astype(np.float16))
-            group.create_dataset("image_size", data=feats["image_size"])
-            f.flush()
+            out.add(f"{a}/{view.image_path.relative_to(image_dir).as_posix()}", *features_for_writing(feats))
 
 
 def feature_cache_path(cache_dir: Path, scene_name: str, conf: dict) -> Path:
