@@ -32,23 +32,32 @@ default_conf = {
 }
 
 
-def similarity(width: int, height: int, angle_deg: float, scale: float) -> tuple[np.ndarray, tuple[int, int]]:
-    """A (2, 3) mapping original pixels to augmented ones (scale, then rotation about the
-    center) and the augmented (w, h) that holds the whole transformed image."""
-    resize = np.array([[scale, 0, 0.5 * scale - 0.5], [0, scale, 0.5 * scale - 0.5], [0, 0, 1]])
+def resize_and_rotation(
+    width: int, height: int, angle_deg: float, scale: float
+) -> tuple[np.ndarray, np.ndarray, tuple[int, int], tuple[int, int]]:
+    """The two steps of an augmentation's similarity, as 3x3 maps of pixels: resizing to
+    the rounded size (w1, h1) (the exact factors of that size), then rotating about the
+    center into (w2, h2), the bounding box of the rotated image."""
     w1, h1 = max(1, round(width * scale)), max(1, round(height * scale))
+    sx, sy = w1 / width, h1 / height
+    resize = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]])
     a = np.deg2rad(angle_deg)
     c, s = np.cos(a), np.sin(a)
-    # rotated size: the bounding box of the rotated (w1, h1) rectangle
     w2 = int(np.ceil(abs(c) * w1 + abs(s) * h1 - 1e-9))
     h2 = int(np.ceil(abs(s) * w1 + abs(c) * h1 - 1e-9))
     center1 = np.array([(w1 - 1) / 2, (h1 - 1) / 2])
     center2 = np.array([(w2 - 1) / 2, (h2 - 1) / 2])
-    rot = np.array([[c, -s], [s, c]])
     rotate = np.eye(3)
-    rotate[:2, :2] = rot
-    rotate[:2, 2] = center2 - rot @ center1
-    return (rotate @ resize)[:2], (w2, h2)
+    rotate[:2, :2] = [[c, -s], [s, c]]
+    rotate[:2, 2] = center2 - rotate[:2, :2] @ center1
+    return resize, rotate, (w1, h1), (w2, h2)
+
+
+def similarity(width: int, height: int, angle_deg: float, scale: float) -> tuple[np.ndarray, tuple[int, int]]:
+    """A (2, 3) mapping original pixels to augmented ones (scale, then rotation about the
+    center) and the augmented (w, h) that holds the whole transformed image."""
+    resize, rotate, _, size = resize_and_rotation(width, height, angle_deg, scale)
+    return (rotate @ resize)[:2], size
 
 
 def map_points(A: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -89,19 +98,10 @@ def augment_image(
         image = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
     h, w = image.shape
     scale = rng.uniform(*conf["scale"])
-    A, (w2, h2) = similarity(w, h, rng.uniform(-1, 1) * conf["max_rotation_deg"], scale)
+    resize, rotate, (w1, h1), (w2, h2) = resize_and_rotation(w, h, rng.uniform(-1, 1) * conf["max_rotation_deg"], scale)
     gray = image.astype(np.float32) / 255.0
-    if scale < 1:  # area interpolation against aliasing, then rotate the smaller image
-        w1, h1 = max(1, round(w * scale)), max(1, round(h * scale))
-        small = cv2.resize(gray, (w1, h1), interpolation=cv2.INTER_AREA)
-        sx, sy = w1 / w, h1 / h  # the exact factors of the rounded size
-        resize = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]])
-        rest = np.vstack([A, [0, 0, 1]]) @ np.linalg.inv(
-            np.array([[scale, 0, 0.5 * scale - 0.5], [0, scale, 0.5 * scale - 0.5], [0, 0, 1]])
-        )
-        A = (rest @ resize)[:2]
-        warped = cv2.warpAffine(small, rest[:2], (w2, h2), flags=cv2.INTER_LINEAR, borderValue=0)
-    else:
-        warped = cv2.warpAffine(gray, A, (w2, h2), flags=cv2.INTER_LINEAR, borderValue=0)
+    if (w1, h1) != (w, h):  # area interpolation against aliasing, then rotate the smaller image
+        gray = cv2.resize(gray, (w1, h1), interpolation=cv2.INTER_AREA)
+    warped = cv2.warpAffine(gray, rotate[:2], (w2, h2), flags=cv2.INTER_LINEAR, borderValue=0)
     out = photometric(warped, rng, conf)
-    return np.round(out * 255).astype(np.uint8), A
+    return np.round(out * 255).astype(np.uint8), (rotate @ resize)[:2]
