@@ -13,15 +13,51 @@ import numpy as np
 import torch
 
 
-def _find_nn(sim: torch.Tensor, ratio_threshold, distance_threshold):
-    """Best neighbour along the last axis of sim (..., N0, N1): (matches (..., N0) or -1,
-    scores (..., N0))."""
-    if ratio_threshold:
-        sim_nn, ind_nn = sim.topk(2, dim=-1, largest=True)
-    else:  # max is faster than topk(1) on the CPU
-        sim_nn, ind_nn = (v[..., None] for v in sim.max(dim=-1))
+BLOCK_BYTES = 2**21  # similarity rows computed at once on the CPU: they stay in the cache
+
+
+def _best_similarities(desc0: torch.Tensor, desc1: torch.Tensor, k0: int, k1: int):
+    """The k0 largest similarities desc0[:, i] . desc1[:, j] of each row i and the k1
+    largest of each column j, with their indices, from (D, N0) and (D, N1) descriptors:
+    (N0, k0) values and indices into image 1, (N1, k1) values and indices into image 0
+    (k1 = 0: no columns). On the CPU the (N0, N1) similarity matrix is computed in blocks of
+    rows that fit the cache: a reduction over the rows of the whole matrix is several times
+    slower than the matrix product. A single best (k = 1) is the first of equal maxima."""
+    n0, n1 = desc0.shape[-1], desc1.shape[-1]
+    rows = n0 if desc0.device.type != "cpu" else max(1, BLOCK_BYTES // (4 * n1))
+    d0, d1 = desc0.float().T.contiguous(), desc1.float().to(desc0.device)
+    row_best, col_best = [], None
+    for start in range(0, n0, rows):
+        sim = d0[start : start + rows] @ d1  # (b, N1)
+        row_best.append(sim.max(dim=1, keepdim=True) if k0 == 1 else sim.topk(k0, dim=1))
+        if k1 == 0:
+            continue
+        if k1 == 1:  # strictly larger replaces: the first of equal maxima stays
+            values, indices = sim.max(dim=0, keepdim=True)
+            indices += start
+            if col_best is not None:
+                larger = values > col_best[0]
+                values = torch.where(larger, values, col_best[0])
+                indices = torch.where(larger, indices, col_best[1])
+        else:
+            values, indices = sim.topk(min(k1, sim.shape[0]), dim=0)
+            indices += start
+            if col_best is not None:
+                values, order = torch.cat([col_best[0], values]).topk(k1, dim=0)
+                indices = torch.cat([col_best[1], indices]).gather(0, order)
+        col_best = (values, indices)
+    row_values = torch.cat([v for v, _ in row_best])
+    row_indices = torch.cat([i for _, i in row_best])
+    if k1 == 0:
+        return row_values, row_indices, None, None
+    return row_values, row_indices, col_best[0].T, col_best[1].T
+
+
+def _nn_tests(sim_nn: torch.Tensor, ind_nn: torch.Tensor, ratio_threshold, distance_threshold):
+    """HLoc's tests on the best (and second best) similarities (N, 1 | 2) of each
+    descriptor: (matches (N,) or -1, scores (N,))."""
     dist_nn = 2 * (1 - sim_nn)
-    mask = torch.ones(ind_nn.shape[:-1], dtype=torch.bool, device=sim.device)
+    mask = torch.ones(ind_nn.shape[:-1], dtype=torch.bool, device=sim_nn.device)
     if ratio_threshold:
         mask &= dist_nn[..., 0] <= (ratio_threshold**2) * dist_nn[..., 1]
     if distance_threshold:
@@ -51,12 +87,19 @@ def nearest_neighbor_matches0(
     if n0 == 0 or n1 == 0:
         matches0 = torch.full(desc0.shape[:-2] + (n0,), -1, dtype=torch.long, device=desc0.device)
         return matches0, torch.zeros(matches0.shape, device=desc0.device)
+    if desc0.ndim > 2:
+        batch = desc0.shape[:-2]
+        d0, d1 = desc0.reshape(-1, *desc0.shape[-2:]), desc1.reshape(-1, *desc1.shape[-2:])
+        tests = (ratio_threshold, mutual_check, distance_threshold)
+        outputs = [nearest_neighbor_matches0(a, b, *tests) for a, b in zip(d0, d1)]
+        return tuple(torch.stack(v).reshape(*batch, n0) for v in zip(*outputs))
     if n0 == 1 or n1 == 1:
         ratio_threshold = None
-    sim = torch.einsum("...dn,...dm->...nm", desc0.float(), desc1.float())
-    matches0, scores0 = _find_nn(sim, ratio_threshold, distance_threshold)
+    k = 2 if ratio_threshold else 1
+    row_values, row_indices, col_values, col_indices = _best_similarities(desc0, desc1, k, k if mutual_check else 0)
+    matches0, scores0 = _nn_tests(row_values, row_indices, ratio_threshold, distance_threshold)
     if mutual_check:
-        matches1, _ = _find_nn(sim.transpose(-1, -2), ratio_threshold, distance_threshold)
+        matches1, _ = _nn_tests(col_values, col_indices, ratio_threshold, distance_threshold)
         matches0 = _mutual(matches0, matches1)
         scores0 = torch.where(matches0 > -1, scores0, scores0.new_tensor(0))
     return matches0, scores0
@@ -68,20 +111,19 @@ def nearest_neighbors_with_side_information(
     """For each of the (D, N0) descriptors of image 0, against (D, N1) of image 1: the
     index (N0,) of its nearest neighbour, Lowe's ratio (N0,) of the distances to the nearest
     and the second-nearest (0 when image 1 has a single descriptor) and whether the match
-    is mutual (N0,) bool; one similarity matrix, on the descriptors' device."""
+    is mutual (N0,) bool; on the descriptors' device."""
     n0, n1 = desc0.shape[-1], desc1.shape[-1]
     if n0 == 0 or n1 == 0:
         empty = torch.zeros(0, device=desc0.device)
         return empty.long(), empty, empty.bool()
-    sim = desc0.float().T @ desc1.float().to(desc0.device)  # (N0, N1)
-    top = sim.topk(min(2, n1), dim=1)
-    nn = top.indices[:, 0]
+    top_values, top_indices, _, col_indices = _best_similarities(desc0, desc1, min(2, n1), 1)
+    nn = top_indices[:, 0]
     if n1 > 1:
-        dist = (2 * (1 - top.values)).clamp(min=0).sqrt()
+        dist = (2 * (1 - top_values)).clamp(min=0).sqrt()
         ratio = dist[:, 0] / dist[:, 1].clamp(min=1e-10)
     else:
         ratio = torch.zeros(n0, device=desc0.device)
-    mutual = sim.argmax(dim=0)[nn] == torch.arange(n0, device=desc0.device)
+    mutual = col_indices[nn, 0] == torch.arange(n0, device=desc0.device)
     return nn, ratio, mutual
 
 

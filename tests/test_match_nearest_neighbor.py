@@ -4,7 +4,12 @@ import numpy as np
 import pytest
 import torch
 
-from mgnet_hloc.nearest_neighbor import match_nearest_neighbor, nearest_neighbor_matches0
+from mgnet_hloc import nearest_neighbor as nn_module
+from mgnet_hloc.nearest_neighbor import (
+    match_nearest_neighbor,
+    nearest_neighbor_matches0,
+    nearest_neighbors_with_side_information,
+)
 
 
 def _unit(*rows):
@@ -72,3 +77,59 @@ def test_float16_descriptors_and_shape_errors():
     np.testing.assert_array_equal(m, [[0, 0], [1, 1]])
     with pytest.raises(ValueError, match="descriptors"):
         match_nearest_neighbor(D0, D1[:2])
+
+
+def _reference_matches0(d0, d1, ratio_threshold, mutual_check):
+    """HLoc's matcher written out on the whole similarity matrix (first of equal maxima)."""
+    sim = d0.T @ d1
+
+    def nn(s):
+        if ratio_threshold:
+            values, indices = s.topk(2, dim=1)
+            ok = 2 * (1 - values[:, 0]) <= ratio_threshold**2 * 2 * (1 - values[:, 1])
+        else:
+            values, indices = s.max(dim=1, keepdim=True)
+            ok = torch.ones(len(s), dtype=torch.bool)
+        return torch.where(ok, indices[:, 0], -1)
+
+    matches0 = nn(sim)
+    if mutual_check:
+        matches1 = nn(sim.T)
+        back = matches1[matches0.clamp(min=0)]
+        matches0 = torch.where((matches0 > -1) & (back == torch.arange(len(matches0))), matches0, -1)
+    return matches0
+
+
+def _permuted_descriptors(n: int, gen: torch.Generator) -> torch.Tensor:
+    """(6, n) permutations of (5, 4, 3, 2, 1, 0) / 8: equal norms, and every similarity a
+    multiple of 1/64, exact in any order of summation, with many ties."""
+    values = torch.arange(5, -1, -1).float() / 8
+    return torch.stack([values[torch.randperm(6, generator=gen)] for _ in range(n)], 1)
+
+
+@pytest.mark.parametrize("ratio_threshold", [None, 0.97])
+@pytest.mark.parametrize("mutual_check", [False, True])
+def test_similarity_blocks_equal_the_whole_matrix(monkeypatch, ratio_threshold, mutual_check):
+    # repeated descriptors in both images (equal rows and columns); blocks of 37, 5 and 1 rows
+    gen = torch.Generator().manual_seed(0)
+    d0 = _permuted_descriptors(37, gen)
+    d1 = torch.cat([d0[:, :15], _permuted_descriptors(5, gen), d0[:, 3:6]], 1)
+    d0[:, 30:] = d0[:, :7]
+    expected = _reference_matches0(d0, d1, ratio_threshold, mutual_check)
+    assert (expected > -1).sum() > 5
+    for rows in (37, 5, 1):
+        monkeypatch.setattr(nn_module, "BLOCK_BYTES", 4 * 23 * rows)
+        matches0, _ = nearest_neighbor_matches0(d0, d1, ratio_threshold, mutual_check)
+        assert matches0.tolist() == expected.tolist(), rows
+
+
+def test_side_information_from_blocks(monkeypatch):
+    gen = torch.Generator().manual_seed(1)
+    d0 = _permuted_descriptors(40, gen)
+    d1 = torch.cat([d0[:, 5:25], _permuted_descriptors(11, gen)], 1)
+    expected = nearest_neighbors_with_side_information(d0, d1)
+    monkeypatch.setattr(nn_module, "BLOCK_BYTES", 4 * 31 * 3)
+    for value, reference in zip(nearest_neighbors_with_side_information(d0, d1), expected):
+        assert value.tolist() == reference.tolist()
+    mutual = _reference_matches0(d0, d1, None, True)
+    assert expected[2].tolist() == (mutual > -1).tolist()
