@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from . import logger
 from .checkpoint import default_device, read_checkpoint, save_checkpoint
-from .data import INLIER_THRESHOLD, PairCollator, with_guessed_intrinsics
+from .data import INLIER_THRESHOLD, PADDINGS, PairCollator, with_guessed_intrinsics
 from .data.oanet import OANetDataset, confs as oanet_confs
 from .data.synthetic import SyntheticValidationSet, sample_pair, pair_rng
 from .geometry import mean_focal, pose_auc, pose_map, ransac_pose_errors, recover_pose, relative_pose_error
@@ -40,6 +40,11 @@ default_conf = {
     "loss": {"beta": 0.5},
     "batch_size": 32,
     "num_correspondences": 2000,
+    # Pairs with fewer correspondences: "repeat" random ones of their own; "zeros": pad,
+    # and the network masks the padding, so that it sees each pair's own set as at
+    # inference (then the batch norms keep their running statistics: fine-tuning only,
+    # batch statistics would count the padding).
+    "padding": "repeat",
     "lr": 1e-3,
     "warmup_steps": 10_000,  # linear warm-up
     "decay_every": 20_000,  # then lr x decay_factor every decay_every steps
@@ -163,6 +168,15 @@ class MixedPairs(torch.utils.data.IterableDataset):
             index += 1
 
 
+def set_training_mode(model: MGNet, conf: dict) -> None:
+    """model.train(), with frozen batch-norm statistics when the padding is masked."""
+    model.train()
+    if conf["padding"] == "zeros":
+        for module in model.modules():
+            if isinstance(module, torch.nn.modules.batchnorm._BatchNorm):
+                module.eval()
+
+
 def batch_input(model: MGNet, batch: dict) -> torch.Tensor:
     """The network input (B, N, 4 + s) of a collated batch."""
     side = model.conf["side_information"]
@@ -201,7 +215,6 @@ def validate(model: MGNet, dataset, device, batch_size: int = 8, ransac_threshol
             ransac_errors.append(
                 max(ransac_pose_errors(true[:, :2], true[:, 2:], R_gt, t_gt, ransac_threshold_px / focal)[0])
             )
-    model.train()
     m = pose_map(errors)
     a = pose_auc(errors)
     results = {
@@ -283,7 +296,10 @@ def main(
     output.mkdir(parents=True, exist_ok=True)
     device = torch.device(device) if device else default_device()
     torch.manual_seed(conf["seed"])
-    model = MGNet({**conf["model"], "input_matches": conf["file_input"]}).to(device).train()
+    if conf["padding"] not in PADDINGS:
+        raise ValueError(f"padding must be one of {PADDINGS}, got {conf['padding']!r}")
+    model = MGNet({**conf["model"], "input_matches": conf["file_input"]}).to(device)
+    set_training_mode(model, conf)
     optimizer = torch.optim.Adam(model.parameters(), lr=conf["lr"])
     step, best, elapsed, decays, stale = 0, -1.0, 0.0, 0, 0
     last = output / "last.pt"
@@ -325,7 +341,7 @@ def main(
         stream,
         batch_size=conf["batch_size"],
         num_workers=conf["num_workers"],
-        collate_fn=PairCollator(conf["num_correspondences"]),
+        collate_fn=PairCollator(conf["num_correspondences"], conf["padding"]),
         persistent_workers=conf["num_workers"] > 0,
     )
     metadata = {
@@ -359,7 +375,7 @@ def main(
             break
         batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
         with autocast:
-            out = model(batch_input(model, batch))
+            out = model(batch_input(model, batch), batch["mask"] if conf["padding"] == "zeros" else None)
         losses = mgnet_loss(out, batch, conf["loss"], use_geometric=step >= conf["geometric_loss_start"])
         optimizer.zero_grad()
         losses["total"].backward()
@@ -385,6 +401,7 @@ def main(
                 name: validate(model, ds, device, 8 if name == "synthetic" else 1, conf["ransac_threshold_px"])
                 for name, ds in val_sets.items()
             }
+            set_training_mode(model, conf)
             score = selection_score(results)
             for name, r in results.items():
                 log.write(json.dumps({"kind": "validation", "set": name, "step": step, **r}) + "\n")

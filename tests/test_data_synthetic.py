@@ -129,6 +129,21 @@ def test_collate_exact_size():
     assert (batch["epipolar_distance"][2] > INLIER_THRESHOLD).all()
 
 
+def test_collate_zero_padding_keeps_each_pair_alone():
+    g = torch.Generator().manual_seed(0)
+    batch = collate_pairs([_item(10), _item(3), _item(0)], 6, generator=g, padding="zeros")
+    assert batch["correspondences"].shape == (3, 6, 4)
+    assert batch["mask"].sum(1).tolist() == [6, 3, 0]
+    # the short pair: its own correspondences in order, then zeros; no repeats
+    assert batch["correspondences"][1, :3].tolist() == _item(3)["correspondences"].tolist()
+    assert not batch["correspondences"][1, 3:].any() and (batch["epipolar_distance"][1, 3:] > INLIER_THRESHOLD).all()
+    # no pair reaches N: the batch is as long as its largest pair
+    batch = collate_pairs([_item(4), _item(2)], 6, padding="zeros")
+    assert batch["correspondences"].shape == (2, 4, 4) and batch["mask"].sum(1).tolist() == [4, 2]
+    with pytest.raises(ValueError, match="padding"):
+        collate_pairs([_item(4)], 6, padding="mask")
+
+
 def test_collate_default_size_and_loader():
     batch = collate_pairs([_item(5), _item(2)])
     assert batch["correspondences"].shape == (2, 5, 4)

@@ -120,9 +120,9 @@ def test_plateau_schedule_decays_only_when_asked():
     assert lr_factor(5_000, conf, decays=2) == pytest.approx(0.25)
 
 
-def _real_file(path, pairs=6, n=60, seed=0):
+def _real_file(path, pairs=6, n=60, seed=0, mutual_share=1.0):
     """A small OANet-layout file of synthetic pairs written like the real builder's
-    output (intrinsics, image sizes, ratios, mutual flags)."""
+    output (intrinsics, image sizes, ratios, mutual flags: a random mutual_share mutual)."""
     import numpy as np
 
     from mgnet_hloc.data.oanet import OANetWriter
@@ -143,7 +143,7 @@ def _real_file(path, pairs=6, n=60, seed=0):
                 item["K0"],
                 item["K1"],
                 ratios,
-                np.ones(n),
+                (rng.random(n) < mutual_share).astype(float),
                 (640, 480),
                 (640, 480),
             )
@@ -182,6 +182,43 @@ def test_tiny_real_run_bf16_side_information_from_initial_weights(tmp_path):
     assert {"decays", "stale"} <= set(last)  # the plateau schedule's state resumes with the run
     with pytest.raises(ValueError, match="real validation"):
         train(conf, [str(data)], tmp_path / "out2", [], device="cpu")
+
+
+@pytest.mark.slow
+def test_zero_padding_trains_with_the_mask_and_frozen_batch_norms(tmp_path, monkeypatch):
+    from mgnet_hloc import save_checkpoint
+    from mgnet_hloc.model import MGNet
+
+    # pairs of 30 to 50 mutual matches and N = 4096: batches padded with zeros
+    data = _real_file(tmp_path / "train.h5", mutual_share=0.7)
+    val = _real_file(tmp_path / "val.h5", pairs=2, seed=1)
+    masks = []
+    forward = MGNet.forward
+
+    def recording_forward(self, x, mask=None):
+        if self.training:
+            masks.append(mask)
+        return forward(self, x, mask)
+
+    monkeypatch.setattr(MGNet, "forward", recording_forward)
+    torch.manual_seed(0)
+    init = save_checkpoint(tmp_path / "init.pt", MGNet({"side_information": ["ratio"]}))
+    conf = {
+        **TINY,
+        "num_correspondences": 4096,
+        "padding": "zeros",
+        "model": {"side_information": ["ratio"]},
+        "init_weights": str(init),
+        "validation_every": 2,
+    }
+    train(conf, [str(data)], tmp_path / "out", [val], device="cpu")
+    start, end = read_checkpoint(init)["state_dict"], read_checkpoint(tmp_path / "out" / "last.pt")["state_dict"]
+    stats = [k for k in start if k.endswith(("running_mean", "running_var"))]
+    assert stats and all(torch.equal(start[k], end[k]) for k in stats)  # through validation too
+    assert len(masks) == 3 and all(m is not None and not m.all() and m.any(1).all() for m in masks)
+    assert not torch.equal(start["iterations.0.perceptron.weight"], end["iterations.0.perceptron.weight"])
+    with pytest.raises(ValueError, match="padding"):
+        train({**conf, "padding": "none"}, [str(data)], tmp_path / "out2", [val], device="cpu")
 
 
 def test_training_speed_benchmark_runs_both_precisions(tmp_path):

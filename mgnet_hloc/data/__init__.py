@@ -62,6 +62,9 @@ def with_guessed_intrinsics(item: dict, size0, size1) -> dict:
     return out
 
 
+PADDINGS = ("repeat", "zeros")  # how collate_pairs fills pairs with fewer correspondences
+
+
 def subsample_indices(
     num_available: int, num_wanted: int, generator: Optional[torch.Generator] = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -82,13 +85,16 @@ def collate_pairs(
     items: list[dict],
     num_correspondences: Optional[int] = None,
     generator: Optional[torch.Generator] = None,
+    padding: str = "repeat",
 ) -> dict:
     """Batch items with exactly `num_correspondences` correspondences each (default: the
-    largest count in the batch). Pairs with more are randomly subsampled, pairs with fewer
-    get random repeats of their own correspondences; a pair with none is padded with zeros
-    (epipolar distance PAD_EPIPOLAR_DISTANCE, i.e. outliers). "mask" is True once for each
-    correspondence of a pair and False for repeats and padding, so that losses and metrics
-    over the mask count every correspondence once.
+    largest count in the batch). Pairs with more are randomly subsampled. Pairs with fewer
+    get random repeats of their own correspondences (padding "repeat"), or zeros (padding
+    "zeros": the batch then has min(num_correspondences, largest count) entries per pair,
+    and the network is to be given "mask" so that it ignores the padding); a pair with none
+    is padded with zeros (epipolar distance PAD_EPIPOLAR_DISTANCE, i.e. outliers). "mask"
+    is True once for each correspondence of a pair and False for repeats and padding, so
+    that losses and metrics over the mask count every correspondence once.
 
     Returns torch tensors "correspondences" (B, N, 4), "epipolar_distance" (B, N),
     "mask" (B, N) bool, the SIDE_KEYS (B, N), "true_correspondences" (B, N, 4) and
@@ -96,9 +102,12 @@ def collate_pairs(
     """
     if not items:
         raise ValueError("collate_pairs got an empty list of items")
-    n = num_correspondences
-    if n is None:
-        n = max(len(item["correspondences"]) for item in items)
+    if padding not in PADDINGS:
+        raise ValueError(f"padding must be one of {PADDINGS}, got {padding!r}")
+    largest = max(len(item["correspondences"]) for item in items)
+    n = largest if num_correspondences is None else num_correspondences
+    if padding == "zeros":
+        n = min(n, largest)
     corr = torch.zeros(len(items), n, 4)
     dist = torch.full((len(items), n), PAD_EPIPOLAR_DISTANCE)
     mask = torch.zeros(len(items), n, dtype=torch.bool)
@@ -112,7 +121,10 @@ def collate_pairs(
         d = torch.as_tensor(np.asarray(item["epipolar_distance"], np.float32)).reshape(-1)
         if len(c) != len(d):
             raise ValueError(f"item {item.get('name', b)}: {len(c)} correspondences but {len(d)} distances")
-        idx, first = subsample_indices(len(c), n, generator)
+        if padding == "zeros" and len(c) <= n:
+            idx, first = torch.arange(len(c)), torch.ones(len(c), dtype=torch.bool)
+        else:
+            idx, first = subsample_indices(len(c), n, generator)
         corr[b, : len(idx)] = c[idx]
         dist[b, : len(idx)] = d[idx]
         mask[b, : len(idx)] = first
@@ -132,8 +144,8 @@ class PairCollator:
     """A picklable collate_fn for DataLoader: `collate_pairs` with a fixed N
     (random subsampling uses torch's RNG, seeded per worker by the DataLoader)."""
 
-    def __init__(self, num_correspondences: Optional[int] = 2000):
-        self.num_correspondences = num_correspondences
+    def __init__(self, num_correspondences: Optional[int] = 2000, padding: str = "repeat"):
+        self.num_correspondences, self.padding = num_correspondences, padding
 
     def __call__(self, items: list[dict]) -> dict:
-        return collate_pairs(items, self.num_correspondences)
+        return collate_pairs(items, self.num_correspondences, padding=self.padding)
