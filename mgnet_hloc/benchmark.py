@@ -4,6 +4,7 @@
         [--scene path/to/strecha/fountain-P11]
     python -m mgnet_hloc.benchmark --compare_plain   # the fast beside the plain implementation
     python -m mgnet_hloc.benchmark --training configs/train-cpu-real-ratio.json  # steps per second
+    python -m mgnet_hloc.benchmark --compile   # torch.compile beside the eager network
 
 One run prints: a 10-GFLOP matrix product in fp32 and in the reduced precision (bf16 on the
 CPU and on CUDA cards that have it, else fp16) as yardsticks of the machine; then, for each N,
@@ -20,7 +21,10 @@ their largest output difference; each CPU measurement runs in a fresh process so
 peak resident memory is its own; on CUDA, peak memory is torch.cuda.max_memory_allocated.
 --training CONFIG prints training steps per second (forward, loss, backward, Adam) of the
 config's network, batch size and N in fp32 and under bf16 autocast, on the same batches of
-synthetic pairs, with the loss of each.
+synthetic pairs, with the loss of each. --compile prints, per N, the network compiled with
+torch.compile (dynamic shapes) beside the eager one, both in reduced precision: milliseconds
+per pair, the seconds the first call of each N took (compilation), and the share of keep /
+reject decisions equal to fp32 eager.
 """
 
 from __future__ import annotations
@@ -266,6 +270,57 @@ def training_speed(config: Path, device: str = "cpu", steps: int = 10) -> dict:
     return results
 
 
+def compiled_speed(
+    device: str = "cpu", sizes=(1000, 2048, 4096), repeats: int = 5, backend: str = "inductor"
+) -> list[dict]:
+    """torch.compile(model, dynamic=True, backend) beside the eager model, both in reduced
+    precision, on random inputs with the default weights."""
+    from .checkpoint import load_model
+    from .matcher import mgnet_outputs
+
+    dev = torch.device(device)
+    dtype = reduced_dtype(dev)
+    model = load_model("default", device)
+    compiled = torch.compile(model, dynamic=True, backend=backend)
+    print(
+        f"MGNet {str(dtype)[6:]}, B = 1, torch.compile backend {backend}, {torch.get_num_threads()} threads, {device}"
+    )
+    print(
+        f"  {'N':>5} | {'eager ms':>8} {'compiled ms':>11} {'speed-up':>8} | {'first call s':>12} | "
+        "same as fp32: eager, compiled"
+    )
+    rows = []
+    for n in sizes:
+        corrs = [make_inputs(n, channels=model.input_channels)[0].to(dev)]
+        start = time.perf_counter()
+        with torch.no_grad():
+            outputs = {"compiled": mgnet_outputs(compiled, corrs, dtype)[0]}
+        first_s = time.perf_counter() - start
+        with torch.no_grad():
+            outputs["eager"] = mgnet_outputs(model, corrs, dtype)[0]
+            reference = mgnet_outputs(model, corrs)[0]["scores"] > model.conf["keep_threshold"]
+            eager_ms, compiled_ms = (
+                timed(lambda m=m, c=corrs: mgnet_outputs(m, c, dtype), dev, repeats) for m in (model, compiled)
+            )
+        same = {
+            k: float(((o["scores"] > model.conf["keep_threshold"]) == reference).float().mean())
+            for k, o in outputs.items()
+        }
+        row = {
+            "N": n,
+            "eager_ms": eager_ms,
+            "compiled_ms": compiled_ms,
+            "first_call_s": first_s,
+            **{f"same_{k}": v for k, v in same.items()},
+        }
+        rows.append(row)
+        print(
+            f"  {n:>5} | {eager_ms:>8.1f} {compiled_ms:>11.1f} {eager_ms / compiled_ms:>7.2f}x | {first_s:>12.1f} | "
+            f"{same['eager']:.2%}, {same['compiled']:.2%}"
+        )
+    return rows
+
+
 def compare_plain(sizes=(1000, 2048, 4096), repeats: int = 5, devices=None) -> list[dict]:
     """The fast and the plain implementation side by side (B = 1, fp32)."""
     devices = devices or (["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"])
@@ -320,9 +375,12 @@ if __name__ == "__main__":
     )
     parser.add_argument("--compare_plain", action="store_true")
     parser.add_argument("--training", type=Path, metavar="CONFIG", help="training steps per second, fp32 and bf16")
+    parser.add_argument("--compile", action="store_true", help="torch.compile beside the eager network")
     args = parser.parse_args()
     if args.training:
         training_speed(args.training, args.device, args.repeats)
+    elif args.compile:
+        compiled_speed(args.device, args.sizes, args.repeats)
     elif args.compare_plain:
         compare_plain(args.sizes, args.repeats, [args.device])
     else:

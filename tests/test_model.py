@@ -404,3 +404,16 @@ def test_benchmark_speed_runs_the_default_weights(capsys):
     speed(load_model("default", device="cpu"), torch.device("cpu"), [64], 1)
     rows = [line for line in capsys.readouterr().out.splitlines() if line.strip().startswith("64 ")]
     assert len(rows) == 4  # fp32, reduced precision, B = 8, B = 32
+
+
+@pytest.mark.slow
+def test_compiled_benchmark_compares_with_fp32(capsys):
+    """With the eager backend (tracing only, no code generation) the compiled network is
+    the eager one: the same decisions."""
+    from mgnet_hloc.benchmark import compiled_speed
+
+    rows = compiled_speed("cpu", [64, 100], 1, backend="eager")
+    assert [r["N"] for r in rows] == [64, 100]
+    assert all(r["same_compiled"] == r["same_eager"] and 0.9 <= r["same_eager"] <= 1 for r in rows)
+    assert all(r["compiled_ms"] > 0 and r["first_call_s"] > 0 for r in rows)
+    assert "torch.compile backend eager" in capsys.readouterr().out
