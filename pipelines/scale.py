@@ -490,6 +490,72 @@ def plot(measured: list[dict], path: Path) -> None:
     tmp.replace(path)
 
 
+def same_contents(path0: Path, path1: Path) -> bool:
+    """Whether two h5 files hold the same datasets (dtype, shape, bytes) and attributes."""
+
+    def contents(path):
+        out = {}
+
+        def visit(name, obj):
+            if hasattr(obj, "dtype"):
+                out[name] = (obj.dtype.str, obj.shape, obj[()].tobytes(), dict(obj.attrs))
+
+        with open_h5(path) as fd:
+            fd.visititems(visit)
+        return out
+
+    return contents(path0) == contents(path1)
+
+
+def compare_scheduler(root: Path, num_db: int, scheduler: str, matchers: list[str], conf: dict, weights, device):
+    """Extraction of the scene's images and matching of its covisibility pairs, in this
+    process and on the Dask `scheduler`, side by side: seconds of each, and whether the
+    files are equal. The scene of `num_db` database images is made and measured first when
+    it is not there."""
+    from mgnet_hloc import distributed
+
+    measure_size(root, num_db, matchers, conf, weights, device, None)
+    images = root / f"db{num_db}" / "dataset" / "images_upright"
+    pairs = root / f"db{num_db}" / "outputs" / f"pairs-db-covis{conf['num_covis']}.txt"
+    feature_conf = extract_features.confs["sift-4096"]
+    feature_conf = {**feature_conf, "model": {**feature_conf["model"], "max_keypoints": conf["max_keypoints"]}}
+    work = root / f"db{num_db}" / "compare-scheduler"
+    shutil.rmtree(work, ignore_errors=True)
+    rows = {}
+    start = time.perf_counter()
+    with distributed.client(scheduler) as client:
+        start_s = time.perf_counter() - start
+        workers = len(client.scheduler_info().get("workers", {}))
+        for mode, where in (("one process", None), (scheduler, client)):
+            out = work / ("single" if where is None else "spread")
+            start = time.perf_counter()
+            features = extract_features.main(feature_conf, images, feature_path=out / "features.h5", scheduler=where)
+            rows.setdefault("extraction", {})[mode] = (time.perf_counter() - start, features)
+            for name in matchers:
+                start = time.perf_counter()
+                matches = match_features.main(
+                    aachen.matcher_conf(name, weights, device),
+                    pairs,
+                    work / "single" / "features.h5",  # the same input for both
+                    matches=out / f"matches-{name}.h5",
+                    scheduler=where,
+                )
+                rows.setdefault(f"matching/{name}", {})[mode] = (time.perf_counter() - start, matches)
+    num_images, num_pairs = len(list_h5_names(work / "single" / "features.h5")), len(unique_pairs(parse_pairs(pairs)))
+    lines = [
+        f"{num_images} images, {num_pairs} pairs; {scheduler}: {workers} workers, started in {start_s:.1f} s",
+        f"| stage | one process s | {scheduler} s | speed-up | files equal |",
+        "|---|---|---|---|---|",
+    ]
+    for stage, r in rows.items():
+        (t0, f0), (t1, f1) = r["one process"], r[scheduler]
+        lines.append(f"| {stage} | {t0:.1f} | {t1:.1f} | {t0 / t1:.2f}x | {'yes' if same_contents(f0, f1) else 'no'} |")
+    report = "\n".join(lines)
+    atomic_write_text(work / "report.md", report + "\n")
+    logger.info("One process against %s:\n%s", scheduler, report)
+    return rows
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument(
@@ -511,6 +577,12 @@ def main(argv=None):
         "mgnet_hloc.benchmark --device cuda); not measured here",
     )
     parser.add_argument("--no-calibration", action="store_true", help="skip the full-resolution calibration")
+    parser.add_argument(
+        "--compare_scheduler",
+        metavar="SCHEDULER",
+        help="only: extraction and matching of the (first) size's scene in one process and on this Dask "
+        "scheduler (local:N or an address), side by side",
+    )
     args = parser.parse_args(argv)
     base = confs["default"]
     conf = {
@@ -533,6 +605,10 @@ def main(argv=None):
                 record, json.dumps(calibrate(root, args.matcher, conf, args.weights, args.device), indent=1)
             )
         calibration = json.loads(record.read_text())
+    if args.compare_scheduler:
+        return compare_scheduler(
+            root, args.sizes[0], args.compare_scheduler, args.matcher, conf, args.weights, args.device
+        )
     measured = []
     for num_db in sorted(set(args.sizes)):
         logger.info("Scale benchmark: %d database images (%s).", num_db, root)

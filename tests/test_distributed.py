@@ -159,3 +159,19 @@ def test_aachen_pipeline_passes_the_scheduler(cluster, tmp_path):
         runs[name] = outputs
     for file in ("feats-sift-n4096.h5", "NN-mutual/matches-db.h5", "NN-mutual/matches-query.h5"):
         assert contents(runs["spread"] / file) == contents(runs["single"] / file), file
+
+
+@pytest.mark.slow
+def test_scale_benchmark_compares_one_process_with_the_cluster(cluster, tmp_path):
+    from pipelines import scale
+
+    conf = {**scale.confs["default"], "width": 128, "height": 96, "focal": 105.0, "max_keypoints": 128}
+    conf.update(num_covis=3, num_loc=3)
+    rows = scale.compare_scheduler(tmp_path, 6, cluster, ["NN-mutual"], conf, None, "cpu")
+    assert set(rows) == {"extraction", "matching/NN-mutual"}
+    assert all(len(r) == 2 and all(seconds > 0 for seconds, _ in r.values()) for r in rows.values())
+    report = (tmp_path / "db6" / "compare-scheduler" / "report.md").read_text()
+    assert report.count("| yes |") == 2 and "2 workers" in report
+    (_, single), (_, spread) = rows["extraction"].values()
+    assert scale.same_contents(single, spread)
+    assert not scale.same_contents(single, rows["matching/NN-mutual"]["one process"][1])
