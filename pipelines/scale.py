@@ -490,28 +490,32 @@ def plot(measured: list[dict], path: Path) -> None:
     tmp.replace(path)
 
 
-def same_contents(path0: Path, path1: Path) -> bool:
-    """Whether two h5 files hold the same datasets (dtype, shape, bytes) and attributes."""
+def equal_items(path0: Path, path1: Path) -> tuple[int, int]:
+    """Items (images or pairs: groups holding datasets) of two h5 files whose datasets
+    (dtype, shape, bytes) and attributes are equal, and the items of either file."""
 
     def contents(path):
         out = {}
 
         def visit(name, obj):
             if hasattr(obj, "dtype"):
-                out[name] = (obj.dtype.str, obj.shape, obj[()].tobytes(), dict(obj.attrs))
+                item, _, key = name.rpartition("/")
+                out.setdefault(item, {})[key] = (obj.dtype.str, obj.shape, obj[()].tobytes(), dict(obj.attrs))
 
         with open_h5(path) as fd:
             fd.visititems(visit)
         return out
 
-    return contents(path0) == contents(path1)
+    items0, items1 = contents(path0), contents(path1)
+    return sum(items0[k] == items1.get(k) for k in items0), len(set(items0) | set(items1))
 
 
 def compare_scheduler(root: Path, num_db: int, scheduler: str, matchers: list[str], conf: dict, weights, device):
     """Extraction of the scene's images and matching of its covisibility pairs, in this
     process and on the Dask `scheduler`, side by side: seconds of each, and whether the
-    files are equal. The scene of `num_db` database images is made and measured first when
-    it is not there."""
+    files are equal, item by item (MGNet's scores depend on the thread count: one process
+    runs torch's default threads, a local:N worker one). The scene of `num_db` database
+    images is made and measured first when it is not there."""
     from mgnet_hloc import distributed
 
     measure_size(root, num_db, matchers, conf, weights, device, None)
@@ -522,11 +526,12 @@ def compare_scheduler(root: Path, num_db: int, scheduler: str, matchers: list[st
     work = root / f"db{num_db}" / "compare-scheduler"
     shutil.rmtree(work, ignore_errors=True)
     rows = {}
+    label = scheduler if isinstance(scheduler, str) else "Dask cluster"
     start = time.perf_counter()
     with distributed.client(scheduler) as client:
         start_s = time.perf_counter() - start
         workers = len(client.scheduler_info().get("workers", {}))
-        for mode, where in (("one process", None), (scheduler, client)):
+        for mode, where in (("one process", None), (label, client)):
             out = work / ("single" if where is None else "spread")
             start = time.perf_counter()
             features = extract_features.main(feature_conf, images, feature_path=out / "features.h5", scheduler=where)
@@ -543,16 +548,17 @@ def compare_scheduler(root: Path, num_db: int, scheduler: str, matchers: list[st
                 rows.setdefault(f"matching/{name}", {})[mode] = (time.perf_counter() - start, matches)
     num_images, num_pairs = len(list_h5_names(work / "single" / "features.h5")), len(unique_pairs(parse_pairs(pairs)))
     lines = [
-        f"{num_images} images, {num_pairs} pairs; {scheduler}: {workers} workers, started in {start_s:.1f} s",
-        f"| stage | one process s | {scheduler} s | speed-up | files equal |",
+        f"{num_images} images, {num_pairs} pairs; {label}: {workers} workers, started in {start_s:.1f} s",
+        f"| stage | one process s | {label} s | speed-up | equal items |",
         "|---|---|---|---|---|",
     ]
     for stage, r in rows.items():
-        (t0, f0), (t1, f1) = r["one process"], r[scheduler]
-        lines.append(f"| {stage} | {t0:.1f} | {t1:.1f} | {t0 / t1:.2f}x | {'yes' if same_contents(f0, f1) else 'no'} |")
+        (t0, f0), (t1, f1) = r["one process"], r[label]
+        equal, items = equal_items(f0, f1)
+        lines.append(f"| {stage} | {t0:.1f} | {t1:.1f} | {t0 / t1:.2f}x | {equal} of {items} |")
     report = "\n".join(lines)
     atomic_write_text(work / "report.md", report + "\n")
-    logger.info("One process against %s:\n%s", scheduler, report)
+    logger.info("One process against %s:\n%s", label, report)
     return rows
 
 

@@ -171,7 +171,7 @@ def test_scale_benchmark_compares_one_process_with_the_cluster(cluster, tmp_path
     assert set(rows) == {"extraction", "matching/NN-mutual"}
     assert all(len(r) == 2 and all(seconds > 0 for seconds, _ in r.values()) for r in rows.values())
     report = (tmp_path / "db6" / "compare-scheduler" / "report.md").read_text()
-    assert report.count("| yes |") == 2 and "2 workers" in report
+    assert "| 8 of 8 |" in report and "| 11 of 11 |" in report and "Dask cluster: 2 workers" in report
     (_, single), (_, spread) = rows["extraction"].values()
-    assert scale.same_contents(single, spread)
-    assert not scale.same_contents(single, rows["matching/NN-mutual"]["one process"][1])
+    assert scale.equal_items(single, spread) == (8, 8)  # 6 database images and 2 queries
+    assert scale.equal_items(single, rows["matching/NN-mutual"]["one process"][1]) == (0, 8 + 11)
