@@ -4,7 +4,7 @@
         [--scene path/to/strecha/fountain-P11]
     python -m mgnet_hloc.benchmark --compare_plain   # the fast beside the plain implementation
     python -m mgnet_hloc.benchmark --training configs/train-cpu-real-ratio.json  # steps per second
-    python -m mgnet_hloc.benchmark --compile   # + torch.compile beside the eager network
+    python -m mgnet_hloc.benchmark --compile   # torch.compile beside the eager network
 
 One run prints: a 10-GFLOP matrix product in fp32 and in the reduced precision (bf16 on the
 CPU and on CUDA cards that have it, else fp16) as yardsticks of the machine; then, for each N,
@@ -21,11 +21,10 @@ their largest output difference; each CPU measurement runs in a fresh process so
 peak resident memory is its own; on CUDA, peak memory is torch.cuda.max_memory_allocated.
 --training CONFIG prints training steps per second (forward, loss, backward, Adam) of the
 config's network, batch size and N in fp32 and under bf16 autocast, on the same batches of
-synthetic pairs, with the loss of each. --compile adds, per N, the network compiled with
-torch.compile (the matcher's "compile" option) beside the eager one, both in reduced
-precision: milliseconds per pair, the seconds the first call of each N took (compilation),
-and the share of keep / reject decisions equal to fp32 eager; with --scene, also its
-agreement on fountain-P11 and match_features end to end with "compile".
+synthetic pairs, with the loss of each. --compile prints, per N, the network compiled with
+torch.compile (dynamic shapes) beside the eager one, both in reduced precision: milliseconds
+per pair, the seconds the first call of each N took (compilation), and the share of keep /
+reject decisions equal to fp32 eager.
 """
 
 from __future__ import annotations
@@ -151,7 +150,7 @@ def speed(model, device: torch.device, sizes, repeats: int) -> None:
             print(f"  {n:>5} {name:>9} {b:>3} | {ms:>8.1f} {1000 / ms:>8.1f}")
 
 
-def fountain(device: torch.device, scene: Path, outputs: Path, compile: bool = False) -> None:
+def fountain(device: torch.device, scene: Path, outputs: Path) -> None:
     """Agreement of reduced precision and batches with fp32 alone, and match_features end
     to end against NN-mutual, on the 27 fountain-P11 pairs i-(i+1..i+3)."""
     from . import extract_features, logger, match_features
@@ -171,44 +170,37 @@ def fountain(device: torch.device, scene: Path, outputs: Path, compile: bool = F
     )
     pairs = parse_pairs(pairs_path)
     dataset = match_features.FeaturePairsDataset(pairs, features, features)
-    matcher = MGNetMatcher({"device": str(device), "compile": compile})
+    matcher = MGNetMatcher({"device": str(device)})
     prepared = [matcher.correspondences(dataset[i]) for i in range(len(pairs))]
     corrs = [c for _, _, c in prepared]
     reference = [o["scores"] > 0.5 for c in corrs for o in mgnet_outputs(matcher.model, [c])]
     total = sum(len(c) for c in corrs)
-    cases = [
-        ("reduced precision", matcher.model, reduced_dtype(device), 1),
-        ("fp32, B = 8", matcher.model, None, 8),
-        ("reduced precision, B = 8", matcher.model, reduced_dtype(device), 8),
-    ]
-    if compile:
-        cases.append(("compiled, reduced precision", matcher.network, reduced_dtype(device), 1))
-    for what, network, dtype, b in cases:
+    for what, dtype, b in (
+        ("reduced precision", reduced_dtype(device), 1),
+        ("fp32, B = 8", None, 8),
+        ("reduced precision, B = 8", reduced_dtype(device), 8),
+    ):
         order = sorted(range(len(corrs)), key=lambda i: len(corrs[i]))
         same = 0
         for start in range(0, len(order), b):
             group = order[start : start + b]
-            for i, o in zip(group, mgnet_outputs(network, [corrs[i] for i in group], dtype)):
+            for i, o in zip(group, mgnet_outputs(matcher.model, [corrs[i] for i in group], dtype)):
                 same += int(((o["scores"] > 0.5) == reference[i]).sum())
-        print(f"  kept / rejected as fp32 alone, {what:>27}: {same / total:.4%} of {total} matches")
+        print(f"  kept / rejected as fp32 alone, {what:>24}: {same / total:.4%} of {total} matches")
     level = logger.level
     logger.setLevel("WARNING")
     rates = {}
-    mgnet = match_features.confs["mgnet"]
-    confs = {"NN-mutual": match_features.confs["NN-mutual"], "mgnet": mgnet}
-    if compile:
-        confs["mgnet compiled"] = {**mgnet, "model": {**mgnet["model"], "compile": True}}
     with tempfile.TemporaryDirectory() as tmp:
-        for name in [*confs, *confs]:  # the second run counts (warm caches; compiled)
+        for name in ("NN-mutual", "mgnet", "NN-mutual", "mgnet"):  # the second run counts (warm caches)
             start = time.perf_counter()
-            match_features.main(confs[name], pairs_path, features, matches=Path(tmp, f"{name}.h5"), overwrite=True)
+            match_features.main(
+                match_features.confs[name], pairs_path, features, matches=Path(tmp, f"{name}.h5"), overwrite=True
+            )
             rates[name] = 1000 * (time.perf_counter() - start) / len(pairs)
     logger.setLevel(level)
     for name, ms in rates.items():
-        print(f"  match_features {name:>14} end to end: {ms:7.1f} ms/pair = {1000 / ms:6.1f} pairs/s")
-    for name in rates:
-        if name != "NN-mutual":
-            print(f"  {name} / NN-mutual: {rates[name] / rates['NN-mutual']:.2f}x")
+        print(f"  match_features {name:>9} end to end: {ms:7.1f} ms/pair = {1000 / ms:6.1f} pairs/s")
+    print(f"  mgnet / NN-mutual: {rates['mgnet'] / rates['NN-mutual']:.2f}x")
 
 
 def main(
@@ -217,7 +209,6 @@ def main(
     repeats: int = 5,
     outputs: Path = Path("outputs/benchmark"),
     scene: Path | None = None,
-    compile: bool = False,
 ):
     from .checkpoint import load_model
 
@@ -231,11 +222,9 @@ def main(
     print("MGNet, default weights, random correspondences:")
     model = load_model("default", device)
     speed(model, dev, sizes, repeats)
-    if compile:
-        compiled_speed(model, dev, sizes, repeats)
     if scene is not None:
         print(f"{Path(scene).name}, pairs i-(i+1..i+3), SIFT 4096:")
-        fountain(dev, Path(scene), Path(outputs), compile)
+        fountain(dev, Path(scene), Path(outputs))
 
 
 def training_speed(config: Path, device: str = "cpu", steps: int = 10) -> dict:
@@ -281,14 +270,18 @@ def training_speed(config: Path, device: str = "cpu", steps: int = 10) -> dict:
     return results
 
 
-def compiled_speed(model, device: torch.device, sizes, repeats: int, backend: str = "inductor") -> list[dict]:
-    """The network through matcher.CompiledNetwork (torch.compile, dynamic shapes) beside
-    the eager one, both in reduced precision, on random inputs."""
-    from .matcher import CompiledNetwork, mgnet_outputs
+def compiled_speed(
+    device: str = "cpu", sizes=(1000, 2048, 4096), repeats: int = 5, backend: str = "inductor"
+) -> list[dict]:
+    """torch.compile(model, dynamic=True, backend) beside the eager model, both in reduced
+    precision, on random inputs with the default weights."""
+    from .checkpoint import load_model
+    from .matcher import mgnet_outputs
 
     dev = torch.device(device)
     dtype = reduced_dtype(dev)
-    compiled = CompiledNetwork(model, backend)
+    model = load_model("default", device)
+    compiled = torch.compile(model, dynamic=True, backend=backend)
     print(
         f"MGNet {str(dtype)[6:]}, B = 1, torch.compile backend {backend}, {torch.get_num_threads()} threads, {device}"
     )
@@ -382,11 +375,13 @@ if __name__ == "__main__":
     )
     parser.add_argument("--compare_plain", action="store_true")
     parser.add_argument("--training", type=Path, metavar="CONFIG", help="training steps per second, fp32 and bf16")
-    parser.add_argument("--compile", action="store_true", help="also torch.compile beside the eager network")
+    parser.add_argument("--compile", action="store_true", help="torch.compile beside the eager network")
     args = parser.parse_args()
     if args.training:
         training_speed(args.training, args.device, args.repeats)
+    elif args.compile:
+        compiled_speed(args.device, args.sizes, args.repeats)
     elif args.compare_plain:
         compare_plain(args.sizes, args.repeats, [args.device])
     else:
-        main(args.device, args.sizes, args.repeats, args.outputs, args.scene, args.compile)
+        main(args.device, args.sizes, args.repeats, args.outputs, args.scene)

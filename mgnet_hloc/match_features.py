@@ -319,7 +319,7 @@ def _score_window(model: MGNetMatcher, prepared: list, batch_size: int):
     for start in range(0, len(prepared), batch_size):
         batch = prepared[start : start + batch_size]
         try:
-            outputs = mgnet_outputs(model.network, [corr for _, (_, _, corr) in batch], model.autocast_dtype)
+            outputs = mgnet_outputs(model.model, [corr for _, (_, _, corr) in batch], model.autocast_dtype)
         except Exception as error:
             names = ", ".join(f"({a}, {b})" for (a, b), _ in batch)
             raise RuntimeError(f"Matching the batch of pairs {names} failed: {error}") from error

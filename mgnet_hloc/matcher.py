@@ -19,11 +19,6 @@ Precision ("precision" option): "auto" runs MGNet's matrix products in bf16 on C
 AVX-512 BF16 or AMX and in fp32 elsewhere (on CUDA until the agreement with fp32 is
 measured there; `python -m mgnet_hloc.benchmark` measures it); "fp32", "bf16", "fp16" force
 one. The kNN similarities, the eight-point solve and the verification are always fp32.
-
-Compilation ("compile" option, off by default): the network through torch.compile with
-dynamic shapes (CompiledNetwork). Its first pairs take a minute or more to compile, so it
-pays off on long runs only; where compilation fails (no C++ compiler, say) the network runs
-uncompiled, with a warning.
 """
 
 from __future__ import annotations
@@ -33,34 +28,13 @@ import math
 import torch
 from torch import nn
 
-from . import logger, validation
+from . import validation
 from .checkpoint import load_model
 from .geometry import guess_intrinsics
 from .model import model_input
 from .nearest_neighbor import nearest_neighbor_matches0, nearest_neighbors_with_side_information
 
 PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
-COMPILE_BACKEND = "inductor"  # torch.compile's backend for the "compile" option
-
-
-class CompiledNetwork(nn.Module):
-    """torch.compile(network, dynamic=True) with the network's call signature; falls back
-    to the uncompiled network, with a warning, when compilation fails."""
-
-    def __init__(self, network: nn.Module, backend: str | None = None):
-        super().__init__()
-        self.network = network
-        self.compiled = torch.compile(network, dynamic=True, backend=backend or COMPILE_BACKEND)
-        self.failed = False
-
-    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> dict:
-        if not self.failed:
-            try:
-                return self.compiled(x, mask)
-            except Exception as error:  # the uncompiled call below re-raises errors of the input
-                self.failed = True
-                logger.warning(f"torch.compile of MGNet failed, running it uncompiled: {type(error).__name__}: {error}")
-        return self.network(x, mask)
 
 
 def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
@@ -175,7 +149,6 @@ class MGNetMatcher(nn.Module):
         "distance_threshold": None,
         "device": None,  # None: CUDA when available, else CPU
         "precision": "auto",  # auto | fp32 | bf16 | fp16 (module docstring)
-        "compile": False,  # torch.compile the network (module docstring)
     }
 
     def __init__(self, conf: dict | None = None):
@@ -197,7 +170,6 @@ class MGNetMatcher(nn.Module):
                 "another kind. Leave do_mutual_check unset (None)."
             )
         self.autocast_dtype = autocast_dtype(self.conf["precision"], next(self.model.parameters()).device)
-        self.network = CompiledNetwork(self.model) if self.conf["compile"] else self.model  # what scores
 
     def putative_matches(self, desc0: torch.Tensor, desc1: torch.Tensor) -> tuple[torch.Tensor, dict]:
         """(N0,) NN matches0 of (D, N0) and (D, N1) descriptors as the weights expect them,
@@ -240,5 +212,5 @@ class MGNetMatcher(nn.Module):
             raise ValueError("MGNetMatcher matches one pair at a time (batch size 1).")
         validation.pair_features(data)
         matches0, idx0, corr = self.correspondences({k: v[0] for k, v in data.items()})
-        scores = mgnet_outputs(self.network, [corr], self.autocast_dtype)[0]["scores"]
+        scores = mgnet_outputs(self.model, [corr], self.autocast_dtype)[0]["scores"]
         return {k: v[None] for k, v in self.select(matches0, idx0, scores).items()}

@@ -372,38 +372,3 @@ def test_results_before_a_slow_pair_are_on_disk_in_time(tmp_path, monkeypatch):
     mf.main(mf.confs["NN-mutual"], pairs, feats, matches=tmp_path / "m.h5")
     assert seen[2] == {"db-a.jpg/db-b.jpg", "db-a.jpg/db-c.jpg"}
     assert len(_keys(tmp_path / "m.h5")) == 3
-
-
-@pytest.mark.slow
-def test_compiled_mgnet_matches_as_uncompiled_and_falls_back(tmp_path, monkeypatch, caplog):
-    """ "compile": the network through torch.compile (its "eager" backend here: tracing
-    without code generation, so the same arithmetic); a compiler that fails leaves the
-    network uncompiled, with a warning, and the same matches."""
-    from mgnet_hloc import matcher
-
-    feats = _write_scene(tmp_path / "f.h5", dict(zip(NAMES, [150, 5, 200, 300, 0])))
-    pairs = _pairs(tmp_path / "p.txt", [(a, b) for i, a in enumerate(NAMES) for b in NAMES[i + 1 :]])
-    model = {**mf.confs["mgnet"]["model"], "device": "cpu", "precision": "fp32"}
-    plain = mf.main({**mf.confs["mgnet"], "model": model}, pairs, feats, matches=tmp_path / "plain.h5")
-    monkeypatch.setattr(matcher, "COMPILE_BACKEND", "eager")
-    compiled_conf = {**mf.confs["mgnet"], "model": {**model, "compile": True}}
-    compiled = mf.main(compiled_conf, pairs, feats, matches=tmp_path / "compiled.h5")
-
-    def failing_compile(network, **kwargs):
-        def fail(*args):
-            raise RuntimeError("no C++ compiler")
-
-        return fail
-
-    monkeypatch.setattr(torch, "compile", failing_compile)
-    with caplog.at_level(logging.WARNING, logger="mgnet_hloc"):
-        fallback = mf.main(compiled_conf, pairs, feats, matches=tmp_path / "fallback.h5")
-    assert caplog.text.count("torch.compile of MGNet failed") == 1 and "no C++ compiler" in caplog.text
-    kept = 0
-    for i, a in enumerate(NAMES):
-        for b in NAMES[i + 1 :]:
-            reference, _ = io.read_matches(plain, a, b)
-            kept += len(reference)
-            for other in (compiled, fallback):
-                np.testing.assert_array_equal(io.read_matches(other, a, b)[0], reference)
-    assert kept > 50

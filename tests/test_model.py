@@ -412,7 +412,7 @@ def test_compiled_benchmark_compares_with_fp32(capsys):
     the eager one: the same decisions."""
     from mgnet_hloc.benchmark import compiled_speed
 
-    rows = compiled_speed(load_model("default", device="cpu"), torch.device("cpu"), [64, 100], 1, backend="eager")
+    rows = compiled_speed("cpu", [64, 100], 1, backend="eager")
     assert [r["N"] for r in rows] == [64, 100]
     assert all(r["same_compiled"] == r["same_eager"] and 0.9 <= r["same_eager"] <= 1 for r in rows)
     assert all(r["compiled_ms"] > 0 and r["first_call_s"] > 0 for r in rows)
