@@ -447,14 +447,17 @@ def format_report(measured: list[dict], extrapolated: dict, calibration: dict | 
         )
         cells += [hours(extrapolated[stage][v].get(k)) for v in versions for k in kinds]
         rows.append("| " + " | ".join(cells) + " |")
-    total = {(v, k): sum(e[v].get(k) or 0.0 for e in extrapolated.values()) for v in versions for k in kinds}
-    rows.append(
-        "| total | | "
-        + " | ".join("" for _ in sizes)
-        + " | | "
-        + " | ".join(hours(total[(v, k)]) for v in versions for k in kinds)
-        + " |"
-    )
+    matchers = list(dict.fromkeys(stage.split("/")[1] for stage in stages if "/" in stage))
+    for matcher in matchers:  # the shared stages and this matcher's
+        chain = [e for stage, e in extrapolated.items() if "/" not in stage or stage.endswith(f"/{matcher}")]
+        total = {(v, k): sum(e[v].get(k) or 0.0 for e in chain) for v in versions for k in kinds}
+        rows.append(
+            f"| total with {matcher} | | "
+            + " | ".join("" for _ in sizes)
+            + " | | "
+            + " | ".join(hours(total[(v, k)]) for v in versions for k in kinds)
+            + " |"
+        )
     return "\n".join(rows) + "\n"
 
 

@@ -91,3 +91,29 @@ def test_benchmark_end_to_end_on_two_tiny_sizes(tmp_path, capsys):
     assert all(s["seconds"] > 0 and s["peak_mib"] > 0 for s in stages.values())
     assert (tmp_path / "scale.png").stat().st_size > 0 and (tmp_path / "scale.md").exists()
     assert summary["extrapolated"]["matching-db/NN-mutual"]["unit"] == "pairs"
+
+
+def test_report_totals_each_matcher_with_the_shared_stages():
+    def stage(seconds, unit):
+        return {
+            "seconds": seconds,
+            "cpu_seconds": seconds,
+            "peak_mib": 1.0,
+            "unit": unit,
+            "items": 100,
+            "output_bytes": 0,
+        }
+
+    stages = {
+        "extraction": stage(60.0, "images"),
+        "matching-db/a": stage(120.0, "pairs"),
+        "matching-db/b": stage(600.0, "pairs"),
+    }
+    measured = [{"num_db": 100, "keypoints_per_image": 500.0, "stages": stages}]
+    extrapolated = scale.extrapolate(measured, None, None)
+    report = scale.format_report(measured, extrapolated, None)
+    totals = {
+        line.split("|")[1].strip(): line.split("|")[-3].strip() for line in report.splitlines() if "total" in line
+    }
+    ext, a, b = (extrapolated[k]["v1.0"]["bench"] for k in ("extraction", "matching-db/a", "matching-db/b"))
+    assert totals == {"total with a": scale.hours(ext + a), "total with b": scale.hours(ext + b)}
