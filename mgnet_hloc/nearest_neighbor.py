@@ -17,35 +17,39 @@ BLOCK_BYTES = 2**21  # similarity rows computed at once on the CPU: they stay in
 
 
 def _best_similarities(desc0: torch.Tensor, desc1: torch.Tensor, k0: int, k1: int):
-    """The k0 largest similarities desc0[:, i] . desc1[:, j] of each row i and the k1
-    largest of each column j, with their indices, from (D, N0) and (D, N1) descriptors:
-    (N0, k0) values and indices into image 1, (N1, k1) values and indices into image 0
-    (k1 = 0: no columns). On the CPU the (N0, N1) similarity matrix is computed in blocks of
-    rows that fit the cache: a reduction over the rows of the whole matrix is several times
-    slower than the matrix product. A single best (k = 1) is the first of equal maxima."""
+    """The k0 (1 or 2) largest similarities desc0[:, i] . desc1[:, j] of each row i, with the
+    index of the largest, and the k1 (0, 1 or 2) largest of each column j, with the index of
+    the largest, from (D, N0) and (D, N1) descriptors: (N0, k0) values and (N0, 1) indices
+    into image 1, (N1, k1) values and (N1, 1) indices into image 0 (None for k1 = 0). The
+    index is that of the first of equal maxima. On the CPU the (N0, N1) similarity matrix is
+    computed in blocks of rows that fit the cache: a reduction over the rows of the whole
+    matrix is several times slower than the matrix product. The second largest is the
+    maximum once the largest is set to -inf (twice faster than topk(2))."""
     n0, n1 = desc0.shape[-1], desc1.shape[-1]
     rows = n0 if desc0.device.type != "cpu" else max(1, BLOCK_BYTES // (4 * n1))
     d0, d1 = desc0.float().T.contiguous(), desc1.float().to(desc0.device)
     row_best, col_best = [], None
     for start in range(0, n0, rows):
         sim = d0[start : start + rows] @ d1  # (b, N1)
-        row_best.append(sim.max(dim=1, keepdim=True) if k0 == 1 else sim.topk(k0, dim=1))
+        values, indices = sim.max(dim=1, keepdim=True)
+        if k0 == 2:
+            second = sim.scatter_(1, indices, float("-inf")).amax(dim=1, keepdim=True)
+            sim.scatter_(1, indices, values)  # the block as it was, for the columns
+            values = torch.cat([values, second], 1)
+        row_best.append((values, indices))
         if k1 == 0:
             continue
-        if k1 == 1:  # strictly larger replaces: the first of equal maxima stays
-            values, indices = sim.max(dim=0, keepdim=True)
-            indices += start
-            if col_best is not None:
-                larger = values > col_best[0]
-                values = torch.where(larger, values, col_best[0])
-                indices = torch.where(larger, indices, col_best[1])
-        else:
-            values, indices = sim.topk(min(k1, sim.shape[0]), dim=0)
-            indices += start
-            if col_best is not None:
-                values, order = torch.cat([col_best[0], values]).topk(k1, dim=0)
-                indices = torch.cat([col_best[1], indices]).gather(0, order)
-        col_best = (values, indices)
+        values, indices = sim.max(dim=0, keepdim=True)  # (1, N1)
+        indices += start
+        if k1 == 2:
+            second = sim.scatter_(0, indices - start, float("-inf")).amax(dim=0, keepdim=True)
+        if col_best is not None:  # merged with the earlier blocks' best
+            larger = values > col_best[0][:1]  # strictly: the first of equal maxima stays
+            if k1 == 2:  # second of two sorted pairs: max(min(a1, b1), max(a2, b2))
+                second = torch.maximum(torch.minimum(values, col_best[0][:1]), torch.maximum(second, col_best[0][1:]))
+            values = torch.where(larger, values, col_best[0][:1])
+            indices = torch.where(larger, indices, col_best[1])
+        col_best = (torch.cat([values, second]) if k1 == 2 else values, indices)
     row_values = torch.cat([v for v, _ in row_best])
     row_indices = torch.cat([i for _, i in row_best])
     if k1 == 0:
