@@ -219,7 +219,7 @@ class ImplicitGraph(nn.Module):
         return x
 
 
-KNN_CHUNK_ENTRIES = 2**24  # similarity entries computed at once (64 MiB in fp32)
+KNN_CHUNK_ENTRIES = 2**20  # similarities computed at once (4 MiB in fp32: they stay in the cache)
 
 
 def knn_indices(x: torch.Tensor, k: int, mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -228,7 +228,7 @@ def knn_indices(x: torch.Tensor, k: int, mask: torch.Tensor | None = None) -> to
     fewer valid nodes than neighbours repeats its nearest one (the max over neighbours is
     unchanged). The (B, N, N) similarities are computed for chunks of rows of at most
     KNN_CHUNK_ENTRIES entries and reduced to their top k at once, so memory is
-    O(B N k) + 64 MiB (N = 50,000: 10 MiB of indices) and the result is the unchunked one."""
+    O(B N k) + 4 MiB (N = 50,000: 10 MiB of indices) and the result is the unchunked one."""
     with torch.autocast(x.device.type, enabled=False):
         x = x.float()
         # -|f_i - f_j|^2 / 2 = f_i . f_j - |f_j|^2 / 2 - |f_i|^2 / 2; the last term is constant
