@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from . import logger
 from .checkpoint import default_device, read_checkpoint, save_checkpoint
-from .data import INLIER_THRESHOLD, PADDINGS, PairCollator, with_guessed_intrinsics
+from .data import INLIER_THRESHOLD, PairCollator, check_padding, with_guessed_intrinsics
 from .data.oanet import OANetDataset, confs as oanet_confs
 from .data.synthetic import SyntheticValidationSet, sample_pair, pair_rng
 from .geometry import mean_focal, pose_auc, pose_map, ransac_pose_errors, recover_pose, relative_pose_error
@@ -296,8 +296,7 @@ def main(
     output.mkdir(parents=True, exist_ok=True)
     device = torch.device(device) if device else default_device()
     torch.manual_seed(conf["seed"])
-    if conf["padding"] not in PADDINGS:
-        raise ValueError(f"padding must be one of {PADDINGS}, got {conf['padding']!r}")
+    check_padding(conf["padding"])  # before any work, not in the first batch
     model = MGNet({**conf["model"], "input_matches": conf["file_input"]}).to(device)
     set_training_mode(model, conf)
     optimizer = torch.optim.Adam(model.parameters(), lr=conf["lr"])

@@ -314,6 +314,16 @@ def calibrate(outputs: Path, matchers: list[str], conf: dict, weights, device, n
     return result
 
 
+def street_feature_conf(conf: dict) -> dict:
+    """The extraction conf of the street scenes: SIFT with up to conf's max_keypoints."""
+    sift = extract_features.confs["sift-4096"]
+    return {
+        **sift,
+        "output": f"feats-sift-n{conf['max_keypoints']}",
+        "model": {**sift["model"], "max_keypoints": conf["max_keypoints"]},
+    }
+
+
 def measure_size(root: Path, num_db: int, matchers: list[str], conf: dict, weights, device, scheduler) -> dict:
     """Make the scene of `num_db` database images, run the pipeline on it, and return per
     stage seconds, peak MiB, output bytes, unit and items (a finished run is not re-run:
@@ -327,12 +337,7 @@ def measure_size(root: Path, num_db: int, matchers: list[str], conf: dict, weigh
     outputs = root / f"db{num_db}" / "outputs"
     if outputs.exists():  # an interrupted run: measure from scratch
         shutil.rmtree(outputs)
-    feature_conf = extract_features.confs["sift-4096"]
-    feature_conf = {
-        **feature_conf,
-        "output": f"feats-sift-n{conf['max_keypoints']}",
-        "model": {**feature_conf["model"], "max_keypoints": conf["max_keypoints"]},
-    }
+    feature_conf = street_feature_conf(conf)
     meter = StageMeter(record.with_name("stages.partial.json"))  # kept if the run is stopped
     aachen.run(
         dataset,
@@ -524,8 +529,7 @@ def compare_scheduler(root: Path, num_db: int, scheduler: str, matchers: list[st
     measure_size(root, num_db, matchers, conf, weights, device, None)
     images = root / f"db{num_db}" / "dataset" / "images_upright"
     pairs = root / f"db{num_db}" / "outputs" / f"pairs-db-covis{conf['num_covis']}.txt"
-    feature_conf = extract_features.confs["sift-4096"]
-    feature_conf = {**feature_conf, "model": {**feature_conf["model"], "max_keypoints": conf["max_keypoints"]}}
+    feature_conf = street_feature_conf(conf)
     work = root / f"db{num_db}" / "compare-scheduler"
     shutil.rmtree(work, ignore_errors=True)
     rows = {}
@@ -606,6 +610,10 @@ def main(argv=None):
     args.outputs.mkdir(parents=True, exist_ok=True)
     tag = f"w{conf['width']}-k{conf['max_keypoints']}-c{conf['num_covis']}-l{conf['num_loc']}"
     root = args.outputs / tag
+    if args.compare_scheduler:  # only that: no calibration, no other size
+        return compare_scheduler(
+            root, args.sizes[0], args.compare_scheduler, args.matcher, conf, args.weights, args.device
+        )
     calibration = None
     if not args.no_calibration:
         record = root / "calibration.json"
@@ -614,10 +622,6 @@ def main(argv=None):
                 record, json.dumps(calibrate(root, args.matcher, conf, args.weights, args.device), indent=1)
             )
         calibration = json.loads(record.read_text())
-    if args.compare_scheduler:
-        return compare_scheduler(
-            root, args.sizes[0], args.compare_scheduler, args.matcher, conf, args.weights, args.device
-        )
     measured = []
     for num_db in sorted(set(args.sizes)):
         logger.info("Scale benchmark: %d database images (%s).", num_db, root)

@@ -65,6 +65,13 @@ def with_guessed_intrinsics(item: dict, size0, size1) -> dict:
 PADDINGS = ("repeat", "zeros")  # how collate_pairs fills pairs with fewer correspondences
 
 
+def check_padding(padding: str) -> str:
+    """padding, or ValueError when it is not one of PADDINGS."""
+    if padding not in PADDINGS:
+        raise ValueError(f"padding must be one of {PADDINGS}, got {padding!r}")
+    return padding
+
+
 def subsample_indices(
     num_available: int, num_wanted: int, generator: Optional[torch.Generator] = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -102,8 +109,7 @@ def collate_pairs(
     """
     if not items:
         raise ValueError("collate_pairs got an empty list of items")
-    if padding not in PADDINGS:
-        raise ValueError(f"padding must be one of {PADDINGS}, got {padding!r}")
+    check_padding(padding)
     largest = max(len(item["correspondences"]) for item in items)
     n = largest if num_correspondences is None else num_correspondences
     if padding == "zeros":
