@@ -129,6 +129,17 @@ def context_norm(x: torch.Tensor, eps: float, mask: torch.Tensor | None = None) 
     return centered * torch.rsqrt(centered.square().sum(-1, keepdim=True) / count + eps)
 
 
+def context_norm_bn_relu(x: torch.Tensor, bn: nn.BatchNorm1d, eps: float, mask: torch.Tensor | None = None):
+    """relu(bn(context_norm(x))) on (B, C, N). With the batch norm in eval mode and no mask it
+    is one group norm (a group per channel: the context norm's statistics) whose affine is the
+    batch norm's, running statistics folded in: the same algebra in one pass instead of three
+    (group norm refuses N = 1, where the context norm is 0)."""
+    if bn.training or mask is not None or x.shape[-1] == 1:
+        return torch.relu(bn(context_norm(x, eps, mask)))
+    scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
+    return F.group_norm(x, x.shape[1], scale, bn.bias - bn.running_mean * scale, eps).relu_()
+
+
 class Conv1x1(nn.Conv1d):
     """1x1 Conv1d computed as one matrix product: the same parameters and result, several
     times faster on the CPU than the convolution kernel for (B, C, N) inputs."""
@@ -157,8 +168,8 @@ class PointCN(nn.Module):
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         # (B, C, N), mask (B, N) or None -> (B, C', N)
-        y = self.conv1(torch.relu(self.bn1(context_norm(x, self.eps, mask))))
-        y = self.conv2(torch.relu(self.bn2(context_norm(y, self.eps, mask))))
+        y = self.conv1(context_norm_bn_relu(x, self.bn1, self.eps, mask))
+        y = self.conv2(context_norm_bn_relu(y, self.bn2, self.eps, mask))
         return y + self.shortcut(x)
 
 
@@ -176,9 +187,9 @@ class OAFilter(nn.Module):
         self.conv3 = Conv1x1(channels, channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, C, M)
-        y = self.conv1(torch.relu(self.bn1(context_norm(x, self.eps))))
+        y = self.conv1(context_norm_bn_relu(x, self.bn1, self.eps))
         y = y + self.conv2(torch.relu(self.bn2(y.transpose(1, 2)))).transpose(1, 2)
-        y = self.conv3(torch.relu(self.bn3(context_norm(y, self.eps))))
+        y = self.conv3(context_norm_bn_relu(y, self.bn3, self.eps))
         return y + x
 
 
@@ -199,7 +210,7 @@ class ImplicitGraph(nn.Module):
         self.post = nn.ModuleList(PointCN(c, eps=eps) for _ in range(conf["blocks_implicit"] - 1))
 
     def assignment(self, x: torch.Tensor, bn: nn.Module, conv: nn.Module, mask) -> torch.Tensor:
-        return conv(torch.relu(bn(context_norm(x, self.eps, mask))))  # (B, M, N)
+        return conv(context_norm_bn_relu(x, bn, self.eps, mask))  # (B, M, N)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         # (B, C, N), mask (B, N) or None -> (B, C, N)
@@ -220,6 +231,7 @@ class ImplicitGraph(nn.Module):
 
 
 KNN_CHUNK_ENTRIES = 2**20  # similarities computed at once (4 MiB in fp32: they stay in the cache)
+EDGE_CHUNK_ENTRIES = 2**20  # edge entries (nodes x k x C) made and reduced at once at inference
 
 
 def knn_indices(x: torch.Tensor, k: int, mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -263,27 +275,28 @@ class ExplicitGraph(nn.Module):
         self.bn2 = nn.BatchNorm1d(c)
         self.post = nn.ModuleList(PointCN(c, eps=conf["norm_eps"]) for _ in range(conf["blocks_explicit"]))
 
+    def node_terms(self, xt: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor):
+        """W [f_i; f_i - f_j] + b = (W_a + W_b) f_i + b - W_b f_j: (B, N, C) -> the two per-node
+        terms (W_a + W_b) f_i + b and W_b f_j, each (B, N, C), one product per node."""
+        c = xt.shape[-1]
+        return F.linear(xt, weight[:, :c] + weight[:, c:], bias), F.linear(xt, weight[:, c:])
+
     def first_edge_layer(
         self, x: torch.Tensor, idx: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor
     ) -> torch.Tensor:
         """(B, C, N), (B, N, k) -> pre-activations (B, N, k, C) of W [f_i || f_i - f_j] + b."""
         xt = x.transpose(1, 2)  # (B, N, C)
-        b, n, c = xt.shape
-        flat_idx = (idx + n * torch.arange(b, device=x.device)[:, None, None]).reshape(-1)
+        b, n, k = idx.shape
+        flat_idx = flat_neighbours(idx).reshape(-1)
 
         def gather(f: torch.Tensor) -> torch.Tensor:  # (B, N, C') -> (B, N, k, C') of neighbours
-            return f.reshape(b * n, -1).index_select(0, flat_idx).reshape(b, n, idx.shape[-1], -1)
+            return f.reshape(b * n, -1).index_select(0, flat_idx).reshape(b, n, k, -1)
 
         if self.plain:
-            fi = xt[:, :, None, :].expand(-1, -1, idx.shape[-1], -1)
+            fi = xt[:, :, None, :].expand(-1, -1, k, -1)
             return F.linear(torch.cat([fi, fi - gather(xt)], -1), weight, bias)
-        # W [f_i; f_i - f_j] + b = (W_a + W_b) f_i + b - W_b f_j: one product per node.
-        w_a, w_b = weight[:, :c], weight[:, c:]
-        own = F.linear(xt, w_a + w_b, bias)  # (B, N, C)
-        neighbour = gather(F.linear(xt, w_b))  # (B, N, k, C)
-        if torch.is_grad_enabled():
-            return own[:, :, None, :] - neighbour
-        return torch.sub(own[:, :, None, :], neighbour, out=neighbour)  # in place: no copy
+        own, neighbour = self.node_terms(xt, weight, bias)
+        return own[:, :, None, :] - gather(neighbour)
 
     def edges_with_batch_norms(self, x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
         """Training (and the plain implementation): batch norms as modules on the (B N k, C)
@@ -294,13 +307,24 @@ class ExplicitGraph(nn.Module):
         return self.bn2(self.edge2(h)).reshape(b, n, idx.shape[-1], c).amax(2)
 
     def edges_folded(self, x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-        """Inference: both batch norms folded into the linear layers (running statistics).
-        (B, C, N), (B, N, k) -> max over neighbours (B, N, C), before the last ReLU."""
+        """Inference: both batch norms folded into the linear layers (running statistics), the
+        edges made and reduced for chunks of nodes of at most EDGE_CHUNK_ENTRIES edge entries,
+        which stay in the cache. (B, C, N), (B, N, k) -> max over neighbours (B, N, C), before
+        the last ReLU."""
         w1, b1 = fold_batch_norm(self.edge1, self.bn1)
         w2, b2 = fold_batch_norm(self.edge2, self.bn2)
-        h = self.first_edge_layer(x, idx, w1, b1).relu_()  # (B, N, k, C)
-        # max_j (W h_ij + b) = max_j (W h_ij) + b: the bias is added after the max.
-        return (h @ w2.T).amax(2) + b2
+        b, c, n = x.shape
+        k = idx.shape[-1]
+        own, neighbour = (t.reshape(b * n, c) for t in self.node_terms(x.transpose(1, 2), w1, b1))
+        flat_idx = flat_neighbours(idx).reshape(b * n, k)
+        step = max(1, EDGE_CHUNK_ENTRIES // (k * c))
+        maxima = []
+        for i in range(0, b * n, step):
+            h = neighbour.index_select(0, flat_idx[i : i + step].reshape(-1)).reshape(-1, k, c)
+            h = torch.sub(own[i : i + step, None], h, out=h).relu_()  # (step, k, C), in place
+            # max_j (W h_ij + b) = max_j (W h_ij) + b: the bias is added after the max.
+            maxima.append((h @ w2.T).amax(1))
+        return (torch.cat(maxima) + b2).reshape(b, n, c)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         # (B, C, N), mask (B, N) or None -> (B, C, N)
@@ -311,6 +335,12 @@ class ExplicitGraph(nn.Module):
         for block in self.post:
             x = block(x, mask)
         return x
+
+
+def flat_neighbours(idx: torch.Tensor) -> torch.Tensor:
+    """Neighbour indices (B, N, k) within each pair -> indices (B, N, k) into the B N nodes."""
+    b, n = idx.shape[:2]
+    return idx + n * torch.arange(b, device=idx.device)[:, None, None]
 
 
 def fold_batch_norm(linear: nn.Linear, bn: nn.BatchNorm1d) -> tuple[torch.Tensor, torch.Tensor]:

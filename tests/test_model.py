@@ -378,6 +378,44 @@ def test_knn_chunks_equal_one_product(monkeypatch):
     assert (whole[1, :10, 0] == torch.arange(10)).all()  # self is the nearest
 
 
+def test_folded_context_norm_is_the_three_steps():
+    from mgnet_hloc.model import context_norm, context_norm_bn_relu
+
+    g = torch.Generator().manual_seed(0)
+    bn = torch.nn.BatchNorm1d(5).eval()
+    bn.running_mean.copy_(torch.tensor([0.5, -1.0, 0.0, 2.0, 0.25]))
+    bn.running_var.copy_(torch.tensor([1.0, 4.0, 0.25, 2.0, 1.0]))
+    bn.weight.data.copy_(torch.tensor([1.0, 0.5, 2.0, -1.0, 1.5]))
+    bn.bias.data.copy_(torch.tensor([0.0, 0.1, -0.2, 0.3, 1.0]))
+    with torch.no_grad():
+        for n in (1, 2, 7):
+            x = torch.randn(2, 5, n, generator=g) * 3 + 1
+            literal = torch.relu(bn(context_norm(x, 1e-3)))
+            torch.testing.assert_close(context_norm_bn_relu(x, bn, 1e-3), literal, atol=1e-6, rtol=1e-6)
+        # N = 1: the context norm is 0, so the result is relu(bn(0)) for every channel
+        x = torch.randn(1, 5, 1, generator=g)
+        expected = torch.relu(bn.bias - bn.weight * bn.running_mean / torch.sqrt(bn.running_var + bn.eps))
+        torch.testing.assert_close(context_norm_bn_relu(x, bn, 1e-3)[0, :, 0], expected)
+        mask = torch.tensor([[True] * 4 + [False] * 3])
+        x = torch.randn(1, 5, 7, generator=g)
+        torch.testing.assert_close(context_norm_bn_relu(x, bn, 1e-3, mask), torch.relu(bn(context_norm(x, 1e-3, mask))))
+
+
+def test_edge_chunks_equal_the_edges_with_batch_norms(monkeypatch, model):
+    from mgnet_hloc import model as model_module
+
+    graph = model.iterations[0].local_graphs[1]  # explicit graph, eval mode, non-trivial batch norms
+    x = torch.randn(2, 128, 60, generator=torch.Generator().manual_seed(0))
+    idx = model_module.knn_indices(x, 24)
+    with torch.no_grad():
+        literal = graph.edges_with_batch_norms(x, idx)
+        whole = graph.edges_folded(x, idx)
+        monkeypatch.setattr(model_module, "EDGE_CHUNK_ENTRIES", 7 * 24 * 128)  # 7 nodes: chunks span both pairs
+        chunked = graph.edges_folded(x, idx)
+    torch.testing.assert_close(whole, literal, atol=1e-5, rtol=1e-5)
+    assert torch.equal(chunked, whole)
+
+
 @pytest.mark.slow
 def test_fifty_thousand_correspondences_within_two_gib():
     # memory linear in N: the kNN never holds the (N, N) similarities (40 GB at N = 100k)
