@@ -284,6 +284,9 @@ def main(
     max_steps: int | None = None,
 ) -> Path:
     """Train until conf["max_steps"] (or max_steps); returns the path of best.pt."""
+    unknown = sorted(k for k in conf if k not in default_conf and not k.startswith("_"))
+    if unknown:  # a misspelt option would silently train with the default
+        raise ValueError(f"Unknown training options {unknown}; known: {sorted(default_conf)}.")
     conf = {**default_conf, **conf}
     if max_steps is not None:
         conf["max_steps"] = max_steps

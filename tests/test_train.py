@@ -2,6 +2,7 @@
 
 import json
 import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -9,7 +10,7 @@ import torch
 from mgnet_hloc import load_model
 from mgnet_hloc.checkpoint import read_checkpoint
 from mgnet_hloc.losses import classification_loss, default_conf as loss_conf, geometric_loss, mgnet_loss
-from mgnet_hloc.train import lr_factor, main as train
+from mgnet_hloc.train import default_conf as train_default_conf, lr_factor, main as train
 
 TINY = {
     "batch_size": 2,
@@ -246,3 +247,13 @@ def test_real_validation_pairs_keep_the_true_cameras(tmp_path):
     assert not np.allclose(guessed["correspondences"], true["correspondences"])
     np.testing.assert_array_equal(guessed["true_correspondences"], true["correspondences"])
     np.testing.assert_array_equal(guessed["K0"], true["K0"])
+
+
+def test_misspelt_options_are_refused_and_committed_configs_are_known(tmp_path):
+    with pytest.raises(ValueError, match=r"Unknown training options \['patiense'\]"):
+        train({"patiense": 3}, ["synthetic"], tmp_path, max_steps=1)
+    assert not (tmp_path / "last.pt").exists()
+    for path in sorted(Path(__file__).parents[1].glob("configs/train-*.json")):
+        conf = json.loads(path.read_text())
+        unknown = set(conf) - set(train_default_conf) - {"_comment"}
+        assert not unknown, f"{path.name}: {unknown}"
