@@ -230,8 +230,18 @@ class ImplicitGraph(nn.Module):
         return x
 
 
-KNN_CHUNK_ENTRIES = 2**20  # similarities computed at once (4 MiB in fp32: they stay in the cache)
-EDGE_CHUNK_ENTRIES = 2**20  # edge entries (nodes x k x C) made and reduced at once at inference
+# Entries made and reduced at once. On the CPU, sized to stay in the cache: kNN similarities
+# (4 MiB in fp32) and edge entries (nodes x k x C, at inference). Elsewhere (CUDA) one size
+# for both that bounds memory (256 MiB of fp32) with few kernel launches: a batch of 32 pairs
+# at N = 2048 takes 2 kNN and 3 edge chunks instead of 128 and 192.
+KNN_CHUNK_ENTRIES = 2**20
+EDGE_CHUNK_ENTRIES = 2**20
+ACCELERATOR_CHUNK_ENTRIES = 2**26
+
+
+def chunk_entries(device: torch.device, cpu_entries: int) -> int:
+    """How many entries to make at once on `device` (cpu_entries on the CPU)."""
+    return cpu_entries if device.type == "cpu" else ACCELERATOR_CHUNK_ENTRIES
 
 
 def knn_indices(x: torch.Tensor, k: int, mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -239,8 +249,9 @@ def knn_indices(x: torch.Tensor, k: int, mask: torch.Tensor | None = None) -> to
     included, in fp32. mask (B, N): padded nodes are nobody's neighbour; a node of a pair with
     fewer valid nodes than neighbours repeats its nearest one (the max over neighbours is
     unchanged). The (B, N, N) similarities are computed for chunks of rows of at most
-    KNN_CHUNK_ENTRIES entries and reduced to their top k at once, so memory is
-    O(B N k) + 4 MiB (N = 50,000: 10 MiB of indices) and the result is the unchunked one."""
+    chunk_entries(KNN_CHUNK_ENTRIES) entries and reduced to their top k at once, so memory is
+    O(B N k) + 4 MiB on the CPU (N = 50,000: 10 MiB of indices) and the result is the
+    unchunked one."""
     with torch.autocast(x.device.type, enabled=False):
         x = x.float()
         # -|f_i - f_j|^2 / 2 = f_i . f_j - |f_j|^2 / 2 - |f_i|^2 / 2; the last term is constant
@@ -252,7 +263,7 @@ def knn_indices(x: torch.Tensor, k: int, mask: torch.Tensor | None = None) -> to
         cols = torch.cat([x, half_sq], 1)  # (B, C + 1, N)
         b, n = rows.shape[:2]
         k = min(k, n)
-        step = max(1, KNN_CHUNK_ENTRIES // (b * n))
+        step = max(1, chunk_entries(x.device, KNN_CHUNK_ENTRIES) // (b * n))
         top = [(rows[:, i : i + step] @ cols).topk(k, dim=-1) for i in range(0, n, step)]
         idx = torch.cat([t.indices for t in top], 1)  # (B, N, k)
         if mask is not None:
@@ -308,16 +319,16 @@ class ExplicitGraph(nn.Module):
 
     def edges_folded(self, x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
         """Inference: both batch norms folded into the linear layers (running statistics), the
-        edges made and reduced for chunks of nodes of at most EDGE_CHUNK_ENTRIES edge entries,
-        which stay in the cache. (B, C, N), (B, N, k) -> max over neighbours (B, N, C), before
-        the last ReLU."""
+        edges made and reduced for chunks of nodes of at most chunk_entries(EDGE_CHUNK_ENTRIES)
+        edge entries (on the CPU, they stay in the cache). (B, C, N), (B, N, k) -> max over
+        neighbours (B, N, C), before the last ReLU."""
         w1, b1 = fold_batch_norm(self.edge1, self.bn1)
         w2, b2 = fold_batch_norm(self.edge2, self.bn2)
         b, c, n = x.shape
         k = idx.shape[-1]
         own, neighbour = (t.reshape(b * n, c) for t in self.node_terms(x.transpose(1, 2), w1, b1))
         flat_idx = flat_neighbours(idx).reshape(b * n, k)
-        step = max(1, EDGE_CHUNK_ENTRIES // (k * c))
+        step = max(1, chunk_entries(x.device, EDGE_CHUNK_ENTRIES) // (k * c))
         maxima = []
         for i in range(0, b * n, step):
             h = neighbour.index_select(0, flat_idx[i : i + step].reshape(-1)).reshape(-1, k, c)

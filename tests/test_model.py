@@ -401,6 +401,13 @@ def test_folded_context_norm_is_the_three_steps():
         torch.testing.assert_close(context_norm_bn_relu(x, bn, 1e-3, mask), torch.relu(bn(context_norm(x, 1e-3, mask))))
 
 
+def test_chunks_are_cache_sized_on_the_cpu_only():
+    from mgnet_hloc import model as model_module
+
+    assert model_module.chunk_entries(torch.device("cpu"), 1234) == 1234
+    assert model_module.chunk_entries(torch.device("cuda"), 1234) == model_module.ACCELERATOR_CHUNK_ENTRIES
+
+
 def test_edge_chunks_equal_the_edges_with_batch_norms(monkeypatch, model):
     from mgnet_hloc import model as model_module
 
