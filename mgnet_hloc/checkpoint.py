@@ -22,8 +22,16 @@ class CheckpointError(ValueError):
     """A checkpoint file that cannot be used, with the file named in the message."""
 
 
-def default_device() -> torch.device:
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+def default_device(device: str | torch.device | None = None) -> torch.device:
+    """`device`, or CUDA when available and else the CPU for None. A CUDA device that this
+    torch cannot use is an error naming it (instead of torch's assertion deep in a run)."""
+    if device is None:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        build = f"built with CUDA {torch.version.cuda}" if torch.version.cuda else "a CPU-only build"
+        raise ValueError(f"device {str(device)!r} was asked for, but torch {torch.__version__} ({build}) sees no GPU.")
+    return device
 
 
 def save_checkpoint(path: Path, model: MGNet, metadata: dict | None = None, **extra) -> Path:
@@ -105,4 +113,4 @@ def load_model(weights: str | Path | None = "default", device: str | torch.devic
                 )
             weights = DEFAULT_WEIGHTS
         model, _ = model_from_checkpoint(Path(weights))
-    return model.eval().to(torch.device(device) if device is not None else default_device())
+    return model.eval().to(default_device(device))

@@ -297,7 +297,7 @@ def main(
             raise FileNotFoundError(f"training data file {source} does not exist")
     output = Path(output)
     output.mkdir(parents=True, exist_ok=True)
-    device = torch.device(device) if device else default_device()
+    device = default_device(device or None)
     torch.manual_seed(conf["seed"])
     check_padding(conf["padding"])  # before any work, not in the first batch
     model = MGNet({**conf["model"], "input_matches": conf["file_input"]}).to(device)

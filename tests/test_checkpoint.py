@@ -51,3 +51,11 @@ def test_directory_is_called_a_directory(tmp_path):
         load_model(tmp_path, device="cpu")
     with pytest.raises(CheckpointError, match="absent.pt does not exist"):
         load_model(tmp_path / "absent.pt", device="cpu")
+
+
+def test_a_cuda_device_without_a_gpu_is_named(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(ValueError, match=r"device 'cuda:1' was asked for, but torch .* sees no GPU"):
+        load_model(None, "cuda:1")
+    assert next(load_model(None, "cpu").parameters()).device.type == "cpu"
+    assert next(load_model(None).parameters()).device.type == "cpu"  # None: CUDA only when available
