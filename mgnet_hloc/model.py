@@ -42,9 +42,10 @@ sums, the eight-point weights; N < 8 and N < k hold per pair. In eval mode a pad
 gives each pair's scores as alone, up to float rounding (training-mode batch norms would
 count padded entries in their batch statistics).
 
-Memory is linear in N (the kNN similarities are reduced in chunks of rows, the global graph
-is low rank): inference on N = 50,000 correspondences peaks at 1.6 GiB resident (CPU, fp32),
-the largest tensors being the (N, k, C) edge features.
+Memory is linear in N (the kNN similarities are reduced in chunks of rows, at inference the
+edges in chunks of nodes, the global graph is low rank): inference on N = 50,000
+correspondences peaks at 0.56 GiB resident (CPU, fp32; 1.6 GiB with the whole (N, k, C) edge
+tensor); training holds the (B, N, k, C) edges for the backward pass.
 
 Reduced precision: under torch.autocast the matrix products run in bf16 / fp16; the kNN
 similarity, the eight-point solve and the verification are computed in fp32.

@@ -424,7 +424,7 @@ def test_edge_chunks_equal_the_edges_with_batch_norms(monkeypatch, model):
 
 
 @pytest.mark.slow
-def test_fifty_thousand_correspondences_within_two_gib():
+def test_fifty_thousand_correspondences_within_one_gib():
     # memory linear in N: the kNN never holds the (N, N) similarities (40 GB at N = 100k)
     script = textwrap.dedent("""
         import resource, torch
@@ -439,7 +439,7 @@ def test_fifty_thousand_correspondences_within_two_gib():
         [sys.executable, "-c", script], capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"}
     )
     assert run.returncode == 0, run.stderr
-    assert int(run.stdout.split()[-1]) < 2 * 2**20  # KiB: 1.6 GiB measured
+    assert int(run.stdout.split()[-1]) < 2**20  # KiB: 0.56 GiB measured (1.6 GiB before the edge chunks)
 
 
 def test_benchmark_speed_runs_the_default_weights(capsys):
