@@ -202,14 +202,6 @@ def find_pair(fd: h5py.File, name0: str, name1: str) -> tuple[str, bool]:
     )
 
 
-def has_pair(fd: h5py.File, name0: str, name1: str) -> bool:
-    try:
-        find_pair(fd, name0, name1)
-        return True
-    except MissingItemError:
-        return False
-
-
 def read_matches(fd: h5py.File | Path, name0: str, name1: str) -> tuple[np.ndarray, np.ndarray]:
     """(M, 2) index pairs (image 0, image 1) and (M,) scores of a pair, like HLoc's
     get_matches; a reversed stored pair is flipped."""

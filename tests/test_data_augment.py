@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from mgnet_hloc import extract_features
-from mgnet_hloc.data.augment import augment_image, invert_affine, map_points, photometric, similarity
+from mgnet_hloc.data.augment import augment_image, invert_affine, map_points, photometric, resize_and_rotation
 
 
 # the similarity alone: every photometric change switched off
@@ -17,6 +17,12 @@ GEOMETRY_ONLY = {
     "gamma": (1, 1),
     "noise_sigma": (0, 0),
 }
+
+
+def similarity(width, height, angle_deg, scale):
+    """The (2, 3) map of original pixels to augmented ones, and the augmented (w, h)."""
+    resize, rotate, _, size = resize_and_rotation(width, height, angle_deg, scale)
+    return (rotate @ resize)[:2], size
 
 
 def test_similarity_maps_pixel_centers():

@@ -53,13 +53,6 @@ def resize_and_rotation(
     return resize, rotate, (w1, h1), (w2, h2)
 
 
-def similarity(width: int, height: int, angle_deg: float, scale: float) -> tuple[np.ndarray, tuple[int, int]]:
-    """A (2, 3) mapping original pixels to augmented ones (scale, then rotation about the
-    center) and the augmented (w, h) that holds the whole transformed image."""
-    resize, rotate, _, size = resize_and_rotation(width, height, angle_deg, scale)
-    return (rotate @ resize)[:2], size
-
-
 def map_points(A: np.ndarray, points: np.ndarray) -> np.ndarray:
     """(N, 2) points through a (2, 3) affine map."""
     points = np.asarray(points, np.float64).reshape(-1, 2)
