@@ -41,7 +41,7 @@ from pathlib import Path
 
 import torch
 
-from .checkpoint import default_device
+from .checkpoint import resolve_device
 from .model import MGNet
 
 IMPLEMENTATIONS = ("fast", "plain")
@@ -62,7 +62,7 @@ def make_model(implementation: str, device: torch.device) -> MGNet:
 
 def measure(n: int, implementation: str, device: str, repeats: int) -> dict:
     """Time and peak memory of one (N, implementation, device) case, in this process."""
-    dev = default_device(device)
+    dev = resolve_device(device)
     model = make_model(implementation, dev)
     x = make_inputs(n).to(dev)
     rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
@@ -213,7 +213,7 @@ def main(
 ):
     from .checkpoint import load_model
 
-    dev = default_device(device)
+    dev = resolve_device(device)
     print(
         f"torch {torch.__version__}, {torch.get_num_threads()} CPU threads, device {device}"
         + (f" ({torch.cuda.get_device_name(dev)})" if dev.type == "cuda" else "")
@@ -236,7 +236,7 @@ def training_speed(config: Path, device: str = "cpu", steps: int = 10) -> dict:
     from .train import batch_input, default_conf
 
     conf = {**default_conf, **{k: v for k, v in json.loads(Path(config).read_text()).items() if not k.startswith("_")}}
-    dev = default_device(device)
+    dev = resolve_device(device)
     items = [sample_pair(pair_rng(0, i), conf["num_correspondences"]) for i in range(conf["batch_size"])]
     batch = collate_pairs(items, conf["num_correspondences"], torch.Generator().manual_seed(0))
     generator = torch.Generator().manual_seed(0)
@@ -279,7 +279,7 @@ def compiled_speed(
     from .checkpoint import load_model
     from .matcher import mgnet_outputs
 
-    dev = default_device(device)
+    dev = resolve_device(device)
     dtype = reduced_dtype(dev)
     model = load_model("default", device)
     compiled = torch.compile(model, dynamic=True, backend=backend)

@@ -22,7 +22,7 @@ class CheckpointError(ValueError):
     """A checkpoint file that cannot be used, with the file named in the message."""
 
 
-def default_device(device: str | torch.device | None = None) -> torch.device:
+def resolve_device(device: str | torch.device | None = None) -> torch.device:
     """`device`, or CUDA when available and else the CPU for None. A CUDA device that this
     torch cannot use is an error naming it (instead of torch's assertion deep in a run)."""
     if device is None:
@@ -113,4 +113,4 @@ def load_model(weights: str | Path | None = "default", device: str | torch.devic
                 )
             weights = DEFAULT_WEIGHTS
         model, _ = model_from_checkpoint(Path(weights))
-    return model.eval().to(default_device(device))
+    return model.eval().to(resolve_device(device))

@@ -26,7 +26,7 @@ import torch
 from tqdm import tqdm
 
 from . import logger
-from .checkpoint import default_device, read_checkpoint, save_checkpoint
+from .checkpoint import resolve_device, read_checkpoint, save_checkpoint
 from .data import INLIER_THRESHOLD, PairCollator, check_padding, with_guessed_intrinsics
 from .data.oanet import OANetDataset, confs as oanet_confs
 from .data.synthetic import SyntheticValidationSet, sample_pair, pair_rng
@@ -297,7 +297,7 @@ def main(
             raise FileNotFoundError(f"training data file {source} does not exist")
     output = Path(output)
     output.mkdir(parents=True, exist_ok=True)
-    device = default_device(device or None)
+    device = resolve_device(device or None)
     torch.manual_seed(conf["seed"])
     check_padding(conf["padding"])  # before any work, not in the first batch
     model = MGNet({**conf["model"], "input_matches": conf["file_input"]}).to(device)
