@@ -41,7 +41,7 @@ from pathlib import Path
 
 import torch
 
-from .checkpoint import resolve_device
+from .checkpoint import load_model, resolve_device
 from .model import MGNet
 
 IMPLEMENTATIONS = ("fast", "plain")
@@ -211,8 +211,6 @@ def main(
     outputs: Path = Path("outputs/benchmark"),
     scene: Path | None = None,
 ):
-    from .checkpoint import load_model
-
     dev = resolve_device(device)
     print(
         f"torch {torch.__version__}, {torch.get_num_threads()} CPU threads, device {device}"
@@ -276,7 +274,6 @@ def compiled_speed(
 ) -> list[dict]:
     """torch.compile(model, dynamic=True, backend) beside the eager model, both in reduced
     precision, on random inputs with the default weights."""
-    from .checkpoint import load_model
     from .matcher import mgnet_outputs
 
     dev = resolve_device(device)

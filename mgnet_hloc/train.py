@@ -26,7 +26,7 @@ import torch
 from tqdm import tqdm
 
 from . import logger
-from .checkpoint import resolve_device, read_checkpoint, save_checkpoint
+from .checkpoint import read_checkpoint, resolve_device, save_checkpoint
 from .data import INLIER_THRESHOLD, PairCollator, check_padding, with_guessed_intrinsics
 from .data.oanet import OANetDataset, confs as oanet_confs
 from .data.synthetic import SyntheticValidationSet, sample_pair, pair_rng
