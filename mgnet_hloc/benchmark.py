@@ -231,9 +231,9 @@ def training_speed(config: Path, device: str = "cpu", steps: int = 10) -> dict:
     from .data import collate_pairs
     from .data.synthetic import pair_rng, sample_pair
     from .losses import mgnet_loss
-    from .train import batch_input, default_conf
+    from .train import batch_input, default_conf, read_config
 
-    conf = {**default_conf, **{k: v for k, v in json.loads(Path(config).read_text()).items() if not k.startswith("_")}}
+    conf = {**default_conf, **read_config(config)}
     dev = resolve_device(device)
     items = [sample_pair(pair_rng(0, i), conf["num_correspondences"]) for i in range(conf["batch_size"])]
     batch = collate_pairs(items, conf["num_correspondences"], torch.Generator().manual_seed(0))

@@ -275,6 +275,16 @@ def plot_log(log_path: Path, png_path: Path):
     plt.close(fig)
 
 
+def read_config(path: Path) -> dict:
+    """A JSON file of training options; keys that start with "_" are comments and dropped."""
+    return {k: v for k, v in json.loads(Path(path).read_text()).items() if not k.startswith("_")}
+
+
+def unknown_options(conf: dict) -> list[str]:
+    """The keys of conf that are no training option (comments, "_..." keys, aside)."""
+    return sorted(k for k in conf if k not in default_conf and not k.startswith("_"))
+
+
 def main(
     conf: dict,
     data: list[str],
@@ -284,7 +294,7 @@ def main(
     max_steps: int | None = None,
 ) -> Path:
     """Train until conf["max_steps"] (or max_steps); returns the path of best.pt."""
-    unknown = sorted(k for k in conf if k not in default_conf and not k.startswith("_"))
+    unknown = unknown_options(conf)
     if unknown:  # a misspelt option would silently train with the default
         raise ValueError(f"Unknown training options {unknown}; known: {sorted(default_conf)}.")
     conf = {**default_conf, **conf}
@@ -449,8 +459,7 @@ if __name__ == "__main__":
     parser.add_argument("--init_weights", type=Path, help="checkpoint to start from (fine-tuning)")
     parser.add_argument("--max_steps", "--max-steps", type=int, default=None)
     args = parser.parse_args()
-    conf = json.loads(args.config.read_text()) if args.config else {}
-    conf = {k: v for k, v in conf.items() if not k.startswith("_")}
+    conf = read_config(args.config) if args.config else {}
     if args.init_weights:
         conf["init_weights"] = str(args.init_weights)
     main(conf, args.data, args.output, args.val, args.device, args.max_steps)

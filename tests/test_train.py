@@ -10,7 +10,7 @@ import torch
 from mgnet_hloc import load_model
 from mgnet_hloc.checkpoint import read_checkpoint
 from mgnet_hloc.losses import classification_loss, default_conf as loss_conf, geometric_loss, mgnet_loss
-from mgnet_hloc.train import default_conf as train_default_conf, lr_factor, main as train
+from mgnet_hloc.train import lr_factor, main as train, read_config, unknown_options
 
 TINY = {
     "batch_size": 2,
@@ -253,7 +253,7 @@ def test_misspelt_options_are_refused_and_committed_configs_are_known(tmp_path):
     with pytest.raises(ValueError, match=r"Unknown training options \['patiense'\]"):
         train({"patiense": 3}, ["synthetic"], tmp_path, max_steps=1)
     assert not (tmp_path / "last.pt").exists()
-    for path in sorted(Path(__file__).parents[1].glob("configs/train-*.json")):
-        conf = json.loads(path.read_text())
-        unknown = set(conf) - set(train_default_conf) - {"_comment"}
-        assert not unknown, f"{path.name}: {unknown}"
+    configs = sorted(Path(__file__).parents[1].glob("configs/train-*.json"))
+    assert configs
+    for path in configs:
+        assert not unknown_options(read_config(path)), path.name
