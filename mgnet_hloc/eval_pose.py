@@ -326,7 +326,7 @@ def plot_sweep(path: Path, sweeps: dict[str, dict]) -> None:
 
     fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(11, 4.2))
     for k, (name, sweep) in enumerate(sweeps.items()):
-        for rule, style in zip(KEEP_SCORES, ("-", "--", ":")):
+        for rule, style in zip(KEEP_SCORES, ("-", "--", ":", "-.")):
             rows = sweep[rule]
             ax0.plot(
                 [r["recall"] for r in rows],

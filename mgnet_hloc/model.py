@@ -28,7 +28,7 @@ Decisions the paper leaves open, and why:
   epipolar distance to the estimated E, tau = `verification_threshold` (1e-4, the
   ground-truth label threshold). score > 0.5 is exactly the paper's hard decision d < tau,
   and HLoc gets the per-match score it stores as matching_scores0. Which score keeps a
-  match (this verification, the inlier probability, or their geometric mean) and at which
+  match (this verification, the inlier probability, or a mix of the two) and at which
   threshold is part of the conf ("keep_score", "keep_threshold"), decided on real
   validation pairs (mgnet_hloc.eval_pose --sweep).
 - N < 8 (E undetermined): "essential" is zero and every score falls back to iteration
@@ -89,11 +89,12 @@ default_conf = {
     "input_matches": "mutual",
     # What "scores" is, the number a match is kept by (score > keep_threshold):
     # "verification" the soft epipolar check against the estimated E, "probability" the
-    # network's inlier probability sigmoid(P_g^2), "combined" their geometric mean.
+    # network's inlier probability sigmoid(P_g^2), "combined" their geometric mean,
+    # "adaptive" the two mixed per pair by the trust in E (see keep_score).
     "keep_score": "verification",
     "keep_threshold": 0.5,
 }
-KEEP_SCORES = ("verification", "probability", "combined")
+KEEP_SCORES = ("verification", "probability", "combined", "adaptive")
 
 GLOBAL_GRAPHS = ("gcn", "gaa", "gaia", "gsda")
 LOCAL_GRAPHS = ("implicit", "explicit")
@@ -101,12 +102,23 @@ SIDE_INFORMATION = ("ratio", "mutual")
 
 
 def keep_score(kind: str, verification, probability):
-    """The score a match is kept by (KEEP_SCORES; torch tensors or numpy arrays)."""
+    """The score a match is kept by (KEEP_SCORES), from the verification and probability of
+    each pair's correspondences, (..., N) torch tensors or numpy arrays (padded entries 0).
+
+    "adaptive": trust * verification + (1 - trust) * probability, with trust = sum(p v) /
+    sum(p) over the pair, the share of the network's inlier mass that its E verifies. Where
+    E explains the confident matches this is the verification; where E is wrong (few
+    correct matches, a near-degenerate scene) it falls back to the probability."""
     if kind == "verification":
         return verification
     if kind == "probability":
         return probability
-    return (verification * probability) ** 0.5  # "combined": the geometric mean
+    if kind == "combined":
+        return (verification * probability) ** 0.5
+    if kind == "adaptive":
+        trust = (verification * probability).sum(-1)[..., None] / (probability.sum(-1)[..., None] + 1e-12)
+        return trust * verification + (1 - trust) * probability
+    raise ValueError(f"keep_score must be one of {KEEP_SCORES}, not {kind!r}")
 
 
 def model_input(correspondences: torch.Tensor, side_information=(), **side: torch.Tensor) -> torch.Tensor:

@@ -15,7 +15,7 @@ from mgnet_hloc import MGNet, load_model, save_checkpoint
 from mgnet_hloc import checkpoint as checkpoint_module
 from mgnet_hloc.checkpoint import CheckpointError
 from mgnet_hloc.geometry import essential_from_pose, symmetric_epipolar_distance
-from mgnet_hloc.model import global_edges, global_edges_plain, weighted_eight_point
+from mgnet_hloc.model import KEEP_SCORES, global_edges, global_edges_plain, keep_score, weighted_eight_point
 
 
 def random_bn_statistics(model: MGNet, seed: int = 0) -> MGNet:
@@ -462,3 +462,40 @@ def test_compiled_benchmark_compares_with_fp32(capsys):
     assert all(r["same_compiled"] == r["same_eager"] and 0.9 <= r["same_eager"] <= 1 for r in rows)
     assert all(r["compiled_ms"] > 0 and r["first_call_s"] > 0 for r in rows)
     assert "torch.compile backend eager" in capsys.readouterr().out
+
+
+def test_keep_scores_small_exact_cases():
+    v = np.array([[1.0, 0.0, 1.0, 0.0], [1.0, 1.0, 0.0, 0.0]])
+    p = np.array([[1.0, 1.0, 0.0, 0.0], [1.0, 1.0, 0.0, 0.0]])
+    np.testing.assert_array_equal(keep_score("verification", v, p), v)
+    np.testing.assert_array_equal(keep_score("probability", v, p), p)
+    np.testing.assert_array_equal(keep_score("combined", v, p), [[1, 0, 0, 0], [1, 1, 0, 0]])
+    # trust = sum(p v) / sum(p): 1/2 in the first pair, 1 in the second (E verifies all of p)
+    np.testing.assert_allclose(keep_score("adaptive", v, p), [[1, 0.5, 0.5, 0], [1, 1, 0, 0]])
+    # E verifies none of the probable matches: the probability alone
+    np.testing.assert_allclose(keep_score("adaptive", np.array([0.0, 0.0, 1.0]), np.array([0.9, 0.6, 0.0])), [0.9, 0.6, 0])
+    for kind in KEEP_SCORES:  # torch as numpy; padding (zeros) changes nothing
+        torch.testing.assert_close(
+            keep_score(kind, torch.from_numpy(v), torch.from_numpy(p)), torch.from_numpy(keep_score(kind, v, p))
+        )
+        padded = keep_score(kind, np.pad(v, ((0, 0), (0, 3))), np.pad(p, ((0, 0), (0, 3))))
+        np.testing.assert_allclose(padded[:, :4], keep_score(kind, v, p))
+        np.testing.assert_array_equal(padded[:, 4:], 0)
+    with pytest.raises(ValueError, match="keep_score must be one of"):
+        keep_score("max", v, p)
+
+
+def test_adaptive_scores_of_a_padded_batch_are_the_pairs_alone():
+    torch.manual_seed(0)
+    model = random_bn_statistics(MGNet({"keep_score": "adaptive"})).eval().double()
+    sizes = [5, 150, 300]
+    pairs = [correspondences(1, n, seed=n)[0].double() for n in sizes]
+    x, mask = pad(pairs)
+    with torch.no_grad():
+        batch = model(x, mask)
+        for i, (n, c) in enumerate(zip(sizes, pairs)):
+            alone = model(c[None])
+            expected = keep_score("adaptive", alone["verification"], alone["probabilities"])
+            torch.testing.assert_close(alone["scores"], expected)
+            torch.testing.assert_close(batch["scores"][i, :n], alone["scores"][0], atol=1e-3, rtol=1e-3)
+            assert (batch["scores"][i, n:] == 0).all()
