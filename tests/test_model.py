@@ -473,7 +473,8 @@ def test_keep_scores_small_exact_cases():
     # trust = sum(p v) / sum(p): 1/2 in the first pair, 1 in the second (E verifies all of p)
     np.testing.assert_allclose(keep_score("adaptive", v, p), [[1, 0.5, 0.5, 0], [1, 1, 0, 0]])
     # E verifies none of the probable matches: the probability alone
-    np.testing.assert_allclose(keep_score("adaptive", np.array([0.0, 0.0, 1.0]), np.array([0.9, 0.6, 0.0])), [0.9, 0.6, 0])
+    unverified = keep_score("adaptive", np.array([0.0, 0.0, 1.0]), np.array([0.9, 0.6, 0.0]))
+    np.testing.assert_allclose(unverified, [0.9, 0.6, 0])
     for kind in KEEP_SCORES:  # torch as numpy; padding (zeros) changes nothing
         torch.testing.assert_close(
             keep_score(kind, torch.from_numpy(v), torch.from_numpy(p)), torch.from_numpy(keep_score(kind, v, p))
