@@ -32,7 +32,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Optional, Sequence
 
-import cv2
 import numpy as np
 import torch
 from tqdm import tqdm
@@ -71,7 +70,8 @@ confs = {
         "max_rotation_deg": 60.0,
         "ransac_threshold_px": 1.0,
         "ransac_confidence": 0.99999,
-        # RANSAC runs per pair (each a sample of the pose error): more runs, less noise in AUC
+        # RANSAC runs per pair, each on its own order of the matches (a sample of the pose
+        # error, geometry.ransac_pose_errors): more runs, less noise in AUC
         "ransac_runs": 1,
         "inlier_threshold_px": 4.0,
         "mgnet_threshold": None,  # keep score > this; None: the weights' keep_threshold
@@ -80,7 +80,7 @@ confs = {
         "mgnet_intrinsics": "true",
         "num_plots": 3,
         "sweep": False,  # also sweep the keep score and threshold (sweep_keep_rules)
-        "seed": 0,
+        "seed": 0,  # of the RANSAC runs' orders
     },
 }
 
@@ -255,7 +255,7 @@ def evaluate_pair(
             errors = [(np.inf, np.inf) if pose is None else relative_pose_error(*pose, pair.R, pair.t)]
         else:
             errors = ransac_pose_errors(
-                x0, x1, pair.R, pair.t, ransac_threshold, conf["ransac_confidence"], conf["ransac_runs"]
+                x0, x1, pair.R, pair.t, ransac_threshold, conf["ransac_confidence"], conf["ransac_runs"], conf["seed"]
             )
         elapsed = time.perf_counter() - start + extra_time
         correct = is_inlier(kept) if len(kept) else np.zeros(0, bool)
@@ -276,7 +276,6 @@ def sweep_keep_rules(
     """For each keep score and threshold: precision and recall of the kept matches (over
     the GT inliers among all nearest neighbours, as in the table) and AUC@5/10/20 of the
     pose from RANSAC on them."""
-    cv2.setRNGSeed(conf["seed"])
     sweep = {}
     for rule in KEEP_SCORES:
         rows = []
@@ -301,6 +300,7 @@ def sweep_keep_rules(
                         conf["ransac_threshold_px"] / mean_focal(K0, K1),
                         conf["ransac_confidence"],
                         conf["ransac_runs"],
+                        conf["seed"],
                     )
                 ]
             gt = sum(r["gt_inliers"] for r in results)
@@ -466,7 +466,6 @@ def evaluate_set(
     conf: dict,
 ) -> dict:
     """Features (cached in output), every pair, the summary table and the pictures."""
-    cv2.setRNGSeed(conf["seed"])
     image_dir = Path(image_dir)
     names = sorted({p.name0 for p in pairs} | {p.name1 for p in pairs})
     for n in names:

@@ -184,13 +184,24 @@ def mean_focal(K0: np.ndarray, K1: np.ndarray) -> float:
 
 
 def ransac_pose_errors(
-    x0: np.ndarray, x1: np.ndarray, R_gt, t_gt, threshold: float, confidence: float = 0.99999, runs: int = 1
+    x0: np.ndarray,
+    x1: np.ndarray,
+    R_gt,
+    t_gt,
+    threshold: float,
+    confidence: float = 0.99999,
+    runs: int = 1,
+    seed: int = 0,
 ) -> list[tuple[float, float]]:
     """(rotation, translation-direction) errors in degrees of `runs` estimate_pose_ransac
     poses from normalized correspondences (threshold in normalized units); inf where
-    RANSAC finds no pose."""
+    RANSAC finds no pose. OpenCV's RANSAC seeds its sampler identically on every call, so
+    a run is made a new sample by the order of the correspondences: run 0 takes them as
+    given, every further run a random permutation (numpy, from `seed`)."""
+    rng = np.random.default_rng(seed)
     errors = []
-    for _ in range(runs):
-        estimate = estimate_pose_ransac(x0, x1, threshold, confidence)
+    for run in range(runs):
+        order = np.arange(len(x0)) if run == 0 else rng.permutation(len(x0))
+        estimate = estimate_pose_ransac(np.asarray(x0)[order], np.asarray(x1)[order], threshold, confidence)
         errors.append((np.inf, np.inf) if estimate is None else relative_pose_error(*estimate[:2], R_gt, t_gt))
     return errors

@@ -189,9 +189,6 @@ def validate(model: MGNet, dataset, device, batch_size: int = 8, ransac_threshol
     the kept correspondences, AUC@5/10/20 of the pose from RANSAC on the kept matches
     (real pairs with intrinsics; threshold in pixels over the mean focal), and precision /
     recall of the kept ones."""
-    import cv2
-
-    cv2.setRNGSeed(0)
     model.eval()
     errors, ransac_errors, tp, fp, fn = [], [], 0, 0, 0
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, collate_fn=PairCollator(None))

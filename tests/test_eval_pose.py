@@ -18,7 +18,13 @@ from mgnet_hloc.eval_pose import (
     pairs_from_strecha,
     summarize,
 )
-from mgnet_hloc.geometry import epipolar_line_distances, pixel_epipolar_distance
+from mgnet_hloc.geometry import (
+    epipolar_line_distances,
+    estimate_pose_ransac,
+    pixel_epipolar_distance,
+    ransac_pose_errors,
+    relative_pose_error,
+)
 
 W, H = 480, 360
 K = np.array([[420.0, 0, W / 2 - 0.5], [0, 420.0, H / 2 - 0.5], [0, 0, 1]])
@@ -216,3 +222,22 @@ def test_mgnet_pose_uses_the_network_frame(intrinsics):
     for method in ("MGNet", "MGNet+RANSAC"):
         assert max(result["methods"][method]["errors"]) < 0.1
         assert result["methods"][method]["kept"] == result["methods"][method]["correct"] == 80
+
+
+def test_ransac_runs_are_different_samples_of_the_pose_error():
+    # OpenCV's RANSAC draws the same samples on every call: the runs must differ by the
+    # order of the matches (a noisy problem with 40 % outliers, so samples give other poses)
+    rng = np.random.default_rng(0)
+    R, t = _rotation([0.1, 1, 0], 10), np.array([1.0, 0.1, 0.05])
+    X = rng.uniform([-2, -2, 4], [2, 2, 8], (200, 3))
+    x0 = X[:, :2] / X[:, 2:]
+    X1 = X @ R.T + t
+    x1 = X1[:, :2] / X1[:, 2:] + rng.normal(0, 1.5 / 420, (200, 2))
+    x1[:80] = rng.uniform(-0.5, 0.5, (80, 2))
+    runs = ransac_pose_errors(x0, x1, R, t, 1.0 / 420, runs=6, seed=0)
+    assert len(runs) == 6 and len(set(runs)) > 1
+    assert runs[0] == relative_pose_error(*estimate_pose_ransac(x0, x1, 1.0 / 420)[:2], R, t)
+    assert estimate_pose_ransac(x0, x1, 1.0 / 420)[0].tolist() == estimate_pose_ransac(x0, x1, 1.0 / 420)[0].tolist()
+    assert ransac_pose_errors(x0, x1, R, t, 1.0 / 420, runs=6, seed=0) == runs
+    assert ransac_pose_errors(x0, x1, R, t, 1.0 / 420, runs=6, seed=1) != runs
+    assert max(max(e) for e in runs) < 5  # every run still finds the pose
