@@ -3,7 +3,7 @@ decided on validation pairs written into the network's configuration, and a reco
 the weights were made.
 
   python -m mgnet_hloc.export --checkpoint outputs/train/best.pt \
-      --output mgnet_hloc/weights/mgnet_default.pt --keep_score verification --keep_threshold 0.5 \
+      --output mgnet_hloc/weights/mgnet_default.pt --keep_score adaptive --keep_threshold 0.5 \
       --made_by "python -m mgnet_hloc.train ..."
 """
 
