@@ -332,12 +332,14 @@ def pad(pairs):
     return x, mask
 
 
-@pytest.mark.parametrize("implementation", ["fast", "plain"])
-def test_padded_batch_equals_pairs_alone(implementation):
+@pytest.mark.parametrize(
+    "implementation, kind", [("fast", "verification"), ("plain", "verification"), ("fast", "adaptive")]
+)
+def test_padded_batch_equals_pairs_alone(implementation, kind):
     # float64: in fp32, rounding differences of iteration 1 are amplified by the context norm
     # of iteration 2's prior channel when a pair has a handful of nearly equal priors
     torch.manual_seed(0)
-    model = random_bn_statistics(MGNet({"implementation": implementation})).eval().double()
+    model = random_bn_statistics(MGNet({"implementation": implementation, "keep_score": kind})).eval().double()
     # N < 8 (no E), N < k = 24 (all nodes neighbours), and larger pairs in one batch
     sizes = [5, 1, 17, 150, 300, 8]
     pairs = [correspondences(1, n, seed=n)[0].double() for n in sizes]
@@ -350,6 +352,7 @@ def test_padded_batch_equals_pairs_alone(implementation):
                 torch.testing.assert_close(lb[i, :n], la[0], atol=1e-6, rtol=1e-6)
                 assert (lb[i, n:] == 0).all()
             torch.testing.assert_close(batch["essential"][i], alone["essential"][0], atol=1e-6, rtol=1e-6)
+            torch.testing.assert_close(alone["scores"], keep_score(kind, alone["verification"], alone["probabilities"]))
             torch.testing.assert_close(batch["scores"][i, :n], alone["scores"][0], atol=1e-3, rtol=1e-3)
             assert (batch["scores"][i, n:] == 0).all() and (batch["epipolar_distance"][i, n:] == float("inf")).all()
 
@@ -484,19 +487,3 @@ def test_keep_scores_small_exact_cases():
         np.testing.assert_array_equal(padded[:, 4:], 0)
     with pytest.raises(ValueError, match="keep_score must be one of"):
         keep_score("max", v, p)
-
-
-def test_adaptive_scores_of_a_padded_batch_are_the_pairs_alone():
-    torch.manual_seed(0)
-    model = random_bn_statistics(MGNet({"keep_score": "adaptive"})).eval().double()
-    sizes = [5, 150, 300]
-    pairs = [correspondences(1, n, seed=n)[0].double() for n in sizes]
-    x, mask = pad(pairs)
-    with torch.no_grad():
-        batch = model(x, mask)
-        for i, (n, c) in enumerate(zip(sizes, pairs)):
-            alone = model(c[None])
-            expected = keep_score("adaptive", alone["verification"], alone["probabilities"])
-            torch.testing.assert_close(alone["scores"], expected)
-            torch.testing.assert_close(batch["scores"][i, :n], alone["scores"][0], atol=1e-3, rtol=1e-3)
-            assert (batch["scores"][i, n:] == 0).all()
