@@ -43,6 +43,13 @@ def _count_not_finite(x: np.ndarray, name: str, what: str = "value") -> None:
         )
 
 
+def all_finite(x: torch.Tensor) -> bool:
+    """Whether every entry of x is finite. A NaN or inf makes the sum NaN or inf, so a finite
+    sum settles it in one pass without a mask (a sum of finite values that overflows is
+    checked entry by entry)."""
+    return bool(torch.isfinite(x.sum())) or bool(torch.isfinite(x).all())
+
+
 def keypoints(x, name: str) -> np.ndarray:
     """(N, 2) finite float64 keypoints, else BadInputError naming `name`."""
     x = _array(x, name)
@@ -131,7 +138,7 @@ def pair_features(data: dict) -> None:
         if desc.ndim != 3 or desc.shape[0] != 1 or desc.shape[-1] != kpts.shape[1]:
             raise BadInputError(f"descriptors{i} must have shape (1, D, {kpts.shape[1]}), got {tuple(desc.shape)}.")
         for key, x, what in ((f"keypoints{i}", kpts[0], "keypoint"), (f"descriptors{i}", desc[0].T, "descriptor")):
-            if not torch.isfinite(x).all():
+            if not all_finite(x):
                 _count_not_finite(x.cpu().numpy(), key, what)
         size = data.get(f"image_size{i}")
         if size is not None:

@@ -15,6 +15,7 @@ import torch
 
 from mgnet_hloc import io
 from mgnet_hloc import match_features as mf
+from mgnet_hloc.validation import all_finite
 
 NAMES = ["db/a.jpg", "db/b.jpg", "db/c.jpg", "query/day/q1.jpg", "query/night/q2.jpg"]
 
@@ -286,6 +287,20 @@ def test_mgnet_batches_give_the_unbatched_matches(tmp_path, monkeypatch, caplog)
     assert len(differences) > 100  # the default weights keep many of the true matches
     with pytest.raises(ValueError, match="batch_size"):
         mf.main({**mf.confs["mgnet"], "batch_size": -2}, pairs, feats, matches=tmp_path / "bad.h5")
+
+
+def test_all_finite_small_exact_cases():
+    x = torch.ones(3, 4)
+    assert all_finite(x) and all_finite(torch.zeros(0))
+    for bad in (float("nan"), float("inf"), -float("inf")):
+        y = x.clone()
+        y[1, 2] = bad
+        assert not all_finite(y) and not all_finite(y.T)
+    y = x.clone()
+    y[0, 0], y[2, 3] = float("inf"), -float("inf")  # the sum is NaN
+    assert not all_finite(y)
+    # finite entries whose sum overflows: decided entry by entry
+    assert all_finite(torch.full((4,), 3e38)) and all_finite(torch.full((4,), 6e4, dtype=torch.float16))
 
 
 def _set_keypoint(path, name, index, value):
