@@ -8,7 +8,11 @@ settings of each baseline), then per method:
   NN-ratio, NN-mutual   pose by RANSAC on the essential matrix of the matches;
   MGNet                 mutual NN matches scored by MGNet, pose from MGNet's own
                         essential matrix (cheirality on the kept matches), no RANSAC;
-  MGNet+RANSAC          RANSAC on the matches MGNet keeps.
+  MGNet+RANSAC          RANSAC on the matches MGNet keeps;
+  NN-mutual+GT          RANSAC on the mutual NN matches that are ground-truth inliers
+                        (a perfect classifier of the default weights' input: the
+                        ceiling of any filter of those matches under this protocol;
+                        not in the default methods).
 RANSAC: OpenCV's five-point on normalized coordinates, threshold ransac_threshold_px
 divided by the mean focal length (SuperGlue's evaluation).
 Reported: AUC@5/10/20 of the pose error max(rotation error, translation angle) (failures
@@ -59,7 +63,8 @@ from .data import reconstruct
 from .data.build import feature_cache_path, read_manifest, resolve_strecha_scene, scene_features
 from .data.scenes import load_colmap_scene, load_strecha_scene, select_pairs, without_views
 
-METHODS = ("NN-ratio", "NN-mutual", "MGNet", "MGNet+RANSAC")
+METHODS = ("NN-ratio", "NN-mutual", "MGNet", "MGNet+RANSAC", "NN-mutual+GT")
+DEFAULT_METHODS = METHODS[:4]
 SWEEP_THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95)
 THRESHOLDS = (5, 10, 20)
 PLOT_LINES = 400  # matches drawn per picture (a random subset)
@@ -199,6 +204,9 @@ def evaluate_pair(
         start, extra_time, E_net = time.perf_counter(), 0.0, None
         if method in ("NN-ratio", "NN-mutual"):
             kept = _nn(desc0, desc1, match_confs[method]["model"]).numpy()
+        elif method == "NN-mutual+GT":
+            mutual = _nn(desc0, desc1, match_confs["NN-mutual"]["model"]).numpy()
+            kept = mutual[is_inlier(mutual)] if len(mutual) else mutual
         else:
             if model is None:
                 raise ValueError(f"Method {method} needs an MGNet model.")
@@ -521,7 +529,7 @@ def main(
     pairs_file: Optional[Path] = None,
     image_dir: Optional[Path] = None,
     weights: Optional[str] = "default",
-    methods: Sequence[str] = METHODS,
+    methods: Sequence[str] = DEFAULT_METHODS,
     conf: Optional[dict] = None,
     colmap: Sequence[tuple[Path, Path]] = (),
     manifest: Optional[Path] = None,
@@ -608,7 +616,7 @@ def _parse_args(argv=None):
     parser.add_argument("--image_dir", type=Path, help="images of the pairs file")
     parser.add_argument("--output", type=Path, required=True)
     parser.add_argument("--weights", default="default", help='"default", a checkpoint path, or "none" (untrained)')
-    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    parser.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS), choices=list(METHODS))
     parser.add_argument("--max_rotation_deg", type=float)
     parser.add_argument(
         "--features", choices=list(extract_features.confs), help="SIFT settings (default sift-4096; sift: HLoc's)"

@@ -11,7 +11,7 @@ from mgnet_hloc.model import MGNet
 
 from mgnet_hloc import load_model, save_checkpoint
 from mgnet_hloc.eval_pose import (
-    METHODS,
+    DEFAULT_METHODS,
     format_table,
     main,
     pairs_from_gt_file,
@@ -165,7 +165,7 @@ def test_eval_pose_end_to_end(scene, tmp_path, capsys):
     assert [e["num_pairs"] for e in evaluations] == [3, 3]
     for evaluation in evaluations:
         table = evaluation["table"]
-        assert list(table) == list(METHODS)
+        assert list(table) == list(DEFAULT_METHODS)
         # A well-textured, well-posed scene: the baselines get the pose to a few degrees
         # with nearly all kept matches correct.
         assert table["NN-ratio"]["auc"][2] > 0.7 and table["NN-ratio"]["precision"] > 0.9
@@ -222,6 +222,30 @@ def test_mgnet_pose_uses_the_network_frame(intrinsics):
     for method in ("MGNet", "MGNet+RANSAC"):
         assert max(result["methods"][method]["errors"]) < 0.1
         assert result["methods"][method]["kept"] == result["methods"][method]["correct"] == 80
+
+
+def test_ground_truth_filter_keeps_exactly_the_correct_mutual_matches():
+    from mgnet_hloc.eval_pose import PosedPair, confs, evaluate_pair
+
+    # 80 points seen by both cameras and 20 mutual matches of unrelated keypoints: the
+    # descriptors are the same in both images, so every keypoint's mutual NN is its twin
+    rng = np.random.default_rng(0)
+    R, t = _rotation([0.1, 1, 0], 15), np.array([-1.0, 0.1, 0.2])
+    X = np.array([0, 0, 6.0]) + rng.uniform(-2, 2, (80, 3))
+    kp0 = np.concatenate([(X @ K.T)[:, :2] / X[:, 2:], rng.uniform([0, 0], [W, H], (20, 2))])
+    X1 = X @ R.T + t
+    kp1 = np.concatenate([(X1 @ K.T)[:, :2] / X1[:, 2:], rng.uniform([0, 0], [W, H], (20, 2))])
+    desc = rng.normal(size=(128, 100)).astype(np.float32)
+    desc /= np.linalg.norm(desc, axis=0)
+    feats = [{"keypoints": kp, "descriptors": desc, "image_size": np.array([W, H])} for kp in (kp0, kp1)]
+    pair = PosedPair("a", "b", K, K, R, t)
+    correct = pixel_epipolar_distance(kp0, kp1, K, K, R, t) < confs["default"]["inlier_threshold_px"]
+    assert correct[:80].all() and correct.sum() < 100  # a random keypoint can fall on its epipolar line
+    result = evaluate_pair(pair, feats[0], feats[1], ["NN-mutual", "NN-mutual+GT"], None, confs["default"])
+    mutual, oracle = result["methods"]["NN-mutual"], result["methods"]["NN-mutual+GT"]
+    assert mutual["kept"] == 100 and mutual["correct"] == int(correct.sum())
+    assert oracle["kept"] == oracle["correct"] == int(correct.sum())
+    assert max(oracle["errors"]) < 0.1
 
 
 def test_ransac_runs_are_different_samples_of_the_pose_error():
