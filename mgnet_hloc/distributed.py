@@ -84,7 +84,10 @@ def chunk_size(c, num_items: int, largest: int, multiple: int = 1) -> int:
 def run_tasks(scheduler, function: Callable, tasks: Iterable[tuple], desc: str = "chunks") -> list:
     """function(*task) for each task on the cluster's workers; their results, in the order
     they finish. A task is retried on another worker when its worker dies (up to the
-    scheduler's allowed-failures); a task's own error stops the run and is raised."""
+    scheduler's allowed-failures); a task's own error stops the run and is raised. Each
+    task is cancelled (forgotten by the scheduler) as soon as its result is here: kept, a
+    worker's death would make the scheduler run it again, possibly after the owner merged
+    the parts."""
     distributed = import_distributed()
     tasks = list(tasks)
     with client(scheduler) as c:
@@ -95,6 +98,7 @@ def run_tasks(scheduler, function: Callable, tasks: Iterable[tuple], desc: str =
         try:
             for future in tqdm(distributed.as_completed(futures), total=len(futures), desc=desc):
                 results.append(future.result())
+                future.cancel()
         finally:
             for future in futures:
                 future.cancel()

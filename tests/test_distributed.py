@@ -71,6 +71,35 @@ def contents(path):
     return out
 
 
+def _sleep_then(seconds, value):
+    time.sleep(seconds)
+    return value, time.time()
+
+
+def test_finished_tasks_are_forgotten_before_the_run_ends(cluster):
+    """A chunk whose result has arrived is no longer held: if its worker died, the scheduler
+    would otherwise run it again, possibly after the owner merged the parts (which left a
+    part file behind in test_killed_worker_chunk_is_redone_and_files_equal)."""
+    counts, done = [], threading.Event()
+
+    def watch():
+        while not done.is_set():
+            counts.append((time.time(), cluster.run_on_scheduler(lambda dask_scheduler: len(dask_scheduler.tasks))))
+            time.sleep(0.05)
+
+    watcher = threading.Thread(target=watch)
+    watcher.start()
+    try:
+        results = dict(mdist.run_tasks(cluster, _sleep_then, [(0.0, "fast"), (3.0, "slow")]))
+    finally:
+        done.set()
+        watcher.join()
+    # while the slow task still runs, the fast one (done well before) is gone from the
+    # scheduler (a worker's first task also imports this module, so times are measured)
+    window = [n for t, n in counts if results["fast"] + 0.5 < t < results["slow"] - 0.5]
+    assert window and max(window) == 1, (results, counts)
+
+
 def test_distributed_extraction_equals_one_process(cluster, scene, tmp_path, monkeypatch):
     images, features, _ = scene
     monkeypatch.setattr(extract_features, "CHUNK_IMAGES", 2)
