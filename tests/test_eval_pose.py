@@ -198,20 +198,29 @@ class _OracleNet(torch.nn.Module):
         }
 
 
+def _posed_features(unrelated: int = 0):
+    """R, t and the features of two views of 80 points, plus `unrelated` random keypoints
+    in each image; both images have the same descriptors, so every keypoint's mutual
+    nearest neighbour is its twin."""
+    rng = np.random.default_rng(0)
+    R, t = _rotation([0.1, 1, 0], 15), np.array([-1.0, 0.1, 0.2])
+    X = np.array([0, 0, 6.0]) + rng.uniform(-2, 2, (80, 3))
+    X1 = X @ R.T + t
+    kp0, kp1 = (X @ K.T)[:, :2] / X[:, 2:], (X1 @ K.T)[:, :2] / X1[:, 2:]
+    if unrelated:
+        kp0 = np.concatenate([kp0, rng.uniform([0, 0], [W, H], (unrelated, 2))])
+        kp1 = np.concatenate([kp1, rng.uniform([0, 0], [W, H], (unrelated, 2))])
+    desc = rng.normal(size=(128, 80 + unrelated)).astype(np.float32)
+    desc /= np.linalg.norm(desc, axis=0)
+    return R, t, [{"keypoints": kp, "descriptors": desc, "image_size": np.array([W, H])} for kp in (kp0, kp1)]
+
+
 @pytest.mark.parametrize("intrinsics", ["true", "guessed"])
 def test_mgnet_pose_uses_the_network_frame(intrinsics):
     from mgnet_hloc.eval_pose import PosedPair, confs, evaluate_pair
     from mgnet_hloc.geometry import essential_from_pose, guess_intrinsics
 
-    rng = np.random.default_rng(0)
-    R, t = _rotation([0.1, 1, 0], 15), np.array([-1.0, 0.1, 0.2])
-    X = np.array([0, 0, 6.0]) + rng.uniform(-2, 2, (80, 3))
-    kp0 = (X @ K.T)[:, :2] / X[:, 2:]
-    X1 = X @ R.T + t
-    kp1 = (X1 @ K.T)[:, :2] / X1[:, 2:]
-    desc = rng.normal(size=(128, 80)).astype(np.float32)
-    desc /= np.linalg.norm(desc, axis=0)
-    feats = [{"keypoints": kp, "descriptors": desc, "image_size": np.array([W, H])} for kp in (kp0, kp1)]
+    R, t, feats = _posed_features()
     E = essential_from_pose(R, t)
     if intrinsics == "guessed":
         G = guess_intrinsics(W, H)
@@ -227,17 +236,9 @@ def test_mgnet_pose_uses_the_network_frame(intrinsics):
 def test_ground_truth_filter_keeps_exactly_the_correct_mutual_matches():
     from mgnet_hloc.eval_pose import PosedPair, confs, evaluate_pair
 
-    # 80 points seen by both cameras and 20 mutual matches of unrelated keypoints: the
-    # descriptors are the same in both images, so every keypoint's mutual NN is its twin
-    rng = np.random.default_rng(0)
-    R, t = _rotation([0.1, 1, 0], 15), np.array([-1.0, 0.1, 0.2])
-    X = np.array([0, 0, 6.0]) + rng.uniform(-2, 2, (80, 3))
-    kp0 = np.concatenate([(X @ K.T)[:, :2] / X[:, 2:], rng.uniform([0, 0], [W, H], (20, 2))])
-    X1 = X @ R.T + t
-    kp1 = np.concatenate([(X1 @ K.T)[:, :2] / X1[:, 2:], rng.uniform([0, 0], [W, H], (20, 2))])
-    desc = rng.normal(size=(128, 100)).astype(np.float32)
-    desc /= np.linalg.norm(desc, axis=0)
-    feats = [{"keypoints": kp, "descriptors": desc, "image_size": np.array([W, H])} for kp in (kp0, kp1)]
+    # 80 true mutual matches and 20 of unrelated keypoints
+    R, t, feats = _posed_features(unrelated=20)
+    kp0, kp1 = (f["keypoints"] for f in feats)
     pair = PosedPair("a", "b", K, K, R, t)
     correct = pixel_epipolar_distance(kp0, kp1, K, K, R, t) < confs["default"]["inlier_threshold_px"]
     assert correct[:80].all() and correct.sum() < 100  # a random keypoint can fall on its epipolar line
