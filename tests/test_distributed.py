@@ -71,33 +71,47 @@ def contents(path):
     return out
 
 
-def _sleep_then(seconds, value):
-    time.sleep(seconds)
-    return value, time.time()
+def _signal_or_wait(done_file: str, release_file: str, value):
+    """A task that, with done_file, marks its end by creating it; with release_file, waits for it."""
+    if release_file:
+        deadline = time.monotonic() + 120
+        while not os.path.exists(release_file) and time.monotonic() < deadline:
+            time.sleep(0.02)
+    if done_file:
+        open(done_file, "w").close()
+    return value, None
 
 
-def test_finished_tasks_are_forgotten_before_the_run_ends(cluster):
+def test_finished_tasks_are_forgotten_before_the_run_ends(cluster, tmp_path):
     """A chunk whose result has arrived is no longer held: if its worker died, the scheduler
     would otherwise run it again, possibly after the owner merged the parts (which left a
-    part file behind in test_killed_worker_chunk_is_redone_and_files_equal)."""
-    counts, done = [], threading.Event()
+    part file behind in test_killed_worker_chunk_is_redone_and_files_equal). The slow task
+    waits until the fast one has been seen forgotten (or a generous deadline), so the test
+    does not depend on timing."""
+    fast_done, release = tmp_path / "fast-done", tmp_path / "release"
+    counts_after_fast = []
 
     def watch():
-        while not done.is_set():
-            counts.append((time.time(), cluster.run_on_scheduler(lambda dask_scheduler: len(dask_scheduler.tasks))))
-            time.sleep(0.05)
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            if fast_done.exists():
+                counts_after_fast.append(cluster.run_on_scheduler(lambda dask_scheduler: len(dask_scheduler.tasks)))
+                if counts_after_fast[-1] == 1:
+                    break
+            time.sleep(0.02)
+        release.touch()
 
     watcher = threading.Thread(target=watch)
     watcher.start()
     try:
-        results = dict(mdist.run_tasks(cluster, _sleep_then, [(0.0, "fast"), (3.0, "slow")]))
+        tasks = [(str(fast_done), "", "fast"), ("", str(release), "slow")]
+        results = dict(mdist.run_tasks(cluster, _signal_or_wait, tasks))
     finally:
-        done.set()
+        release.touch()
         watcher.join()
-    # while the slow task still runs, the fast one (done well before) is gone from the
-    # scheduler (a worker's first task also imports this module, so times are measured)
-    window = [n for t, n in counts if results["fast"] + 0.5 < t < results["slow"] - 0.5]
-    assert window and max(window) == 1, (results, counts)
+    assert set(results) == {"fast", "slow"}
+    # while the slow task still waited, the scheduler held only it
+    assert counts_after_fast and counts_after_fast[-1] == 1, counts_after_fast
 
 
 def test_distributed_extraction_equals_one_process(cluster, scene, tmp_path, monkeypatch):

@@ -153,6 +153,7 @@ def test_two_processes_writing_one_file_lose_nothing(tmp_path):
         import numpy as np
         from mgnet_hloc import io
         who = sys.argv[1]
+        Path({str(tmp_path)!r}, "ready-" + who).touch()
         while not Path({str(start)!r}).exists():
             time.sleep(0.01)
         with io.H5Appender(Path({str(target)!r}), flush_items=2) as out:
@@ -164,7 +165,9 @@ def test_two_processes_writing_one_file_lose_nothing(tmp_path):
     procs = [
         subprocess.Popen([sys.executable, "-c", script, who], stderr=subprocess.PIPE, text=True) for who in ("a", "b")
     ]
-    time.sleep(1.5)  # both imported and waiting
+    deadline = time.monotonic() + 120  # both imported and waiting, however long imports take
+    while not all((tmp_path / f"ready-{who}").exists() for who in "ab") and time.monotonic() < deadline:
+        time.sleep(0.01)
     start.touch()
     errors = [p.communicate(timeout=120)[1] for p in procs]
     assert [p.returncode for p in procs] == [0, 0], errors

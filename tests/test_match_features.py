@@ -375,10 +375,13 @@ def test_results_before_a_slow_pair_are_on_disk_in_time(tmp_path, monkeypatch):
 
     class SlowThird(mf.NearestNeighborMatcher):
         def forward(self, data):
-            if len(seen) == 2:
-                time.sleep(0.6)
-                parts = sorted((tmp_path / "m.h5.parts").glob("part-*.h5"))
-                seen.append(set().union(*(_keys(p) for p in parts)))
+            if len(seen) == 2:  # wait (generously) for the flush that FLUSH_SECONDS makes while this pair runs
+                deadline, flushed = time.monotonic() + 60, set()
+                while flushed != {"db-a.jpg/db-b.jpg", "db-a.jpg/db-c.jpg"} and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                    parts = sorted((tmp_path / "m.h5.parts").glob("part-*.h5"))
+                    flushed = set().union(*(_keys(p) for p in parts))
+                seen.append(flushed)
             else:
                 seen.append(None)
             return super().forward(data)

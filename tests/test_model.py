@@ -2,14 +2,12 @@
 
 import itertools
 import math
-import os
-import subprocess
-import sys
-import textwrap
 
 import numpy as np
 import pytest
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils._pytree import tree_flatten
 
 from mgnet_hloc import MGNet, load_model, save_checkpoint
 from mgnet_hloc import checkpoint as checkpoint_module
@@ -426,23 +424,36 @@ def test_edge_chunks_equal_the_edges_with_batch_norms(monkeypatch, model):
     assert torch.equal(chunked, whole)
 
 
+class _LargestTensor(TorchDispatchMode):
+    """Records the largest storage (bytes) that any aten op returns while active."""
+
+    def __init__(self):
+        super().__init__()
+        self.bytes = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        out = func(*args, **(kwargs or {}))
+        for t in tree_flatten(out)[0]:
+            if isinstance(t, torch.Tensor):
+                self.bytes = max(self.bytes, t.untyped_storage().nbytes())
+        return out
+
+
 @pytest.mark.slow
-def test_fifty_thousand_correspondences_within_one_gib():
-    # memory linear in N: the kNN never holds the (N, N) similarities (40 GB at N = 100k)
-    script = textwrap.dedent("""
-        import resource, torch
-        from mgnet_hloc import MGNet
-        torch.manual_seed(0)
-        with torch.no_grad():
-            out = MGNet().eval()(torch.randn(1, 50_000, 4) * 0.5)
-        assert out["scores"].shape == (1, 50_000) and torch.isfinite(out["scores"]).all()
-        print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
-    """)
-    run = subprocess.run(
-        [sys.executable, "-c", script], capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"}
-    )
-    assert run.returncode == 0, run.stderr
-    assert int(run.stdout.split()[-1]) < 2**20  # KiB: 0.56 GiB measured (1.6 GiB before the edge chunks)
+def test_no_tensor_grows_faster_than_the_correspondences():
+    """Memory linear in N: the kNN and the edges never hold an (N, N) or (N, k, C) tensor
+    (an (N, N) fp32 matrix is 1.6 GB at N = 20,000). Pinned by the tensors the forward pass
+    allocates, not by the process's peak, which counts torch's own footprint."""
+    torch.manual_seed(0)
+    model = MGNet().eval()
+    largest = {}
+    for n in (10_000, 20_000):
+        with torch.no_grad(), _LargestTensor() as record:
+            out = model(torch.randn(1, n, 4) * 0.5)
+        assert out["scores"].shape == (1, n) and torch.isfinite(out["scores"]).all()
+        largest[n] = record.bytes
+        assert largest[n] <= 2048 * n  # at most 512 fp32 values per correspondence
+    assert largest[20_000] <= 2.05 * largest[10_000]
 
 
 def test_benchmark_speed_runs_the_default_weights(capsys):
