@@ -253,7 +253,8 @@ def test_misspelt_options_are_refused_and_committed_configs_are_known(tmp_path):
     with pytest.raises(ValueError, match=r"Unknown training options \['patiense'\]"):
         train({"patiense": 3}, ["synthetic"], tmp_path, max_steps=1)
     assert not (tmp_path / "last.pt").exists()
-    configs = sorted(Path(__file__).parents[1].glob("configs/train-*.json"))
-    assert configs
-    for path in configs:
-        assert not unknown_options(read_config(path)), path.name
+    root = Path(__file__).parents[1]
+    presets, runs = sorted(root.glob("configs/train-*.json")), sorted(root.glob("training/*/config.json"))
+    assert presets and runs
+    for path in presets + runs:
+        assert not unknown_options(read_config(path)), path.relative_to(root)
