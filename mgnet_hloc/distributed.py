@@ -21,8 +21,9 @@ from . import logger
 
 # Dask's nannies start workers with MALLOC_TRIM_THRESHOLD_=65536, which turns off glibc's
 # adaptive mmap threshold: every large tensor is then a fresh mmap, and MGNet on a CPU
-# worker ran 2-3x slower than in one process. Unset here (on a cluster: the environment
-# variable DASK_DISTRIBUTED__NANNY__PRE_SPAWN_ENVIRON__MALLOC_TRIM_THRESHOLD_=None).
+# worker runs much slower than in one process (docs/distributed.md). Unset here (on a
+# cluster: the environment variable
+# DASK_DISTRIBUTED__NANNY__PRE_SPAWN_ENVIRON__MALLOC_TRIM_THRESHOLD_=None).
 WORKER_CONFIG = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
 INSTALL = 'pip install "mgnet-hloc[distributed]"  (or: pip install "dask[distributed]")'
 

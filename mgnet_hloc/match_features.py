@@ -72,8 +72,8 @@ FLUSH_ITEMS = 256  # pairs per part file: at most this many are recomputed after
 FLUSH_SECONDS = 10.0  # or this many seconds of matching (also while a slow pair runs)
 NUM_WORKERS = min(4, os.cpu_count() or 1)  # feature-loading processes
 CACHE_IMAGES = 32  # features kept per loader worker (pairs files group pairs by query)
-# MGNet pairs per batch when the conf has no batch_size: on the 2-core CPU a batch is no
-# faster per pair than one pair (python -m mgnet_hloc.benchmark); a GPU needs many.
+# MGNet pairs per batch when the conf has no batch_size: on the CPU a padded batch of real
+# pairs is no faster per pair than one pair (docs/benchmarks.md); a GPU needs many.
 BATCH_SIZES = {"cpu": 1, "cuda": 32}
 SORT_WINDOW = 4  # batches whose pairs are sorted by size together
 CHUNK_PAIRS = 256  # at most this many pairs per task on a Dask cluster

@@ -43,9 +43,8 @@ gives each pair's scores as alone, up to float rounding (training-mode batch nor
 count padded entries in their batch statistics).
 
 Memory is linear in N (the kNN similarities are reduced in chunks of rows, at inference the
-edges in chunks of nodes, the global graph is low rank): inference on N = 50,000
-correspondences peaks at 0.56 GiB resident (CPU, fp32; 1.6 GiB with the whole (N, k, C) edge
-tensor); training holds the (B, N, k, C) edges for the backward pass.
+edges in chunks of nodes, the global graph is low rank; docs/benchmarks.md gives the measured
+peak); training holds the (B, N, k, C) edges for the backward pass.
 
 Reduced precision: under torch.autocast the matrix products run in bf16 / fp16; the kNN
 similarity, the eight-point solve and the verification are computed in fp32.
@@ -154,8 +153,8 @@ def context_norm_bn_relu(x: torch.Tensor, bn: nn.BatchNorm1d, eps: float, mask: 
 
 
 class Conv1x1(nn.Conv1d):
-    """1x1 Conv1d computed as one matrix product: the same parameters and result, several
-    times faster on the CPU than the convolution kernel for (B, C, N) inputs."""
+    """1x1 Conv1d computed as one matrix product: the same parameters and result, faster on
+    the CPU than the convolution kernel for (B, C, N) inputs."""
 
     def __init__(self, in_channels: int, out_channels: int):
         super().__init__(in_channels, out_channels, 1)

@@ -23,8 +23,8 @@ def _best_similarities(desc0: torch.Tensor, desc1: torch.Tensor, k0: int, k1: in
     into image 1, (N1, k1) values and (N1, 1) indices into image 0 (None for k1 = 0). The
     index is that of the first of equal maxima. On the CPU the (N0, N1) similarity matrix is
     computed in blocks of rows that fit the cache: a reduction over the rows of the whole
-    matrix is several times slower than the matrix product. The second largest is the
-    maximum once the largest is set to -inf (twice faster than topk(2))."""
+    matrix is slower than the matrix product. The second largest is the maximum once the
+    largest is set to -inf, which is faster than topk(2) (docs/benchmarks.md)."""
     n0, n1 = desc0.shape[-1], desc1.shape[-1]
     rows = n0 if desc0.device.type != "cpu" else max(1, BLOCK_BYTES // (4 * n1))
     d0, d1 = desc0.float().T.contiguous(), desc1.float().to(desc0.device)
