@@ -27,9 +27,7 @@ from mgnet_hloc.validation import check_positive_int, positive_int
 from .models import atomic_write_text, read_model
 
 confs = {
-    # Recall of the 3 pose-nearest database images in the top 3 retrieved: 0.78 / 0.89 on
-    # the default / easy demo, 0.83 on fountain-P11 Aachen-like (256 words on easy and
-    # fountain: 0.61 / 0.33; chance ~0.35).
+    # a bag of RootSIFT words; pipelines.aachen reports its retrieval recall (retrieval_recall)
     "bow-rootsift": {
         "num_words": 1024,  # capped at a tenth of the sampled descriptors
         "samples_per_image": 2000,

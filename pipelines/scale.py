@@ -587,7 +587,7 @@ def main(argv=None):
         "--gpu-pairs-per-s",
         type=float,
         help="match_features pairs/s on one GPU at 4096 keypoints (python -m "
-        "mgnet_hloc.benchmark --device cuda); not measured here",
+        "mgnet_hloc.benchmark --device cuda prints it)",
     )
     parser.add_argument("--no-calibration", action="store_true", help="skip the full-resolution calibration")
     parser.add_argument(
