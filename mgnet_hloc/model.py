@@ -60,6 +60,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from .geometry import symmetric_epipolar_distance
+from .side_information import SIDE_INFORMATION, num_channels
 
 default_conf = {
     "iterations": 2,
@@ -80,9 +81,11 @@ default_conf = {
     "implementation": "fast",
     "verification_threshold": 1e-4,
     "norm_eps": 1e-3,
-    # Per-correspondence inputs after the 4 coordinates, in this order (SIDE_INFORMATION):
-    # "ratio", the nearest / second-nearest descriptor distance, and "mutual", 1 for a
-    # mutual nearest neighbour (informative only when the input is not mutual-only).
+    # Per-correspondence inputs after the 4 coordinates, in this order (names of
+    # mgnet_hloc.side_information.SIDE_INFORMATION): "ratio", the nearest / second-nearest
+    # descriptor distance; "mutual", 1 for a mutual nearest neighbour (informative only when
+    # the input is not mutual-only); "log_scale_ratio" and "orientation_difference" (cos,
+    # sin: two channels) of the two keypoints' SIFT scales and orientations.
     "side_information": (),
     # The putative matches the weights were trained on, which the matcher builds for them:
     # "mutual" or "all" nearest neighbours (no effect on the network itself).
@@ -98,7 +101,6 @@ KEEP_SCORES = ("verification", "probability", "combined", "adaptive")
 
 GLOBAL_GRAPHS = ("gcn", "gaa", "gaia", "gsda")
 LOCAL_GRAPHS = ("implicit", "explicit")
-SIDE_INFORMATION = ("ratio", "mutual")
 
 
 def keep_score(kind: str, verification, probability):
@@ -122,12 +124,14 @@ def keep_score(kind: str, verification, probability):
 
 
 def model_input(correspondences: torch.Tensor, side_information=(), **side: torch.Tensor) -> torch.Tensor:
-    """(..., N, 4) normalized correspondences and the named side inputs (..., N) ->
-    (..., N, 4 + len(side_information)), the input of an MGNet with that conf."""
+    """(..., N, 4) normalized correspondences and the named side inputs (..., N) or
+    (..., N, c) (c channels of each: SIDE_INFORMATION) -> (..., N, 4 + num_channels(
+    side_information)), the input of an MGNet with that conf."""
     missing = [name for name in side_information if side.get(name) is None]
     if missing:
         raise ValueError(f"these MGNet weights need the side information {missing} of every correspondence")
-    channels = [side[name].to(correspondences)[..., None] for name in side_information]
+    shape = correspondences.shape[:-1]
+    channels = [side[name].to(correspondences).reshape(*shape, SIDE_INFORMATION[name]) for name in side_information]
     return torch.cat([correspondences, *channels], -1)
 
 
@@ -502,10 +506,11 @@ class MGNet(nn.Module):
             set(conf["side_information"])
         ) != len(conf["side_information"]):
             raise ValueError(
-                f"side_information must hold distinct names of {SIDE_INFORMATION}, not {conf['side_information']!r}"
+                f"side_information must hold distinct names of {list(SIDE_INFORMATION)}, "
+                f"not {conf['side_information']!r}"
             )
         n_it = conf["iterations"]
-        self.input_channels = 4 + len(conf["side_information"])
+        self.input_channels = 4 + num_channels(conf["side_information"])
         # Iteration i > 1 sees the input and relu(tanh(P_g)) of the previous iteration; the
         # last iteration's global head also predicts the eight-point weights.
         self.iterations = nn.ModuleList(

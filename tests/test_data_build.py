@@ -5,6 +5,8 @@ import pycolmap
 import pytest
 
 from mgnet_hloc.data import INLIER_THRESHOLD
+from mgnet_hloc.data import build
+from mgnet_hloc.data.augment import resize_and_rotation
 from mgnet_hloc.data.build import main as build_main, pair_correspondences
 from mgnet_hloc.data.oanet import OANetDataset, confs as oanet_confs
 from mgnet_hloc.data.scenes import View, load_colmap_scene, load_strecha_scene, read_strecha_camera, select_pairs
@@ -106,6 +108,55 @@ def test_pair_correspondences_labels():
     assert (item["ratios"][60:] > 0.8).all()
     with pytest.raises(ValueError, match="1.jpg"):
         pair_correspondences(views[0], views[1], feats0, {**feats1, "image_size": np.array([320, 240])})
+    assert "scales" not in item and "oris" not in item  # features without them
+    # with scales and orientations: those of both matched keypoints, image 0's first
+    scales0, oris0 = rng.uniform(1, 9, 70), rng.uniform(-180, 180, 70)
+    scales1, oris1 = rng.uniform(1, 9, 60), rng.uniform(-180, 180, 60)
+    item = pair_correspondences(
+        views[0],
+        views[1],
+        {**feats0, "scales": scales0, "oris": oris0},
+        {**feats1, "scales": scales1, "oris": oris1},
+    )
+    inverse = np.argsort(perm)  # keypoint k of image 0 (k < 60) is keypoint inverse[k] of image 1
+    np.testing.assert_allclose(item["scales"][:60], np.stack([scales0[:60], scales1[inverse]], 1), rtol=1e-6)
+    np.testing.assert_allclose(item["oris"][:60], np.stack([oris0[:60], oris1[inverse]], 1), rtol=1e-6)
+
+
+def test_augmented_features_map_scales_and_orientations_back_by_the_similarity(tmp_path, monkeypatch):
+    """Known SIFT in the augmented image, a known similarity (30 degrees, scale 0.5): the
+    stored features are the augmented ones through its inverse."""
+    import cv2
+
+    cv2.imwrite(str(tmp_path / "a.png"), np.zeros((300, 400), np.uint8))
+    view = View("a.png", tmp_path / "a.png", np.eye(3), np.eye(3), np.zeros(3), (400, 300))
+    resize, rotate, _, _ = resize_and_rotation(400, 300, 30.0, 0.5)
+    A = (rotate @ resize)[:2]
+    monkeypatch.setattr(build, "augment_image", lambda image, rng, conf: (image, A))
+    sift = {
+        "keypoints": np.array([[10.0, 20.0], [100.0, 50.0]], np.float32),
+        "descriptors": np.eye(128, 2, dtype=np.float32),
+        "scores": np.zeros(2, np.float32),
+        "scales": np.array([1.5, 3.0], np.float32),
+        "oris": np.array([40.0, -170.0], np.float32),
+        "image_size": np.array([400, 300]),
+    }
+    monkeypatch.setattr(build.extract_features, "extract_sift", lambda image, conf: dict(sift))
+    feats = build.augmented_features(view, tmp_path, 1, build.confs["sift-nn-aug"])
+    np.testing.assert_allclose(feats["scales"], [3.0, 6.0], rtol=1e-6)  # divided by 0.5
+    np.testing.assert_allclose(feats["oris"], [10.0, 160.0], atol=1e-4)  # 30 degrees taken off, wrapped
+    back = np.linalg.inv(np.vstack([A, [0, 0, 1]]))
+    np.testing.assert_allclose(feats["keypoints"], sift["keypoints"] @ back[:2, :2].T + back[:2, 2], atol=1e-4)
+
+
+def test_augmented_cache_is_named_by_the_augmentation():
+    path = build.Path("cache/scene-sift-4096-abc.h5")
+    conf = build.confs["sift-nn-aug"]
+    name = build.augmented_cache_path(path, conf)
+    assert name.parent == path.parent and name.name.startswith("scene-sift-4096-abc-augmented-")
+    assert name != path.with_name("scene-sift-4096-abc-augmented.h5")  # never the old, unmapped caches
+    assert build.augmented_cache_path(path, {**conf, "seed": 1}) != name
+    assert build.augmented_cache_path(path, {**conf, "augmentation": {"scale": (0.3, 1.0)}}) != name
 
 
 def test_colmap_scene(tmp_path):
@@ -256,6 +307,18 @@ def test_build_with_augmentations_labels_every_set(tmp_path):
         np.testing.assert_allclose(
             normalize_keypoints(item["pixels"][:, :2], item["K0"]), item["correspondences"][:, :2], atol=1e-5
         )
+    # every set stores the matched keypoints' scales and orientations in the original images'
+    # frames: the inliers' scale ratios and orientation differences agree across the sets
+    # (the two images of an augmented set are rotated and scaled differently)
+    medians = []
+    for item in items:
+        assert item["scales"].shape == item["oris"].shape == (len(item["correspondences"]), 2)
+        confident = (item["ratio"] < 0.7) & (item["epipolar_distance"] < INLIER_THRESHOLD)
+        log_ratio = np.log(item["scales"][confident, 1] / item["scales"][confident, 0])
+        angle = (item["oris"][confident, 1] - item["oris"][confident, 0] + 180) % 360 - 180
+        medians.append((np.median(log_ratio), np.median(angle)))
+    for log_ratio, angle in medians[1:]:
+        assert abs(log_ratio - medians[0][0]) < 0.05 and abs(angle - medians[0][1]) < 2.0
 
 
 def test_without_views_reindexes_covisibility():

@@ -27,6 +27,8 @@ def _write_pairs(path, items):
                 mutuals=np.arange(n) % 2,
                 size0=item["image_size0"],
                 size1=item["image_size1"],
+                scales=np.stack([np.arange(n), 2 * np.arange(n)], 1) + 1.0,
+                oris=np.stack([np.arange(n), -np.arange(n)], 1),
             )
 
 
@@ -45,8 +47,11 @@ def test_round_trip(tmp_path):
         np.testing.assert_allclose(got["E"], item["E"], atol=1e-5)
         np.testing.assert_allclose(got["K0"], item["K0"], rtol=1e-6)
         np.testing.assert_allclose(got["K1"], item["K1"], rtol=1e-6)
+    np.testing.assert_array_equal(ds[0]["scales"], np.stack([np.arange(40), 2 * np.arange(40)], 1) + 1.0)
     mutual = OANetDataset(tmp_path / "d.h5", {"mutual_only": True})[0]
     np.testing.assert_array_equal(mutual["correspondences"], items[0]["correspondences"][1::2])
+    # scales and orientations follow the kept correspondences
+    np.testing.assert_array_equal(mutual["oris"], np.stack([np.arange(40), -np.arange(40)], 1)[1::2])
     ratio = OANetDataset(tmp_path / "d.h5", {"ratio_threshold": 0.5})[1]
     assert len(ratio["correspondences"]) == int((np.linspace(0.1, 1, 41) < 0.5).sum())
     # Re-normalized with the guessed pinhole (image sizes stored by the writer).
@@ -66,6 +71,11 @@ def test_round_trip(tmp_path):
     assert [item["name"] for item in loader] == ["pair0", "pair1", "pair2"]
     batch = collate_pairs([ds[0], ds[1]], 32)
     assert batch["correspondences"].shape == (2, 32, 4) and batch["K0"].shape == (2, 3, 3)
+    assert batch["scales"].shape == batch["oris"].shape == (2, 32, 2) and batch["ratio"].shape == (2, 32)
+    with pytest.raises(ValueError, match="1 correspondences but 2 scales rows"):
+        OANetWriter(tmp_path / "e.h5").write(
+            "p", np.zeros((1, 4)), [0.0], np.eye(3), [1, 0, 0], np.eye(3), np.eye(3), scales=np.ones((2, 2))
+        )
 
 
 def test_reads_oanet_dump_layout(tmp_path):

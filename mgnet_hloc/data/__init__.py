@@ -8,7 +8,8 @@ Every dataset yields items as dicts of numpy arrays:
   "R" (3, 3), "t" (3,) float32: GT relative pose, x1 = R x0 + t;
   optionally "K0", "K1" (3, 3) float32 (the intrinsics that normalized the
       correspondences), "ratio", "mutual" (N,) float32 (descriptor distance ratio, mutual
-      nearest-neighbour flag), "pixels" (N, 4) (the keypoints in pixels), "image_size0",
+      nearest-neighbour flag), "scales", "oris" (N, 2) float32 (both keypoints' SIFT scales
+      and orientations, mgnet_hloc.side_information), "pixels" (N, 4) (the keypoints in pixels), "image_size0",
       "image_size1" (2,) (w, h) and "name" (str).
 `collate_pairs` turns a list of them into a batch with exactly N correspondences per pair.
 `with_guessed_intrinsics` re-expresses an item as MGNet sees a pair inside HLoc, where
@@ -30,8 +31,8 @@ INLIER_THRESHOLD = 1e-4
 PAD_EPIPOLAR_DISTANCE = 1.0
 # Fixed-size arrays that are stacked into batches when every item has them.
 STACKED_KEYS = ("E", "R", "t", "K0", "K1")
-# Per-correspondence side information (N,) that collates like the correspondences.
-SIDE_KEYS = ("ratio", "mutual")
+# Per-correspondence side information, (N,) or (N, 2), that collates like the correspondences.
+SIDE_KEYS = ("ratio", "mutual", "scales", "oris")
 
 
 def with_guessed_intrinsics(item: dict, size0, size1) -> dict:
@@ -104,7 +105,7 @@ def collate_pairs(
     that losses and metrics over the mask count every correspondence once.
 
     Returns torch tensors "correspondences" (B, N, 4), "epipolar_distance" (B, N),
-    "mask" (B, N) bool, the SIDE_KEYS (B, N), "true_correspondences" (B, N, 4) and
+    "mask" (B, N) bool, the SIDE_KEYS (B, N) or (B, N, 2), "true_correspondences" (B, N, 4) and
     STACKED_KEYS every item has, and "name" (list) when present.
     """
     if not items:
@@ -118,10 +119,11 @@ def collate_pairs(
     dist = torch.full((len(items), n), PAD_EPIPOLAR_DISTANCE)
     mask = torch.zeros(len(items), n, dtype=torch.bool)
     side_keys = [key for key in SIDE_KEYS if all(key in item for item in items)]
-    side = {key: torch.zeros(len(items), n) for key in side_keys}
     if all("true_correspondences" in item for item in items):  # validation with guessed K
         side_keys.append("true_correspondences")
-        side["true_correspondences"] = torch.zeros(len(items), n, 4)
+    # each key's values per correspondence: () or (c,), as in the first item
+    widths = {key: np.asarray(items[0][key]).shape[1:] for key in side_keys}
+    side = {key: torch.zeros(len(items), n, *widths[key]) for key in side_keys}
     for b, item in enumerate(items):
         c = torch.as_tensor(np.asarray(item["correspondences"], np.float32)).reshape(-1, 4)
         d = torch.as_tensor(np.asarray(item["epipolar_distance"], np.float32)).reshape(-1)
@@ -136,7 +138,7 @@ def collate_pairs(
         mask[b, : len(idx)] = first
         for key in side_keys:
             values = torch.as_tensor(np.asarray(item[key], np.float32))
-            side[key][b, : len(idx)] = values.reshape(len(c), -1).squeeze(-1)[idx]
+            side[key][b, : len(idx)] = values.reshape(len(c), *widths[key])[idx]
     batch = {"correspondences": corr, "epipolar_distance": dist, "mask": mask, **side}
     for key in STACKED_KEYS:
         if all(key in item for item in items):

@@ -64,6 +64,23 @@ def invert_affine(A: np.ndarray) -> np.ndarray:
     return np.linalg.inv(M)[:2]
 
 
+def similarity_angle_and_scale(A: np.ndarray) -> tuple[float, float]:
+    """(a in degrees, s) of a (2, 3) pixel map A = R(a) diag(sx, sy) + t, R(a) = [[cos a,
+    -sin a], [sin a, cos a]]: a exactly (the rotation, also for sx != sy) and s = sqrt(sx sy)."""
+    A = np.asarray(A, np.float64)
+    angle = np.degrees(np.arctan2(A[1, 0] - A[0, 1], A[0, 0] + A[1, 1]))
+    return float(angle), float(np.sqrt(abs(np.linalg.det(A[:, :2]))))
+
+
+def map_scales_and_orientations(A: np.ndarray, scales: np.ndarray, oris: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """SIFT scales (N,) and orientations (N,) in degrees through the (2, 3) pixel map A, in
+    the feature files' convention (mgnet_hloc.side_information): scales times s, a added to
+    the orientations (wrapped to [-180, 180)), with (a, s) = similarity_angle_and_scale(A)."""
+    angle, scale = similarity_angle_and_scale(A)
+    oris = np.asarray(oris, np.float64) + angle
+    return np.asarray(scales, np.float64) * scale, (oris + 180.0) % 360.0 - 180.0
+
+
 def photometric(gray: np.ndarray, rng: np.random.Generator, conf: dict) -> np.ndarray:
     """Random blur, brightness, contrast, gamma, noise (or a night) of a [0, 1] float image."""
     x = gray.astype(np.float32)

@@ -3,7 +3,9 @@
 For every pair of views with a relative rotation of at most `max_rotation_deg`: SIFT
 (mgnet_hloc.extract_features), the nearest neighbour in image 1 of every keypoint of
 image 0 (OANet's convention) with its Lowe ratio and mutual-NN flag, normalized
-coordinates and the squared symmetric epipolar distance under the ground-truth pose.
+coordinates, the matched keypoints' SIFT scales and orientations (the side inputs
+log_scale_ratio and orientation_difference, mgnet_hloc.side_information) and the squared
+symmetric epipolar distance under the ground-truth pose.
 Read the result with mgnet_hloc.data.oanet.OANetDataset (conf "mutual" gives the
 mutual nearest neighbours that mgnet_hloc's matcher feeds MGNet).
 
@@ -37,7 +39,7 @@ from ..io import H5Appender, features_for_writing, open_h5, read_features
 from ..nearest_neighbor import nearest_neighbors_with_side_information
 from . import INLIER_THRESHOLD
 from . import reconstruct
-from .augment import augment_image, invert_affine, map_points
+from .augment import augment_image, invert_affine, map_points, map_scales_and_orientations
 from .oanet import OANetWriter
 from .scenes import STRECHA_SPLIT, View, load_colmap_scene, load_strecha_scene, select_pairs, without_views
 
@@ -55,13 +57,17 @@ confs = {
         "seed": 0,
     },
 }
+# Content of the augmented feature caches: 2 = keypoints, scales and orientations mapped back
+# (1, before: keypoints only, the unmarked "-augmented.h5" files).
+AUGMENTED_FEATURES = 2
 confs["sift-nn-aug"] = {**confs["sift-nn"], "augmentations": 3, "min_inliers": 15}
 
 
 def pair_correspondences(view0: View, view1: View, feats0: dict, feats1: dict) -> dict:
     """OANet-style correspondences of a pair: every keypoint of image 0 with its nearest
-    neighbour in image 1; with ratios, mutual flags, GT distances, relative pose and the
-    matched keypoints in pixels ("pixels" (N, 4))."""
+    neighbour in image 1; with ratios, mutual flags, GT distances, relative pose, the
+    matched keypoints in pixels ("pixels" (N, 4)) and, where both features have them, their
+    scales and orientations ("scales", "oris" (N, 2): image 0's, image 1's)."""
     desc0 = np.asarray(feats0["descriptors"], np.float32)
     desc1 = np.asarray(feats1["descriptors"], np.float32)
     kpts0 = np.asarray(feats0["keypoints"], np.float64)
@@ -80,7 +86,7 @@ def pair_correspondences(view0: View, view1: View, feats0: dict, feats1: dict) -
     x1 = view1.normalized(kpts1[matches[:, 1]])
     corr = np.concatenate([x0, x1], 1).astype(np.float32)
     dist = symmetric_epipolar_distance_np(corr[:, :2], corr[:, 2:], essential_from_pose(R, t))
-    return {
+    item = {
         "correspondences": corr,
         "epipolar_distance": dist.astype(np.float32),
         "R": R,
@@ -93,17 +99,26 @@ def pair_correspondences(view0: View, view1: View, feats0: dict, feats1: dict) -
         "size1": view1.size,
         "pixels": np.concatenate([kpts0[matches[:, 0]], kpts1[matches[:, 1]]], 1).astype(np.float32),
     }
+    for key in ("scales", "oris"):
+        if key in feats0 and key in feats1:
+            values0 = np.asarray(feats0[key], np.float32).reshape(-1)[matches[:, 0]]
+            item[key] = np.stack([values0, np.asarray(feats1[key], np.float32).reshape(-1)[matches[:, 1]]], 1)
+    return item
 
 
 def augmented_features(view: View, image_dir: Path, index: int, conf: dict) -> dict:
-    """SIFT of augmentation `index` (>= 1) of a view's image, keypoints mapped back to the
-    original image's pixels; the transform is seeded by (seed, index, image name)."""
+    """SIFT of augmentation `index` (>= 1) of a view's image, keypoints, scales and
+    orientations mapped back to the original image's pixels by the inverse of the
+    augmentation's similarity; the transform is seeded by (seed, index, image name)."""
     name = view.image_path.relative_to(image_dir).as_posix()
     rng = np.random.default_rng([conf["seed"], index, zlib.crc32(name.encode())])
     image = extract_features.read_image(view.image_path)
     augmented, A = augment_image(image, rng, conf["augmentation"])
     feats = extract_features.extract_sift(augmented, extract_features.confs[conf["features"]])
-    feats["keypoints"] = map_points(invert_affine(A), feats["keypoints"]).astype(np.float32)
+    back = invert_affine(A)
+    feats["keypoints"] = map_points(back, feats["keypoints"]).astype(np.float32)
+    scales, oris = map_scales_and_orientations(back, feats["scales"], feats["oris"])
+    feats["scales"], feats["oris"] = scales.astype(np.float32), oris.astype(np.float32)
     feats["image_size"] = np.array([image.shape[1], image.shape[0]])
     return feats
 
@@ -133,6 +148,14 @@ def feature_cache_path(cache_dir: Path, scene_name: str, conf: dict) -> Path:
     extraction = extract_features.confs[conf["features"]]
     digest = hashlib.sha1(json.dumps(extraction, sort_keys=True).encode()).hexdigest()[:8]
     return Path(cache_dir) / f"{scene_name}-{conf['features']}-{digest}.h5"
+
+
+def augmented_cache_path(feature_path: Path, conf: dict) -> Path:
+    """Cached augmented features beside `feature_path`, named by what makes them (the
+    augmentation conf and seed, and AUGMENTED_FEATURES, the version of their content)."""
+    key = {"augmentation": conf["augmentation"], "seed": conf["seed"], "version": AUGMENTED_FEATURES}
+    digest = hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:8]
+    return feature_path.with_name(f"{feature_path.stem}-augmented-{digest}.h5")
 
 
 def scene_features(image_dir: Path, names: Sequence[str], feature_path: Path, conf: dict) -> Path:
@@ -178,7 +201,7 @@ def build_scene(
     if not todo:
         return summary
     scene_features(image_dir, [v.image_path.relative_to(image_dir).as_posix() for v in views], feature_path, conf)
-    augmented_path = feature_path.with_name(feature_path.stem + "-augmented.h5")
+    augmented_path = augmented_cache_path(feature_path, conf)
     if conf["augmentations"]:
         _augmented_scene_features(views, image_dir, augmented_path, conf, range(1, conf["augmentations"] + 1))
     cache = {}

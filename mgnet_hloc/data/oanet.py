@@ -12,9 +12,11 @@ Layout: one group per quantity, one float32 dataset per pair named "0", "1", ...
   cx1s, cy1s, cx2s, cy2s (1,), f1s, f2s (1, 2) = (fx, fy)   intrinsics of both images.
 OANet's xs hold one match per keypoint of image 0 (plain nearest neighbour), with the
 ratio and mutual flags beside it. Files written here add groups that OANet's reader
-ignores: "names" (one string per pair), "size1s", "size2s" ((1, 2) image width, height) and
+ignores: "names" (one string per pair), "size1s", "size2s" ((1, 2) image width, height),
 "pixels" ((N, 4) the matched keypoints in pixels, which re-normalize exactly with other
-intrinsics even for cameras with distortion).
+intrinsics even for cameras with distortion) and "scales", "oris" ((N, 2) the matched
+keypoints' SIFT scales in pixels and orientations in degrees, image 0's then image 1's:
+the side inputs log_scale_ratio and orientation_difference, mgnet_hloc.side_information).
 """
 
 from __future__ import annotations
@@ -38,7 +40,11 @@ REQUIRED_GROUPS = ("xs", "ys", "Rs", "ts")
 INTRINSICS_GROUPS = ("cx1s", "cy1s", "cx2s", "cy2s", "f1s", "f2s")
 SIDE_GROUPS = ("ratios", "mutuals")
 SIZE_GROUPS = ("size1s", "size2s")
-WRITE_ORDER = ("ys", "Rs", "ts") + SIDE_GROUPS + INTRINSICS_GROUPS + SIZE_GROUPS + ("pixels", "names", "xs")
+KEYPOINT_GROUPS = ("scales", "oris")  # (N, 2) per pair, read as items' "scales", "oris"
+WRITE_ORDER = ("ys", "Rs", "ts") + SIDE_GROUPS + INTRINSICS_GROUPS + SIZE_GROUPS + ("pixels",) + KEYPOINT_GROUPS
+WRITE_ORDER += ("names", "xs")
+# The group that holds what each item key (mgnet_hloc.data's per-correspondence inputs) is read from.
+ITEM_GROUPS = {"ratio": "ratios", "mutual": "mutuals", "scales": "scales", "oris": "oris"}
 
 confs = {
     # The paper's / OANet's training input: every nearest-neighbour match.
@@ -121,6 +127,9 @@ class OANetDataset(torch.utils.data.Dataset):
             for side in SIDE_GROUPS:
                 if side in f:
                     item[side[:-1]] = np.asarray(f[side][key], np.float32).reshape(-1)[keep]
+            for group in KEYPOINT_GROUPS:  # pairs written without them have none
+                if group in f and key in f[group]:
+                    item[group] = np.asarray(f[group][key], np.float32).reshape(-1, 2)[keep]
             item["name"] = f["names"][key].asstr()[()] if "names" in f else f"{self.path.stem}/{index}"
             item["intrinsics"] = "true"
             if "K0" in item:  # (w, h) of both images: stored, else estimated as 2 c + 1
@@ -189,9 +198,11 @@ class OANetWriter:
         size0=None,
         size1=None,
         pixels: Optional[np.ndarray] = None,
+        scales: Optional[np.ndarray] = None,
+        oris: Optional[np.ndarray] = None,
     ):
-        """Add one pair (t of any norm; stored unit-norm; image sizes (w, h) and the
-        keypoints in pixels (N, 4) optional)."""
+        """Add one pair (t of any norm; stored unit-norm; image sizes (w, h), the keypoints
+        in pixels (N, 4) and their scales and orientations (N, 2) optional)."""
         if name in self.names:
             raise ValueError(f"{self.path}: pair {name!r} is already written")
         corr = np.asarray(correspondences, np.float32).reshape(-1, 4)
@@ -220,10 +231,11 @@ class OANetWriter:
             "f2s": np.array([[K1[0, 0], K1[1, 1]]]),
             "xs": corr.reshape(1, n, 4),
         }
-        if pixels is not None:
-            values["pixels"] = np.asarray(pixels, np.float32).reshape(-1, 4)
-            if len(values["pixels"]) != n:
-                raise ValueError(f"pair {name!r}: {n} correspondences but {len(values['pixels'])} pixel rows")
+        for group, array, width in (("pixels", pixels, 4), ("scales", scales, 2), ("oris", oris, 2)):
+            if array is not None:
+                values[group] = np.asarray(array, np.float32).reshape(-1, width)
+                if len(values[group]) != n:
+                    raise ValueError(f"pair {name!r}: {n} correspondences but {len(values[group])} {group} rows")
         for group, size in zip(SIZE_GROUPS, (size0, size1)):
             if size is not None:
                 values[group] = np.asarray(size, np.float64).reshape(1, 2)

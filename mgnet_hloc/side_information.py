@@ -1,0 +1,159 @@
+"""MGNet's side inputs: the per-match channels after the four coordinates, and the one place
+that builds the channels some weights declare (conf["side_information"]) from what a caller has.
+
+Channels (SIDE_INFORMATION: name -> number of channels), in the order the conf lists them:
+  "ratio" (1)                   Lowe's ratio: nearest / second-nearest descriptor distance of
+                                the match's keypoint of image 0;
+  "mutual" (1)                  1 where the match is a mutual nearest neighbour, else 0;
+  "log_scale_ratio" (1)         ln(scale1 / scale0) of the two keypoints' detection scales;
+  "orientation_difference" (2)  cos and sin of ori1 - ori0, the keypoints' orientations.
+
+Scales and orientations follow the feature files, whose conventions are the same in ours
+(mgnet_hloc.extract_features) and in HLoc's SIFT ("dog" extractor, conf "sift"): `scales`
+(N,) in pixels of the original image (SIFT's scale times the resize factor) and `oris` (N,)
+in degrees, measured in the pixel frame (x right, y down) from +x towards +y. So under a
+similarity of pixels x' = s R(a) x + t with R(a) = [[cos a, -sin a], [sin a, cos a]], a
+keypoint's scale becomes s * scale and its orientation ori + a (mod 360): a correct match
+between an image and such a copy has log_scale_ratio ln s and orientation_difference
+(cos a, sin a) (tests/test_side_information.py measures this on real SIFT).
+
+What a caller has (`side_inputs`' `have`), any of:
+  per match, (..., M) or (..., M, 2): the channels themselves by name (given by hand), and
+      "scales", "oris" (..., M, 2), both keypoints' values (the training files' layout);
+  per keypoint, with the (M, 2) index pairs `matches`: "descriptors0", "descriptors1"
+      (D, N0), (D, N1) (for ratio and mutual: the matches must be nearest neighbours of
+      their keypoint of image 0), "scales0", "scales1", "oris0", "oris1" (N0,), (N1,).
+"""
+
+from __future__ import annotations
+
+from typing import Mapping, Sequence
+
+import torch
+
+from .validation import BadInputError
+
+SIDE_INFORMATION = {"ratio": 1, "mutual": 1, "log_scale_ratio": 1, "orientation_difference": 2}
+# The per-keypoint feature (a features.h5 dataset) each channel is computed from.
+FEATURE_SOURCES = {
+    "ratio": "descriptors",
+    "mutual": "descriptors",
+    "log_scale_ratio": "scales",
+    "orientation_difference": "oris",
+}
+
+
+def num_channels(names: Sequence[str]) -> int:
+    """Input channels of the side information `names`."""
+    return sum(SIDE_INFORMATION[name] for name in names)
+
+
+def channel_names(names: Sequence[str]) -> list[str]:
+    """One name per input channel of the side information `names` ("name" or "name[k]")."""
+    return [
+        name if SIDE_INFORMATION[name] == 1 else f"{name}[{k}]" for name in names for k in range(SIDE_INFORMATION[name])
+    ]
+
+
+def feature_keys(names: Sequence[str]) -> tuple[str, ...]:
+    """The per-keypoint features (features.h5 datasets) the side information `names` is
+    computed from, in a fixed order."""
+    needed = {FEATURE_SOURCES[name] for name in names}
+    return tuple(key for key in ("descriptors", "scales", "oris") if key in needed)
+
+
+def log_scale_ratio(scales: torch.Tensor) -> torch.Tensor:
+    """(..., M, 2) scales of both keypoints of each match -> (..., M) ln(scale1 / scale0)."""
+    return torch.log(scales[..., 1] / scales[..., 0])
+
+
+def orientation_difference(oris: torch.Tensor) -> torch.Tensor:
+    """(..., M, 2) orientations in degrees of both keypoints -> (..., M, 2) cos and sin of
+    ori1 - ori0."""
+    angle = torch.deg2rad(oris[..., 1].double() - oris[..., 0].double())
+    return torch.stack([torch.cos(angle), torch.sin(angle)], -1).to(oris.dtype)
+
+
+def _per_match(matches: torch.Tensor, values0, values1, name: str) -> torch.Tensor:
+    """(M, 2) values of both keypoints of each match from the per-keypoint (N0,), (N1,)."""
+    out = []
+    for i, values in enumerate((values0, values1)):
+        values = torch.as_tensor(values).to(matches.device).reshape(-1)
+        n = int(matches[:, i].max()) + 1 if len(matches) else 0
+        if len(values) < n:
+            raise BadInputError(f"{name}{i} has {len(values)} values, but the matches index keypoint {n - 1}.")
+        out.append(values.float()[matches[:, i]])
+    return torch.stack(out, -1)
+
+
+def _checked(values: torch.Tensor, name: str, positive: bool = False) -> torch.Tensor:
+    bad = ~torch.isfinite(values) | ((values <= 0) if positive else torch.zeros_like(values, dtype=torch.bool))
+    if bad.any():
+        what = "non-finite or non-positive" if positive else "non-finite"
+        raise BadInputError(f"{name} holds {int(bad.sum())} {what} value(s) among the matched keypoints.")
+    return values
+
+
+def _nearest_neighbor_side(matches: torch.Tensor, desc0, desc1) -> dict[str, torch.Tensor]:
+    """ratio and mutual (M,) of matches that are each the nearest neighbour of their
+    keypoint of image 0."""
+    from .nearest_neighbor import nearest_neighbors_with_side_information
+
+    desc0 = torch.as_tensor(desc0).float().to(matches.device)
+    desc1 = torch.as_tensor(desc1).float().to(matches.device)
+    nn, ratio, mutual = nearest_neighbors_with_side_information(desc0, desc1)
+    if len(matches):
+        not_nn = torch.nonzero(nn[matches[:, 0]] != matches[:, 1])[:, 0]
+        if len(not_nn):
+            k = int(not_nn[0])
+            raise BadInputError(
+                f"{len(not_nn)} of {len(matches)} matches (e.g. #{k}, {tuple(matches[k].tolist())}) are not the "
+                "nearest neighbour of their keypoint of image 0 among the descriptors of image 1: their ratio "
+                "and mutual flag are undefined. Pass nearest-neighbour matches, or ratio / mutual by hand."
+            )
+    return {"ratio": ratio[matches[:, 0]], "mutual": mutual[matches[:, 0]].float()}
+
+
+def side_inputs(
+    names: Sequence[str], have: Mapping, matches: torch.Tensor | None = None, what: str = "these MGNet weights"
+) -> dict[str, torch.Tensor]:
+    """{name: (..., M) or (..., M, 2)} of each side input in `names`, from what the caller
+    has (module docstring): a channel given by hand is taken as it is, else it is computed
+    from the matched keypoints' features. A channel that cannot be built is a
+    BadInputError naming it and what it is built from (`what` names whose input it is)."""
+    have = {k: v for k, v in have.items() if v is not None}
+    device = matches.device if matches is not None else None
+    out, computed = {}, {}
+    for name in names:
+        if name not in SIDE_INFORMATION:
+            raise ValueError(f"Unknown side information {name!r}; known: {list(SIDE_INFORMATION)}.")
+        if name in have:
+            out[name] = torch.as_tensor(have[name])
+            continue
+        source = FEATURE_SOURCES[name]
+        per_keypoint = [f"{source}0", f"{source}1"]
+        if source == "descriptors":
+            if matches is not None and all(k in have for k in per_keypoint):
+                if not computed:
+                    computed = _nearest_neighbor_side(matches, have["descriptors0"], have["descriptors1"])
+                out[name] = computed[name]
+                continue
+        else:
+            if source in have:
+                values = torch.as_tensor(have[source]).float()
+            elif matches is not None and all(k in have for k in per_keypoint):
+                values = _per_match(matches, have[per_keypoint[0]], have[per_keypoint[1]], source)
+            else:
+                values = None
+            if values is not None:
+                _checked(values, source, positive=source == "scales")
+                out[name] = log_scale_ratio(values) if name == "log_scale_ratio" else orientation_difference(values)
+                continue
+        raise BadInputError(
+            f"{what} take the side input {name!r} (side_information {list(names)}), which is built from the "
+            f"keypoints' {source!r} ({' and '.join(per_keypoint)}); they were not given"
+            + ("." if source == "descriptors" else ". HLoc's SIFT writes them; or use weights without this input.")
+        )
+    if device is not None:
+        out = {k: v.to(device) for k, v in out.items()}
+    return out
