@@ -34,6 +34,8 @@ import torch
 from .validation import BadInputError
 
 SIDE_INFORMATION = {"ratio": 1, "mutual": 1, "log_scale_ratio": 1, "orientation_difference": 2}
+# The per-match values each channel is computed from (training items' keys, mgnet_hloc.data).
+MATCH_SOURCES = {"ratio": "ratio", "mutual": "mutual", "log_scale_ratio": "scales", "orientation_difference": "oris"}
 # The per-keypoint feature (a features.h5 dataset) each channel is computed from.
 FEATURE_SOURCES = {
     "ratio": "descriptors",
@@ -48,11 +50,13 @@ def num_channels(names: Sequence[str]) -> int:
     return sum(SIDE_INFORMATION[name] for name in names)
 
 
-def channel_names(names: Sequence[str]) -> list[str]:
-    """One name per input channel of the side information `names` ("name" or "name[k]")."""
-    return [
+def input_channel_names(names: Sequence[str]) -> list[str]:
+    """One name per input channel of an MGNet with side information `names`: the four
+    coordinates, then each side input's channels ("name" or "name[k]")."""
+    side = [
         name if SIDE_INFORMATION[name] == 1 else f"{name}[{k}]" for name in names for k in range(SIDE_INFORMATION[name])
     ]
+    return ["x0", "y0", "x1", "y1", *side]
 
 
 def feature_keys(names: Sequence[str]) -> tuple[str, ...]:
@@ -139,8 +143,8 @@ def side_inputs(
                 out[name] = computed[name]
                 continue
         else:
-            if source in have:
-                values = torch.as_tensor(have[source]).float()
+            if MATCH_SOURCES[name] in have:
+                values = torch.as_tensor(have[MATCH_SOURCES[name]]).float()
             elif matches is not None and all(k in have for k in per_keypoint):
                 values = _per_match(matches, have[per_keypoint[0]], have[per_keypoint[1]], source)
             else:

@@ -28,11 +28,12 @@ from tqdm import tqdm
 from . import logger
 from .checkpoint import read_checkpoint, resolve_device, save_checkpoint
 from .data import INLIER_THRESHOLD, PairCollator, check_padding, with_guessed_intrinsics
-from .data.oanet import OANetDataset, confs as oanet_confs
+from .data.oanet import ITEM_GROUPS, OANetDataset, confs as oanet_confs
 from .data.synthetic import SyntheticValidationSet, sample_pair, pair_rng
 from .geometry import mean_focal, pose_auc, pose_map, ransac_pose_errors, recover_pose, relative_pose_error
 from .losses import mgnet_loss
 from .model import MGNet, model_input
+from .side_information import MATCH_SOURCES, input_channel_names, side_inputs
 
 # The paper's recipe (Implementation Details): also the GPU preset.
 default_conf = {
@@ -87,21 +88,36 @@ def lr_factor(step: int, conf: dict, decays: int = 0) -> float:
 
 
 def load_initial_weights(model: MGNet, path: Path) -> None:
-    """Weights of a checkpoint into `model`; perceptron inputs that the checkpoint lacks
-    (side information, inserted before iteration 2's prior channel) start at zero."""
-    state = read_checkpoint(path)["state_dict"]
+    """Weights of a checkpoint into `model`; the input channels of the perceptrons are
+    matched by name (side_information.input_channel_names, then iteration 2's prior), and
+    those the checkpoint lacks (side inputs it was not trained with) start at zero, so that
+    the network computes what the checkpoint's does. A channel of the checkpoint that this
+    network lacks is an error."""
+    ckpt = read_checkpoint(path)
+    inputs = {
+        "checkpoint": input_channel_names(ckpt["conf"].get("side_information", ())),
+        "network": input_channel_names(model.conf["side_information"]),
+    }
     own = model.state_dict()
-    for key, value in state.items():
+    for key, value in ckpt["state_dict"].items():
         if key not in own:
             raise ValueError(f"{path}: parameter {key} does not exist in this network")
         target = own[key]
-        if value.shape == target.shape:
-            target.copy_(value)
-        elif key.endswith("perceptron.weight") and value.shape[0] == target.shape[0]:
+        if key.endswith("perceptron.weight") and value.shape[0] == target.shape[0]:
+            names = {}  # the name of each input channel of this perceptron, in both
+            for which, weight in (("checkpoint", value), ("network", target)):
+                names[which] = inputs[which] + ["prior"] * (weight.shape[1] - len(inputs[which]))
+                if weight.shape[1] not in (len(inputs[which]), len(inputs[which]) + 1):
+                    raise ValueError(f"{path}: parameter {key} of the {which} has {weight.shape[1]} input channels")
+            dropped = [name for name in names["checkpoint"] if name not in names["network"]]
+            if dropped:
+                raise ValueError(f"{path}: this network has no input channel {dropped} of the checkpoint ({key})")
             target.zero_()
-            target[:, :4] = value[:, :4]
-            if value.shape[1] > 4:  # iteration 2's prior is the last channel in both
-                target[:, -1] = value[:, -1]
+            for j, name in enumerate(names["network"]):
+                if name in names["checkpoint"]:
+                    target[:, j] = value[:, names["checkpoint"].index(name)]
+        elif value.shape == target.shape:
+            target.copy_(value)
         else:
             raise ValueError(
                 f"{path}: parameter {key} has shape {tuple(value.shape)}, this network's {tuple(target.shape)}"
@@ -168,6 +184,19 @@ class MixedPairs(torch.utils.data.IterableDataset):
             index += 1
 
 
+def check_side_inputs(model: MGNet, files: list[OANetDataset]) -> None:
+    """Every file holds what the network's side inputs are computed from (an error naming
+    the file and the input otherwise, before any training)."""
+    for dataset in files:
+        missing = [name for name in model.conf["side_information"] if MATCH_SOURCES[name] not in dataset.side_keys]
+        if missing:
+            groups = sorted({ITEM_GROUPS[MATCH_SOURCES[name]] for name in missing})
+            raise ValueError(
+                f"{dataset.path} has no group {groups}, which the side input(s) {missing} of this network are computed "
+                "from: rebuild it with python -m mgnet_hloc.data.build (it writes them), or train without them."
+            )
+
+
 def set_training_mode(model: MGNet, conf: dict) -> None:
     """model.train(), with frozen batch-norm statistics when the padding is masked."""
     model.train()
@@ -179,8 +208,8 @@ def set_training_mode(model: MGNet, conf: dict) -> None:
 
 def batch_input(model: MGNet, batch: dict) -> torch.Tensor:
     """The network input (B, N, 4 + s) of a collated batch."""
-    side = model.conf["side_information"]
-    return model_input(batch["correspondences"], side, **{k: batch.get(k) for k in side})
+    names = model.conf["side_information"]
+    return model_input(batch["correspondences"], names, **side_inputs(names, batch, what="The network trained"))
 
 
 @torch.no_grad()
@@ -345,6 +374,9 @@ def main(
         conf["num_correspondences"],
         conf["file_input"],
         conf["guessed_intrinsics_probability"],
+    )
+    check_side_inputs(
+        model, [*stream.datasets.values(), *(v.pairs for v in val_sets.values() if isinstance(v, RealPairs))]
     )
     loader = torch.utils.data.DataLoader(
         stream,

@@ -77,6 +77,36 @@ def test_zero_initialised_side_channels_reproduce_the_starting_weights(tmp_path)
         load_initial_weights(MGNet({"channels": 64}), path)
 
 
+def test_new_input_channels_start_at_zero_matched_by_name(tmp_path):
+    """Weights with the ratio into a network that takes the scale and orientation inputs
+    first: the ratio's weights move to its new channel, the new channels are zero, and the
+    outputs at step 0 are the checkpoint's whatever the new inputs hold."""
+    torch.manual_seed(0)
+    base = MGNet({"side_information": ["ratio"]}).eval()
+    path = save_checkpoint(tmp_path / "ratio.pt", base)
+    names = ["log_scale_ratio", "orientation_difference", "ratio"]
+    extended = MGNet({"side_information": names}).eval()
+    load_initial_weights(extended, path)
+    for k in (0, 1):
+        old = base.state_dict()[f"iterations.{k}.perceptron.weight"]
+        new = extended.state_dict()[f"iterations.{k}.perceptron.weight"]
+        assert new.shape[1] == old.shape[1] + 3
+        torch.testing.assert_close(new[:, [0, 1, 2, 3, 7]], old[:, :5], rtol=0, atol=0)
+        assert (new[:, 4:7] == 0).all()
+        if k == 1:  # iteration 2's prior channel, last in both
+            torch.testing.assert_close(new[:, -1], old[:, -1], rtol=0, atol=0)
+    corr = torch.rand(1, 64, 4) - 0.5
+    ratio = torch.rand(1, 64)
+    side = {"log_scale_ratio": torch.randn(1, 64), "orientation_difference": torch.randn(1, 64, 2), "ratio": ratio}
+    with torch.no_grad():
+        expected = base(model_input(corr, ("ratio",), ratio=ratio))["scores"]
+        got = extended(model_input(corr, names, **side))["scores"]
+    torch.testing.assert_close(got, expected)
+    # a checkpoint input the network lacks is never dropped silently
+    with pytest.raises(ValueError, match=r"no input channel \['ratio'\]"):
+        load_initial_weights(MGNet({"side_information": ["log_scale_ratio"]}), path)
+
+
 def test_collate_gathers_side_information_with_the_correspondences():
     items = [
         {

@@ -4,6 +4,7 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -121,9 +122,10 @@ def test_plateau_schedule_decays_only_when_asked():
     assert lr_factor(5_000, conf, decays=2) == pytest.approx(0.25)
 
 
-def _real_file(path, pairs=6, n=60, seed=0, mutual_share=1.0):
+def _real_file(path, pairs=6, n=60, seed=0, mutual_share=1.0, keypoints=False):
     """A small OANet-layout file of synthetic pairs written like the real builder's
-    output (intrinsics, image sizes, ratios, mutual flags: a random mutual_share mutual)."""
+    output (intrinsics, image sizes, ratios, mutual flags: a random mutual_share mutual;
+    with keypoints: the keypoints' scales and orientations, inliers' agreeing)."""
     import numpy as np
 
     from mgnet_hloc.data.oanet import OANetWriter
@@ -147,8 +149,49 @@ def _real_file(path, pairs=6, n=60, seed=0, mutual_share=1.0):
                 (rng.random(n) < mutual_share).astype(float),
                 (640, 480),
                 (640, 480),
+                **(_keypoint_values(rng, inlier) if keypoints else {}),
             )
     return path
+
+
+def _keypoint_values(rng, inlier):
+    """Scales and orientations (N, 2) of both keypoints: inliers share a similarity."""
+    scales0, oris0 = rng.uniform(1, 8, len(inlier)), rng.uniform(-180, 180, len(inlier))
+    scales1 = np.where(inlier, 0.7 * scales0, rng.uniform(1, 8, len(inlier)))
+    oris1 = np.where(inlier, oris0 + 20, rng.uniform(-180, 180, len(inlier)))
+    return {"scales": np.stack([scales0, scales1], 1), "oris": np.stack([oris0, oris1], 1)}
+
+
+CHANNELS = ["ratio", "log_scale_ratio", "orientation_difference"]
+
+
+@pytest.mark.slow
+def test_tiny_run_with_scale_and_orientation_inputs_from_weights_without_them(tmp_path):
+    from mgnet_hloc import save_checkpoint
+    from mgnet_hloc.model import MGNet
+
+    data = _real_file(tmp_path / "train.h5", keypoints=True)
+    val = _real_file(tmp_path / "val.h5", pairs=2, seed=1, keypoints=True)
+    torch.manual_seed(0)
+    init = save_checkpoint(tmp_path / "init.pt", MGNet({"side_information": ["ratio"]}))
+    conf = {**TINY, "precision": "bf16", "model": {"side_information": CHANNELS}, "init_weights": str(init)}
+    train({**conf, "max_steps": 0}, [str(data)], tmp_path / "step0", [val], device="cpu")
+    step0 = read_checkpoint(tmp_path / "step0" / "best.pt")["state_dict"]
+    for k in (0, 1):  # the new channels (5..7) start at zero; iteration 2's prior is its last
+        weight = step0[f"iterations.{k}.perceptron.weight"]
+        assert weight.shape[1] == 8 + k and (weight[:, 5:8] == 0).all()
+        assert torch.equal(
+            weight[:, :5], read_checkpoint(init)["state_dict"][f"iterations.{k}.perceptron.weight"][:, :5]
+        )
+    train(conf, [str(data)], tmp_path / "out", [val], device="cpu")
+    model = load_model(tmp_path / "out" / "best.pt", device="cpu")
+    assert model.conf["side_information"] == tuple(CHANNELS) and model.input_channels == 8
+    end = read_checkpoint(tmp_path / "out" / "last.pt")["state_dict"]["iterations.0.perceptron.weight"]
+    assert (end[:, 5:8] != 0).any()  # trained
+    # files without the keypoints' scales and orientations are refused by name, before training
+    plain = _real_file(tmp_path / "plain.h5")
+    with pytest.raises(ValueError, match=r"plain.h5 has no group \['oris', 'scales'\].*log_scale_ratio"):
+        train(conf, [str(plain)], tmp_path / "out2", [val], device="cpu")
 
 
 @pytest.mark.slow

@@ -33,6 +33,8 @@ PAD_EPIPOLAR_DISTANCE = 1.0
 STACKED_KEYS = ("E", "R", "t", "K0", "K1")
 # Per-correspondence side information, (N,) or (N, 2), that collates like the correspondences.
 SIDE_KEYS = ("ratio", "mutual", "scales", "oris")
+# What padding entries hold of them where not 0 (a scale of 1: a finite log scale ratio).
+SIDE_PADDING = {"scales": 1.0}
 
 
 def with_guessed_intrinsics(item: dict, size0, size1) -> dict:
@@ -123,7 +125,7 @@ def collate_pairs(
         side_keys.append("true_correspondences")
     # each key's values per correspondence: () or (c,), as in the first item
     widths = {key: np.asarray(items[0][key]).shape[1:] for key in side_keys}
-    side = {key: torch.zeros(len(items), n, *widths[key]) for key in side_keys}
+    side = {key: torch.full((len(items), n, *widths[key]), SIDE_PADDING.get(key, 0.0)) for key in side_keys}
     for b, item in enumerate(items):
         c = torch.as_tensor(np.asarray(item["correspondences"], np.float32)).reshape(-1, 4)
         d = torch.as_tensor(np.asarray(item["epipolar_distance"], np.float32)).reshape(-1)
