@@ -59,6 +59,7 @@ from .match_features import confs as match_confs
 from .matcher import mgnet_input, mgnet_outputs, putative_matches
 from .model import KEEP_SCORES, keep_score
 from .nearest_neighbor import match_nearest_neighbor, matches0_to_pairs
+from .side_information import KEYPOINT_FEATURES
 from .data import reconstruct
 from .data.build import feature_cache_path, read_manifest, resolve_strecha_scene, scene_features
 from .data.scenes import load_colmap_scene, load_strecha_scene, select_pairs, without_views
@@ -214,6 +215,8 @@ def evaluate_pair(
                 matches0, side = putative_matches(desc0, desc1, model.conf)
                 matches = matches0_to_pairs(matches0)
                 side = {k: v[matches[:, 0]] for k, v in side.items()}
+                for i, f in enumerate((feats0, feats1)):  # for weights that take the keypoints' scales, oris
+                    side.update({f"{k}{i}": torch.from_numpy(np.asarray(f[k])) for k in KEYPOINT_FEATURES if k in f})
                 if conf["mgnet_intrinsics"] == "guessed":  # as inside HLoc: raw keypoints, guessed pinhole
                     net_K = [guess_intrinsics(*np.asarray(f["image_size"], np.float64)) for f in (feats0, feats1)]
                     net_kpts = (raw0, raw1)

@@ -2,19 +2,37 @@
 
 from __future__ import annotations
 
+from typing import Mapping
+
 import numpy as np
 import torch
 
 from . import logger, validation
 from .checkpoint import load_model
 from .matcher import intrinsics_or_guess, mgnet_input, mgnet_outputs
+from .side_information import SIDE_INFORMATION
 
 _default_models: dict = {}
+# What filter_matches takes from a features dict (HLoc's features.h5 group of an image) beside
+# the keypoints: each fills the argument <key>0 / <key>1 when that is not given.
+FEATURE_KEYS = ("descriptors", "scales", "oris", "image_size")
+
+
+def _per_keypoint(values, n: int, name: str, descriptors: bool = False) -> np.ndarray:
+    """float32 (N,) values of each keypoint, or (D, N) descriptors; BadInputError naming them."""
+    values = np.asarray(values, np.float32)
+    if descriptors:
+        if values.ndim != 2 or values.shape[1] != n:
+            raise validation.BadInputError(f"{name} must have shape (D, {n}), got {values.shape}.")
+        return values
+    if values.size != n:
+        raise validation.BadInputError(f"{name} must hold one value per keypoint ({n}), got shape {values.shape}.")
+    return values.reshape(n)
 
 
 def filter_matches(
-    kpts0: np.ndarray,
-    kpts1: np.ndarray,
+    kpts0: np.ndarray | Mapping,
+    kpts1: np.ndarray | Mapping,
     matches: np.ndarray,
     K0: np.ndarray | None,
     K1: np.ndarray | None,
@@ -24,16 +42,31 @@ def filter_matches(
     image_size1=None,
     ratio: np.ndarray | None = None,
     mutual: np.ndarray | None = None,
+    log_scale_ratio: np.ndarray | None = None,
+    orientation_difference: np.ndarray | None = None,
+    descriptors0: np.ndarray | None = None,
+    descriptors1: np.ndarray | None = None,
+    scales0: np.ndarray | None = None,
+    scales1: np.ndarray | None = None,
+    oris0: np.ndarray | None = None,
+    oris1: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Score matches with MGNet and say which to keep.
 
     kpts0 (N0, 2), kpts1 (N1, 2): keypoints in pixels (HLoc's convention, pixel centers at
-    integers); matches (M, 2): index pairs into them; K0, K1: 3x3 intrinsics, or None to
-    use the pinhole guessed from image_size0/1 (w, h). model: an MGNet (default: the
-    package's weights, loaded once); threshold: keep score > threshold (default: the
-    weights' keep_threshold, as MGNetMatcher). ratio, mutual (M,): the side information
-    of each match, for weights that take it (model.conf["side_information"];
-    mgnet_hloc.nearest_neighbor.nearest_neighbors_with_side_information computes both).
+    integers), or each image's features as HLoc's features.h5 holds them (a dict with
+    "keypoints" and any of "descriptors" (D, N), "scales", "oris" (N,), "image_size"), which
+    fill the arguments below that are not given; matches (M, 2): index pairs into them;
+    K0, K1: 3x3 intrinsics, or None to use the pinhole guessed from image_size0/1 (w, h).
+    model: an MGNet (default: the package's weights, loaded once); threshold: keep score >
+    threshold (default: the weights' keep_threshold, as MGNetMatcher).
+    The side information the weights take (model.conf["side_information"]) is built from
+    the features: ratio and mutual from descriptors0/1 (the matches must then be nearest
+    neighbours of their keypoint of image 0), log_scale_ratio and orientation_difference
+    from scales0/1 and oris0/1 (degrees; mgnet_hloc.side_information); or it is passed by
+    hand per match: ratio, mutual, log_scale_ratio (M,), orientation_difference (M, 2)
+    (cos, sin), which take precedence. An input the weights take that can be built from
+    nothing given raises BadInputError naming it.
     The matches should be of the kind the weights were trained on
     (model.conf["input_matches"]: mutual or all nearest neighbours). Returns keep (M,) bool
     and scores (M,) float32 in [0, 1].
@@ -41,13 +74,33 @@ def filter_matches(
     the intrinsics' field of view, a singular K and a non-finite threshold raise
     mgnet_hloc.validation.BadInputError (a ValueError) naming the argument.
     """
-    kpts0, kpts1 = validation.keypoints(kpts0, "kpts0"), validation.keypoints(kpts1, "kpts1")
+    given = {
+        "descriptors0": descriptors0,
+        "descriptors1": descriptors1,
+        "scales0": scales0,
+        "scales1": scales1,
+        "oris0": oris0,
+        "oris1": oris1,
+        "image_size0": image_size0,
+        "image_size1": image_size1,
+    }
+    points = []
+    for i, kpts in enumerate((kpts0, kpts1)):
+        if isinstance(kpts, Mapping):
+            if "keypoints" not in kpts:
+                raise validation.BadInputError(f"kpts{i} is a features dict without 'keypoints'.")
+            for key in FEATURE_KEYS:
+                if given[f"{key}{i}"] is None and kpts.get(key) is not None:
+                    given[f"{key}{i}"] = kpts[key]
+            kpts = kpts["keypoints"]
+        points.append(validation.keypoints(kpts, f"kpts{i}"))
+    kpts0, kpts1 = points
     matches = validation.index_pairs(matches, "matches", len(kpts0), len(kpts1))
-    validation.keypoints_in_image(kpts0, image_size0, "kpts0")
-    validation.keypoints_in_image(kpts1, image_size1, "kpts1")
+    validation.keypoints_in_image(kpts0, given["image_size0"], "kpts0")
+    validation.keypoints_in_image(kpts1, given["image_size1"], "kpts1")
     if threshold is not None:
         threshold = validation.finite_number(threshold, "threshold")
-    K0, K1 = intrinsics_or_guess(K0, image_size0, "K0"), intrinsics_or_guess(K1, image_size1, "K1")
+    K0, K1 = intrinsics_or_guess(K0, given["image_size0"], "K0"), intrinsics_or_guess(K1, given["image_size1"], "K1")
     if model is None:
         if "default" not in _default_models:
             _default_models["default"] = load_model("default")
@@ -65,13 +118,25 @@ def filter_matches(
                 "are reliable only for such input (mgnet_hloc.nearest_neighbor.match_nearest_neighbor, "
                 "mutual_check=True)."
             )
-    side = {}
-    for name, values in (("ratio", ratio), ("mutual", mutual)):
+    have = {}
+    by_hand = {
+        "ratio": ratio,
+        "mutual": mutual,
+        "log_scale_ratio": log_scale_ratio,
+        "orientation_difference": orientation_difference,
+    }
+    for name, values in by_hand.items():
         if values is not None:
-            values = np.asarray(values, np.float32).reshape(-1)
-            if len(values) != len(matches):
-                raise ValueError(f"{name} has {len(values)} values for {len(matches)} matches.")
-            side[name] = torch.from_numpy(values)
+            values = np.asarray(values, np.float32)
+            width = SIDE_INFORMATION[name]
+            if values.size != len(matches) * width:
+                raise ValueError(f"{name} has {values.size // width} values for {len(matches)} matches.")
+            have[name] = torch.from_numpy(values.reshape((len(matches), width) if width > 1 else len(matches)))
+    for i, n in enumerate((len(kpts0), len(kpts1))):
+        for key in ("descriptors", "scales", "oris"):
+            if given[f"{key}{i}"] is not None:
+                values = _per_keypoint(given[f"{key}{i}"], n, f"{key}{i}", descriptors=key == "descriptors")
+                have[f"{key}{i}"] = torch.from_numpy(values)
     device = next(model.parameters()).device
     inputs = mgnet_input(
         model.conf,
@@ -80,7 +145,7 @@ def filter_matches(
         torch.from_numpy(matches).to(device),
         K0,
         K1,
-        {k: v.to(device) for k, v in side.items()},
+        {k: v.to(device) for k, v in have.items()},
     )
     scores = mgnet_outputs(model, [inputs])[0]["scores"].float().cpu().numpy()
     return scores > threshold, scores

@@ -88,14 +88,22 @@ def build_matcher(model_conf: dict) -> torch.nn.Module:
     return MATCHERS[name]({k: v for k, v in model_conf.items() if k != "name"}).eval()
 
 
+def matcher_feature_keys(model: torch.nn.Module) -> tuple[str, ...]:
+    """The features.h5 datasets a matcher reads: its `feature_keys` where it lists them
+    (MGNetMatcher: also what its weights' side inputs are built from), else HLoc's basics."""
+    return getattr(model, "feature_keys", FeaturePairsDataset.KEYS)
+
+
 class FeaturePairsDataset(torch.utils.data.Dataset):
     """Features of each pair as HLoc's matchers receive them (without the batch axis),
-    plus intrinsics0/1 where the mapping has the image. Files are opened per worker."""
+    plus intrinsics0/1 where the mapping has the image. Files are opened per worker.
+    keys: the features.h5 datasets read (a matcher's `feature_keys`; default KEYS)."""
 
     KEYS = ("keypoints", "descriptors", "image_size")
 
-    def __init__(self, pairs, feature_path_q: Path, feature_path_ref: Path, intrinsics=None):
+    def __init__(self, pairs, feature_path_q: Path, feature_path_ref: Path, intrinsics=None, keys=KEYS):
         self.pairs, self.paths = pairs, (Path(feature_path_q), Path(feature_path_ref))
+        self.keys = tuple(keys)
         self.intrinsics = intrinsics or {}
         self.files: dict[Path, h5py.File] = {}
         self.cache: OrderedDict = OrderedDict()
@@ -107,8 +115,14 @@ class FeaturePairsDataset(torch.utils.data.Dataset):
         if (path, name) not in self.cache:
             if path not in self.files:
                 self.files[path] = open_h5(path)
-            feats = read_features(self.files[path], name, self.KEYS)
-            self.cache[(path, name)] = {k: torch.from_numpy(feats[k]).float() for k in self.KEYS}
+            feats = read_features(self.files[path], name, self.keys)
+            missing = [k for k in self.keys if k not in feats]
+            if missing:
+                raise ValueError(
+                    f"Image {name!r} in {path} has no {missing}, which the matcher reads (MGNet: its weights' "
+                    "side inputs, mgnet_hloc.side_information). Extract features that have them (HLoc's SIFT)."
+                )
+            self.cache[(path, name)] = {k: torch.from_numpy(feats[k]).float() for k in self.keys}
             if len(self.cache) > CACHE_IMAGES:
                 self.cache.popitem(last=False)
         return self.cache[(path, name)]
@@ -233,7 +247,7 @@ def match_from_paths(
                 device,
                 pairs,
                 out,
-                FeaturePairsDataset(pairs, feature_path_q, feature_path_ref, intrinsics),
+                FeaturePairsDataset(pairs, feature_path_q, feature_path_ref, intrinsics, matcher_feature_keys(model)),
                 batch_size,
             )
             return
@@ -305,7 +319,7 @@ def match_chunk(
             device,
             pairs,
             out,
-            FeaturePairsDataset(pairs, feature_path_q, feature_path_ref, intrinsics),
+            FeaturePairsDataset(pairs, feature_path_q, feature_path_ref, intrinsics, matcher_feature_keys(model)),
             batch_size,
             num_workers=0,
         )  # a Dask worker process may not start others

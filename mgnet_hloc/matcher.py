@@ -7,7 +7,9 @@ ratio test would first throw away inliers it could have kept. The mutual check r
 many-to-one matches, which can never all be right, and HLoc applies it in all its NN
 baselines. What the weights take is in their conf and the matcher builds exactly that:
 "input_matches" (mutual or all nearest neighbours) and "side_information" (the descriptor
-ratio, the mutual flag); HLoc's ratio and distance tests can be added on top (conf).
+ratio, the mutual flag, the keypoints' scale ratio and orientation difference, from the
+features' scales and oris: mgnet_hloc.side_information); HLoc's ratio and distance tests
+can be added on top (conf).
 
 Keypoints are normalized with the cameras' intrinsics K when known (the pipelines pass
 them), else with the pinhole of `mgnet_hloc.geometry.guess_intrinsics` (focal 1.2 max(w, h),
@@ -32,6 +34,7 @@ from . import validation
 from .checkpoint import load_model
 from .geometry import guess_intrinsics
 from .model import model_input
+from .side_information import feature_keys, side_inputs
 from .nearest_neighbor import nearest_neighbor_matches0, nearest_neighbors_with_side_information
 
 PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
@@ -71,15 +74,17 @@ def normalized_correspondences(kpts0, kpts1, matches, K0, K1) -> torch.Tensor:
     return torch.cat(out, -1).float()
 
 
-def mgnet_input(model_conf: dict, kpts0, kpts1, matches, K0, K1, side: dict | None = None) -> torch.Tensor:
+def mgnet_input(
+    model_conf: dict, kpts0, kpts1, matches, K0, K1, have: dict | None = None, what: str = "these MGNet weights"
+) -> torch.Tensor:
     """MGNet's input (M, 4 + s) of one pair: pixel keypoints (N0, 2), (N1, 2), matches
-    (M, 2), 3x3 K0, K1 and the (M,) side information the weights take
-    (model_conf["side_information"]), on the keypoints' device."""
+    (M, 2), 3x3 K0, K1 and the side information the weights take
+    (model_conf["side_information"]), built by side_information.side_inputs from what the
+    caller has (`have`: per-match channels and per-keypoint features), on the keypoints' device."""
     corr = normalized_correspondences(kpts0, kpts1, matches, K0, K1)
     validation.normalized_in_range(corr)
     names = model_conf["side_information"]
-    side = side or {}
-    return model_input(corr, names, **{k: side.get(k) for k in names})
+    return model_input(corr, names, **side_inputs(names, have or {}, matches.to(corr.device), what))
 
 
 def putative_matches(
@@ -87,9 +92,10 @@ def putative_matches(
 ) -> tuple[torch.Tensor, dict]:
     """Nearest-neighbour matches0 (N0,) of (D, N0) and (D, N1) descriptors as the weights
     expect them (model_conf["input_matches"]: "mutual" or "all" nearest neighbours), after
-    HLoc's optional ratio and distance tests, and their side information {name: (N0,)}."""
+    HLoc's optional ratio and distance tests, and their descriptor side information
+    {"ratio", "mutual": (N0,)} when the weights take either (else {})."""
     mutual_check = model_conf["input_matches"] == "mutual"
-    if not model_conf["side_information"]:
+    if not {"ratio", "mutual"} & set(model_conf["side_information"]):
         matches0, _ = nearest_neighbor_matches0(desc0, desc1, ratio_threshold, mutual_check, distance_threshold)
         return matches0, {}
     nn_index, ratio, mutual = nearest_neighbors_with_side_information(desc0, desc1)
@@ -134,11 +140,14 @@ def mgnet_outputs(
 
 class MGNetMatcher(nn.Module):
     """HLoc-shaped matcher: data with keypoints0/1 (1, N, 2), descriptors0/1 (1, D, N),
-    image_size0/1 (1, 2) (w, h) and optional intrinsics0/1 (1, 3, 3) -> matches0 (1, N0)
+    image_size0/1 (1, 2) (w, h), optional intrinsics0/1 (1, 3, 3) and, for weights that take
+    the keypoints' scales and orientations, scales0/1 and oris0/1 (1, N) (HLoc's SIFT
+    features; `feature_keys` lists the features.h5 datasets it reads) -> matches0 (1, N0)
     long (index into image 1 or -1) and matching_scores0 (1, N0) (MGNet's score of the
     kept matches, 0 elsewhere). Bad input (wrong shapes, NaN / inf, keypoints far outside
     the image, a singular K) raises mgnet_hloc.validation.BadInputError naming the key."""
 
+    feature_keys = ("keypoints", "descriptors", "image_size")  # and those the weights' inputs need
     default_conf = {
         "weights": "default",  # "default", a checkpoint path, or None (untrained)
         "threshold": None,  # keep a match when MGNet's score > threshold (None: the weights' keep_threshold)
@@ -170,6 +179,8 @@ class MGNetMatcher(nn.Module):
                 "another kind. Leave do_mutual_check unset (None)."
             )
         self.autocast_dtype = autocast_dtype(self.conf["precision"], next(self.model.parameters()).device)
+        extra = [k for k in feature_keys(self.model.conf["side_information"]) if k not in self.feature_keys]
+        self.feature_keys = (*self.feature_keys, *extra)
 
     def putative_matches(self, desc0: torch.Tensor, desc1: torch.Tensor) -> tuple[torch.Tensor, dict]:
         """(N0,) NN matches0 of (D, N0) and (D, N1) descriptors as the weights expect them,
@@ -191,11 +202,10 @@ class MGNetMatcher(nn.Module):
         )
         idx0 = torch.nonzero(matches0 > -1)[:, 0]
         pairs = torch.stack([idx0, matches0[idx0]], -1)
-        return (
-            matches0,
-            idx0,
-            mgnet_input(self.model.conf, kpts0, kpts1, pairs, K0, K1, {k: v[idx0] for k, v in side.items()}),
-        )
+        have = {k: v[idx0] for k, v in side.items()}
+        have.update({f"{k}{i}": data.get(f"{k}{i}") for k in ("scales", "oris") for i in (0, 1)})
+        what = f"MGNet weights {self.conf['weights']!r}"
+        return matches0, idx0, mgnet_input(self.model.conf, kpts0, kpts1, pairs, K0, K1, have, what)
 
     def select(self, matches0: torch.Tensor, idx0: torch.Tensor, scores: torch.Tensor) -> dict[str, torch.Tensor]:
         """matches0 (N0,) and matching_scores0 (N0,) of the matches whose score > threshold."""

@@ -36,6 +36,8 @@ from .validation import BadInputError
 SIDE_INFORMATION = {"ratio": 1, "mutual": 1, "log_scale_ratio": 1, "orientation_difference": 2}
 # The per-match values each channel is computed from (training items' keys, mgnet_hloc.data).
 MATCH_SOURCES = {"ratio": "ratio", "mutual": "mutual", "log_scale_ratio": "scales", "orientation_difference": "oris"}
+# Per-keypoint features beyond the descriptors that channels are computed from.
+KEYPOINT_FEATURES = ("scales", "oris")
 # The per-keypoint feature (a features.h5 dataset) each channel is computed from.
 FEATURE_SOURCES = {
     "ratio": "descriptors",

@@ -129,7 +129,8 @@ def normalized_in_range(corr: torch.Tensor) -> None:
 
 def pair_features(data: dict) -> None:
     """HLoc matcher input of one pair (keypoints0/1 (1, N, 2), descriptors0/1 (1, D, N),
-    optional image_size0/1 (1, 2)): BadInputError naming the key at fault."""
+    optional image_size0/1 (1, 2), scales0/1 and oris0/1 (1, N)): BadInputError naming the
+    key at fault."""
     for i in (0, 1):
         kpts = data[f"keypoints{i}"]
         desc = data[f"descriptors{i}"]
@@ -143,6 +144,9 @@ def pair_features(data: dict) -> None:
         size = data.get(f"image_size{i}")
         if size is not None:
             keypoints_in_image(kpts[0].double().cpu().numpy(), size.cpu(), f"keypoints{i}")
+        for key in (f"scales{i}", f"oris{i}"):
+            if data.get(key) is not None and tuple(data[key].shape) != (1, kpts.shape[1]):
+                raise BadInputError(f"{key} must have shape (1, {kpts.shape[1]}), got {tuple(data[key].shape)}.")
 
 
 # MGNet configuration entries that must be integers >= 1 / finite numbers > 0.

@@ -266,3 +266,34 @@ def test_ransac_runs_are_different_samples_of_the_pose_error():
     assert ransac_pose_errors(x0, x1, R, t, 1.0 / 420, runs=6, seed=0) == runs
     assert ransac_pose_errors(x0, x1, R, t, 1.0 / 420, runs=6, seed=1) != runs
     assert max(max(e) for e in runs) < 5  # every run still finds the pose
+
+
+def test_mgnet_gets_the_scale_and_orientation_inputs_its_weights_declare():
+    from mgnet_hloc.eval_pose import PosedPair, confs, evaluate_pair
+    from mgnet_hloc.geometry import essential_from_pose
+    from mgnet_hloc.validation import BadInputError
+
+    R, t, feats = _posed_features()
+    feats = [
+        {**f, "scales": np.full(80, 2.0 + i, np.float16), "oris": np.full(80, 10.0 + 30 * i, np.float16)}
+        for i, f in enumerate(feats)
+    ]
+    inputs = []
+
+    class Recording(_OracleNet):
+        def forward(self, corr, mask=None):
+            inputs.append(corr)
+            return super().forward(corr, mask)
+
+    net = Recording(essential_from_pose(R, t))
+    net.conf = {**net.conf, "side_information": ("log_scale_ratio", "orientation_difference")}
+    pair = PosedPair("a", "b", K, K, R, t)
+    evaluate_pair(pair, feats[0], feats[1], ["MGNet"], net, confs["default"])
+    x = inputs[0][0]
+    assert x.shape == (80, 7)
+    torch.testing.assert_close(x[:, 4], torch.full((80,), float(np.log(3 / 2))))
+    a = np.radians(30)
+    torch.testing.assert_close(x[:, 5:], torch.tensor([[np.cos(a), np.sin(a)]] * 80, dtype=torch.float32))
+    without = {k: v for k, v in feats[1].items() if k != "oris"}
+    with pytest.raises(BadInputError, match="'orientation_difference'.*oris0 and oris1"):
+        evaluate_pair(pair, feats[0], without, ["MGNet"], net, confs["default"])

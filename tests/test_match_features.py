@@ -389,3 +389,30 @@ def test_results_before_a_slow_pair_are_on_disk_in_time(tmp_path, monkeypatch):
     mf.main(mf.confs["NN-mutual"], pairs, feats, matches=tmp_path / "m.h5")
     assert seen[2] == {"db-a.jpg/db-b.jpg", "db-a.jpg/db-c.jpg"}
     assert len(_keys(tmp_path / "m.h5")) == 3
+
+
+def test_mgnet_reads_scales_and_orientations_only_when_its_weights_take_them(tmp_path):
+    from mgnet_hloc import load_model, save_checkpoint
+    from mgnet_hloc.model import MGNet
+
+    feats = _write_features(tmp_path / "f.h5", n=30)
+    pairs = _pairs(tmp_path / "p.txt", [("db/a.jpg", "db/b.jpg")])
+    torch.manual_seed(0)
+    plain = save_checkpoint(tmp_path / "ratio.pt", load_model(None, device="cpu"))
+    cues = save_checkpoint(tmp_path / "cues.pt", MGNet({"side_information": ["ratio", "orientation_difference"]}))
+    conf = {"output": "m", "model": {**mf.confs["mgnet"]["model"], "threshold": -1.0, "device": "cpu"}}
+    matchers = {w: mf.build_matcher({**conf["model"], "weights": str(w)}) for w in (plain, cues)}
+    assert mf.matcher_feature_keys(matchers[plain]) == mf.FeaturePairsDataset.KEYS
+    assert mf.matcher_feature_keys(matchers[cues]) == (*mf.FeaturePairsDataset.KEYS, "oris")
+    assert mf.matcher_feature_keys(mf.build_matcher(mf.confs["NN-mutual"]["model"])) == mf.FeaturePairsDataset.KEYS
+    # a features file without orientations: the weights that take them are refused naming the image
+    with pytest.raises(ValueError, match=r"Image 'db/a.jpg' in .*f.h5 has no \['oris'\]"):
+        mf.main({**conf, "model": {**conf["model"], "weights": str(cues)}}, pairs, feats, matches=tmp_path / "c.h5")
+    mf.main({**conf, "model": {**conf["model"], "weights": str(plain)}}, pairs, feats, matches=tmp_path / "p.h5")
+    # with them (as HLoc's SIFT writes), matched
+    with h5py.File(feats, "a") as fd:
+        for name in NAMES:
+            fd[name].create_dataset("oris", data=np.linspace(-180, 180, 30).astype(np.float16))
+    out = mf.main({**conf, "model": {**conf["model"], "weights": str(cues)}}, pairs, feats, matches=tmp_path / "c.h5")
+    m, s = io.read_matches(out, "db/a.jpg", "db/b.jpg")
+    assert len(m) > 0 and ((s >= 0) & (s <= 1)).all()

@@ -1,6 +1,8 @@
 """Side information (descriptor ratio, mutual flag) as input channels, and the input that
 weights declare: the matcher and filter_matches build exactly what the weights expect."""
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -10,7 +12,9 @@ from mgnet_hloc.data import collate_pairs
 from mgnet_hloc.matcher import MGNetMatcher, putative_matches
 from mgnet_hloc.model import MGNet, model_input
 from mgnet_hloc.nearest_neighbor import nearest_neighbor_matches0, nearest_neighbors_with_side_information
+from mgnet_hloc.side_information import feature_keys, side_inputs
 from mgnet_hloc.train import load_initial_weights
+from mgnet_hloc.validation import BadInputError
 
 
 def _descriptors(seed=0, n0=40, n1=30):
@@ -205,3 +209,184 @@ def test_filter_matches_warns_when_mutual_weights_get_many_to_one_matches(caplog
         many_to_one[:5, 1] = 0  # five keypoints of image 0 all matched to keypoint 0 of image 1
         filter_matches(kpts, kpts, many_to_one, K, K, model=model)
     assert "4 of 20 matches share a keypoint" in caplog.text and "mutual nearest neighbours" in caplog.text
+
+
+# --- the SIFT cues AdaLAM uses: log scale ratio and orientation difference ---
+
+CUES = ["ratio", "log_scale_ratio", "orientation_difference"]
+
+
+def test_channels_of_hand_made_scales_and_orientations():
+    matches = torch.tensor([[0, 1], [1, 0], [2, 2]])
+    have = {
+        "scales0": torch.tensor([1.0, 2.0, 4.0]),
+        "scales1": torch.tensor([1.0, 2.0, 2.0]),
+        "oris0": torch.tensor([10.0, 170.0, -90.0]),
+        "oris1": torch.tensor([200.0, 40.0, -170.0]),
+    }
+    side = side_inputs(["log_scale_ratio", "orientation_difference"], have, matches)
+    # scale1 / scale0: 2 / 1, 1 / 2, 2 / 4
+    torch.testing.assert_close(side["log_scale_ratio"], torch.tensor([math.log(2), -math.log(2), -math.log(2)]))
+    # ori1 - ori0: 40 - 10, 200 - 170 (= 30, the wrap does not matter), -170 + 90 = -80
+    angles = torch.deg2rad(torch.tensor([30.0, 30.0, -80.0]))
+    torch.testing.assert_close(side["orientation_difference"], torch.stack([angles.cos(), angles.sin()], -1))
+    # the same from both keypoints' values per match (the training files' layout), batched
+    per_match = {
+        "scales": torch.tensor([[[1.0, 2.0], [2.0, 1.0]]]),
+        "oris": torch.tensor([[[10.0, 40.0], [170.0, 200.0]]]),
+    }
+    batched = side_inputs(["orientation_difference", "log_scale_ratio"], per_match)
+    torch.testing.assert_close(batched["log_scale_ratio"], side["log_scale_ratio"][None, :2])
+    torch.testing.assert_close(batched["orientation_difference"], side["orientation_difference"][None, :2])
+    # into the network input: 4 + 1 + 2 channels in the conf's order
+    x = model_input(torch.zeros(3, 4), ("orientation_difference", "log_scale_ratio"), **side)
+    assert x.shape == (3, 7)
+    torch.testing.assert_close(x[:, 4:6], side["orientation_difference"])
+    torch.testing.assert_close(x[:, 6], side["log_scale_ratio"])
+    assert MGNet({"side_information": CUES}).input_channels == 8
+    assert feature_keys(CUES) == ("descriptors", "scales", "oris") and feature_keys(["log_scale_ratio"]) == ("scales",)
+
+
+def test_a_missing_or_bad_input_is_named():
+    matches = torch.tensor([[0, 0]])
+    with pytest.raises(BadInputError, match=r"'orientation_difference'.*'oris' \(oris0 and oris1\)"):
+        side_inputs(["log_scale_ratio", "orientation_difference"], {"scales0": [2.0], "scales1": [1.0]}, matches)
+    with pytest.raises(BadInputError, match="scales holds 1 non-finite or non-positive"):
+        side_inputs(["log_scale_ratio"], {"scales0": [0.0], "scales1": [1.0]}, matches)
+    with pytest.raises(BadInputError, match="not the nearest neighbour"):
+        d = torch.eye(2)
+        side_inputs(["ratio"], {"descriptors0": d, "descriptors1": d}, torch.tensor([[0, 1]]))
+
+
+def _textured(h=400, w=480, seed=0):
+    import cv2
+
+    rs = np.random.RandomState(seed)
+    image = cv2.GaussianBlur((rs.rand(h, w) * 255).astype(np.uint8), (0, 0), 3)
+    return cv2.normalize(image, None, 0, 255, cv2.NORM_MINMAX)
+
+
+@pytest.fixture(scope="module")
+def rotated_scaled_pair():
+    """Real SIFT (ours) of an image and of its copy rotated by +30 degrees (R(a) of
+    mgnet_hloc.side_information, in pixels) at scale 0.5, and the map between them."""
+    import cv2
+
+    from mgnet_hloc import extract_features
+    from mgnet_hloc.data.augment import resize_and_rotation
+
+    image = _textured()
+    resize, rotate, (w1, h1), (w2, h2) = resize_and_rotation(480, 400, 30.0, 0.5)
+    small = cv2.resize(image, (w1, h1), interpolation=cv2.INTER_AREA)
+    copy = cv2.warpAffine(small, rotate[:2], (w2, h2), flags=cv2.INTER_LINEAR)
+    conf = extract_features.confs["sift"]
+    return extract_features.extract_sift(image, conf), extract_features.extract_sift(copy, conf), (rotate @ resize)[:2]
+
+
+@pytest.mark.slow
+def test_correct_matches_of_a_rotated_scaled_copy_have_its_scale_and_rotation(rotated_scaled_pair):
+    from mgnet_hloc.data.augment import map_points
+
+    feats0, feats1, A = rotated_scaled_pair
+    desc0, desc1 = (torch.from_numpy(f["descriptors"]) for f in (feats0, feats1))
+    nn, _, mutual = nearest_neighbors_with_side_information(desc0, desc1)
+    matches = torch.stack([torch.arange(len(nn)), nn], -1)[mutual]
+    correct = (
+        np.linalg.norm(map_points(A, feats0["keypoints"][matches[:, 0]]) - feats1["keypoints"][matches[:, 1]], axis=1)
+        < 1.5
+    )
+    assert correct.sum() > 100
+    have = {f"{k}{i}": torch.from_numpy(f[k]) for i, f in enumerate((feats0, feats1)) for k in ("scales", "oris")}
+    side = side_inputs(["log_scale_ratio", "orientation_difference"], have, matches)
+    assert abs(side["log_scale_ratio"][correct].median().item() - math.log(0.5)) < 0.02
+    cos, sin = side["orientation_difference"][correct].median(0).values.tolist()
+    assert abs(cos - math.cos(math.radians(30))) < 0.01 and abs(sin - math.sin(math.radians(30))) < 0.01
+
+
+def _cue_model(seed=0):
+    """Random weights taking the cues; kept by the inlier probability, a smooth function of
+    the input (an untrained network's eight-point E can swing with the last bit of one)."""
+    torch.manual_seed(seed)
+    return MGNet({"side_information": CUES, "keep_score": "probability"}).eval()
+
+
+def _hloc_features(pair):
+    """The two images' features as HLoc's features.h5 stores them (float16 but keypoints)."""
+    feats0, feats1, _ = pair
+    return [
+        {k: (v if k in ("keypoints", "image_size") else v.astype(np.float16)) for k, v in f.items()}
+        for f in (feats0, feats1)
+    ]
+
+
+@pytest.mark.slow
+def test_filter_matches_from_hloc_features_equals_the_side_inputs_by_hand(rotated_scaled_pair):
+    model = _cue_model()
+    f0, f1 = _hloc_features(rotated_scaled_pair)
+    desc0, desc1 = (torch.from_numpy(f["descriptors"].astype(np.float32)) for f in (f0, f1))
+    nn, ratio, mutual = nearest_neighbors_with_side_information(desc0, desc1)
+    matches = torch.stack([torch.arange(len(nn)), nn], -1)[mutual].numpy()
+    i, j = matches[:, 0], matches[:, 1]
+    angle = np.deg2rad(f1["oris"][j].astype(np.float64) - f0["oris"][i].astype(np.float64))
+    by_hand = dict(
+        ratio=ratio[mutual].numpy(),
+        # torch's float32 log, as the matcher's: the network's kNN graph can tell one bit apart
+        log_scale_ratio=torch.from_numpy(f1["scales"][j].astype(np.float32) / f0["scales"][i].astype(np.float32))
+        .log()
+        .numpy(),
+        orientation_difference=np.stack([np.cos(angle), np.sin(angle)], 1),
+    )
+    sizes = dict(image_size0=f0["image_size"], image_size1=f1["image_size"])
+    expected = filter_matches(f0["keypoints"], f1["keypoints"], matches, None, None, model=model, **sizes, **by_hand)[1]
+    from_dicts = filter_matches(f0, f1, matches, None, None, model=model)[1]
+    np.testing.assert_allclose(from_dicts, expected, atol=1e-5)
+    arrays = {f"{k}{n}": f[k] for n, f in enumerate((f0, f1)) for k in ("descriptors", "scales", "oris")}
+    from_arrays = filter_matches(f0["keypoints"], f1["keypoints"], matches, None, None, model=model, **sizes, **arrays)
+    np.testing.assert_allclose(from_arrays[1], expected, atol=1e-5)
+    # the cues count: other orientations give other scores
+    turned = filter_matches({**f0, "oris": f0["oris"] + np.float16(90)}, f1, matches, None, None, model=model)[1]
+    assert np.abs(turned - expected).max() > 1e-2
+
+
+@pytest.mark.slow
+def test_matcher_builds_the_cues_from_hlocs_data_as_filter_matches(rotated_scaled_pair, tmp_path):
+    weights = save_checkpoint(tmp_path / "cues.pt", _cue_model())
+    matcher = MGNetMatcher({"weights": str(weights), "threshold": -1.0, "device": "cpu", "precision": "fp32"})
+    assert matcher.feature_keys == ("keypoints", "descriptors", "image_size", "scales", "oris")
+    f0, f1 = _hloc_features(rotated_scaled_pair)
+    data = {f"{k}{i}": torch.from_numpy(np.asarray(f[k])).float()[None] for i, f in enumerate((f0, f1)) for k in f}
+    out = matcher(data)
+    idx0 = torch.nonzero(out["matches0"][0] > -1)[:, 0]
+    matches = np.stack([idx0.numpy(), out["matches0"][0, idx0].numpy()], 1)
+    scores = filter_matches(f0, f1, matches, None, None, model=matcher.model)[1]
+    np.testing.assert_allclose(out["matching_scores0"][0, idx0].numpy(), scores, atol=1e-5)
+    without = {k: v for k, v in data.items() if not k.startswith("oris")}
+    with pytest.raises(BadInputError, match=r"cues.pt' take the side input 'orientation_difference'"):
+        matcher(without)
+    with pytest.raises(BadInputError, match=r"scales0 must have shape \(1, \d+\)"):
+        matcher({**data, "scales0": data["scales0"][:, :-1]})
+
+
+def test_filter_matches_names_the_input_it_cannot_build():
+    model = _cue_model()
+    rng = np.random.default_rng(0)
+    kpts = rng.uniform(0, 100, (20, 2))
+    matches = np.stack([np.arange(20), np.arange(20)], 1)
+    K = np.array([[100.0, 0, 50], [0, 100, 50], [0, 0, 1]])
+    feats = {"keypoints": kpts, "scales": np.ones(20), "image_size": np.array([100, 100])}
+    with pytest.raises(BadInputError, match=r"take the side input 'orientation_difference'.*oris0 and oris1"):
+        filter_matches(feats, feats, matches, K, K, model=model, ratio=np.full(20, 0.5))
+    with pytest.raises(BadInputError, match=r"oris1 must hold one value per keypoint \(20\)"):
+        filter_matches(
+            feats, feats, matches, K, K, model=model, ratio=np.full(20, 0.5), oris0=np.zeros(20), oris1=np.zeros(3)
+        )
+    keep, scores = filter_matches(
+        feats, feats, matches, K, K, model=model, ratio=np.full(20, 0.5), oris0=np.zeros(20), oris1=np.zeros(20)
+    )
+    assert keep.shape == scores.shape == (20,)
+
+
+def test_shipped_weights_read_no_new_features():
+    matcher = MGNetMatcher({"device": "cpu"})
+    assert matcher.model.conf["side_information"] == ("ratio",)
+    assert matcher.feature_keys == ("keypoints", "descriptors", "image_size")
