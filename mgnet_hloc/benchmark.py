@@ -170,8 +170,8 @@ def fountain(device: torch.device, scene: Path, outputs: Path) -> None:
         "".join(f"{a} {names[j]}\n" for i, a in enumerate(names) for j in range(i + 1, min(i + 4, len(names))))
     )
     pairs = parse_pairs(pairs_path)
-    dataset = match_features.FeaturePairsDataset(pairs, features, features)
     matcher = MGNetMatcher({"device": str(device)})
+    dataset = match_features.FeaturePairsDataset(pairs, features, features, keys=matcher.feature_keys)
     prepared = [matcher.correspondences(dataset[i]) for i in range(len(pairs))]
     corrs = [c for _, _, c in prepared]
     reference = [o["scores"] > 0.5 for c in corrs for o in mgnet_outputs(matcher.model, [c])]

@@ -65,7 +65,7 @@ def feature_keys(names: Sequence[str]) -> tuple[str, ...]:
     """The per-keypoint features (features.h5 datasets) the side information `names` is
     computed from, in a fixed order."""
     needed = {FEATURE_SOURCES[name] for name in names}
-    return tuple(key for key in ("descriptors", "scales", "oris") if key in needed)
+    return tuple(key for key in ("descriptors", *KEYPOINT_FEATURES) if key in needed)
 
 
 def log_scale_ratio(scales: torch.Tensor) -> torch.Tensor:
@@ -80,6 +80,10 @@ def orientation_difference(oris: torch.Tensor) -> torch.Tensor:
     return torch.stack([torch.cos(angle), torch.sin(angle)], -1).to(oris.dtype)
 
 
+# The channels computed from both keypoints' values per match (..., M, 2).
+FROM_KEYPOINT_VALUES = {"log_scale_ratio": log_scale_ratio, "orientation_difference": orientation_difference}
+
+
 def _per_match(matches: torch.Tensor, values0, values1, name: str) -> torch.Tensor:
     """(M, 2) values of both keypoints of each match from the per-keypoint (N0,), (N1,)."""
     out = []
@@ -92,12 +96,12 @@ def _per_match(matches: torch.Tensor, values0, values1, name: str) -> torch.Tens
     return torch.stack(out, -1)
 
 
-def _checked(values: torch.Tensor, name: str, positive: bool = False) -> torch.Tensor:
+def _check(values: torch.Tensor, name: str, positive: bool = False) -> None:
+    """BadInputError naming `name` for non-finite (or, positive: non-positive) values."""
     bad = ~torch.isfinite(values) | ((values <= 0) if positive else torch.zeros_like(values, dtype=torch.bool))
     if bad.any():
         what = "non-finite or non-positive" if positive else "non-finite"
         raise BadInputError(f"{name} holds {int(bad.sum())} {what} value(s) among the matched keypoints.")
-    return values
 
 
 def _nearest_neighbor_side(matches: torch.Tensor, desc0, desc1) -> dict[str, torch.Tensor]:
@@ -152,8 +156,8 @@ def side_inputs(
             else:
                 values = None
             if values is not None:
-                _checked(values, source, positive=source == "scales")
-                out[name] = log_scale_ratio(values) if name == "log_scale_ratio" else orientation_difference(values)
+                _check(values, source, positive=source == "scales")
+                out[name] = FROM_KEYPOINT_VALUES[name](values)
                 continue
         raise BadInputError(
             f"{what} take the side input {name!r} (side_information {list(names)}), which is built from the "

@@ -209,7 +209,7 @@ def set_training_mode(model: MGNet, conf: dict) -> None:
 def batch_input(model: MGNet, batch: dict) -> torch.Tensor:
     """The network input (B, N, 4 + s) of a collated batch."""
     names = model.conf["side_information"]
-    return model_input(batch["correspondences"], names, **side_inputs(names, batch, what="The network trained"))
+    return model_input(batch["correspondences"], names, **side_inputs(names, batch, what="The weights being trained"))
 
 
 @torch.no_grad()
