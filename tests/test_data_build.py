@@ -331,3 +331,18 @@ def test_without_views_reindexes_covisibility():
     assert without_views(views, None, [], "scene x") == (views, None)
     with pytest.raises(ValueError, match=r"scene x: excluded images \['9.jpg'\]"):
         without_views(views, covisible, ["9.jpg"], "scene x")
+
+
+def test_building_into_a_file_of_an_older_build_warns(tmp_path, monkeypatch, caplog):
+    from mgnet_hloc.data.oanet import OANetWriter
+
+    old = tmp_path / "old.h5"
+    with OANetWriter(old) as writer:  # written before the keypoints' scales and orientations were stored
+        writer.write("p", np.zeros((3, 4)), np.zeros(3), np.eye(3), [1.0, 0, 0], np.eye(3), np.eye(3))
+    monkeypatch.setattr(build, "resolve_strecha_scene", lambda scene, strecha_dir=None: tmp_path)
+    monkeypatch.setattr(build, "load_strecha_scene", lambda scene_dir: [])
+    summary = {"scene": "s", "images": 0, "pairs": 0, "sets": 0, "new": 0, "skipped": 0, "inlier_ratio": []}
+    monkeypatch.setattr(build, "build_scene", lambda *args: {**summary, "mutual_inlier_ratio": []})
+    with caplog.at_level("WARNING", logger="mgnet_hloc"):
+        build_main(old, ["scene"], cache_dir=tmp_path / "cache")
+    assert "old.h5 holds 1 pairs written without the keypoints' scales and orientations" in caplog.text

@@ -171,3 +171,21 @@ def test_clear_errors(tmp_path):
     with OANetWriter(tmp_path / "w.h5") as writer:
         with pytest.raises(ValueError, match="'p'.*3 epipolar"):
             writer.write("p", np.zeros((4, 4)), np.zeros(3), np.eye(3), np.ones(3), np.eye(3), np.eye(3))
+
+
+def test_side_keys_are_those_every_pair_holds(tmp_path):
+    items = [sample_pair(pair_rng(2, i), 10) for i in range(2)]
+    path = tmp_path / "d.h5"
+    with OANetWriter(path) as writer:  # a pair of an older build: no scales, orientations
+        item = items[0]
+        writer.write(
+            "old", item["correspondences"], item["epipolar_distance"], item["R"], item["t"], item["K0"], item["K1"]
+        )
+    assert OANetDataset(path).side_keys == {"ratio", "mutual"}
+    with OANetWriter(path) as writer:
+        item = items[1]
+        args = (item["correspondences"], item["epipolar_distance"], item["R"], item["t"], item["K0"], item["K1"])
+        writer.write("new", *args, scales=np.ones((10, 2)), oris=np.zeros((10, 2)))
+    dataset = OANetDataset(path)
+    assert dataset.side_keys == {"ratio", "mutual"}  # not every pair has them
+    assert "scales" not in dataset[0] and dataset[1]["scales"].shape == (10, 2)

@@ -40,7 +40,7 @@ from ..nearest_neighbor import nearest_neighbors_with_side_information
 from . import INLIER_THRESHOLD
 from . import reconstruct
 from .augment import augment_image, invert_affine, map_points, map_scales_and_orientations
-from .oanet import OANetWriter
+from .oanet import OANetDataset, OANetWriter
 from .scenes import STRECHA_SPLIT, View, load_colmap_scene, load_strecha_scene, select_pairs, without_views
 
 confs = {
@@ -296,6 +296,11 @@ def main(
         raise ValueError("Nothing to build: give Strecha scenes, COLMAP models, photo folders or a manifest.")
     summaries, refused = [], []
     with OANetWriter(output, flush_items=256, flush_seconds=300) as writer:
+        if writer.length and not {"scales", "oris"} <= OANetDataset(output).side_keys:
+            logger.warning(
+                f"{output} holds {writer.length} pairs written without the keypoints' scales and orientations: "
+                "the pairs added now have them, but training on their side inputs needs a file built anew."
+            )
         for source in sources:
             kind = source["kind"]
             covisible = None

@@ -90,8 +90,8 @@ class OANetDataset(torch.utils.data.Dataset):
                 )
             if self.conf["guessed_intrinsics_probability"] > 0 and not all(g in f for g in INTRINSICS_GROUPS):
                 raise ValueError(f"{self.path} has no intrinsics ({INTRINSICS_GROUPS}), needed to guess them")
-            # the per-correspondence inputs its items hold (mgnet_hloc.data.SIDE_KEYS)
-            self.side_keys = {key for key, group in ITEM_GROUPS.items() if group in f}
+            # the per-correspondence inputs that every item holds (mgnet_hloc.data.SIDE_KEYS)
+            self.side_keys = {key for key, group in ITEM_GROUPS.items() if group in f and len(f[group]) == self.length}
         self._file, self._pid = None, None
 
     def __len__(self) -> int:
