@@ -13,7 +13,8 @@ one pair in reduced precision and batches of B = 8 and 32 pairs in the precision
 match_features uses ("auto"); then, with --scene path/to/strecha/fountain-P11 (SIFT 4096
 extracted into --outputs if missing), on its 27 pairs i-(i+1..i+3): the share of matches
 whose keep / reject decision in reduced precision and in a batch equals fp32 alone, and the
-end-to-end pairs per second of match_features with "mgnet" against "NN-mutual" alone.
+end-to-end milliseconds per pair of match_features with "mgnet" beside "AdaLAM" and
+"NN-mutual" alone.
 Times are medians of --repeats after a warm-up. --compare_plain prints, per N, the fast and
 the plain implementation (edge features [f_i || f_i - f_j] materialised for all k
 neighbours, batch norms as modules, the N x N global adjacency built) with peak memory and
@@ -153,7 +154,7 @@ def speed(model, device: torch.device, sizes, repeats: int) -> None:
 
 def fountain(device: torch.device, scene: Path, outputs: Path) -> None:
     """Agreement of reduced precision and batches with fp32 alone, and match_features end
-    to end against NN-mutual, on the 27 fountain-P11 pairs i-(i+1..i+3)."""
+    to end with MGNet beside AdaLAM and NN-mutual, on the 27 fountain-P11 pairs i-(i+1..i+3)."""
     from . import extract_features, logger, match_features
     from .io import parse_pairs
     from .matcher import MGNetMatcher, mgnet_outputs
@@ -192,7 +193,7 @@ def fountain(device: torch.device, scene: Path, outputs: Path) -> None:
     logger.setLevel("WARNING")
     rates = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for name in ("NN-mutual", "mgnet", "NN-mutual", "mgnet"):  # the second run counts (warm caches)
+        for name in ("NN-mutual", "AdaLAM", "mgnet") * 2:  # the second run counts (warm caches)
             start = time.perf_counter()
             match_features.main(
                 match_features.confs[name], pairs_path, features, matches=Path(tmp, f"{name}.h5"), overwrite=True
@@ -202,6 +203,7 @@ def fountain(device: torch.device, scene: Path, outputs: Path) -> None:
     for name, ms in rates.items():
         print(f"  match_features {name:>9} end to end: {ms:7.1f} ms/pair = {1000 / ms:6.1f} pairs/s")
     print(f"  mgnet / NN-mutual: {rates['mgnet'] / rates['NN-mutual']:.2f}x")
+    print(f"  mgnet / AdaLAM: {rates['mgnet'] / rates['AdaLAM']:.2f}x")
 
 
 def main(

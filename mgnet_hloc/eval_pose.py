@@ -1,4 +1,4 @@
-"""Relative-pose benchmark of the match filters: NN-ratio, NN-mutual, MGNet, MGNet+RANSAC.
+"""Relative-pose benchmark of the match filters: NN-ratio, NN-mutual, AdaLAM, MGNet, MGNet+RANSAC.
 
 Input: a Strecha-format scene (SCENE/images + SCENE/gt_dense_cameras; the pairs whose
 relative rotation is at most max_rotation_deg) or a pairs file in SuperGlue's
@@ -6,6 +6,8 @@ pairs_with_gt format (`name0 name1 rot0 rot1 K0(9) K1(9) T_0to1(16)`) with its i
 SIFT (mgnet_hloc.extract_features), nearest neighbours (mgnet_hloc.match_features'
 settings of each baseline), then per method:
   NN-ratio, NN-mutual   pose by RANSAC on the essential matrix of the matches;
+  AdaLAM                RANSAC on the matches AdaLAM keeps (match_features' "AdaLAM"
+                        conf: HLoc's settings, the SIFT scales and orientations);
   MGNet                 mutual NN matches scored by MGNet, pose from MGNet's own
                         essential matrix (cheirality on the kept matches), no RANSAC;
   MGNet+RANSAC          RANSAC on the matches MGNet keeps;
@@ -13,8 +15,10 @@ settings of each baseline), then per method:
                         (a perfect classifier of the default weights' input: the
                         ceiling of any filter of those matches under this protocol;
                         not in the default methods).
-RANSAC: OpenCV's five-point on normalized coordinates, threshold ransac_threshold_px
-divided by the mean focal length (SuperGlue's evaluation).
+RANSAC (estimator): "opencv", OpenCV's five-point on normalized coordinates (SuperGlue's
+evaluation), or "lo-ransac", pycolmap's LO-RANSAC on the relative pose refined on its
+inliers (geometry.estimate_pose_lo_ransac); threshold ransac_threshold_px divided by the
+mean focal length; ransac_runs runs per pair, each a new random sample.
 Reported: AUC@5/10/20 of the pose error max(rotation error, translation angle) (failures
 count as infinite), OANet's mAP@5/10/20, precision and recall of the kept matches against
 ground-truth inliers (symmetric epipolar distance in pixels below inlier_threshold_px;
@@ -43,6 +47,7 @@ from tqdm import tqdm
 from . import extract_features, logger
 from .atomic import atomic_write_text
 from .geometry import (
+    POSE_ESTIMATORS,
     guess_intrinsics,
     mean_focal,
     normalize_keypoints,
@@ -55,7 +60,7 @@ from .geometry import (
     relative_pose_error,
 )
 from .io import open_h5, read_features
-from .match_features import confs as match_confs
+from .match_features import build_matcher, confs as match_confs
 from .matcher import mgnet_input, mgnet_outputs, putative_matches
 from .model import KEEP_SCORES, keep_score
 from .nearest_neighbor import match_nearest_neighbor, matches0_to_pairs
@@ -63,8 +68,8 @@ from .data import reconstruct
 from .data.build import feature_cache_path, read_manifest, resolve_strecha_scene, scene_features
 from .data.scenes import load_colmap_scene, load_strecha_scene, select_pairs, without_views
 
-METHODS = ("NN-ratio", "NN-mutual", "MGNet", "MGNet+RANSAC", "NN-mutual+GT")
-DEFAULT_METHODS = METHODS[:4]
+METHODS = ("NN-ratio", "NN-mutual", "AdaLAM", "MGNet", "MGNet+RANSAC", "NN-mutual+GT")
+DEFAULT_METHODS = METHODS[:5]
 SWEEP_THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95)
 THRESHOLDS = (5, 10, 20)
 PLOT_LINES = 400  # matches drawn per picture (a random subset)
@@ -75,6 +80,7 @@ confs = {
         "max_rotation_deg": 60.0,
         "ransac_threshold_px": 1.0,
         "ransac_confidence": 0.99999,
+        "estimator": "opencv",  # or "lo-ransac" (geometry.ransac_pose_errors)
         # RANSAC runs per pair, each on its own order of the matches (a sample of the pose
         # error, geometry.ransac_pose_errors): more runs, less noise in AUC
         "ransac_runs": 1,
@@ -178,6 +184,22 @@ def undistorted_pixels(kpts: np.ndarray, K: np.ndarray, normalize) -> np.ndarray
     return x @ K[:2, :2].T + K[:2, 2]
 
 
+def adalam_matches0(feats0: dict, feats1: dict, pair: PosedPair) -> torch.Tensor:
+    """(N0,) matches0 of match_features' "AdaLAM" conf on two images' features (with scales
+    and oris); ValueError naming the pair where they lack them."""
+    data = {}
+    for i, feats in enumerate((feats0, feats1)):
+        missing = [k for k in ("scales", "oris") if k not in feats]
+        if missing:
+            raise ValueError(
+                f"AdaLAM needs the keypoints' {' and '.join(missing)}, which the features of "
+                f"{(pair.name0, pair.name1)[i]!r} (pair {pair.name0} {pair.name1}) lack."
+            )
+        for key in ("keypoints", "descriptors", "scales", "oris", "image_size"):
+            data[f"{key}{i}"] = torch.from_numpy(np.asarray(feats[key], np.float32))[None]
+    return build_matcher(match_confs["AdaLAM"]["model"])(data)["matches0"][0]
+
+
 def evaluate_pair(
     pair: PosedPair, feats0: dict, feats1: dict, methods: Sequence[str], model: Optional[torch.nn.Module], conf: dict
 ) -> dict:
@@ -204,6 +226,8 @@ def evaluate_pair(
         start, extra_time, E_net = time.perf_counter(), 0.0, None
         if method in ("NN-ratio", "NN-mutual"):
             kept = _nn(desc0, desc1, match_confs[method]["model"]).numpy()
+        elif method == "AdaLAM":  # on the keypoints as stored, as in match_features
+            kept = matches0_to_pairs(adalam_matches0(feats0, feats1, pair)).numpy()
         elif method == "NN-mutual+GT":
             mutual = _nn(desc0, desc1, match_confs["NN-mutual"]["model"]).numpy()
             kept = mutual[is_inlier(mutual)] if len(mutual) else mutual
@@ -263,7 +287,15 @@ def evaluate_pair(
             errors = [(np.inf, np.inf) if pose is None else relative_pose_error(*pose, pair.R, pair.t)]
         else:
             errors = ransac_pose_errors(
-                x0, x1, pair.R, pair.t, ransac_threshold, conf["ransac_confidence"], conf["ransac_runs"], conf["seed"]
+                x0,
+                x1,
+                pair.R,
+                pair.t,
+                ransac_threshold,
+                conf["ransac_confidence"],
+                conf["ransac_runs"],
+                conf["seed"],
+                conf["estimator"],
             )
         elapsed = time.perf_counter() - start + extra_time
         correct = is_inlier(kept) if len(kept) else np.zeros(0, bool)
@@ -309,6 +341,7 @@ def sweep_keep_rules(
                         conf["ransac_confidence"],
                         conf["ransac_runs"],
                         conf["seed"],
+                        conf["estimator"],
                     )
                 ]
             gt = sum(r["gt_inliers"] for r in results)
@@ -544,6 +577,8 @@ def main(
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         raise ValueError(f"Unknown methods {unknown}; known: {list(METHODS)}")
+    if conf["estimator"] not in POSE_ESTIMATORS:
+        raise ValueError(f"Unknown estimator {conf['estimator']!r}; known: {list(POSE_ESTIMATORS)}")
     sources = [(Path(scene).name, "strecha", Path(scene), None, ()) for scene in strecha]
     sources += [(Path(m).resolve().parent.name, "colmap", Path(m), Path(i), ()) for m, i in colmap]
     for source in read_manifest(manifest, root) if manifest is not None else []:
@@ -621,7 +656,12 @@ def _parse_args(argv=None):
     parser.add_argument(
         "--features", choices=list(extract_features.confs), help="SIFT settings (default sift-4096; sift: HLoc's)"
     )
-    parser.add_argument("--ransac_runs", type=int, help="RANSAC runs per pair (default 1)")
+    parser.add_argument("--ransac_runs", type=int, help="RANSAC runs per pair, each a new sample (default 1)")
+    parser.add_argument(
+        "--estimator",
+        choices=list(POSE_ESTIMATORS),
+        help="pose RANSAC: OpenCV's five-point (default) or pycolmap's LO-RANSAC with refinement",
+    )
     parser.add_argument("--num_plots", type=int)
     parser.add_argument("--mgnet_threshold", type=float, help="keep matches with MGNet score above (default 0.5)")
     parser.add_argument(
@@ -642,6 +682,7 @@ if __name__ == "__main__":
             ("mgnet_threshold", args.mgnet_threshold),
             ("features", args.features),
             ("ransac_runs", args.ransac_runs),
+            ("estimator", args.estimator),
             ("mgnet_intrinsics", args.mgnet_intrinsics),
         )
         if v is not None

@@ -173,6 +173,36 @@ def estimate_pose_ransac(x0: np.ndarray, x1: np.ndarray, threshold: float, confi
     return best[1:]
 
 
+def estimate_pose_lo_ransac(
+    x0: np.ndarray, x1: np.ndarray, threshold: float, confidence: float = 0.99999, seed: int = 0
+):
+    """LO-RANSAC on the relative pose (pycolmap.estimate_relative_pose: five-point samples,
+    local optimization of the tangent Sampson error), then pycolmap.refine_relative_pose on
+    its inliers, from normalized correspondences; threshold in normalized units, `seed` of
+    the sampler. Returns (R, t, inlier mask) or None."""
+    import pycolmap
+
+    x0 = np.ascontiguousarray(x0, np.float64).reshape(-1, 2)
+    x1 = np.ascontiguousarray(x1, np.float64).reshape(-1, 2)
+    if len(x0) < 5:
+        return None
+    # pycolmap's errors are in the pixels of its cameras: a pinhole whose pixel is the threshold
+    focal = 1.0 / threshold
+    camera = pycolmap.Camera(model="PINHOLE", width=1, height=1, params=[focal, focal, 0.0, 0.0])
+    p0, p1 = x0 * focal, x1 * focal
+    options = pycolmap.RANSACOptions(max_error=1.0, confidence=confidence, random_seed=int(seed))
+    estimate = pycolmap.estimate_relative_pose(camera, p0, camera, p1, options)
+    if estimate is None:
+        return None
+    inliers = np.asarray(estimate["inlier_mask"], bool).ravel()
+    refined = pycolmap.refine_relative_pose(estimate["cam2_from_cam1"], camera, p0, camera, p1, inliers)
+    pose = (refined or estimate)["cam2_from_cam1"]
+    return pose.rotation.matrix(), np.asarray(pose.translation), inliers
+
+
+POSE_ESTIMATORS = ("opencv", "lo-ransac")  # estimate_pose_ransac, estimate_pose_lo_ransac
+
+
 def relative_pose_error(R, t, R_gt, t_gt) -> tuple[float, float]:
     """Rotation and translation-direction errors in degrees."""
     return rotation_angle_deg(R, R_gt), vector_angle_deg(t, t_gt)
@@ -192,16 +222,24 @@ def ransac_pose_errors(
     confidence: float = 0.99999,
     runs: int = 1,
     seed: int = 0,
+    estimator: str = "opencv",
 ) -> list[tuple[float, float]]:
-    """(rotation, translation-direction) errors in degrees of `runs` estimate_pose_ransac
-    poses from normalized correspondences (threshold in normalized units); inf where
-    RANSAC finds no pose. OpenCV's RANSAC seeds its sampler identically on every call, so
-    a run is made a new sample by the order of the correspondences: run 0 takes them as
-    given, every further run a random permutation (numpy, from `seed`)."""
-    rng = np.random.default_rng(seed)
-    errors = []
-    for run in range(runs):
-        order = np.arange(len(x0)) if run == 0 else rng.permutation(len(x0))
-        estimate = estimate_pose_ransac(np.asarray(x0)[order], np.asarray(x1)[order], threshold, confidence)
-        errors.append((np.inf, np.inf) if estimate is None else relative_pose_error(*estimate[:2], R_gt, t_gt))
-    return errors
+    """(rotation, translation-direction) errors in degrees of `runs` poses from normalized
+    correspondences (threshold in normalized units) by one of POSE_ESTIMATORS; inf
+    where it finds no pose. Each run is a new random sample. "opencv" (estimate_pose_ransac):
+    OpenCV's RANSAC seeds its sampler identically on every call, so run 0 takes the
+    correspondences as given and every further run a random permutation of them (numpy,
+    from `seed`). "lo-ransac" (estimate_pose_lo_ransac): run k seeds pycolmap's sampler with
+    the k-th number of numpy's SeedSequence(seed)."""
+    if estimator not in POSE_ESTIMATORS:
+        raise ValueError(f"Unknown pose estimator {estimator!r}; known: {sorted(POSE_ESTIMATORS)}.")
+    if estimator == "lo-ransac":
+        seeds = np.random.SeedSequence(seed).generate_state(runs) % 2**31
+        estimates = [estimate_pose_lo_ransac(x0, x1, threshold, confidence, s) for s in seeds]
+    else:
+        rng = np.random.default_rng(seed)
+        estimates = []
+        for run in range(runs):
+            order = np.arange(len(x0)) if run == 0 else rng.permutation(len(x0))
+            estimates.append(estimate_pose_ransac(np.asarray(x0)[order], np.asarray(x1)[order], threshold, confidence))
+    return [(np.inf, np.inf) if e is None else relative_pose_error(*e[:2], R_gt, t_gt) for e in estimates]

@@ -29,7 +29,7 @@ import time
 import uuid
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterable, Mapping
+from typing import Iterable, Mapping, Sequence
 
 import h5py
 import numpy as np
@@ -165,6 +165,26 @@ def read_features(fd: h5py.File | Path, name: str, keys=None) -> dict[str, np.nd
     if feats["image_size"].shape != (2,):
         raise ValueError(f"image_size of {where} has shape {feats['image_size'].shape}.")
     return feats
+
+
+def check_feature_keys(path: Path, names: Iterable[str], keys: Sequence[str], needed_by: str) -> None:
+    """Refuse, naming the file, the datasets and a few images, a features file in which an
+    image of `names` lacks one of the datasets `keys` (such as the scales and oris of SIFT
+    that `needed_by` reads)."""
+    lacking: dict[str, list[str]] = {}
+    with open_h5(path) as fd:
+        for name in names:
+            group = fd[name] if name in fd else None
+            missing = [k for k in keys if group is None or k not in group]
+            for key in missing:
+                lacking.setdefault(key, []).append(name)
+    if lacking:
+        images = sorted({n for v in lacking.values() for n in v})
+        raise ValueError(
+            f"Feature file {path} has no {', '.join(repr(k) for k in keys if k in lacking)} for "
+            f"{len(images)} image(s) (e.g. {', '.join(repr(n) for n in images[:3])}), which {needed_by} needs: "
+            "extract SIFT with mgnet_hloc.extract_features (or HLoc's sift / dog conf), which writes them."
+        )
 
 
 def features_for_writing(

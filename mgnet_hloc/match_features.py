@@ -1,7 +1,9 @@
 """Match the pairs of a pairs file into matches.h5 (HLoc's layout and semantics).
 
 Confs: "mgnet" (mutual nearest neighbours filtered by MGNet) and HLoc's baselines
-"NN-ratio" (mutual + ratio 0.8) and "NN-mutual", so that one run can compare them.
+"NN-ratio" (mutual + ratio 0.8), "NN-mutual" and "AdaLAM" (HLoc's "adalam": kornia's
+AdalamFilter, which also reads the keypoints' scales and orientations from features.h5),
+so that one run can compare them.
 Like HLoc: pairs already in the matches file are skipped (unless overwrite), (a, b) and
 (b, a) are matched once, keys are `names_to_pair(name0, name1)`. Features are read by
 background DataLoader workers and results written by a background thread, so that the
@@ -36,8 +38,10 @@ from tqdm import tqdm
 
 from . import logger
 from . import validation
+from .adalam import AdalamMatcher
 from .io import (
     H5Appender,
+    check_feature_keys,
     check_pair_keys,
     list_h5_names,
     matches_for_writing,
@@ -65,9 +69,13 @@ confs = {
         "output": "matches-NN-mutual",
         "model": {"name": "nearest_neighbor", "do_mutual_check": True},
     },
+    "AdaLAM": {
+        "output": "matches-adalam",
+        "model": {"name": "adalam", **{k: v for k, v in AdalamMatcher.default_conf.items() if k != "device"}},
+    },
 }
 
-MATCHERS = {"mgnet": MGNetMatcher, "nearest_neighbor": NearestNeighborMatcher}
+MATCHERS = {"mgnet": MGNetMatcher, "nearest_neighbor": NearestNeighborMatcher, "adalam": AdalamMatcher}
 FLUSH_ITEMS = 256  # pairs per part file: at most this many are recomputed after a kill,
 FLUSH_SECONDS = 10.0  # or this many seconds of matching (also while a slow pair runs)
 NUM_WORKERS = min(4, os.cpu_count() or 1)  # feature-loading processes
@@ -81,21 +89,29 @@ _models: dict[str, torch.nn.Module] = {}  # a Dask worker's matcher, built on it
 
 
 def build_matcher(model_conf: dict) -> torch.nn.Module:
-    """The matcher of a conf["model"] ("mgnet" or "nearest_neighbor"), in eval mode."""
+    """The matcher of a conf["model"] (a name of MATCHERS), in eval mode."""
     name = model_conf.get("name")
     if name not in MATCHERS:
         raise ValueError(f"Unknown matcher {name!r}; known: {sorted(MATCHERS)}.")
     return MATCHERS[name]({k: v for k, v in model_conf.items() if k != "name"}).eval()
 
 
+def feature_keys(model_conf: dict) -> tuple[str, ...]:
+    """The features.h5 datasets that the matcher of a conf["model"] reads beyond
+    FeaturePairsDataset.KEYS (its class's `feature_keys`; AdaLAM: scales and oris)."""
+    return tuple(getattr(MATCHERS.get(model_conf.get("name")), "feature_keys", ()))
+
+
 class FeaturePairsDataset(torch.utils.data.Dataset):
     """Features of each pair as HLoc's matchers receive them (without the batch axis),
-    plus intrinsics0/1 where the mapping has the image. Files are opened per worker."""
+    plus intrinsics0/1 where the mapping has the image and the `extra_keys` datasets (such
+    as scales and oris). Files are opened per worker."""
 
     KEYS = ("keypoints", "descriptors", "image_size")
 
-    def __init__(self, pairs, feature_path_q: Path, feature_path_ref: Path, intrinsics=None):
+    def __init__(self, pairs, feature_path_q: Path, feature_path_ref: Path, intrinsics=None, extra_keys=()):
         self.pairs, self.paths = pairs, (Path(feature_path_q), Path(feature_path_ref))
+        self.keys = self.KEYS + tuple(extra_keys)
         self.intrinsics = intrinsics or {}
         self.files: dict[Path, h5py.File] = {}
         self.cache: OrderedDict = OrderedDict()
@@ -107,8 +123,8 @@ class FeaturePairsDataset(torch.utils.data.Dataset):
         if (path, name) not in self.cache:
             if path not in self.files:
                 self.files[path] = open_h5(path)
-            feats = read_features(self.files[path], name, self.KEYS)
-            self.cache[(path, name)] = {k: torch.from_numpy(feats[k]).float() for k in self.KEYS}
+            feats = read_features(self.files[path], name, self.keys)
+            self.cache[(path, name)] = {k: torch.from_numpy(feats[k]).float() for k in self.keys}
             if len(self.cache) > CACHE_IMAGES:
                 self.cache.popitem(last=False)
         return self.cache[(path, name)]
@@ -153,6 +169,15 @@ def check_pairs_have_features(pairs, feature_path_q: Path, feature_path_ref: Pat
             + "; ".join(lines)
             + (" ..." if len(missing) > 5 else "")
         )
+
+
+def _images_per_file(pairs, feature_path_q: Path, feature_path_ref: Path) -> dict[Path, list[str]]:
+    """{features file: the names of the pairs' images read from it}."""
+    names: dict[Path, set[str]] = {}
+    for pair in pairs:
+        for name, path in zip(pair, (feature_path_q, feature_path_ref)):
+            names.setdefault(Path(path), set()).add(name)
+    return {path: sorted(n) for path, n in names.items()}
 
 
 def main(
@@ -216,6 +241,10 @@ def match_from_paths(
             logger.info("Skipping the matching: all pairs are in %s.", match_path)
             return
         check_pairs_have_features(pairs, feature_path_q, feature_path_ref)
+        extra_keys = feature_keys(conf["model"])
+        if extra_keys:
+            for path, names in _images_per_file(pairs, feature_path_q, feature_path_ref).items():
+                check_feature_keys(path, names, extra_keys, f"matcher {conf['model']['name']!r}")
         if intrinsics is not None:
             guessed = sorted({n for pair in pairs for n in pair} - set(intrinsics))
             if guessed:
@@ -233,7 +262,7 @@ def match_from_paths(
                 device,
                 pairs,
                 out,
-                FeaturePairsDataset(pairs, feature_path_q, feature_path_ref, intrinsics),
+                FeaturePairsDataset(pairs, feature_path_q, feature_path_ref, intrinsics, extra_keys),
                 batch_size,
             )
             return
@@ -305,7 +334,7 @@ def match_chunk(
             device,
             pairs,
             out,
-            FeaturePairsDataset(pairs, feature_path_q, feature_path_ref, intrinsics),
+            FeaturePairsDataset(pairs, feature_path_q, feature_path_ref, intrinsics, feature_keys(conf["model"])),
             batch_size,
             num_workers=0,
         )  # a Dask worker process may not start others

@@ -2,7 +2,7 @@
 from the reference poses, localization of the day and night queries, accuracy report.
 
 `python -m pipelines.aachen --dataset datasets/aachen --outputs outputs/aachen
---matcher mgnet NN-ratio NN-mutual`. The dataset is Aachen v1.0 (3D-models/*.nvm +
+--matcher mgnet NN-ratio NN-mutual AdaLAM`. The dataset is Aachen v1.0 (3D-models/*.nvm +
 database_intrinsics.txt) or v1.1 (a COLMAP model in 3D-models/aachen_v_1_1/), detected.
 Without --dataset it runs on the built-in demo scene (pipelines.demo); `--scene
 path/to/strecha/fountain-P11` runs on pipelines.make_aachen_like of that Strecha scene.
@@ -34,7 +34,7 @@ from . import demo, evaluation, localization, make_aachen_like, pairs, triangula
 from .models import add_posed_image, atomic_write_text, read_model, read_nvm
 from .results import read_poses
 
-MATCHERS = ("mgnet", "NN-ratio", "NN-mutual")
+MATCHERS = ("mgnet", "NN-ratio", "NN-mutual", "AdaLAM")  # confs of mgnet_hloc.match_features
 
 
 def digest(value) -> str:

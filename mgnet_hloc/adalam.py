@@ -1,0 +1,98 @@
+"""AdaLAM (Cavalli et al., ECCV 2020) as a matcher with HLoc's interface: kornia's AdalamFilter.
+
+The settings are those of HLoc's "adalam" matcher (hloc/matchers/adalam.py). AdaLAM matches
+every keypoint of image 0 to its nearest neighbour in image 1 (squared L2 distances of the
+descriptors) and keeps the matches that local affine RANSACs around confident, spread-out
+seed matches accept; the local models read the keypoints' scales and orientations (SIFT's,
+degrees, as HLoc's "dog" extractor and mgnet_hloc.extract_features store them in
+features.h5). Only the change of orientation and of scale between the images is read, and
+the image sizes only through their areas.
+"""
+
+from __future__ import annotations
+
+import torch
+from kornia.feature.adalam import AdalamFilter
+
+FEATURE_KEYS = ("scales", "oris")  # what AdaLAM reads from features.h5 beyond keypoints and descriptors
+
+
+class AdalamMatcher(torch.nn.Module):
+    """HLoc's "adalam" matcher (same options, same outputs): data with keypoints0/1
+    (B, N, 2), descriptors0/1 (B, D, N), scales0/1 (B, N), oris0/1 (B, N) degrees and
+    image_size0/1 (B, 2) -> matches0 (B, N0) long (index into image 1 or -1) and
+    matching_scores0 (B, N0): 1 - min_confidence / c for the confidence c of the local
+    RANSAC that accepted the match (0 at the acceptance limit, towards 1 for confident ones;
+    0 for the ratio-test matches kornia returns when no seed survives and for rejected ones).
+    """
+
+    default_conf = {
+        "area_ratio": 100,
+        "search_expansion": 4,
+        "ransac_iters": 128,
+        "min_inliers": 6,
+        "min_confidence": 200,
+        "orientation_difference_threshold": 30,
+        "scale_rate_threshold": 1.5,
+        "detected_scale_rate_threshold": 5,
+        "refit": True,
+        "force_seed_mnn": True,
+        "device": None,  # None: the device of the inputs
+    }
+    required_inputs = [
+        "keypoints0",
+        "keypoints1",
+        "descriptors0",
+        "descriptors1",
+        "scales0",
+        "scales1",
+        "oris0",
+        "oris1",
+        "image_size0",
+        "image_size1",
+    ]
+    feature_keys = FEATURE_KEYS
+
+    def __init__(self, conf: dict | None = None):
+        super().__init__()
+        conf = dict(conf or {})
+        unknown = sorted(set(conf) - set(self.default_conf))
+        if unknown:
+            raise ValueError(f"Unknown adalam options {unknown}; known: {sorted(self.default_conf)}.")
+        self.conf = {**self.default_conf, **conf}
+
+    def _filter(self, device: torch.device) -> AdalamFilter:
+        # kornia reads the whole config (it merges no defaults) and moves the inputs to its device
+        return AdalamFilter({**self.conf, "device": torch.device(self.conf["device"] or device)})
+
+    @torch.no_grad()
+    def forward(self, data: dict) -> dict[str, torch.Tensor]:
+        missing = [k for k in self.required_inputs if k not in data]
+        if missing:
+            raise ValueError(f"AdaLAM needs {missing} (features.h5 datasets {list(FEATURE_KEYS)} for the scales).")
+        kpts0 = data["keypoints0"]
+        adalam = self._filter(kpts0.device)
+        matches0, scores0 = [], []
+        for b in range(kpts0.shape[0]):
+            n0 = kpts0.shape[1]
+            idxs, dists = adalam.match_and_filter(
+                kpts0[b],
+                data["keypoints1"][b],
+                data["descriptors0"][b].T,
+                data["descriptors1"][b].T,
+                data["image_size0"][b].tolist(),
+                data["image_size1"][b].tolist(),
+                data["oris0"][b],
+                data["oris1"][b],
+                data["scales0"][b],
+                data["scales1"][b],
+                return_dist=True,
+            )
+            m = torch.full((n0,), -1, dtype=torch.long, device=kpts0.device)
+            s = torch.zeros(n0, device=kpts0.device)
+            idxs = idxs.to(kpts0.device)
+            m[idxs[:, 0]] = idxs[:, 1]
+            s[idxs[:, 0]] = (1 - self.conf["min_confidence"] * dists[:, 0].to(s)).clamp(min=0)
+            matches0.append(m)
+            scores0.append(s)
+        return {"matches0": torch.stack(matches0), "matching_scores0": torch.stack(scores0)}

@@ -1,0 +1,213 @@
+"""AdaLAM (kornia's AdalamFilter with HLoc's settings) as a matcher, in match_features,
+eval_pose and the Aachen pipeline; eval_pose's LO-RANSAC estimator."""
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from mgnet_hloc import io
+from mgnet_hloc import match_features as mf
+from mgnet_hloc.adalam import AdalamMatcher
+from mgnet_hloc.eval_pose import PosedPair, adalam_matches0, confs, evaluate_pair
+from mgnet_hloc.geometry import estimate_pose_lo_ransac, ransac_pose_errors, relative_pose_error
+from pipelines import aachen
+from test_eval_pose import K, _posed_features, _rotation
+
+W, H = 640, 480
+INLIERS, OUTLIERS = 300, 200
+
+
+def _similar_pair(angle=30.0, scale=1.5, seed=0):
+    """Features of two images (numpy, HLoc's layout): INLIERS keypoints of image 0 rotated by
+    `angle` degrees and scaled by `scale` about the center into image 1 (0.5 px noise) with
+    consistent scales and orientations and noisy copies of their descriptors, then OUTLIERS
+    unrelated keypoints with random descriptors, scales and orientations in each image."""
+    rng = np.random.default_rng(seed)
+    kp0 = rng.uniform([0, 0], [W, H], (INLIERS, 2))
+    a = np.radians(angle)
+    A = scale * np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    center = np.array([W / 2, H / 2])
+    kp1 = (kp0 - center) @ A.T + center + rng.normal(0, 0.5, kp0.shape)
+    scales0, oris0 = rng.uniform(1, 6, INLIERS), rng.uniform(-180, 180, INLIERS)
+    desc = rng.normal(size=(128, INLIERS))
+    views = [
+        (kp0, desc, scales0, oris0),
+        (kp1, desc + 0.3 * rng.normal(size=desc.shape), scales0 * scale, (oris0 + angle + 180) % 360 - 180),
+    ]
+    feats = []
+    for kp, d, s, o in views:
+        d = np.concatenate([d, rng.normal(size=(128, OUTLIERS))], 1)
+        feats.append(
+            {
+                "keypoints": np.concatenate([kp, rng.uniform([0, 0], [W, H], (OUTLIERS, 2))]).astype(np.float32),
+                "descriptors": (d / np.linalg.norm(d, axis=0)).astype(np.float32),
+                "scores": np.zeros(INLIERS + OUTLIERS, np.float32),
+                "scales": np.concatenate([s, rng.uniform(1, 6, OUTLIERS)]).astype(np.float32),
+                "oris": np.concatenate([o, rng.uniform(-180, 180, OUTLIERS)]).astype(np.float32),
+                "image_size": np.array([W, H]),
+            }
+        )
+    return feats
+
+
+def _batch(feats):
+    return {
+        f"{k}{i}": torch.from_numpy(np.asarray(v, np.float32))[None] for i, f in enumerate(feats) for k, v in f.items()
+    }
+
+
+def _correct(matches0):
+    """Kept matches and those of them that pair an inlier with its own twin."""
+    kept = torch.nonzero(matches0 > -1)[:, 0]
+    return len(kept), int(((kept < INLIERS) & (matches0[kept] == kept)).sum())
+
+
+def test_adalam_keeps_the_locally_consistent_matches():
+    data = _batch(_similar_pair())
+    out = AdalamMatcher()(data)
+    assert out["matches0"].shape == out["matching_scores0"].shape == (1, INLIERS + OUTLIERS)
+    assert out["matches0"].dtype == torch.long
+    kept, correct = _correct(out["matches0"][0])
+    assert correct >= 0.95 * INLIERS and kept - correct <= 5
+    scores = out["matching_scores0"][0]
+    assert ((scores > 0) == (out["matches0"][0] > -1)).all() and (scores <= 1).all()
+    # the local models read the orientations: shuffled, no neighbourhood agrees with its seed
+    shuffled = {
+        **data,
+        "oris1": data["oris1"][:, torch.randperm(INLIERS + OUTLIERS, generator=torch.Generator().manual_seed(0))],
+    }
+    assert _correct(AdalamMatcher()(shuffled)["matches0"][0])[0] < 0.2 * INLIERS
+
+
+def _first(feats, n):
+    """The features of an image's first n keypoints."""
+    return {k: v if k == "image_size" else v[:, :n] if k == "descriptors" else v[:n] for k, v in feats.items()}
+
+
+def test_adalam_on_images_with_at_most_one_keypoint():
+    feats = _similar_pair()
+    for n0, n1 in ((0, 50), (1, 50), (50, 0)):
+        few = [_first(f, n) for f, n in zip(feats, (n0, n1))]
+        out = AdalamMatcher()(_batch(few))
+        assert out["matches0"].shape == (1, n0) and (out["matches0"] == -1).all()
+
+
+def test_adalam_rejects_unknown_options_and_missing_inputs():
+    with pytest.raises(ValueError, match="Unknown adalam options \\['ratio'\\]"):
+        AdalamMatcher({"ratio": 0.8})
+    data = _batch(_similar_pair())
+    del data["scales1"]
+    with pytest.raises(ValueError, match="scales1"):
+        AdalamMatcher()(data)
+
+
+@pytest.fixture
+def no_worker_processes(monkeypatch):
+    monkeypatch.setattr(mf, "NUM_WORKERS", 0)  # starting workers costs more than these tiny runs
+
+
+def test_match_features_adalam_writes_hloc_matches(tmp_path, no_worker_processes):
+    feats = _similar_pair()
+    io.write_features(tmp_path / "feats.h5", {"db/a.jpg": feats[0], "query/b.jpg": feats[1]})
+    (tmp_path / "pairs.txt").write_text("query/b.jpg db/a.jpg\ndb/a.jpg query/b.jpg\n")
+    path = mf.main(mf.confs["AdaLAM"], tmp_path / "pairs.txt", "feats", tmp_path)
+    assert path == tmp_path / "feats_matches-adalam_pairs.h5"
+    with h5py.File(path, "r") as fd:
+        assert list(fd) == ["query-b.jpg"] and list(fd["query-b.jpg"]) == ["db-a.jpg"]
+        assert fd["query-b.jpg/db-a.jpg/matches0"].dtype == np.int16
+        assert fd["query-b.jpg/db-a.jpg/matching_scores0"].dtype == np.float16
+    # float16 scales and orientations in the file: the matches of the direct call on them
+    half = [io.features_for_writing(f)[0] for f in feats[::-1]]
+    expected = AdalamMatcher()(_batch(half))["matches0"][0].numpy()
+    matches, _ = io.read_matches(path, "query/b.jpg", "db/a.jpg")
+    np.testing.assert_array_equal(matches, np.stack([np.nonzero(expected > -1)[0], expected[expected > -1]], 1))
+    assert len(matches) >= 0.95 * INLIERS
+
+
+def test_match_features_adalam_refuses_features_without_scales(tmp_path, no_worker_processes):
+    feats = _similar_pair()
+    no_oris = {k: v for k, v in feats[1].items() if k != "oris"}
+    io.write_features(tmp_path / "feats.h5", {"a.jpg": feats[0], "b.jpg": no_oris})
+    (tmp_path / "pairs.txt").write_text("a.jpg b.jpg\n")
+    with pytest.raises(ValueError, match=r"feats.h5 has no 'oris' for 1 image\(s\) \(e.g. 'b.jpg'\).*'adalam'"):
+        mf.main(mf.confs["AdaLAM"], tmp_path / "pairs.txt", tmp_path / "feats.h5", matches=tmp_path / "m.h5")
+    assert not (tmp_path / "m.h5").exists()
+    mf.main(mf.confs["NN-mutual"], tmp_path / "pairs.txt", tmp_path / "feats.h5", matches=tmp_path / "m.h5")
+
+
+def _with_sift_frames(feats):
+    """_posed_features' features with unit scales and zero orientations (a mild viewpoint change)."""
+    return [{**f, "scales": np.ones(len(f["keypoints"])), "oris": np.zeros(len(f["keypoints"]))} for f in feats]
+
+
+def test_eval_pose_adalam_on_the_features_of_the_other_methods():
+    R, t, feats = _posed_features(unrelated=20)
+    pair = PosedPair("a", "b", K, K, R, t)
+    with pytest.raises(ValueError, match="scales and oris, which the features of 'a' \\(pair a b\\) lack"):
+        adalam_matches0(*feats, pair)
+    result = evaluate_pair(pair, *_with_sift_frames(feats), ["NN-mutual", "AdaLAM"], None, confs["default"])
+    adalam = result["methods"]["AdaLAM"]
+    # points spread over 4 m of depth: local affine models explain about half of them, and no outlier
+    assert adalam["kept"] == adalam["correct"] >= 30
+    assert max(adalam["errors"]) < 0.1
+
+
+def _noisy_two_view(seed=0):
+    """200 normalized correspondences of a known pose, 1.5 px noise, 40 % outliers."""
+    rng = np.random.default_rng(seed)
+    R, t = _rotation([0.1, 1, 0], 10), np.array([1.0, 0.1, 0.05])
+    X = rng.uniform([-2, -2, 4], [2, 2, 8], (200, 3))
+    X1 = X @ R.T + t
+    x0, x1 = X[:, :2] / X[:, 2:], X1[:, :2] / X1[:, 2:] + rng.normal(0, 1.5 / 420, (200, 2))
+    x1[:80] = rng.uniform(-0.5, 0.5, (80, 2))
+    return x0, x1, R, t
+
+
+def test_lo_ransac_recovers_the_pose_and_its_runs_are_seeded_samples():
+    x0, x1, R, t = _noisy_two_view()
+    R_est, t_est, inliers = estimate_pose_lo_ransac(x0, x1, 1.0 / 420, seed=3)
+    assert max(relative_pose_error(R_est, t_est, R, t)) < 2 and inliers[80:].mean() > 0.6 and inliers[:80].sum() <= 3
+    assert estimate_pose_lo_ransac(x0[:4], x1[:4], 1.0 / 420) is None
+    runs = ransac_pose_errors(x0, x1, R, t, 1.0 / 420, runs=6, seed=0, estimator="lo-ransac")
+    assert len(runs) == 6 and len(set(runs)) > 1 and max(max(e) for e in runs) < 5
+    assert ransac_pose_errors(x0, x1, R, t, 1.0 / 420, runs=6, seed=0, estimator="lo-ransac") == runs
+    assert ransac_pose_errors(x0, x1, R, t, 1.0 / 420, runs=6, seed=1, estimator="lo-ransac") != runs
+    with pytest.raises(ValueError, match="Unknown pose estimator 'magsac'"):
+        ransac_pose_errors(x0, x1, R, t, 1.0 / 420, estimator="magsac")
+
+
+def test_eval_pose_lo_ransac_recovers_a_known_relative_pose():
+    R, t, feats = _posed_features(unrelated=20)
+    pair = PosedPair("a", "b", K, K, R, t)
+    conf = {**confs["default"], "estimator": "lo-ransac", "ransac_runs": 3}
+    result = evaluate_pair(pair, *feats, ["NN-mutual", "NN-mutual+GT"], None, conf)
+    for method in ("NN-mutual", "NN-mutual+GT"):
+        assert len(result["methods"][method]["errors"]) == 3 and max(result["methods"][method]["errors"]) < 0.1
+
+
+@pytest.mark.slow
+def test_aachen_demo_reports_adalam(tmp_path):
+    out = tmp_path / "outputs"
+    aachen.main(
+        [
+            "--demo",
+            "tiny",
+            "--outputs",
+            str(out),
+            "--matcher",
+            "NN-ratio",
+            "AdaLAM",
+            "--num_covis",
+            "2",
+            "--num_loc",
+            "2",
+        ]
+    )
+    report = json.loads((out / "report.json").read_text())
+    assert list(report) == ["NN-ratio", "AdaLAM"] and set(report["AdaLAM"]) == {"day", "night"}
+    assert any(line.startswith("| AdaLAM |") for line in (out / "report.md").read_text().splitlines())
+    with h5py.File(out / "AdaLAM" / "matches-db.h5", "r") as fd:
+        assert len(fd) > 0
