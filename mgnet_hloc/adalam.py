@@ -12,7 +12,6 @@ the image sizes only through their areas.
 from __future__ import annotations
 
 import torch
-from kornia.feature.adalam import AdalamFilter
 
 FEATURE_KEYS = ("scales", "oris")  # what AdaLAM reads from features.h5 beyond keypoints and descriptors
 
@@ -60,22 +59,22 @@ class AdalamMatcher(torch.nn.Module):
         if unknown:
             raise ValueError(f"Unknown adalam options {unknown}; known: {sorted(self.default_conf)}.")
         self.conf = {**self.default_conf, **conf}
+        from kornia.feature.adalam import AdalamFilter  # here: importing kornia takes a second
 
-    def _filter(self, device: torch.device) -> AdalamFilter:
-        # kornia reads the whole config (it merges no defaults) and moves the inputs to its device
-        return AdalamFilter({**self.conf, "device": torch.device(self.conf["device"] or device)})
+        # kornia reads its whole config (it merges no defaults) and moves the inputs to its "device"
+        self.adalam = AdalamFilter(dict(self.conf))
 
     @torch.no_grad()
     def forward(self, data: dict) -> dict[str, torch.Tensor]:
         missing = [k for k in self.required_inputs if k not in data]
         if missing:
-            raise ValueError(f"AdaLAM needs {missing} (features.h5 datasets {list(FEATURE_KEYS)} for the scales).")
+            raise ValueError(f"AdaLAM needs the inputs {missing} (scales, oris: SIFT's datasets in features.h5).")
         kpts0 = data["keypoints0"]
-        adalam = self._filter(kpts0.device)
+        self.adalam.config["device"] = torch.device(self.conf["device"] or kpts0.device)
+        n0 = kpts0.shape[1]
         matches0, scores0 = [], []
         for b in range(kpts0.shape[0]):
-            n0 = kpts0.shape[1]
-            idxs, dists = adalam.match_and_filter(
+            idxs, dists = self.adalam.match_and_filter(
                 kpts0[b],
                 data["keypoints1"][b],
                 data["descriptors0"][b].T,

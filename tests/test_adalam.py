@@ -138,6 +138,14 @@ def test_match_features_adalam_refuses_features_without_scales(tmp_path, no_work
     mf.main(mf.confs["NN-mutual"], tmp_path / "pairs.txt", tmp_path / "feats.h5", matches=tmp_path / "m.h5")
 
 
+def test_a_dask_task_reads_the_scales_too(tmp_path):
+    feats = _similar_pair()
+    io.write_features(tmp_path / "feats.h5", {"a.jpg": feats[0], "b.jpg": feats[1]})
+    path = tmp_path / "feats.h5"
+    stats = mf.match_chunk(mf.confs["AdaLAM"], [("a.jpg", "b.jpg")], path, path, tmp_path / "m.h5")
+    assert stats["done"] == 1 and stats["skipped"] == []
+
+
 def _with_sift_frames(feats):
     """_posed_features' features with unit scales and zero orientations (a mild viewpoint change)."""
     return [{**f, "scales": np.ones(len(f["keypoints"])), "oris": np.zeros(len(f["keypoints"]))} for f in feats]
