@@ -60,7 +60,7 @@ from .geometry import (
     relative_pose_error,
 )
 from .io import open_h5, read_features
-from .match_features import build_matcher, confs as match_confs
+from .match_features import build_matcher, confs as match_confs, feature_keys
 from .matcher import mgnet_input, mgnet_outputs, putative_matches
 from .model import KEEP_SCORES, keep_score
 from .nearest_neighbor import match_nearest_neighbor, matches0_to_pairs
@@ -81,8 +81,8 @@ confs = {
         "ransac_threshold_px": 1.0,
         "ransac_confidence": 0.99999,
         "estimator": "opencv",  # or "lo-ransac" (geometry.ransac_pose_errors)
-        # RANSAC runs per pair, each on its own order of the matches (a sample of the pose
-        # error, geometry.ransac_pose_errors): more runs, less noise in AUC
+        # RANSAC runs per pair, each a new random sample of the pose error
+        # (geometry.ransac_pose_errors): more runs, less noise in AUC
         "ransac_runs": 1,
         "inlier_threshold_px": 4.0,
         "mgnet_threshold": None,  # keep score > this; None: the weights' keep_threshold
@@ -187,17 +187,18 @@ def undistorted_pixels(kpts: np.ndarray, K: np.ndarray, normalize) -> np.ndarray
 def adalam_matches0(feats0: dict, feats1: dict, pair: PosedPair) -> torch.Tensor:
     """(N0,) matches0 of match_features' "AdaLAM" conf on two images' features (with scales
     and oris); ValueError naming the pair where they lack them."""
+    model_conf = match_confs["AdaLAM"]["model"]
     data = {}
     for i, feats in enumerate((feats0, feats1)):
-        missing = [k for k in ("scales", "oris") if k not in feats]
+        missing = [k for k in feature_keys(model_conf) if k not in feats]
         if missing:
             raise ValueError(
                 f"AdaLAM needs the keypoints' {' and '.join(missing)}, which the features of "
                 f"{(pair.name0, pair.name1)[i]!r} (pair {pair.name0} {pair.name1}) lack."
             )
-        for key in ("keypoints", "descriptors", "scales", "oris", "image_size"):
+        for key in ("keypoints", "descriptors", "image_size", *feature_keys(model_conf)):
             data[f"{key}{i}"] = torch.from_numpy(np.asarray(feats[key], np.float32))[None]
-    return build_matcher(match_confs["AdaLAM"]["model"])(data)["matches0"][0]
+    return build_matcher(model_conf)(data)["matches0"][0]
 
 
 def evaluate_pair(
