@@ -1,7 +1,9 @@
 """Match the pairs of a pairs file into matches.h5 (HLoc's layout and semantics).
 
 Confs: "mgnet" (mutual nearest neighbours filtered by MGNet) and HLoc's baselines
-"NN-ratio" (mutual + ratio 0.8) and "NN-mutual", so that one run can compare them.
+"NN-ratio" (mutual + ratio 0.8), "NN-mutual" and "AdaLAM" (HLoc's "adalam": kornia's
+AdalamFilter, which also reads the keypoints' scales and orientations from features.h5),
+so that one run can compare them.
 Like HLoc: pairs already in the matches file are skipped (unless overwrite), (a, b) and
 (b, a) are matched once, keys are `names_to_pair(name0, name1)`. Features are read by
 background DataLoader workers and results written by a background thread, so that the
@@ -36,8 +38,10 @@ from tqdm import tqdm
 
 from . import logger
 from . import validation
+from .adalam import AdalamMatcher
 from .io import (
     H5Appender,
+    check_feature_keys,
     check_pair_keys,
     list_h5_names,
     matches_for_writing,
@@ -65,9 +69,13 @@ confs = {
         "output": "matches-NN-mutual",
         "model": {"name": "nearest_neighbor", "do_mutual_check": True},
     },
+    "AdaLAM": {
+        "output": "matches-adalam",
+        "model": {"name": "adalam", **{k: v for k, v in AdalamMatcher.default_conf.items() if k != "device"}},
+    },
 }
 
-MATCHERS = {"mgnet": MGNetMatcher, "nearest_neighbor": NearestNeighborMatcher}
+MATCHERS = {"mgnet": MGNetMatcher, "nearest_neighbor": NearestNeighborMatcher, "adalam": AdalamMatcher}
 FLUSH_ITEMS = 256  # pairs per part file: at most this many are recomputed after a kill,
 FLUSH_SECONDS = 10.0  # or this many seconds of matching (also while a slow pair runs)
 NUM_WORKERS = min(4, os.cpu_count() or 1)  # feature-loading processes
@@ -81,7 +89,7 @@ _models: dict[str, torch.nn.Module] = {}  # a Dask worker's matcher, built on it
 
 
 def build_matcher(model_conf: dict) -> torch.nn.Module:
-    """The matcher of a conf["model"] ("mgnet" or "nearest_neighbor"), in eval mode."""
+    """The matcher of a conf["model"] (a name of MATCHERS), in eval mode."""
     name = model_conf.get("name")
     if name not in MATCHERS:
         raise ValueError(f"Unknown matcher {name!r}; known: {sorted(MATCHERS)}.")
@@ -116,12 +124,6 @@ class FeaturePairsDataset(torch.utils.data.Dataset):
             if path not in self.files:
                 self.files[path] = open_h5(path)
             feats = read_features(self.files[path], name, self.keys)
-            missing = [k for k in self.keys if k not in feats]
-            if missing:
-                raise ValueError(
-                    f"Image {name!r} in {path} has no {missing}, which the matcher reads (MGNet: its weights' "
-                    "side inputs, mgnet_hloc.side_information). Extract features that have them (HLoc's SIFT)."
-                )
             self.cache[(path, name)] = {k: torch.from_numpy(feats[k]).float() for k in self.keys}
             if len(self.cache) > CACHE_IMAGES:
                 self.cache.popitem(last=False)
@@ -167,6 +169,15 @@ def check_pairs_have_features(pairs, feature_path_q: Path, feature_path_ref: Pat
             + "; ".join(lines)
             + (" ..." if len(missing) > 5 else "")
         )
+
+
+def _images_per_file(pairs, feature_path_q: Path, feature_path_ref: Path) -> dict[Path, list[str]]:
+    """{features file: the names of the pairs' images read from it}."""
+    names: dict[Path, set[str]] = {}
+    for pair in pairs:
+        for name, path in zip(pair, (feature_path_q, feature_path_ref)):
+            names.setdefault(Path(path), set()).add(name)
+    return {path: sorted(n) for path, n in names.items()}
 
 
 def main(
@@ -230,6 +241,11 @@ def match_from_paths(
             logger.info("Skipping the matching: all pairs are in %s.", match_path)
             return
         check_pairs_have_features(pairs, feature_path_q, feature_path_ref)
+        model = build_matcher(conf["model"])
+        extra_keys = [k for k in matcher_feature_keys(model) if k not in FeaturePairsDataset.KEYS]
+        if extra_keys:
+            for path, names in _images_per_file(pairs, feature_path_q, feature_path_ref).items():
+                check_feature_keys(path, names, extra_keys, f"matcher {conf['model']['name']!r}")
         if intrinsics is not None:
             guessed = sorted({n for pair in pairs for n in pair} - set(intrinsics))
             if guessed:
@@ -240,7 +256,6 @@ def match_from_paths(
         if conf.get("batch_size") is not None and conf["batch_size"] < 1:
             raise ValueError(f"batch_size must be at least 1, not {conf['batch_size']}.")
         if scheduler is None:
-            model = build_matcher(conf["model"])
             device, batch_size = _device_and_batch_size(model, conf)
             _run(
                 model,

@@ -408,8 +408,9 @@ def test_mgnet_reads_scales_and_orientations_only_when_its_weights_take_them(tmp
     assert mf.matcher_feature_keys(matchers[plain]) == mf.FeaturePairsDataset.KEYS
     assert mf.matcher_feature_keys(matchers[cues]) == (*mf.FeaturePairsDataset.KEYS, "oris")
     assert mf.matcher_feature_keys(mf.build_matcher(mf.confs["NN-mutual"]["model"])) == mf.FeaturePairsDataset.KEYS
-    # a features file without orientations: the weights that take them are refused naming the image
-    with pytest.raises(ValueError, match=r"Image 'db/a.jpg' in .*f.h5 has no \['oris'\]"):
+    # a features file without orientations: the weights that take them are refused before any
+    # matching, naming the file, the dataset and the images
+    with pytest.raises(ValueError, match=r"Feature file .*f.h5 has no 'oris' for 2 image\(s\) \(e.g. 'db/a.jpg'"):
         mf.main({**conf, "model": {**conf["model"], "weights": str(cues)}}, pairs, feats, matches=tmp_path / "c.h5")
     mf.main({**conf, "model": {**conf["model"], "weights": str(plain)}}, pairs, feats, matches=tmp_path / "p.h5")
     # with them (as HLoc's SIFT writes), matched
