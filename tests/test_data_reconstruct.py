@@ -2,6 +2,7 @@
 data manifests resolve their sources."""
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -52,3 +53,22 @@ def test_manifest_paths_and_errors(tmp_path):
     manifest.write_text(json.dumps([{"kind": "video", "path": "x"}]))
     with pytest.raises(ValueError, match="m.json: source 0"):
         read_manifest(manifest)
+
+
+def test_project_manifests_keep_validation_and_held_out_scenes_out_of_training():
+    configs = Path(__file__).parents[1] / "configs"
+
+    def scene(source):  # the scene folder: SOURCES/strecha/fountain-P11, SOURCES/fox, ...
+        path = source["path"]
+        return path.parent if path.name in ("images", "sparse") else path
+
+    val = read_manifest(configs / "data-val.json", Path("SOURCES"))
+    manifests = ("data-train.json", "data-train-more.json")
+    train = [s for m in manifests for s in read_manifest(configs / m, Path("SOURCES"))]
+    assert {scene(s).name for s in val} == {"fountain-P11", "vggsfm_british_museum", "vggsfm_kitchen"}
+    assert not {scene(s) for s in val} & {scene(s) for s in train}
+    assert len({s.get("name", s["path"].name) for s in train}) == len(train)  # one cache entry per scene
+    held_out = ("castle-P19", "castle-P30", "lund_door", "imb_reichstag")
+    assert not [s for s in val + train if any(h in s["path"].as_posix() for h in held_out)]
+    fox = [s for s in train if scene(s) == Path("SOURCES/fox")]
+    assert len(fox) == 1 and "exclude" not in fox[0]  # fox trains in full, never split with validation
