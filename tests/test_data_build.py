@@ -1,5 +1,7 @@
 """Strecha / COLMAP scene parsing and the correspondence builder."""
 
+import dataclasses
+
 import numpy as np
 import pycolmap
 import pytest
@@ -121,6 +123,22 @@ def test_pair_correspondences_labels():
     inverse = np.argsort(perm)  # keypoint k of image 0 (k < 60) is keypoint inverse[k] of image 1
     np.testing.assert_allclose(item["scales"][:60], np.stack([scales0[:60], scales1[inverse]], 1), rtol=1e-6)
     np.testing.assert_allclose(item["oris"][:60], np.stack([oris0[:60], oris1[inverse]], 1), rtol=1e-6)
+
+    # a camera model whose undistortion fails (NaN) far out: those correspondences are left out
+    edge = np.median(item["pixels"][:, 2])
+
+    def failing_far_out(kpts, K=views[1].K):
+        x = normalize_keypoints(kpts, K)
+        x[kpts[:, 0] > edge] = np.nan
+        return x
+
+    failing = dataclasses.replace(views[1], normalize=failing_far_out)
+    kept = pair_correspondences(views[0], failing, {**feats0, "scales": scales0}, {**feats1, "scales": scales1})
+    far = item["pixels"][:, 2] > edge
+    assert 0 < far.sum() < 70 and len(kept["correspondences"]) == (~far).sum()
+    assert all(np.isfinite(v).all() for v in kept.values() if isinstance(v, np.ndarray))
+    for key in ("correspondences", "epipolar_distance", "ratios", "mutuals", "pixels", "scales"):
+        np.testing.assert_array_equal(kept[key], item[key][~far])
 
 
 def test_augmented_features_map_scales_and_orientations_back_by_the_similarity(tmp_path, monkeypatch):

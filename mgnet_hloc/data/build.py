@@ -65,7 +65,9 @@ confs["sift-nn-aug"] = {**confs["sift-nn"], "augmentations": 3, "min_inliers": 1
 
 def pair_correspondences(view0: View, view1: View, feats0: dict, feats1: dict) -> dict:
     """OANet-style correspondences of a pair: every keypoint of image 0 with its nearest
-    neighbour in image 1; with ratios, mutual flags, GT distances, relative pose, the
+    neighbour in image 1, but those whose normalized coordinates are not finite (where a
+    camera model's undistortion fails, far out in the image); with ratios, mutual flags
+    (among all keypoints), GT distances, relative pose, the
     matched keypoints in pixels ("pixels" (N, 4)) and, where both features have them, their
     scales and orientations ("scales", "oris" (N, 2): image 0's, image 1's)."""
     desc0 = np.asarray(feats0["descriptors"], np.float32)
@@ -84,6 +86,9 @@ def pair_correspondences(view0: View, view1: View, feats0: dict, feats1: dict) -
     R, t = relative_pose(view0.R, view0.t, view1.R, view1.t)
     x0 = view0.normalized(kpts0[matches[:, 0]])
     x1 = view1.normalized(kpts1[matches[:, 1]])
+    finite = np.isfinite(x0).all(1) & np.isfinite(x1).all(1)
+    if not finite.all():
+        matches, x0, x1, ratios, is_mutual = (v[finite] for v in (matches, x0, x1, ratios, is_mutual))
     corr = np.concatenate([x0, x1], 1).astype(np.float32)
     dist = symmetric_epipolar_distance_np(corr[:, :2], corr[:, 2:], essential_from_pose(R, t))
     item = {
