@@ -50,6 +50,7 @@ default_conf = {
     "decay_every": 20_000,  # then lr x decay_factor every decay_every steps
     "decay_factor": 0.4,
     "max_steps": 500_000,
+    "max_minutes": None,  # also stop once this much training time (resumed runs included) is spent
     # "step": x decay_factor every decay_every steps after the warm-up (the paper); "plateau":
     # x decay_factor only after `patience` validations without a better selection score.
     "schedule": "step",
@@ -231,6 +232,16 @@ def validate(model: MGNet, dataset, device, batch_size: int = 8, ransac_threshol
     return results
 
 
+def real_validation_sets(paths: list[Path], file_input: str) -> dict[str, RealPairs]:
+    """Each real validation file twice: "<stem>" with its true intrinsics and
+    "<stem>-guessed" with the guessed pinhole (as inside HLoc)."""
+    sets = {}
+    for path in paths:
+        sets[Path(path).stem] = RealPairs(Path(path), file_input, "true")
+        sets[Path(path).stem + "-guessed"] = RealPairs(Path(path), file_input, "guessed")
+    return sets
+
+
 def selection_score(results: dict[str, dict]) -> float:
     """What best.pt maximizes: mean RANSAC AUC@5 over the real sets, else synthetic mAP@5."""
     real = [r["AUC5_ransac"] for name, r in results.items() if name != "synthetic"]
@@ -290,7 +301,7 @@ def main(
     device: str | None = None,
     max_steps: int | None = None,
 ) -> Path:
-    """Train until conf["max_steps"] (or max_steps); returns the path of best.pt."""
+    """Train until conf["max_steps"] (or max_steps) or conf["max_minutes"]; returns the path of best.pt."""
     unknown = unknown_options(conf)
     if unknown:  # a misspelt option would silently train with the default
         raise ValueError(f"Unknown training options {unknown}; known: {sorted(default_conf)}.")
@@ -333,9 +344,7 @@ def main(
         val_sets["synthetic"] = SyntheticValidationSet(
             conf["validation_pairs"], num_correspondences=conf["num_correspondences"]
         )
-    for path in validation_files:
-        val_sets[Path(path).stem] = RealPairs(Path(path), conf["file_input"], "true")
-        val_sets[Path(path).stem + "-guessed"] = RealPairs(Path(path), conf["file_input"], "guessed")
+    val_sets.update(real_validation_sets(validation_files, conf["file_input"]))
     if not val_sets:
         raise ValueError("a network with side information needs real validation pairs (--val)")
     stream = MixedPairs(
@@ -379,8 +388,12 @@ def main(
     progress = tqdm(total=conf["max_steps"], initial=step, desc="train", dynamic_ncols=True)
     t_last = time.time()
     running = []
+
+    def out_of_budget() -> bool:
+        return step >= conf["max_steps"] or (conf["max_minutes"] is not None and elapsed > 60 * conf["max_minutes"])
+
     for batch in loader:
-        if step >= conf["max_steps"]:
+        if out_of_budget():
             break
         batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
         with autocast:
@@ -405,7 +418,8 @@ def main(
             log.write(json.dumps(row) + "\n")
             log.flush()
             progress.set_postfix(loss=f"{row['total']:.3f}", lr=f"{row['lr']:.1e}")
-        if step % conf["validation_every"] == 0 or step == conf["max_steps"]:
+        done = out_of_budget()
+        if step % conf["validation_every"] == 0 or done:
             results = {
                 name: validate(model, ds, device, 8 if name == "synthetic" else 1, conf["ransac_threshold_px"])
                 for name, ds in val_sets.items()
@@ -432,8 +446,10 @@ def main(
                         f"learning rate x{conf['decay_factor']}"
                     )
             plot_log(output / "log.jsonl", output / "loss_curve.png")
-        if step % conf["checkpoint_every"] == 0 or step == conf["max_steps"]:
+        if step % conf["checkpoint_every"] == 0 or done:
             checkpoint(last)
+        if done:
+            break
     progress.close()
     log.close()
     if not (output / "best.pt").exists():

@@ -25,7 +25,7 @@ from typing import Callable, ContextManager
 import numpy as np
 import pycolmap
 
-from mgnet_hloc import extract_features, load_model, logger, match_features
+from mgnet_hloc import adapt as adaptation, extract_features, load_model, logger, match_features
 from mgnet_hloc.checkpoint import DEFAULT_WEIGHTS
 from mgnet_hloc.io import parse_pairs
 from mgnet_hloc.validation import add_option, check_positive_int, positive_int
@@ -72,6 +72,12 @@ def weights_digest(weights) -> str:
     if weights is None:
         return "random"
     return digest(DEFAULT_WEIGHTS if weights == "default" else Path(weights))
+
+
+def weights_record(weights) -> dict:
+    """The checkpoint file of MGNet's weights ("random": untrained) and its digest."""
+    path = "random" if weights is None else str(DEFAULT_WEIGHTS if weights == "default" else weights)
+    return {"path": path, "sha1": weights_digest(weights)}
 
 
 def find_reference(dataset: Path) -> tuple[str, Path]:
@@ -166,15 +172,21 @@ def run(
     localization_conf: dict = localization.confs["default"],
     scheduler=None,
     stage: Callable[[str], ContextManager] | None = None,
+    adapt: int | None = None,
+    adapt_conf: dict | str = "default",
+    adapt_minutes: float | None = None,
 ) -> dict | None:
     """The whole pipeline; returns the report (accuracy per matcher and condition, retrieval
     recall, triangulation summaries) when ground truth is known, else None.
 
     scheduler: extraction and matching on a Dask cluster (mgnet_hloc.distributed.client's
     argument: an address, "local:N" or a Client). stage(name): a context manager entered
-    around each stage ("extraction", "covisibility", "retrieval", "matching-db/MATCHER",
-    "triangulation/MATCHER", "matching-query/MATCHER", "localization/MATCHER",
-    "evaluation"), e.g. pipelines.scale's timer."""
+    around each stage ("extraction", "covisibility", "retrieval", "adaptation",
+    "matching-db/MATCHER", "triangulation/MATCHER", "matching-query/MATCHER",
+    "localization/MATCHER", "evaluation"), e.g. pipelines.scale's timer. adapt: that many
+    steps (at most adapt_minutes) of mgnet_hloc.adapt on the database images before
+    matching; its weights run as the matcher "mgnet-adapted", for the database and the
+    query pairs."""
     if isinstance(scheduler, (str, Path)):  # one cluster for every stage
         from mgnet_hloc import distributed
 
@@ -194,6 +206,9 @@ def run(
                 localization_conf,
                 client,
                 stage,
+                adapt,
+                adapt_conf,
+                adapt_minutes,
             )
     stage = stage or (lambda name: contextlib.nullcontext())
     dataset, outputs = Path(dataset), Path(outputs)
@@ -245,15 +260,24 @@ def run(
         )
     intrinsics = intrinsics_matrices(reference, queries)
 
+    mgnet_weights = {"mgnet": weights}
+    if adapt is not None:
+        with stage("adaptation"):
+            mgnet_weights["mgnet-adapted"] = str(
+                adapt_weights(
+                    outputs, images, features, feature_conf, weights, adapt, adapt_conf, adapt_minutes, device
+                )
+            )
+        matchers = [*matchers, "mgnet-adapted"] if "mgnet-adapted" not in matchers else list(matchers)
     results = {}
     for name in matchers:
-        conf = matcher_conf(name, weights, device)
+        conf = matcher_conf("mgnet" if name in mgnet_weights else name, mgnet_weights.get(name), device)
         run_dir = outputs / name
         check_provenance(
             run_dir,
             {  # the weights by content; the device changes no result
                 "matcher": {k: v for k, v in conf["model"].items() if k not in ("weights", "device")},
-                "weights": weights_digest(conf["model"]["weights"]) if name == "mgnet" else None,
+                "weights": weights_digest(conf["model"]["weights"]) if name in mgnet_weights else None,
                 "features": features.name,
             },
         )
@@ -297,9 +321,43 @@ def run(
         "accuracy": summaries,
         "retrieval": retrieval,
         "triangulation": {n: json.loads((outputs / n / "sfm" / "summary.json").read_text()) for n in matchers},
+        "weights": {  # which MGNet weights localized what
+            n: weights_record(matcher_conf("mgnet", mgnet_weights[n], None)["model"]["weights"])
+            for n in matchers
+            if n in mgnet_weights
+        },
     }
     atomic_write_text(outputs / "report_full.json", json.dumps(report, indent=2) + "\n")
     return report
+
+
+def adapt_weights(
+    outputs: Path,
+    images: Path,
+    features: Path,
+    feature_conf: dict,
+    weights: str | None,
+    steps: int,
+    conf: dict | str = "default",
+    minutes: float | None = None,
+    device: str | None = None,
+) -> Path:
+    """mgnet_hloc.adapt of `weights` to the reference model in outputs/sfm_reference (its
+    database images only), in outputs/adapt-STEPS; the augmented images' SIFT is
+    `feature_conf`, the features' own."""
+    conf = adaptation.confs[conf] if isinstance(conf, str) else conf
+    conf = {**conf, "build": {**conf["build"], "features": feature_conf}}
+    base = weights or "default"
+    if base == "random":
+        raise ValueError("--adapt needs trained weights to start from, not --weights random.")
+    output = outputs / f"adapt-{steps}"
+    check_provenance(
+        output,
+        {"features": features.name, "weights": weights_digest(base), "adaptation": conf, "minutes": minutes},
+    )
+    return adaptation.main(
+        outputs / "sfm_reference", images, features, output, conf, base, steps=steps, minutes=minutes, device=device
+    )
 
 
 def evaluation_of_retrieval(reference, queries, gt: Path, loc_pairs: Path) -> dict:
@@ -394,6 +452,23 @@ def main(argv=None):
         help="extraction and matching on a Dask cluster: the scheduler's address (tcp://host:8786) "
         "or local:N for N local worker processes",
     )
+    add_option(
+        parser,
+        "--adapt",
+        nargs="?",
+        type=positive_int,
+        const=adaptation.confs["default"]["train"]["max_steps"],
+        metavar="STEPS",
+        help="adapt MGNet to the database images first (mgnet_hloc.adapt, STEPS training steps, default "
+        f"{adaptation.confs['default']['train']['max_steps']}) and localize with it too, as mgnet-adapted",
+    )
+    add_option(
+        parser,
+        "--adapt_minutes",
+        "--adapt-minutes",
+        type=float,
+        help=f"the adaptation's training time budget (default {adaptation.confs['default']['train']['max_minutes']})",
+    )
     args = parser.parse_args(argv)
     dataset = prepare_dataset(args.dataset, args.scene, args.outputs, args.scene_max_size, args.demo)
     loc_conf = {
@@ -415,6 +490,8 @@ def main(argv=None):
         triangulation.confs[args.verification],
         loc_conf,
         scheduler=args.scheduler,
+        adapt=args.adapt,
+        adapt_minutes=args.adapt_minutes,
     )
 
 

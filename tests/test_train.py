@@ -109,6 +109,15 @@ def test_tiny_training_run_writes_everything_and_resumes(tmp_path):
     assert read_checkpoint(tmp_path / "last.pt")["step"] == 5
 
 
+def test_time_budget_stops_after_the_step_that_spends_it(tmp_path):
+    """max_minutes 0: the first step spends the budget; it is validated and checkpointed."""
+    train({**TINY, "max_minutes": 0, "validation_every": 100}, ["synthetic"], tmp_path, device="cpu")
+    rows = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows if r["kind"] == "train"] == [1]
+    assert [r["step"] for r in rows if r["kind"] == "selection"] == [1]
+    assert read_checkpoint(tmp_path / "last.pt")["step"] == 1
+
+
 def test_missing_training_data_is_named(tmp_path):
     with pytest.raises(FileNotFoundError, match="nowhere.h5"):
         train(TINY, [str(tmp_path / "nowhere.h5")], tmp_path / "out", device="cpu")

@@ -58,6 +58,13 @@ confs = {
 confs["sift-nn-aug"] = {**confs["sift-nn"], "augmentations": 3, "min_inliers": 15}
 
 
+def extraction_conf(conf: dict) -> dict:
+    """The SIFT settings of a build conf: conf["features"] is a name in
+    mgnet_hloc.extract_features.confs or such a conf itself."""
+    features = conf["features"]
+    return features if isinstance(features, dict) else extract_features.confs[features]
+
+
 def pair_correspondences(view0: View, view1: View, feats0: dict, feats1: dict) -> dict:
     """OANet-style correspondences of a pair: every keypoint of image 0 with its nearest
     neighbour in image 1; with ratios, mutual flags, GT distances, relative pose and the
@@ -102,7 +109,7 @@ def augmented_features(view: View, image_dir: Path, index: int, conf: dict) -> d
     rng = np.random.default_rng([conf["seed"], index, zlib.crc32(name.encode())])
     image = extract_features.read_image(view.image_path)
     augmented, A = augment_image(image, rng, conf["augmentation"])
-    feats = extract_features.extract_sift(augmented, extract_features.confs[conf["features"]])
+    feats = extract_features.extract_sift(augmented, extraction_conf(conf))
     feats["keypoints"] = map_points(invert_affine(A), feats["keypoints"]).astype(np.float32)
     feats["image_size"] = np.array([image.shape[1], image.shape[0]])
     return feats
@@ -130,7 +137,7 @@ def _augmented_scene_features(
 def feature_cache_path(cache_dir: Path, scene_name: str, conf: dict) -> Path:
     """Cached features of a scene, named by the extraction conf's content, so that a
     changed conf never reuses stale features."""
-    extraction = extract_features.confs[conf["features"]]
+    extraction = extraction_conf(conf)
     digest = hashlib.sha1(json.dumps(extraction, sort_keys=True).encode()).hexdigest()[:8]
     return Path(cache_dir) / f"{scene_name}-{conf['features']}-{digest}.h5"
 
@@ -138,9 +145,7 @@ def feature_cache_path(cache_dir: Path, scene_name: str, conf: dict) -> Path:
 def scene_features(image_dir: Path, names: Sequence[str], feature_path: Path, conf: dict) -> Path:
     """SIFT (conf["features"]) of the images `names` in image_dir, cached in feature_path
     (`feature_cache_path`; images already there are not extracted again)."""
-    extract_features.main(
-        extract_features.confs[conf["features"]], image_dir, feature_path=feature_path, image_list=list(names)
-    )
+    extract_features.main(extraction_conf(conf), image_dir, feature_path=feature_path, image_list=list(names))
     return feature_path
 
 
@@ -157,10 +162,16 @@ def build_scene(
     feature_path: Path,
     conf: dict,
     covisible: Optional[dict] = None,
+    pairs: Optional[Sequence[tuple[int, int]]] = None,
+    augmented_path: Optional[Path] = None,
 ) -> dict:
     """Write all pairs of one scene that are not in the writer yet, once from the original
-    images and once per augmentation; returns a summary."""
-    pairs = select_pairs(views, conf["max_rotation_deg"], covisible, conf["min_covisible"] if covisible else 0)
+    images and once per augmentation; returns a summary. `pairs` (view indices) replaces
+    the pairs chosen by pose and covisibility; augmented features are cached in
+    `augmented_path` (default: beside feature_path)."""
+    if pairs is None:
+        pairs = select_pairs(views, conf["max_rotation_deg"], covisible, conf["min_covisible"] if covisible else 0)
+    pairs = list(pairs)
     if conf["both_directions"]:
         pairs = pairs + [(j, i) for i, j in pairs]
     sets = [(a, i, j) for a in range(conf["augmentations"] + 1) for i, j in pairs]
@@ -178,7 +189,7 @@ def build_scene(
     if not todo:
         return summary
     scene_features(image_dir, [v.image_path.relative_to(image_dir).as_posix() for v in views], feature_path, conf)
-    augmented_path = feature_path.with_name(feature_path.stem + "-augmented.h5")
+    augmented_path = augmented_path or feature_path.with_name(feature_path.stem + "-augmented.h5")
     if conf["augmentations"]:
         _augmented_scene_features(views, image_dir, augmented_path, conf, range(1, conf["augmentations"] + 1))
     cache = {}

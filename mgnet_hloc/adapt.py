@@ -1,0 +1,337 @@
+"""Adapt MGNet to a map before localizing in it: fine-tune on the map's own database pairs.
+
+    python -m mgnet_hloc.adapt --reference sfm_reference --images images_upright \\
+        --features feats-sift-4096.h5 --output outputs/adapt --steps 300 --minutes 6
+
+The reference model (a COLMAP model folder, or an NVM file with --intrinsics, as
+pipelines.models reads them) gives the database images with their poses and cameras. Every
+covisible pair of them (relative rotation <= max_rotation_deg, and at least min_covisible
+shared 3D points where the model has points) is a training pair labelled by its known
+poses (mgnet_hloc.data.build), once from the given features and once per augmentation
+(SIFT re-extracted on an image made query-like: darker, blurred, noisy, scaled by 0.5 to
+1, rotated; mgnet_hloc.data.augment). Every `heldout_every`-th database image is held
+out: its pairs are never trained on and choose the stopping point (mgnet_hloc.train's
+selection score: RANSAC AUC@5 of the held-out pairs, with true and with guessed
+intrinsics). The base weights are scored on the same pairs first, so the result is never
+worse there than the base. Only the database images named by the reference model and
+their entries in the features file are read; queries and their ground truth never.
+
+Written to --output: data/ (the training and held-out sets, the augmented SIFT), train/
+(mgnet_hloc.train's last.pt, best.pt, log.jsonl, loss_curve.png), base_validation.json
+and mgnet_adapted.pt, a checkpoint whose metadata["adaptation"] records the map (digests
+of the reference model and of the database images), the steps, the data and the base
+weights. A re-run resumes where a killed one stopped; a re-run with other input into the
+same folder is refused.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import pprint
+from pathlib import Path
+
+import h5py
+
+from . import logger
+from . import extract_features
+from .atomic import atomic_write_text
+from .checkpoint import DEFAULT_WEIGHTS, model_from_checkpoint, read_checkpoint, resolve_device, save_checkpoint
+from .data import build
+from .data.oanet import OANetWriter
+from .data.scenes import load_colmap_scene, select_pairs
+from .train import default_conf as train_defaults, main as train, real_validation_sets, selection_score, validate
+
+ADAPTED_NAME = "mgnet_adapted.pt"
+
+confs = {
+    # For the CPU: short bf16 fine-tuning of the whole network on each pair's full set of
+    # mutual matches (zero padding masked, batch norms frozen).
+    "default": {
+        "build": {
+            **build.confs["sift-nn"],
+            "augmentations": 3,
+            "augmentation": {"night_probability": 0.5},
+            "min_inliers": 15,
+        },
+        "heldout_every": 4,  # database images 1, 5, 9, ... (in name order) are held out
+        "heldout_augmentations": 1,
+        "train": {
+            "batch_size": 4,
+            "num_correspondences": 2048,
+            "padding": "zeros",
+            "lr": 1e-4,
+            "warmup_steps": 10,
+            "schedule": "plateau",
+            "patience": 3,
+            "decay_factor": 0.5,
+            "max_steps": 300,
+            "max_minutes": 6.0,
+            "geometric_loss_start": 0,
+            "validation_every": 25,
+            "checkpoint_every": 25,
+            "log_every": 5,
+            "num_workers": 0,
+            "precision": "bf16",
+            "guessed_intrinsics_probability": 0.5,
+            "file_input": "mutual",
+        },
+    },
+}
+# For a GPU: bigger batches, more steps, the same recipe otherwise.
+confs["gpu"] = {
+    **confs["default"],
+    "train": {**confs["default"]["train"], "batch_size": 16, "max_steps": 2000, "max_minutes": 10.0, "num_workers": 4},
+}
+
+
+def file_digest(paths: list[Path], root: Path | None = None) -> str:
+    """SHA-1 over the files' names (relative to root) and bytes, in the given order."""
+    sha = hashlib.sha1()
+    for path in paths:
+        sha.update((path.relative_to(root) if root else Path(path.name)).as_posix().encode() + b"\0")
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                sha.update(block)
+    return sha.hexdigest()
+
+
+def reference_model(reference: Path, output: Path, intrinsics: Path | None = None) -> tuple[Path, list[Path]]:
+    """(COLMAP model folder, the files that define the reference): the folder itself, or
+    an NVM file and its intrinsics list converted once into output/reference."""
+    reference = Path(reference)
+    if reference.is_dir():
+        files = sorted(p for p in reference.iterdir() if p.stem in ("cameras", "images", "points3D", "rigs", "frames"))
+        if not files:
+            raise FileNotFoundError(f"Reference model {reference} holds no COLMAP model (cameras/images.bin or .txt).")
+        return reference, files
+    if reference.suffix.lower() != ".nvm":
+        raise FileNotFoundError(f"Reference model {reference}: not a COLMAP model folder nor an .nvm file.")
+    if intrinsics is None:
+        raise ValueError(f"Reference model {reference} is an NVM file: give its intrinsics list (--intrinsics).")
+    from pipelines.models import read_nvm
+
+    model_dir = output / "reference"
+    if not (model_dir / "images.bin").exists():
+        tmp = output / "reference.tmp"
+        tmp.mkdir(parents=True, exist_ok=True)
+        read_nvm(reference, intrinsics, skip_points=True).write(tmp)
+        tmp.rename(model_dir)
+    return model_dir, [reference, Path(intrinsics)]
+
+
+def split_pairs(names: list[str], pairs: list[tuple[int, int]], every: int) -> tuple[list, list, list[str]]:
+    """(training pairs, held-out pairs, held-out image names): images 1, 1 + every, ...
+    of the sorted names are held out; a pair with one of them is a held-out pair."""
+    order = sorted(range(len(names)), key=lambda k: names[k])
+    heldout = {order[k] for k in range(1, len(order), every)}
+    train_pairs = [p for p in pairs if not set(p) & heldout]
+    heldout_pairs = [p for p in pairs if set(p) & heldout]
+    return train_pairs, heldout_pairs, sorted(names[k] for k in heldout)
+
+
+def check_record(path: Path, record: dict) -> None:
+    """Write what the output folder is made from, or refuse when it was made from other input."""
+    record = json.loads(json.dumps(record, sort_keys=True, default=str))
+    if path.exists():
+        old = json.loads(path.read_text())
+        if old != record:
+            diff = "; ".join(
+                f"{k}: {old.get(k)!r}, now {record.get(k)!r}"
+                for k in sorted(set(old) | set(record))
+                if old.get(k) != record.get(k)
+            )
+            raise ValueError(f"{path.parent} was adapted from other input ({diff}): use a new --output.")
+        return
+    atomic_write_text(path, json.dumps(record, indent=1, sort_keys=True) + "\n")
+
+
+def main(
+    reference: Path,
+    images: Path,
+    features: Path,
+    output: Path,
+    conf: dict | str = "default",
+    weights: str | Path = "default",
+    intrinsics: Path | None = None,
+    steps: int | None = None,
+    minutes: float | None = None,
+    device: str | None = None,
+) -> Path:
+    """Adapt `weights` to the map of `reference` (its database images in `images`, their
+    features in `features`); returns the path of the adapted checkpoint."""
+    conf = confs[conf] if isinstance(conf, str) else conf
+    train_conf = dict(conf["train"])
+    if steps is not None:
+        train_conf["max_steps"] = int(steps)
+    if minutes is not None:
+        train_conf["max_minutes"] = float(minutes)
+    if train_conf["max_steps"] < 1:
+        raise ValueError(f"--steps must be at least 1, got {train_conf['max_steps']}")
+    reference, images, features, output = Path(reference), Path(images), Path(features), Path(output)
+    base = DEFAULT_WEIGHTS if weights == "default" else Path(weights)
+    base_ckpt = read_checkpoint(base)
+    if not images.is_dir():
+        raise FileNotFoundError(f"Image folder {images} does not exist (--images).")
+    if not features.is_file():
+        raise FileNotFoundError(f"Features file {features} does not exist (--features).")
+    output.mkdir(parents=True, exist_ok=True)
+    logger.info(f"Adapting {base} to {reference} with configuration:\n{pprint.pformat(train_conf)}")
+
+    model_dir, model_files = reference_model(reference, output, intrinsics)
+    views, covisible = load_colmap_scene(model_dir, images)
+    names = [v.image_path.relative_to(images).as_posix() for v in views]
+    with h5py.File(features, "r") as f:
+        missing = [n for n in names if n not in f]
+    if missing:
+        raise ValueError(
+            f"Features file {features} lacks {len(missing)} database images of {reference}: "
+            f"{', '.join(missing[:5])}" + (" ..." if len(missing) > 5 else "")
+        )
+    build_conf = conf["build"]
+    the_map = {
+        "reference": file_digest(model_files),
+        "images": file_digest([v.image_path for v in views], images),
+        "num_images": len(views),
+    }
+    check_record(
+        output / "adapt.json",
+        {
+            "map": the_map,
+            "features": features.name,
+            "base_weights": file_digest([base]),
+            "build": build_conf,
+            "heldout_every": conf["heldout_every"],
+            "heldout_augmentations": conf["heldout_augmentations"],
+            "train": {k: v for k, v in train_conf.items() if k not in ("max_steps", "max_minutes")},
+        },
+    )
+
+    pairs = select_pairs(
+        views, build_conf["max_rotation_deg"], covisible, build_conf["min_covisible"] if covisible else 0
+    )
+    train_pairs, heldout_pairs, heldout_images = split_pairs(names, pairs, conf["heldout_every"])
+    if not train_pairs or not heldout_pairs:
+        raise ValueError(
+            f"Reference model {reference}: {len(pairs)} covisible database pairs, {len(train_pairs)} to train on "
+            f"and {len(heldout_pairs)} held out; adaptation needs both (more database images)."
+        )
+    data = output / "data"
+    augmented = data / "augmented-features.h5"
+    heldout_conf = {**build_conf, "augmentations": conf["heldout_augmentations"], "both_directions": False}
+    summaries = {}
+    for name, subset, subset_conf in (("train", train_pairs, build_conf), ("heldout", heldout_pairs, heldout_conf)):
+        with OANetWriter(data / f"{name}.h5", flush_items=64) as writer:
+            summaries[name] = build.build_scene(
+                writer, "map", views, images, features, subset_conf, covisible, subset, augmented
+            )
+            summaries[name]["total"] = writer.length + len(writer.buffer)
+    for name, s in summaries.items():
+        if not s["total"]:
+            raise ValueError(
+                f"Reference model {reference}: none of the {s['sets']} {name} sets has {build_conf['min_inliers']} "
+                "ground-truth inliers among its mutual nearest neighbours (wrong poses, cameras or features?)."
+            )
+    logger.info(
+        f"{summaries['train']['total']} training sets from {len(train_pairs)} pairs, {summaries['heldout']['total']} "
+        f"held-out sets from {len(heldout_pairs)} pairs (held-out images: {', '.join(heldout_images)})."
+    )
+
+    device = resolve_device(device)
+    val_sets = real_validation_sets([data / "heldout.h5"], train_conf["file_input"])
+    base_path = output / "base_validation.json"
+    if base_path.exists():
+        base_results = json.loads(base_path.read_text())
+    else:
+        model, _ = model_from_checkpoint(base)
+        model = model.to(device)
+        base_results = {
+            n: validate(model, ds, device, 1, train_defaults["ransac_threshold_px"]) for n, ds in val_sets.items()
+        }
+        atomic_write_text(base_path, json.dumps(base_results, indent=1) + "\n")
+    base_score = selection_score(base_results)
+
+    model_conf = {k: v for k, v in base_ckpt["conf"].items() if k != "input_matches"}
+    best_path = train(
+        {**train_conf, "model": model_conf, "init_weights": str(base)},
+        [str(data / "train.h5")],
+        output / "train",
+        [data / "heldout.h5"],
+        str(device),
+    )
+    best = read_checkpoint(best_path)
+    last = read_checkpoint(output / "train" / "last.pt")
+    log = [json.loads(line) for line in (output / "train" / "log.jsonl").read_text().splitlines() if line.strip()]
+    adapted_results = {r["set"]: r for r in log if r["kind"] == "validation" and r["step"] == best["step"]}
+    chosen = "adapted" if best["best"] > base_score else "base"
+    model, _ = model_from_checkpoint(best_path if chosen == "adapted" else base)
+    adaptation = {
+        "map": {**the_map, "reference_path": str(reference), "images_path": str(images)},
+        "base_weights": {"path": str(base), "sha1": file_digest([base])},
+        "chosen": chosen,
+        "steps": best["step"] if chosen == "adapted" else 0,
+        "trained_steps": last["step"],
+        "train_seconds": last["elapsed_s"],
+        "device": str(device),
+        "data": {
+            "features": str(features),
+            "build": build_conf,
+            "training_sets": summaries["train"]["total"],
+            "training_pairs": len(train_pairs),
+            "heldout_sets": summaries["heldout"]["total"],
+            "heldout_pairs": len(heldout_pairs),
+            "heldout_images": heldout_images,
+        },
+        "train": train_conf,
+        "heldout_score": {"base": base_score, "adapted": best["best"]},
+        "heldout": {"base": base_results, "adapted": adapted_results},
+    }
+    out = save_checkpoint(
+        output / ADAPTED_NAME, model, {"adaptation": adaptation, "base_metadata": base_ckpt.get("metadata", {})}
+    )
+    logger.info(
+        f"Held-out pairs' selection score (RANSAC AUC@5): base {base_score:.3f}, adapted {best['best']:.3f} "
+        f"at step {best['step']} of {last['step']} ({last['elapsed_s'] / 60:.1f} min); wrote the "
+        f"{chosen} weights to {out}."
+    )
+    return out
+
+
+def _parse_args(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--reference", type=Path, required=True, help="COLMAP model folder, or an .nvm file")
+    parser.add_argument("--intrinsics", type=Path, help="the NVM's intrinsics list (database_intrinsics.txt)")
+    parser.add_argument("--images", type=Path, required=True, help="the folder the model's image names start at")
+    parser.add_argument("--features", type=Path, required=True, help="HLoc-layout features of the database images")
+    parser.add_argument("--output", type=Path, required=True)
+    parser.add_argument("--weights", default="default", help="checkpoint to adapt (default: the package's)")
+    parser.add_argument("--conf", default="default", choices=list(confs))
+    parser.add_argument(
+        "--sift",
+        default="sift-4096",
+        choices=list(extract_features.confs),
+        help="the SIFT settings of --features, for the augmented images",
+    )
+    parser.add_argument("--steps", type=int, help="training steps (default: the conf's)")
+    parser.add_argument("--minutes", type=float, help="training time budget (default: the conf's)")
+    parser.add_argument("--device", help="default: CUDA when available")
+    return parser.parse_args(argv)
+
+
+if __name__ == "__main__":
+    args = _parse_args()
+    conf = confs[args.conf]
+    conf = {**conf, "build": {**conf["build"], "features": args.sift}}
+    main(
+        args.reference,
+        args.images,
+        args.features,
+        args.output,
+        conf,
+        args.weights,
+        args.intrinsics,
+        args.steps,
+        args.minutes,
+        args.device,
+    )
