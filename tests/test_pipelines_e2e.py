@@ -10,7 +10,8 @@ import numpy as np
 import pycolmap
 import pytest
 
-from mgnet_hloc import extract_features, load_model, save_checkpoint
+from mgnet_hloc import adapt as adaptation, extract_features, load_model, save_checkpoint
+from mgnet_hloc.checkpoint import read_checkpoint
 from mgnet_hloc.geometry import pixel_epipolar_distance, relative_pose
 from mgnet_hloc.io import parse_pairs, read_features, read_matches
 from shared_data import strecha_scene
@@ -269,6 +270,36 @@ def test_other_weights_or_options_do_not_reuse_outputs(demo_run, tmp_path):
     shutil.copytree(dataset, other)
     with pytest.raises(ValueError, match=r"sfm_reference was made from other input \(dataset"):
         aachen.run(other, outputs, ["NN-ratio"], **kwargs)
+
+
+def test_adapt_localizes_with_the_adapted_weights_and_records_them(demo_run, checkpoint, tmp_path):
+    """--adapt: the adapted weights of the database images run as "mgnet-adapted"; the
+    report and the provenance name them; another base is refused by the kept adaptation."""
+    dataset, outputs = _copy_outputs(demo_run, tmp_path)
+    conf = adaptation.confs["default"]
+    conf = {
+        **conf,
+        "build": {**conf["build"], "augmentations": 1},
+        "heldout_augmentations": 0,
+        "train": {**conf["train"], "batch_size": 2, "num_correspondences": 128, "validation_every": 1},
+    }
+    kwargs = dict(num_covis=4, num_loc=3, device="cpu", feature_conf=small_sift(512), adapt=2, adapt_conf=conf)
+    report = aachen.run(dataset, outputs, ["mgnet"], weights=str(checkpoint), **kwargs)
+    adapted = outputs / "adapt-2" / adaptation.ADAPTED_NAME
+    meta = read_checkpoint(adapted)["metadata"]["adaptation"]
+    assert meta["base_weights"]["path"] == str(checkpoint) and meta["trained_steps"] == 2
+    assert meta["map"]["num_images"] == demo.confs["tiny"]["num_db"]
+    assert set(report["accuracy"]) == {"mgnet", "mgnet-adapted"}
+    assert report["weights"] == {
+        "mgnet": {"path": str(checkpoint), "sha1": aachen.digest(checkpoint)},
+        "mgnet-adapted": {"path": str(adapted), "sha1": aachen.digest(adapted)},
+    }
+    made_from = json.loads((outputs / "mgnet-adapted.provenance.json").read_text())
+    assert made_from["weights"] == aachen.digest(adapted)
+    assert json.loads((outputs / "adapt-2.provenance.json").read_text())["weights"] == aachen.digest(checkpoint)
+    assert (outputs / "mgnet-adapted" / "sfm").is_dir() and (outputs / "mgnet-adapted" / "matches-query.h5").exists()
+    with pytest.raises(ValueError, match=r"adapt-2 was made from other input \(weights"):
+        aachen.run(dataset, outputs, ["NN-ratio"], **kwargs)
 
 
 def test_counts_and_dataset_are_checked_first(tmp_path, capsys):
