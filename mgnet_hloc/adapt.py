@@ -12,8 +12,9 @@ poses (mgnet_hloc.data.build), once from the given features and once per augment
 1, rotated; mgnet_hloc.data.augment). Every `heldout_every`-th database image is held
 out: its pairs are never trained on and choose the stopping point (mgnet_hloc.train's
 selection score: RANSAC AUC@5 of the held-out pairs, with true and with guessed
-intrinsics). The base weights are scored on the same pairs first, so the result is never
-worse there than the base. Only the database images named by the reference model and
+intrinsics), each pair as it is and with the held-out image made a night query. The
+base weights are scored on the same pairs first, so the result is never worse there
+than the base. Only the database images named by the reference model and
 their entries in the features file are read; queries and their ground truth never.
 
 Written to --output: data/ (the training and held-out sets, the augmented SIFT), train/
@@ -56,7 +57,15 @@ confs = {
             "min_inliers": 15,
         },
         "heldout_every": 4,  # database images 1, 5, 9, ... (in name order) are held out
-        "heldout_augmentations": 1,
+        # Held-out sets: each pair as given and once with its held-out image made a night
+        # query (augmented, darkened) against the other, as database image, unchanged.
+        "heldout": {
+            "augmentations": 1,
+            "augmented_views": "first",
+            "augmentation": {"night_probability": 1.0},
+            "min_inliers": 8,
+            "both_directions": False,
+        },
         "train": {
             "batch_size": 4,
             "num_correspondences": 2048,
@@ -123,11 +132,12 @@ def reference_model(reference: Path, output: Path, intrinsics: Path | None = Non
 
 def split_pairs(names: list[str], pairs: list[tuple[int, int]], every: int) -> tuple[list, list, list[str]]:
     """(training pairs, held-out pairs, held-out image names): images 1, 1 + every, ...
-    of the sorted names are held out; a pair with one of them is a held-out pair."""
+    of the sorted names are held out; a pair with one of them is a held-out pair, with a
+    held-out image first (the query)."""
     order = sorted(range(len(names)), key=lambda k: names[k])
     heldout = {order[k] for k in range(1, len(order), every)}
     train_pairs = [p for p in pairs if not set(p) & heldout]
-    heldout_pairs = [p for p in pairs if set(p) & heldout]
+    heldout_pairs = [p if p[0] in heldout else p[::-1] for p in pairs if set(p) & heldout]
     return train_pairs, heldout_pairs, sorted(names[k] for k in heldout)
 
 
@@ -203,7 +213,7 @@ def main(
             "base_weights": file_digest([base]),
             "build": build_conf,
             "heldout_every": conf["heldout_every"],
-            "heldout_augmentations": conf["heldout_augmentations"],
+            "heldout": conf["heldout"],
             "train": {k: v for k, v in train_conf.items() if k not in ("max_steps", "max_minutes")},
         },
     )
@@ -218,11 +228,11 @@ def main(
             f"and {len(heldout_pairs)} held out; adaptation needs both (more database images)."
         )
     data = output / "data"
-    augmented = data / "augmented-features.h5"
-    heldout_conf = {**build_conf, "augmentations": conf["heldout_augmentations"], "both_directions": False}
+    heldout_conf = {**build_conf, **conf["heldout"]}
     summaries = {}
     for name, subset, subset_conf in (("train", train_pairs, build_conf), ("heldout", heldout_pairs, heldout_conf)):
         with OANetWriter(data / f"{name}.h5", flush_items=64) as writer:
+            augmented = data / f"{name}-augmented-features.h5"
             summaries[name] = build.build_scene(
                 writer, "map", views, images, features, subset_conf, covisible, subset, augmented
             )

@@ -4,12 +4,14 @@ its queries, its weights record the map and load in the matcher and in HLoc."""
 import shutil
 
 import h5py
+import numpy as np
 import pytest
 import torch
 
 from mgnet_hloc import adapt, extract_features, load_model, save_checkpoint
 from mgnet_hloc.checkpoint import DEFAULT_WEIGHTS, read_checkpoint
 from mgnet_hloc.data.oanet import OANetDataset
+from mgnet_hloc.io import read_features
 from mgnet_hloc.matcher import MGNetMatcher
 from pipelines import demo, make_aachen_like
 from pipelines.models import read_intrinsics
@@ -23,7 +25,8 @@ SIFT = {
 TINY = {
     **adapt.confs["default"],
     "build": {**adapt.confs["default"]["build"], "features": SIFT, "augmentations": 1},
-    "heldout_augmentations": 0,
+    # tiny images keep too few SIFT inliers at night: day-time augmentation for the held-out sets
+    "heldout": {**adapt.confs["default"]["heldout"], "augmentation": {"night_probability": 0.0}},
     "train": {
         **adapt.confs["default"]["train"],
         "batch_size": 2,
@@ -58,11 +61,11 @@ def test_split_holds_out_every_kth_image_in_name_order():
     pairs = [(0, 1), (1, 3), (2, 4), (0, 4), (1, 2)]
     train, heldout, held = adapt.split_pairs(names, pairs, 3)
     assert held == ["b.jpg", "e.jpg"]  # sorted: a b c d e; 1 and 4 held out
-    assert train == [(0, 1), (1, 2)] and heldout == [(1, 3), (2, 4), (0, 4)]
+    assert train == [(0, 1), (1, 2)] and heldout == [(3, 1), (4, 2), (4, 0)]  # the held-out image first
 
 
 def test_tiny_map_adapts_without_its_queries(tiny_map):
-    root, (reference, images, _), _, out = tiny_map
+    root, (reference, images, features), _, out = tiny_map
     assert out == root / "out" / adapt.ADAPTED_NAME
     meta = read_checkpoint(out)["metadata"]["adaptation"]
     assert meta["map"]["num_images"] == demo.confs["tiny"]["num_db"]
@@ -82,8 +85,19 @@ def test_tiny_map_adapts_without_its_queries(tiny_map):
     assert len(train_names) == meta["data"]["training_sets"] > 0
     assert len(heldout_names) == meta["data"]["heldout_sets"] > 0
     assert not any(held in n for n in train_names)
-    assert all(held in n and " aug" not in n for n in heldout_names)
+    assert all(n.split(":")[1].split()[0] == held for n in heldout_names)  # the query first
     assert any(n.endswith(" aug1") for n in train_names)
+    # a held-out night set: the held-out image augmented, its database partner as it is
+    with h5py.File(features) as f:
+        original = {n: read_features(f, n)["keypoints"] for n in (held, *(f"db/{p.name}" for p in db))}
+    [night, *_] = [heldout[i] for i in range(len(heldout)) if heldout[i]["name"].endswith(" aug1")]
+    name0, name1 = night["name"].split(":")[1].split()[:2]
+
+    def among(points, keypoints):
+        return np.abs(points[:, None] - keypoints[None]).max(-1).min(1) < 1e-3
+
+    assert among(night["pixels"][:, 2:], original[name1]).all()
+    assert not among(night["pixels"][:, :2], original[name0]).all()
     # the base weights' held-out score is the bar: the chosen weights' score is not below it
     score = meta["heldout_score"]
     assert score["adapted"] > score["base"] if meta["chosen"] == "adapted" else score["adapted"] <= score["base"]

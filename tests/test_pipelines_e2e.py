@@ -280,7 +280,7 @@ def test_adapt_localizes_with_the_adapted_weights_and_records_them(demo_run, che
     conf = {
         **conf,
         "build": {**conf["build"], "augmentations": 1},
-        "heldout_augmentations": 0,
+        "heldout": {**conf["heldout"], "augmentations": 0},
         "train": {**conf["train"], "batch_size": 2, "num_correspondences": 128, "validation_every": 1},
     }
     kwargs = dict(num_covis=4, num_loc=3, device="cpu", feature_conf=small_sift(512), adapt=2, adapt_conf=conf)

@@ -51,6 +51,7 @@ confs = {
         # transformed images (mgnet_hloc.data.augment; options in "augmentation").
         "augmentations": 0,
         "augmentation": {},
+        "augmented_views": "both",  # "first": only image 0 of a set (a query against a database image)
         "min_inliers": 0,  # skip sets with fewer GT inliers among the mutual NN matches
         "seed": 0,
     },
@@ -198,11 +199,12 @@ def build_scene(
         open_h5(augmented_path) if conf["augmentations"] else nullcontext() as augmented,
     ):
         for a, i, j in tqdm(todo, desc=scene_name):
-            for k in (i, j):
-                if (a, k) not in cache:
+            ai, aj = a, a if conf["augmented_views"] == "both" else 0
+            for k, ak in ((i, ai), (j, aj)):
+                if (ak, k) not in cache:
                     name = views[k].image_path.relative_to(image_dir).as_posix()
-                    cache[(a, k)] = read_features(features if a == 0 else augmented, name if a == 0 else f"{a}/{name}")
-            item = pair_correspondences(views[i], views[j], cache[(a, i)], cache[(a, j)])
+                    cache[(ak, k)] = read_features(features if ak == 0 else augmented, f"{ak}/{name}" if ak else name)
+            item = pair_correspondences(views[i], views[j], cache[(ai, i)], cache[(aj, j)])
             inlier = item["epipolar_distance"] < INLIER_THRESHOLD
             mutual = item["mutuals"] > 0
             if int((inlier & mutual).sum()) < conf["min_inliers"]:
