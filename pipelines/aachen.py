@@ -469,6 +469,14 @@ def main(argv=None):
         type=float,
         help=f"the adaptation's training time budget (default {adaptation.confs['default']['train']['max_minutes']})",
     )
+    add_option(
+        parser,
+        "--adapt_conf",
+        "--adapt-conf",
+        default="default",
+        choices=list(adaptation.confs),
+        help="the adaptation's recipe (mgnet_hloc.adapt.confs; gpu: bigger batches, more steps)",
+    )
     args = parser.parse_args(argv)
     dataset = prepare_dataset(args.dataset, args.scene, args.outputs, args.scene_max_size, args.demo)
     loc_conf = {
@@ -491,6 +499,7 @@ def main(argv=None):
         loc_conf,
         scheduler=args.scheduler,
         adapt=args.adapt,
+        adapt_conf=args.adapt_conf,
         adapt_minutes=args.adapt_minutes,
     )
 
