@@ -46,6 +46,12 @@ from .train import default_conf as train_defaults, main as train, real_validatio
 
 ADAPTED_NAME = "mgnet_adapted.pt"
 
+NIGHTS = {
+    "night_probability": 0.5,
+    "night_gain": (0.15, 0.6),
+    "night_gamma": (1.0, 1.5),
+    "night_noise_sigma": (0.005, 0.03),
+}
 confs = {
     # For the CPU: short bf16 fine-tuning of the whole network on each pair's full set of
     # mutual matches (zero padding masked, batch norms frozen).
@@ -53,7 +59,8 @@ confs = {
         "build": {
             **build.confs["sift-nn"],
             "augmentations": 3,
-            "augmentation": {"night_probability": 0.5},
+            # nights from dusk to dark (data.augment's default nights leave SIFT few inliers)
+            "augmentation": NIGHTS,
             "min_inliers": 15,
         },
         "heldout_every": 4,  # database images 1, 5, 9, ... (in name order) are held out
@@ -62,7 +69,7 @@ confs = {
         "heldout": {
             "augmentations": 1,
             "augmented_views": "first",
-            "augmentation": {"night_probability": 1.0},
+            "augmentation": {**NIGHTS, "night_probability": 1.0},
             "min_inliers": 8,
             "both_directions": False,
         },
