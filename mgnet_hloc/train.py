@@ -189,11 +189,15 @@ def validate(model: MGNet, dataset, device, batch_size: int = 8, ransac_threshol
     """On held-out pairs: mAP@5/10/20 and AUC@5/10/20 of the pose from the estimated E and
     the kept correspondences, AUC@5/10/20 of the pose from RANSAC on the kept matches
     (real pairs with intrinsics; threshold in pixels over the mean focal), and precision /
-    recall of the kept ones."""
+    recall of the kept ones. Deterministic: the collate's order of each pair's
+    correspondences, which RANSAC's result depends on, comes from a fixed seed."""
     model.eval()
     errors, ransac_errors, tp, fp, fn = [], [], 0, 0, 0
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, collate_fn=PairCollator(None))
-    for batch in loader:
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        batches = list(loader)
+    for batch in batches:
         out = model(batch_input(model, batch).to(device))
         keep = (out["scores"] > model.conf["keep_threshold"]).cpu() & batch["mask"]
         label = (batch["epipolar_distance"] < INLIER_THRESHOLD) & batch["mask"]

@@ -266,3 +266,23 @@ def test_misspelt_options_are_refused_and_committed_configs_are_known(tmp_path):
     assert configs
     for path in configs:
         assert not unknown_options(read_config(path)), path.name
+
+
+def test_validation_is_deterministic_and_leaves_the_global_rng_alone(tmp_path):
+    """The collate shuffles each pair's correspondences (RANSAC depends on their order):
+    validate draws that order from its own seed, the same on every call."""
+    from mgnet_hloc.model import MGNet
+    from mgnet_hloc.train import real_validation_sets, validate
+
+    path = _real_file(tmp_path / "val.h5", pairs=4, n=80)
+    torch.manual_seed(0)
+    model = MGNet({"side_information": ["ratio"]})
+    [true, guessed] = real_validation_sets([path], "mutual").values()
+    torch.manual_seed(1)
+    untouched = torch.rand(1)
+    torch.manual_seed(1)
+    first = validate(model, true, "cpu", 1)
+    validate(model, guessed, "cpu", 1)
+    assert torch.equal(torch.rand(1), untouched)  # the global RNG is where it was
+    torch.manual_seed(2)
+    assert validate(model, true, "cpu", 1) == first
