@@ -51,6 +51,7 @@ default_conf = {
     "decay_every": 20_000,  # then lr x decay_factor every decay_every steps
     "decay_factor": 0.4,
     "max_steps": 500_000,
+    "max_minutes": None,  # also stop once this much training time (resumed runs included) is spent
     # "step": x decay_factor every decay_every steps after the warm-up (the paper); "plateau":
     # x decay_factor only after `patience` validations without a better selection score.
     "schedule": "step",
@@ -217,11 +218,15 @@ def validate(model: MGNet, dataset, device, batch_size: int = 8, ransac_threshol
     """On held-out pairs: mAP@5/10/20 and AUC@5/10/20 of the pose from the estimated E and
     the kept correspondences, AUC@5/10/20 of the pose from RANSAC on the kept matches
     (real pairs with intrinsics; threshold in pixels over the mean focal), and precision /
-    recall of the kept ones."""
+    recall of the kept ones. Deterministic: the collate's order of each pair's
+    correspondences, which RANSAC's result depends on, comes from a fixed seed."""
     model.eval()
     errors, ransac_errors, tp, fp, fn = [], [], 0, 0, 0
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, collate_fn=PairCollator(None))
-    for batch in loader:
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        batches = list(loader)
+    for batch in batches:
         out = model(batch_input(model, batch).to(device))
         keep = (out["scores"] > model.conf["keep_threshold"]).cpu() & batch["mask"]
         label = (batch["epipolar_distance"] < INLIER_THRESHOLD) & batch["mask"]
@@ -258,6 +263,16 @@ def validate(model: MGNet, dataset, device, batch_size: int = 8, ransac_threshol
         r = pose_auc(ransac_errors)
         results.update({"AUC5_ransac": r[0], "AUC10_ransac": r[1], "AUC20_ransac": r[2]})
     return results
+
+
+def real_validation_sets(paths: list[Path], file_input: str) -> dict[str, RealPairs]:
+    """Each real validation file twice: "<stem>" with its true intrinsics and
+    "<stem>-guessed" with the guessed pinhole (as inside HLoc)."""
+    sets = {}
+    for path in paths:
+        sets[Path(path).stem] = RealPairs(Path(path), file_input, "true")
+        sets[Path(path).stem + "-guessed"] = RealPairs(Path(path), file_input, "guessed")
+    return sets
 
 
 def selection_score(results: dict[str, dict]) -> float:
@@ -319,7 +334,7 @@ def main(
     device: str | None = None,
     max_steps: int | None = None,
 ) -> Path:
-    """Train until conf["max_steps"] (or max_steps); returns the path of best.pt."""
+    """Train until conf["max_steps"] (or max_steps) or conf["max_minutes"]; returns the path of best.pt."""
     unknown = unknown_options(conf)
     if unknown:  # a misspelt option would silently train with the default
         raise ValueError(f"Unknown training options {unknown}; known: {sorted(default_conf)}.")
@@ -362,9 +377,7 @@ def main(
         val_sets["synthetic"] = SyntheticValidationSet(
             conf["validation_pairs"], num_correspondences=conf["num_correspondences"]
         )
-    for path in validation_files:
-        val_sets[Path(path).stem] = RealPairs(Path(path), conf["file_input"], "true")
-        val_sets[Path(path).stem + "-guessed"] = RealPairs(Path(path), conf["file_input"], "guessed")
+    val_sets.update(real_validation_sets(validation_files, conf["file_input"]))
     if not val_sets:
         raise ValueError("a network with side information needs real validation pairs (--val)")
     stream = MixedPairs(
@@ -411,8 +424,12 @@ def main(
     progress = tqdm(total=conf["max_steps"], initial=step, desc="train", dynamic_ncols=True)
     t_last = time.time()
     running = []
+
+    def out_of_budget() -> bool:
+        return step >= conf["max_steps"] or (conf["max_minutes"] is not None and elapsed > 60 * conf["max_minutes"])
+
     for batch in loader:
-        if step >= conf["max_steps"]:
+        if out_of_budget():
             break
         batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
         with autocast:
@@ -437,7 +454,8 @@ def main(
             log.write(json.dumps(row) + "\n")
             log.flush()
             progress.set_postfix(loss=f"{row['total']:.3f}", lr=f"{row['lr']:.1e}")
-        if step % conf["validation_every"] == 0 or step == conf["max_steps"]:
+        done = out_of_budget()
+        if step % conf["validation_every"] == 0 or done:
             results = {
                 name: validate(model, ds, device, 8 if name == "synthetic" else 1, conf["ransac_threshold_px"])
                 for name, ds in val_sets.items()
@@ -464,8 +482,10 @@ def main(
                         f"learning rate x{conf['decay_factor']}"
                     )
             plot_log(output / "log.jsonl", output / "loss_curve.png")
-        if step % conf["checkpoint_every"] == 0 or step == conf["max_steps"]:
+        if step % conf["checkpoint_every"] == 0 or done:
             checkpoint(last)
+        if done:
+            break
     progress.close()
     log.close()
     if not (output / "best.pt").exists():

@@ -110,6 +110,15 @@ def test_tiny_training_run_writes_everything_and_resumes(tmp_path):
     assert read_checkpoint(tmp_path / "last.pt")["step"] == 5
 
 
+def test_time_budget_stops_after_the_step_that_spends_it(tmp_path):
+    """max_minutes 0: the first step spends the budget; it is validated and checkpointed."""
+    train({**TINY, "max_minutes": 0, "validation_every": 100}, ["synthetic"], tmp_path, device="cpu")
+    rows = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows if r["kind"] == "train"] == [1]
+    assert [r["step"] for r in rows if r["kind"] == "selection"] == [1]
+    assert read_checkpoint(tmp_path / "last.pt")["step"] == 1
+
+
 def test_missing_training_data_is_named(tmp_path):
     with pytest.raises(FileNotFoundError, match="nowhere.h5"):
         train(TINY, [str(tmp_path / "nowhere.h5")], tmp_path / "out", device="cpu")
@@ -301,3 +310,23 @@ def test_misspelt_options_are_refused_and_committed_configs_are_known(tmp_path):
     assert presets and runs
     for path in presets + runs:
         assert not unknown_options(read_config(path)), path.relative_to(root)
+
+
+def test_validation_is_deterministic_and_leaves_the_global_rng_alone(tmp_path):
+    """The collate shuffles each pair's correspondences (RANSAC depends on their order):
+    validate draws that order from its own seed, the same on every call."""
+    from mgnet_hloc.model import MGNet
+    from mgnet_hloc.train import real_validation_sets, validate
+
+    path = _real_file(tmp_path / "val.h5", pairs=4, n=80)
+    torch.manual_seed(0)
+    model = MGNet({"side_information": ["ratio"]})
+    [true, guessed] = real_validation_sets([path], "mutual").values()
+    torch.manual_seed(1)
+    untouched = torch.rand(1)
+    torch.manual_seed(1)
+    first = validate(model, true, "cpu", 1)
+    validate(model, guessed, "cpu", 1)
+    assert torch.equal(torch.rand(1), untouched)  # the global RNG is where it was
+    torch.manual_seed(2)
+    assert validate(model, true, "cpu", 1) == first

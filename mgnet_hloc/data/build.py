@@ -53,6 +53,7 @@ confs = {
         # transformed images (mgnet_hloc.data.augment; options in "augmentation").
         "augmentations": 0,
         "augmentation": {},
+        "augmented_views": "both",  # "first": only image 0 of a set (a query against a database image)
         "min_inliers": 0,  # skip sets with fewer GT inliers among the mutual NN matches
         "seed": 0,
     },
@@ -61,6 +62,13 @@ confs = {
 # (1, before: keypoints only, the unmarked "-augmented.h5" files).
 AUGMENTED_FEATURES = 2
 confs["sift-nn-aug"] = {**confs["sift-nn"], "augmentations": 3, "min_inliers": 15}
+
+
+def extraction_conf(conf: dict) -> dict:
+    """The SIFT settings of a build conf: conf["features"] is a name in
+    mgnet_hloc.extract_features.confs or such a conf itself."""
+    features = conf["features"]
+    return features if isinstance(features, dict) else extract_features.confs[features]
 
 
 def pair_correspondences(view0: View, view1: View, feats0: dict, feats1: dict) -> dict:
@@ -119,7 +127,7 @@ def augmented_features(view: View, image_dir: Path, index: int, conf: dict) -> d
     rng = np.random.default_rng([conf["seed"], index, zlib.crc32(name.encode())])
     image = extract_features.read_image(view.image_path)
     augmented, A = augment_image(image, rng, conf["augmentation"])
-    feats = extract_features.extract_sift(augmented, extract_features.confs[conf["features"]])
+    feats = extract_features.extract_sift(augmented, extraction_conf(conf))
     back = invert_affine(A)
     feats["keypoints"] = map_points(back, feats["keypoints"]).astype(np.float32)
     scales, oris = map_scales_and_orientations(back, feats["scales"], feats["oris"])
@@ -150,7 +158,7 @@ def _augmented_scene_features(
 def feature_cache_path(cache_dir: Path, scene_name: str, conf: dict) -> Path:
     """Cached features of a scene, named by the extraction conf's content, so that a
     changed conf never reuses stale features."""
-    extraction = extract_features.confs[conf["features"]]
+    extraction = extraction_conf(conf)
     digest = hashlib.sha1(json.dumps(extraction, sort_keys=True).encode()).hexdigest()[:8]
     return Path(cache_dir) / f"{scene_name}-{conf['features']}-{digest}.h5"
 
@@ -166,9 +174,7 @@ def augmented_cache_path(feature_path: Path, conf: dict) -> Path:
 def scene_features(image_dir: Path, names: Sequence[str], feature_path: Path, conf: dict) -> Path:
     """SIFT (conf["features"]) of the images `names` in image_dir, cached in feature_path
     (`feature_cache_path`; images already there are not extracted again)."""
-    extract_features.main(
-        extract_features.confs[conf["features"]], image_dir, feature_path=feature_path, image_list=list(names)
-    )
+    extract_features.main(extraction_conf(conf), image_dir, feature_path=feature_path, image_list=list(names))
     return feature_path
 
 
@@ -185,10 +191,16 @@ def build_scene(
     feature_path: Path,
     conf: dict,
     covisible: Optional[dict] = None,
+    pairs: Optional[Sequence[tuple[int, int]]] = None,
+    augmented_path: Optional[Path] = None,
 ) -> dict:
     """Write all pairs of one scene that are not in the writer yet, once from the original
-    images and once per augmentation; returns a summary."""
-    pairs = select_pairs(views, conf["max_rotation_deg"], covisible, conf["min_covisible"] if covisible else 0)
+    images and once per augmentation; returns a summary. `pairs` (view indices) replaces
+    the pairs chosen by pose and covisibility; augmented features are cached in
+    `augmented_path` (default: beside feature_path)."""
+    if pairs is None:
+        pairs = select_pairs(views, conf["max_rotation_deg"], covisible, conf["min_covisible"] if covisible else 0)
+    pairs = list(pairs)
     if conf["both_directions"]:
         pairs = pairs + [(j, i) for i, j in pairs]
     sets = [(a, i, j) for a in range(conf["augmentations"] + 1) for i, j in pairs]
@@ -206,7 +218,7 @@ def build_scene(
     if not todo:
         return summary
     scene_features(image_dir, [v.image_path.relative_to(image_dir).as_posix() for v in views], feature_path, conf)
-    augmented_path = augmented_cache_path(feature_path, conf)
+    augmented_path = augmented_path or augmented_cache_path(feature_path, conf)
     if conf["augmentations"]:
         _augmented_scene_features(views, image_dir, augmented_path, conf, range(1, conf["augmentations"] + 1))
     cache = {}
@@ -215,11 +227,12 @@ def build_scene(
         open_h5(augmented_path) if conf["augmentations"] else nullcontext() as augmented,
     ):
         for a, i, j in tqdm(todo, desc=scene_name):
-            for k in (i, j):
-                if (a, k) not in cache:
+            ai, aj = a, a if conf["augmented_views"] == "both" else 0
+            for k, ak in ((i, ai), (j, aj)):
+                if (ak, k) not in cache:
                     name = views[k].image_path.relative_to(image_dir).as_posix()
-                    cache[(a, k)] = read_features(features if a == 0 else augmented, name if a == 0 else f"{a}/{name}")
-            item = pair_correspondences(views[i], views[j], cache[(a, i)], cache[(a, j)])
+                    cache[(ak, k)] = read_features(features if ak == 0 else augmented, f"{ak}/{name}" if ak else name)
+            item = pair_correspondences(views[i], views[j], cache[(ai, i)], cache[(aj, j)])
             inlier = item["epipolar_distance"] < INLIER_THRESHOLD
             mutual = item["mutuals"] > 0
             if int((inlier & mutual).sum()) < conf["min_inliers"]:
