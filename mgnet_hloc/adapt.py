@@ -42,6 +42,7 @@ from .checkpoint import DEFAULT_WEIGHTS, model_from_checkpoint, read_checkpoint,
 from .data import build
 from .data.oanet import OANetWriter
 from .data.scenes import load_colmap_scene, select_pairs
+from .provenance import record_or_compare
 from .train import default_conf as train_defaults, main as train, real_validation_sets, selection_score, validate
 
 ADAPTED_NAME = "mgnet_adapted.pt"
@@ -150,18 +151,9 @@ def split_pairs(names: list[str], pairs: list[tuple[int, int]], every: int) -> t
 
 def check_record(path: Path, record: dict) -> None:
     """Write what the output folder is made from, or refuse when it was made from other input."""
-    record = json.loads(json.dumps(record, sort_keys=True, default=str))
-    if path.exists():
-        old = json.loads(path.read_text())
-        if old != record:
-            diff = "; ".join(
-                f"{k}: {old.get(k)!r}, now {record.get(k)!r}"
-                for k in sorted(set(old) | set(record))
-                if old.get(k) != record.get(k)
-            )
-            raise ValueError(f"{path.parent} was adapted from other input ({diff}): use a new --output.")
-        return
-    atomic_write_text(path, json.dumps(record, indent=1, sort_keys=True) + "\n")
+    diff = record_or_compare(path, record)
+    if diff:
+        raise ValueError(f"{path.parent} was adapted from other input ({diff}): use a new --output.")
 
 
 def main(

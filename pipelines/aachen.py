@@ -28,6 +28,7 @@ import pycolmap
 from mgnet_hloc import adapt as adaptation, extract_features, load_model, logger, match_features
 from mgnet_hloc.checkpoint import DEFAULT_WEIGHTS
 from mgnet_hloc.io import parse_pairs
+from mgnet_hloc.provenance import record_or_compare
 from mgnet_hloc.validation import add_option, check_positive_int, positive_int
 
 from . import demo, evaluation, localization, make_aachen_like, pairs, triangulation
@@ -50,21 +51,12 @@ def check_provenance(artefact: Path, made_from: dict) -> None:
     was recorded as made from something else. An artefact without a record (kept from an
     older version) is taken as made from `made_from`."""
     record = artefact.with_name(artefact.name + ".provenance.json")
-    made_from = json.loads(json.dumps(made_from, sort_keys=True, default=str))
-    if record.exists():
-        old = json.loads(record.read_text())
-        if old != made_from:
-            diff = "; ".join(
-                f"{k}: {old.get(k)!r}, now {made_from.get(k)!r}"
-                for k in sorted(set(old) | set(made_from))
-                if old.get(k) != made_from.get(k)
-            )
-            raise ValueError(
-                f"{artefact} was made from other input ({diff}): delete it (and {record.name}) to "
-                "recompute it, or use a new --outputs."
-            )
-        return
-    atomic_write_text(record, json.dumps(made_from, indent=1, sort_keys=True) + "\n")
+    diff = record_or_compare(record, made_from)
+    if diff:
+        raise ValueError(
+            f"{artefact} was made from other input ({diff}): delete it (and {record.name}) to "
+            "recompute it, or use a new --outputs."
+        )
 
 
 def weights_digest(weights) -> str:
