@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import torch
 
+from . import validation
+
 FEATURE_KEYS = ("keypoints", "descriptors", "image_size", "scales", "oris")  # the features.h5 datasets it reads
 
 
@@ -38,27 +40,12 @@ class AdalamMatcher(torch.nn.Module):
         "force_seed_mnn": True,
         "device": None,  # None: the device of the inputs
     }
-    required_inputs = [
-        "keypoints0",
-        "keypoints1",
-        "descriptors0",
-        "descriptors1",
-        "scales0",
-        "scales1",
-        "oris0",
-        "oris1",
-        "image_size0",
-        "image_size1",
-    ]
+    required_inputs = [f"{key}{i}" for key in FEATURE_KEYS for i in (0, 1)]
     feature_keys = FEATURE_KEYS
 
     def __init__(self, conf: dict | None = None):
         super().__init__()
-        conf = dict(conf or {})
-        unknown = sorted(set(conf) - set(self.default_conf))
-        if unknown:
-            raise ValueError(f"Unknown adalam options {unknown}; known: {sorted(self.default_conf)}.")
-        self.conf = {**self.default_conf, **conf}
+        self.conf = validation.with_defaults(conf, self.default_conf, "adalam")
         from kornia.feature.adalam import AdalamFilter  # here: importing kornia takes a second
 
         # kornia reads its whole config (it merges no defaults) and moves the inputs to its "device"

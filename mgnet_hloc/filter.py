@@ -10,12 +10,12 @@ import torch
 from . import logger, validation
 from .checkpoint import load_model
 from .matcher import intrinsics_or_guess, mgnet_input, mgnet_outputs
-from .side_information import SIDE_INFORMATION
+from .side_information import KEYPOINT_FEATURES, SIDE_INFORMATION
 
 _default_models: dict = {}
 # What filter_matches takes from a features dict (HLoc's features.h5 group of an image) beside
 # the keypoints: each fills the argument <key>0 / <key>1 when that is not given.
-FEATURE_KEYS = ("descriptors", "scales", "oris", "image_size")
+FEATURE_KEYS = ("descriptors", *KEYPOINT_FEATURES, "image_size")
 
 
 def _per_keypoint(values, n: int, name: str, descriptors: bool = False) -> np.ndarray:
@@ -133,7 +133,7 @@ def filter_matches(
                 raise ValueError(f"{name} has {values.size // width} values for {len(matches)} matches.")
             have[name] = torch.from_numpy(values.reshape((len(matches), width) if width > 1 else len(matches)))
     for i, n in enumerate((len(kpts0), len(kpts1))):
-        for key in ("descriptors", "scales", "oris"):
+        for key in ("descriptors", *KEYPOINT_FEATURES):
             if given[f"{key}{i}"] is not None:
                 values = _per_keypoint(given[f"{key}{i}"], n, f"{key}{i}", descriptors=key == "descriptors")
                 have[f"{key}{i}"] = torch.from_numpy(values)

@@ -34,7 +34,7 @@ from . import validation
 from .checkpoint import load_model
 from .geometry import guess_intrinsics
 from .model import model_input
-from .side_information import feature_keys, side_inputs
+from .side_information import KEYPOINT_FEATURES, feature_keys, side_inputs
 from .nearest_neighbor import nearest_neighbor_matches0, nearest_neighbors_with_side_information
 
 PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
@@ -162,11 +162,7 @@ class MGNetMatcher(nn.Module):
 
     def __init__(self, conf: dict | None = None):
         super().__init__()
-        conf = dict(conf or {})
-        unknown = sorted(set(conf) - set(self.default_conf))
-        if unknown:
-            raise ValueError(f"Unknown MGNetMatcher options {unknown}; known: {sorted(self.default_conf)}.")
-        self.conf = {**self.default_conf, **conf}
+        self.conf = validation.with_defaults(conf, self.default_conf, "MGNetMatcher")
         self.model = load_model(self.conf["weights"], self.conf["device"])
         if self.conf["threshold"] is None:
             self.conf["threshold"] = self.model.conf["keep_threshold"]
@@ -203,7 +199,7 @@ class MGNetMatcher(nn.Module):
         idx0 = torch.nonzero(matches0 > -1)[:, 0]
         pairs = torch.stack([idx0, matches0[idx0]], -1)
         have = {k: v[idx0] for k, v in side.items()}
-        have.update({f"{k}{i}": data.get(f"{k}{i}") for k in ("scales", "oris") for i in (0, 1)})
+        have.update({f"{k}{i}": data.get(f"{k}{i}") for k in KEYPOINT_FEATURES for i in (0, 1)})
         what = f"MGNet weights {self.conf['weights']!r}"
         return matches0, idx0, mgnet_input(self.model.conf, kpts0, kpts1, pairs, K0, K1, have, what)
 

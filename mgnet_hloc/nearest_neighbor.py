@@ -12,6 +12,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from . import validation
+
 
 BLOCK_BYTES = 2**21  # similarity rows computed at once on the CPU: they stay in the cache
 
@@ -168,11 +170,7 @@ class NearestNeighborMatcher(torch.nn.Module):
 
     def __init__(self, conf: dict | None = None):
         super().__init__()
-        conf = dict(conf or {})
-        unknown = sorted(set(conf) - set(self.default_conf))
-        if unknown:
-            raise ValueError(f"Unknown nearest_neighbor options {unknown}; known: {sorted(self.default_conf)}.")
-        self.conf = {**self.default_conf, **conf}
+        self.conf = validation.with_defaults(conf, self.default_conf, "nearest_neighbor")
 
     @torch.no_grad()
     def forward(self, data: dict) -> dict[str, torch.Tensor]:

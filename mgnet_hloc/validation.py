@@ -182,6 +182,16 @@ def model_conf_problems(conf: dict) -> list[str]:
     return problems
 
 
+def with_defaults(conf: dict | None, default_conf: dict, what: str) -> dict:
+    """default_conf updated by conf; ValueError naming `what` and the unknown options, where
+    conf has keys that default_conf lacks."""
+    conf = dict(conf or {})
+    unknown = sorted(set(conf) - set(default_conf))
+    if unknown:
+        raise ValueError(f"Unknown {what} options {unknown}; known: {sorted(default_conf)}.")
+    return {**default_conf, **conf}
+
+
 def positive_int(text: str) -> int:
     """argparse type: an integer >= 1."""
     try:
