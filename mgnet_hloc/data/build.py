@@ -37,6 +37,7 @@ from .. import extract_features
 from ..geometry import essential_from_pose, relative_pose, symmetric_epipolar_distance_np
 from ..io import H5Appender, features_for_writing, open_h5, read_features
 from ..nearest_neighbor import nearest_neighbors_with_side_information
+from ..side_information import KEYPOINT_FEATURES
 from . import INLIER_THRESHOLD
 from . import reconstruct
 from .augment import augment_image, invert_affine, map_points, map_scales_and_orientations
@@ -112,7 +113,7 @@ def pair_correspondences(view0: View, view1: View, feats0: dict, feats1: dict) -
         "size1": view1.size,
         "pixels": np.concatenate([kpts0[matches[:, 0]], kpts1[matches[:, 1]]], 1).astype(np.float32),
     }
-    for key in ("scales", "oris"):
+    for key in KEYPOINT_FEATURES:
         if key in feats0 and key in feats1:
             values0 = np.asarray(feats0[key], np.float32).reshape(-1)[matches[:, 0]]
             item[key] = np.stack([values0, np.asarray(feats1[key], np.float32).reshape(-1)[matches[:, 1]]], 1)
