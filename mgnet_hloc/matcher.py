@@ -84,7 +84,8 @@ def mgnet_input(
     corr = normalized_correspondences(kpts0, kpts1, matches, K0, K1)
     validation.normalized_in_range(corr)
     names = model_conf["side_information"]
-    return model_input(corr, names, **side_inputs(names, have or {}, matches.to(corr.device), what))
+    have = {"keypoints0": kpts0, "keypoints1": kpts1, **(have or {})}
+    return model_input(corr, names, **side_inputs(names, have, matches.to(corr.device), what))
 
 
 def putative_matches(

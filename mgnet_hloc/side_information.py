@@ -6,7 +6,11 @@ Channels (SIDE_INFORMATION: name -> number of channels), in the order the conf l
                                 the match's keypoint of image 0;
   "mutual" (1)                  1 where the match is a mutual nearest neighbour, else 0;
   "log_scale_ratio" (1)         ln(scale1 / scale0) of the two keypoints' detection scales;
-  "orientation_difference" (2)  cos and sin of ori1 - ori0, the keypoints' orientations.
+  "orientation_difference" (2)  cos and sin of ori1 - ori0, the keypoints' orientations;
+  "neighbor_consistency" (1)    the fraction of the match's NEIGHBORS nearest matches (by
+                                their keypoints in image 0) that agree with the similarity
+                                its own two keypoints define (neighbor_consistency): the cue
+                                of AdaLAM's local verification, in a number per match.
 
 Scales and orientations follow the feature files, whose conventions are the same in ours
 (mgnet_hloc.extract_features) and in HLoc's SIFT ("dog" extractor, conf "sift"): `scales`
@@ -22,29 +26,51 @@ What a caller has (`side_inputs`' `have`), any of:
       "scales", "oris" (..., M, 2), both keypoints' values (the training files' layout);
   per keypoint, with the (M, 2) index pairs `matches`: "descriptors0", "descriptors1"
       (D, N0), (D, N1) (for ratio and mutual: the matches must be nearest neighbours of
-      their keypoint of image 0), "scales0", "scales1", "oris0", "oris1" (N0,), (N1,).
+      their keypoint of image 0), "scales0", "scales1", "oris0", "oris1" (N0,), (N1,),
+      "keypoints0", "keypoints1" (N0, 2), (N1, 2) in pixels (with scales and oris, for
+      neighbor_consistency, which the training files hold per match: mgnet_hloc.data.oanet).
 """
 
 from __future__ import annotations
 
+import math
 from typing import Mapping, Sequence
 
 import torch
 
 from .validation import BadInputError
 
-SIDE_INFORMATION = {"ratio": 1, "mutual": 1, "log_scale_ratio": 1, "orientation_difference": 2}
-# The per-match values each channel is computed from (training items' keys, mgnet_hloc.data).
-MATCH_SOURCES = {"ratio": "ratio", "mutual": "mutual", "log_scale_ratio": "scales", "orientation_difference": "oris"}
-# Per-keypoint features beyond the descriptors that channels are computed from.
-KEYPOINT_FEATURES = ("scales", "oris")
-# The per-keypoint feature (a features.h5 dataset) each channel is computed from.
-FEATURE_SOURCES = {
-    "ratio": "descriptors",
-    "mutual": "descriptors",
+SIDE_INFORMATION = {
+    "ratio": 1,
+    "mutual": 1,
+    "log_scale_ratio": 1,
+    "orientation_difference": 2,
+    "neighbor_consistency": 1,
+}
+# The per-match value each channel is computed from (training items' keys, mgnet_hloc.data).
+MATCH_SOURCES = {
+    "ratio": "ratio",
+    "mutual": "mutual",
     "log_scale_ratio": "scales",
     "orientation_difference": "oris",
+    "neighbor_consistency": "neighbor_consistency",
 }
+# Per-keypoint features beyond the descriptors that channels are computed from.
+KEYPOINT_FEATURES = ("scales", "oris")
+# The per-keypoint features (features.h5 datasets beyond the keypoints) each channel is computed from.
+FEATURE_SOURCES = {
+    "ratio": ("descriptors",),
+    "mutual": ("descriptors",),
+    "log_scale_ratio": ("scales",),
+    "orientation_difference": ("oris",),
+    "neighbor_consistency": ("scales", "oris"),
+}
+# neighbor_consistency: how many nearest matches each match is checked against, and when a
+# neighbour agrees (AdaLAM's default thresholds for the changes of orientation and scale).
+NEIGHBORS = 16
+MAX_RELATIVE_ERROR = 0.5  # of the neighbour's predicted position, over its predicted distance
+MAX_ORIENTATION_CHANGE_DEG = 30.0
+MAX_SCALE_CHANGE_FACTOR = 1.5
 
 
 def num_channels(names: Sequence[str]) -> int:
@@ -64,7 +90,7 @@ def input_channel_names(names: Sequence[str]) -> list[str]:
 def feature_keys(names: Sequence[str]) -> tuple[str, ...]:
     """The per-keypoint features (features.h5 datasets) the side information `names` is
     computed from, in a fixed order."""
-    needed = {FEATURE_SOURCES[name] for name in names}
+    needed = {key for name in names for key in FEATURE_SOURCES[name]}
     return tuple(key for key in ("descriptors", *KEYPOINT_FEATURES) if key in needed)
 
 
@@ -78,6 +104,40 @@ def orientation_difference(oris: torch.Tensor) -> torch.Tensor:
     ori1 - ori0."""
     angle = torch.deg2rad(oris[..., 1].double() - oris[..., 0].double())
     return torch.stack([torch.cos(angle), torch.sin(angle)], -1).to(oris.dtype)
+
+
+def neighbor_consistency(pixels: torch.Tensor, scales: torch.Tensor, oris: torch.Tensor) -> torch.Tensor:
+    """(M, 4) matched keypoints in pixels (x0, y0, x1, y1), their (M, 2) scales and
+    orientations in degrees -> (M,) the fraction of each match's NEIGHBORS nearest other
+    matches (by keypoint of image 0) that agree with it. Match i's keypoints define the
+    similarity p -> p1_i + s_i R(a_i) (p - p0_i) (s_i the scale ratio, a_i the orientation
+    change); neighbour j agrees when that maps p0_j within MAX_RELATIVE_ERROR x s_i |p0_j - p0_i|
+    of p1_j and its own orientation and scale changes are within MAX_ORIENTATION_CHANGE_DEG
+    and a factor MAX_SCALE_CHANGE_FACTOR of match i's. 0 for a match without neighbours."""
+    from .model import knn_indices
+
+    m = len(pixels)
+    if m < 2:
+        return torch.zeros(m, dtype=torch.float32, device=pixels.device)
+    p = pixels.double()
+    p0, p1 = p[:, :2], p[:, 2:]
+    log_s = log_scale_ratio(scales.double())
+    angle = torch.deg2rad(oris[:, 1].double() - oris[:, 0].double())
+    idx = knn_indices(p0.T[None], NEIGHBORS + 1)[0]  # (M, k + 1), itself among them
+    v = p0[idx] - p0[:, None]  # (M, k + 1, 2)
+    s, c, n = log_s.exp()[:, None], torch.cos(angle)[:, None], torch.sin(angle)[:, None]
+    predicted = p1[:, None] + s[..., None] * torch.stack(
+        [c * v[..., 0] - n * v[..., 1], n * v[..., 0] + c * v[..., 1]], -1
+    )
+    error = (predicted - p1[idx]).norm(dim=-1)
+    turn = torch.remainder(angle[idx] - angle[:, None] + torch.pi, 2 * torch.pi) - torch.pi
+    agree = (
+        (error < MAX_RELATIVE_ERROR * s * v.norm(dim=-1))
+        & (turn.abs() < math.radians(MAX_ORIENTATION_CHANGE_DEG))
+        & ((log_s[idx] - log_s[:, None]).abs() < math.log(MAX_SCALE_CHANGE_FACTOR))
+    )
+    other = idx != torch.arange(m, device=idx.device)[:, None]
+    return ((agree & other).sum(1) / other.sum(1).clamp(min=1)).float()
 
 
 # The channels computed from both keypoints' values per match (..., M, 2).
@@ -140,8 +200,24 @@ def side_inputs(
         if name in have:
             out[name] = torch.as_tensor(have[name])
             continue
-        source = FEATURE_SOURCES[name]
+        source = FEATURE_SOURCES[name][0]
         per_keypoint = [f"{source}0", f"{source}1"]
+        if name == "neighbor_consistency":
+            keys = [f"{k}{i}" for k in ("keypoints", *FEATURE_SOURCES[name]) for i in (0, 1)]
+            if matches is not None and all(k in have for k in keys):
+                per_match = {k: _per_match(matches, have[f"{k}0"], have[f"{k}1"], k) for k in FEATURE_SOURCES[name]}
+                pixels = torch.cat(
+                    [torch.as_tensor(have[f"keypoints{i}"]).to(matches.device)[matches[:, i]] for i in (0, 1)], -1
+                )
+                _check(per_match["scales"], "scales", positive=True)
+                _check(per_match["oris"], "oris")
+                out[name] = neighbor_consistency(pixels, per_match["scales"], per_match["oris"])
+                continue
+            raise BadInputError(
+                f"{what} take the side input {name!r} (side_information {list(names)}), which is built from the "
+                f"keypoints and their 'scales' and 'oris' ({', '.join(keys)}); they were not given. HLoc's SIFT "
+                "writes them; or use weights without this input."
+            )
         if source == "descriptors":
             if matches is not None and all(k in have for k in per_keypoint):
                 if not computed:

@@ -191,7 +191,7 @@ def check_side_inputs(model: MGNet, files: list[OANetDataset]) -> None:
     for dataset in files:
         missing = [name for name in model.conf["side_information"] if MATCH_SOURCES[name] not in dataset.side_keys]
         if missing:
-            groups = sorted({ITEM_GROUPS[MATCH_SOURCES[name]] for name in missing})
+            groups = sorted({g for name in missing for g in ITEM_GROUPS[MATCH_SOURCES[name]]})
             raise ValueError(
                 f"{dataset.path} has no group {groups}, which the side input(s) {missing} of this network are computed "
                 "from: rebuild it with python -m mgnet_hloc.data.build (it writes them), or train without them."

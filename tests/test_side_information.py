@@ -12,7 +12,7 @@ from mgnet_hloc.data import collate_pairs
 from mgnet_hloc.matcher import MGNetMatcher, putative_matches
 from mgnet_hloc.model import MGNet, model_input
 from mgnet_hloc.nearest_neighbor import nearest_neighbor_matches0, nearest_neighbors_with_side_information
-from mgnet_hloc.side_information import feature_keys, side_inputs
+from mgnet_hloc.side_information import feature_keys, neighbor_consistency, side_inputs
 from mgnet_hloc.train import load_initial_weights
 from mgnet_hloc.validation import BadInputError
 
@@ -390,3 +390,87 @@ def test_shipped_weights_read_no_new_features():
     matcher = MGNetMatcher({"device": "cpu"})
     assert matcher.model.conf["side_information"] == ("ratio",)
     assert matcher.feature_keys == ("keypoints", "descriptors", "image_size")
+
+
+def _similar_matches():
+    """Six matches on a grid whose image-1 keypoints are image 0's under p -> 2 R(90 deg) p + (100, 50),
+    scales doubled and orientations turned by 90 degrees; then match 5 is moved away."""
+    p0 = torch.tensor([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0], [10.0, 10.0], [20.0, 0.0], [20.0, 10.0]])
+    p1 = torch.stack([-2 * p0[:, 1], 2 * p0[:, 0]], -1) + torch.tensor([100.0, 50.0])
+    p1[5] += torch.tensor([30.0, -40.0])
+    scales = torch.tensor([[1.0, 2.0]]).repeat(6, 1)
+    oris = torch.tensor([[15.0, 105.0]]).repeat(6, 1)
+    return torch.cat([p0, p1], -1), scales, oris
+
+
+def test_neighbor_consistency_counts_the_neighbours_that_share_the_similarity():
+    pixels, scales, oris = _similar_matches()
+    # five neighbours each (fewer than NEIGHBORS): the moved match agrees with nobody, the
+    # others with the four unmoved ones
+    expected = torch.tensor([0.8, 0.8, 0.8, 0.8, 0.8, 0.0])
+    torch.testing.assert_close(neighbor_consistency(pixels, scales, oris), expected)
+    # orientation changes more than 30 degrees apart, or scale changes a factor 1.5 apart, disagree
+    turned, grown = oris.clone(), scales.clone()
+    turned[0, 1] += 35.0
+    grown[0, 1] *= 1.6
+    for args in ((pixels, scales, turned), (pixels, grown, oris)):
+        torch.testing.assert_close(neighbor_consistency(*args), torch.tensor([0.0, 0.6, 0.6, 0.6, 0.6, 0.0]))
+    # within the thresholds they agree; a set of one match has no neighbour
+    turned[0, 1], grown[0, 1] = 105.0 + 25.0, 2.0 * 1.4
+    torch.testing.assert_close(neighbor_consistency(pixels, grown, turned), expected)
+    assert neighbor_consistency(pixels[:1], scales[:1], oris[:1]).tolist() == [0.0]
+
+
+def test_neighbor_consistency_from_keypoints_equals_the_training_items(tmp_path):
+    from mgnet_hloc.data.oanet import OANetDataset, OANetWriter
+
+    pixels, scales, oris = _similar_matches()
+    order = torch.tensor([3, 0, 5, 1, 4, 2])  # keypoints stored in another order than the matches
+    matches = torch.stack([order, torch.arange(6)], -1)
+    have = {"keypoints0": torch.zeros(6, 2), "keypoints1": pixels[:, 2:], "scales1": scales[:, 1], "oris1": oris[:, 1]}
+    have["keypoints0"][order], have["scales0"], have["oris0"] = pixels[:, :2], torch.ones(6), torch.zeros(6)
+    have["scales0"][order], have["oris0"][order] = scales[:, 0], oris[:, 0]
+    from_keypoints = side_inputs(["neighbor_consistency"], have, matches)["neighbor_consistency"]
+    torch.testing.assert_close(from_keypoints, neighbor_consistency(pixels, scales, oris))
+    with OANetWriter(tmp_path / "set.h5") as writer:
+        K = np.eye(3)
+        corr = pixels.numpy() / 100
+        writer.write(
+            "a",
+            corr,
+            np.zeros(6),
+            np.eye(3),
+            np.ones(3),
+            K,
+            K,
+            np.zeros(6),
+            np.ones(6),
+            pixels=pixels.numpy(),
+            scales=scales.numpy(),
+            oris=oris.numpy(),
+        )
+    item = OANetDataset(tmp_path / "set.h5")[0]
+    np.testing.assert_allclose(item["neighbor_consistency"], from_keypoints.numpy())
+    with pytest.raises(BadInputError, match=r"'neighbor_consistency'.*keypoints0, keypoints1, scales0"):
+        side_inputs(["neighbor_consistency"], {k: v for k, v in have.items() if k != "oris1"}, matches)
+
+
+@pytest.mark.slow
+def test_correct_matches_of_a_rotated_scaled_copy_agree_with_their_neighbours(rotated_scaled_pair):
+    from mgnet_hloc.data.augment import map_points
+
+    feats0, feats1, A = rotated_scaled_pair
+    desc0, desc1 = (torch.from_numpy(f["descriptors"]) for f in (feats0, feats1))
+    nn, _, mutual = nearest_neighbors_with_side_information(desc0, desc1)
+    matches = torch.stack([torch.arange(len(nn)), nn], -1)[mutual]
+    correct = (
+        np.linalg.norm(map_points(A, feats0["keypoints"][matches[:, 0]]) - feats1["keypoints"][matches[:, 1]], axis=1)
+        < 1.5
+    )
+    have = {
+        f"{k}{i}": torch.from_numpy(f[k])
+        for i, f in enumerate((feats0, feats1))
+        for k in ("keypoints", "scales", "oris")
+    }
+    consistency = side_inputs(["neighbor_consistency"], have, matches)["neighbor_consistency"].numpy()
+    assert np.median(consistency[correct]) > 0.7 and np.median(consistency[~correct]) < 0.1

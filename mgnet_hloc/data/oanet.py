@@ -34,6 +34,7 @@ import torch
 from ..atomic import atomic_path
 from ..geometry import essential_from_pose
 from ..io import open_h5
+from ..side_information import neighbor_consistency
 from . import with_guessed_intrinsics
 
 REQUIRED_GROUPS = ("xs", "ys", "Rs", "ts")
@@ -43,8 +44,14 @@ SIZE_GROUPS = ("size1s", "size2s")
 KEYPOINT_GROUPS = ("scales", "oris")  # (N, 2) per pair, read as items' "scales", "oris"
 WRITE_ORDER = ("ys", "Rs", "ts") + SIDE_GROUPS + INTRINSICS_GROUPS + SIZE_GROUPS + ("pixels",) + KEYPOINT_GROUPS
 WRITE_ORDER += ("names", "xs")
-# The group that holds what each item key (mgnet_hloc.data's per-correspondence inputs) is read from.
-ITEM_GROUPS = {"ratio": "ratios", "mutual": "mutuals", "scales": "scales", "oris": "oris"}
+# The groups that each item key (mgnet_hloc.data's per-correspondence inputs) is read or computed from.
+ITEM_GROUPS = {
+    "ratio": ("ratios",),
+    "mutual": ("mutuals",),
+    "scales": ("scales",),
+    "oris": ("oris",),
+    "neighbor_consistency": ("pixels", "scales", "oris"),
+}
 
 confs = {
     # The paper's / OANet's training input: every nearest-neighbour match.
@@ -91,7 +98,9 @@ class OANetDataset(torch.utils.data.Dataset):
             if self.conf["guessed_intrinsics_probability"] > 0 and not all(g in f for g in INTRINSICS_GROUPS):
                 raise ValueError(f"{self.path} has no intrinsics ({INTRINSICS_GROUPS}), needed to guess them")
             # the per-correspondence inputs that every item holds (mgnet_hloc.data.SIDE_KEYS)
-            self.side_keys = {key for key, group in ITEM_GROUPS.items() if group in f and len(f[group]) == self.length}
+            self.side_keys = {
+                key for key, groups in ITEM_GROUPS.items() if all(g in f and len(f[g]) == self.length for g in groups)
+            }
         self._file, self._pid = None, None
 
     def __len__(self) -> int:
@@ -132,6 +141,10 @@ class OANetDataset(torch.utils.data.Dataset):
             for group in KEYPOINT_GROUPS:  # pairs written without them have none
                 if group in f and key in f[group]:
                     item[group] = np.asarray(f[group][key], np.float32).reshape(-1, 2)[keep]
+            if all(k in item for k in ITEM_GROUPS["neighbor_consistency"]):  # on the whole set, as at inference
+                item["neighbor_consistency"] = neighbor_consistency(
+                    *(torch.from_numpy(item[k]) for k in ITEM_GROUPS["neighbor_consistency"])
+                ).numpy()
             item["name"] = f["names"][key].asstr()[()] if "names" in f else f"{self.path.stem}/{index}"
             item["intrinsics"] = "true"
             if "K0" in item:  # (w, h) of both images: stored, else estimated as 2 c + 1
