@@ -1,7 +1,7 @@
 """Inference speed of MGNet and of matching end to end.
 
     python -m mgnet_hloc.benchmark [--device cpu|cuda] [--sizes 1000 2048 4096] [--repeats 5] \\
-        [--scene path/to/strecha/fountain-P11]
+        [--scene path/to/strecha/fountain-P11 [--weights other.pt ...]]
     python -m mgnet_hloc.benchmark --compare_plain   # the fast beside the plain implementation
     python -m mgnet_hloc.benchmark --training configs/train-cpu-real-ratio.json  # steps per second
     python -m mgnet_hloc.benchmark --compile   # torch.compile beside the eager network
@@ -14,7 +14,7 @@ match_features uses ("auto"); then, with --scene path/to/strecha/fountain-P11 (S
 extracted into --outputs if missing), on its 27 pairs i-(i+1..i+3): the share of matches
 whose keep / reject decision in reduced precision and in a batch equals fp32 alone, and the
 end-to-end milliseconds per pair of match_features with "mgnet" beside "AdaLAM" and
-"NN-mutual" alone.
+"NN-mutual" alone, and "mgnet" with each --weights file (other inputs: the time they add).
 Times are medians of --repeats after a warm-up. --compare_plain prints, per N, the fast and
 the plain implementation (edge features [f_i || f_i - f_j] materialised for all k
 neighbours, batch norms as modules, the N x N global adjacency built) with peak memory and
@@ -38,6 +38,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from typing import Sequence
 from pathlib import Path
 
 import torch
@@ -152,9 +153,10 @@ def speed(model, device: torch.device, sizes, repeats: int) -> None:
             print(f"  {n:>5} {name:>9} {b:>3} | {ms:>8.1f} {1000 / ms:>8.1f}")
 
 
-def fountain(device: torch.device, scene: Path, outputs: Path) -> None:
+def fountain(device: torch.device, scene: Path, outputs: Path, weights: Sequence[str] = ()) -> None:
     """Agreement of reduced precision and batches with fp32 alone, and match_features end
-    to end with MGNet beside AdaLAM and NN-mutual, on the 27 fountain-P11 pairs i-(i+1..i+3)."""
+    to end with MGNet (default weights, then each of `weights`) beside AdaLAM and NN-mutual,
+    on the 27 fountain-P11 pairs i-(i+1..i+3)."""
     from . import extract_features, logger, match_features
     from .io import parse_pairs
     from .matcher import MGNetMatcher, mgnet_outputs
@@ -191,19 +193,23 @@ def fountain(device: torch.device, scene: Path, outputs: Path) -> None:
         print(f"  kept / rejected as fp32 alone, {what:>24}: {same / total:.4%} of {total} matches")
     level = logger.level
     logger.setLevel("WARNING")
+    runs = {name: match_features.confs[name] for name in ("NN-mutual", "AdaLAM", "mgnet")}
+    mgnet = match_features.confs["mgnet"]
+    for path in weights:
+        runs[f"mgnet {Path(path).name}"] = {**mgnet, "model": {**mgnet["model"], "weights": str(path)}}
     rates = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for name in ("NN-mutual", "AdaLAM", "mgnet") * 2:  # the second run counts (warm caches)
+        for i, (name, conf) in enumerate(list(runs.items()) * 2):  # the second run counts (warm caches)
             start = time.perf_counter()
-            match_features.main(
-                match_features.confs[name], pairs_path, features, matches=Path(tmp, f"{name}.h5"), overwrite=True
-            )
+            match_features.main(conf, pairs_path, features, matches=Path(tmp, f"{i % len(runs)}.h5"), overwrite=True)
             rates[name] = 1000 * (time.perf_counter() - start) / len(pairs)
     logger.setLevel(level)
     for name, ms in rates.items():
         print(f"  match_features {name:>9} end to end: {ms:7.1f} ms/pair = {1000 / ms:6.1f} pairs/s")
     print(f"  mgnet / NN-mutual: {rates['mgnet'] / rates['NN-mutual']:.2f}x")
     print(f"  mgnet / AdaLAM: {rates['mgnet'] / rates['AdaLAM']:.2f}x")
+    for name in list(rates)[3:]:
+        print(f"  {name} / mgnet: {rates[name] / rates['mgnet']:.3f}x")
 
 
 def main(
@@ -212,6 +218,7 @@ def main(
     repeats: int = 5,
     outputs: Path = Path("outputs/benchmark"),
     scene: Path | None = None,
+    weights: Sequence[str] = (),
 ):
     dev = resolve_device(device)
     print(
@@ -225,7 +232,7 @@ def main(
     speed(model, dev, sizes, repeats)
     if scene is not None:
         print(f"{Path(scene).name}, pairs i-(i+1..i+3), SIFT 4096:")
-        fountain(dev, Path(scene), Path(outputs))
+        fountain(dev, Path(scene), Path(outputs), weights)
 
 
 def training_speed(config: Path, device: str = "cpu", steps: int = 10) -> dict:
@@ -373,6 +380,9 @@ if __name__ == "__main__":
     parser.add_argument(
         "--scene", type=Path, help="the Strecha fountain-P11 folder (images/): agreement and end to end"
     )
+    parser.add_argument(
+        "--weights", nargs="+", default=[], help="with --scene: mgnet end to end with these weights too"
+    )
     parser.add_argument("--compare_plain", action="store_true")
     parser.add_argument("--training", type=Path, metavar="CONFIG", help="training steps per second, fp32 and bf16")
     parser.add_argument("--compile", action="store_true", help="torch.compile beside the eager network")
@@ -384,4 +394,4 @@ if __name__ == "__main__":
     elif args.compare_plain:
         compare_plain(args.sizes, args.repeats, [args.device])
     else:
-        main(args.device, args.sizes, args.repeats, args.outputs, args.scene)
+        main(args.device, args.sizes, args.repeats, args.outputs, args.scene, args.weights)
