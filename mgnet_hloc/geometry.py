@@ -155,14 +155,18 @@ def recover_pose(E: np.ndarray, x0: np.ndarray, x1: np.ndarray):
 
 def estimate_pose_ransac(x0: np.ndarray, x1: np.ndarray, threshold: float, confidence: float = 0.99999):
     """RANSAC on the essential matrix (OpenCV's five-point) on normalized correspondences;
-    threshold in normalized units (pixels / focal). Returns (R, t, inlier mask) or None."""
+    threshold in normalized units (pixels / focal). Returns (R, t, inlier mask) or None
+    (also where OpenCV's solver fails on degenerate samples, as on points that do not move)."""
     import cv2
 
     x0 = np.ascontiguousarray(x0, np.float64).reshape(-1, 2)
     x1 = np.ascontiguousarray(x1, np.float64).reshape(-1, 2)
     if len(x0) < 5:
         return None
-    E, mask = cv2.findEssentialMat(x0, x1, np.eye(3), method=cv2.RANSAC, prob=confidence, threshold=threshold)
+    try:
+        E, mask = cv2.findEssentialMat(x0, x1, np.eye(3), method=cv2.RANSAC, prob=confidence, threshold=threshold)
+    except cv2.error:  # its five-point polynomial degenerates (solvePoly's assertion)
+        return None
     if E is None:
         return None
     best = None

@@ -297,3 +297,12 @@ def test_mgnet_gets_the_scale_and_orientation_inputs_its_weights_declare():
     without = {k: v for k, v in feats[1].items() if k != "oris"}
     with pytest.raises(BadInputError, match="'orientation_difference'.*oris0 and oris1"):
         evaluate_pair(pair, feats[0], without, ["MGNet"], net, confs["default"])
+
+
+def test_matches_that_do_not_move_give_no_pose_and_no_error():
+    # OpenCV's five-point solver asserts on such samples (solvePoly); the pair fails, the run goes on
+    x = np.random.default_rng(0).uniform(-0.5, 0.5, (10, 2))
+    assert estimate_pose_ransac(x, x, 1.0 / 420) is None
+    for estimator in ("opencv", "lo-ransac"):
+        errors = ransac_pose_errors(x, x, np.eye(3), np.array([1.0, 0, 0]), 1.0 / 420, runs=2, estimator=estimator)
+        assert len(errors) == 2
