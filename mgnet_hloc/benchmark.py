@@ -51,7 +51,7 @@ IMPLEMENTATIONS = ("fast", "plain")
 
 def make_inputs(n: int, b: int = 1, seed: int = 0, channels: int = 4) -> torch.Tensor:
     """B pairs of N correspondences in normalized coordinates, then channels - 4 side
-    inputs in [0, 1] (the descriptor ratio, the mutual flag)."""
+    inputs uniform in [0, 1] (stand-ins for the weights' side information)."""
     generator = torch.Generator().manual_seed(seed)
     corr = torch.randn(b, n, 4, generator=generator) * 0.5
     return torch.cat([corr, torch.rand(b, n, channels - 4, generator=generator)], -1)

@@ -118,6 +118,8 @@ def test_adapted_weights_load_in_the_matcher(tiny_map):
         "image_size0": torch.tensor([[320.0, 240.0]]),
         "image_size1": torch.tensor([[320.0, 240.0]]),
     }
+    for i in (0, 1):  # the SIFT cues the default weights, and so the adapted ones, take
+        data[f"scales{i}"], data[f"oris{i}"] = 1 + 3 * torch.rand(1, 40), 360 * torch.rand(1, 40)
     with torch.no_grad():
         assert matcher(data)["matches0"].shape == (1, 40)
 

@@ -233,11 +233,14 @@ def test_cli(tmp_path):
 
 def _write_scene(path, sizes, seed=0):
     """Images of one set of 3D points from cameras translated sideways (30% of the
-    keypoints moved at random: outliers), with different numbers of keypoints each."""
+    keypoints moved at random: outliers), with different numbers of keypoints each; SIFT
+    scales and orientations per point, the same in every image up to noise."""
     rs = np.random.RandomState(seed)
+    cues = np.random.RandomState(seed + 1)
     n = max(sizes.values())
     base_desc = rs.randn(32, n)
     points = np.c_[rs.uniform(-2, 2, (n, 2)), rs.uniform(4, 8, n)]
+    scales, oris = cues.uniform(1.5, 6.0, n), cues.uniform(-180.0, 180.0, n)
     feats = {}
     for i, name in enumerate(NAMES):
         keep = rs.permutation(n)[: sizes[name]]
@@ -251,6 +254,8 @@ def _write_scene(path, sizes, seed=0):
             "descriptors": (desc / np.linalg.norm(desc, axis=0)).astype(np.float32),
             "scores": np.zeros(len(keep), np.float32),
             "image_size": np.array([640, 480]),
+            "scales": (scales[keep] * (1 + 0.05 * cues.randn(len(keep)))).astype(np.float32),
+            "oris": (oris[keep] + 2.0 * cues.randn(len(keep))).astype(np.float32),
         }
     io.write_features(path, feats)
     return path

@@ -303,8 +303,9 @@ def test_default_weights_are_shipped_and_trained():
     from mgnet_hloc.eval_pose import confs, evaluate_pair, pairs_from_strecha
 
     ckpt = read_checkpoint(DEFAULT_WEIGHTS)
-    assert "configs/train-cpu-real-ratio-more.json" in ckpt["metadata"]["made_by"]
-    assert ckpt["conf"]["side_information"] == ["ratio"] and ckpt["conf"]["input_matches"] == "mutual"
+    assert "training/consistency/config.json" in ckpt["metadata"]["made_by"]
+    cues = ["ratio", "log_scale_ratio", "orientation_difference", "neighbor_consistency"]
+    assert ckpt["conf"]["side_information"] == cues and ckpt["conf"]["input_matches"] == "mutual"
     scene = strecha_scene("fountain-P11")
     pair = next(p for p in pairs_from_strecha(scene, 60.0) if (p.name0, p.name1) == ("0004.jpg", "0005.jpg"))
     feats = [

@@ -386,10 +386,10 @@ def test_filter_matches_names_the_input_it_cannot_build():
     assert keep.shape == scores.shape == (20,)
 
 
-def test_shipped_weights_read_no_new_features():
+def test_shipped_weights_read_the_sift_cues():
     matcher = MGNetMatcher({"device": "cpu"})
-    assert matcher.model.conf["side_information"] == ("ratio",)
-    assert matcher.feature_keys == ("keypoints", "descriptors", "image_size")
+    assert matcher.model.conf["side_information"] == (*CUES, "neighbor_consistency")
+    assert matcher.feature_keys == ("keypoints", "descriptors", "image_size", "scales", "oris")
 
 
 def _similar_matches():
