@@ -255,8 +255,10 @@ def main(
     else:
         model, _ = model_from_checkpoint(base)
         model = model.to(device)
+        full = {**train_defaults, **train_conf}  # as train.main validates the adapted weights
         base_results = {
-            n: validate(model, ds, device, 1, train_defaults["ransac_threshold_px"]) for n, ds in val_sets.items()
+            n: validate(model, ds, device, 1, *(full[k] for k in ("ransac_threshold_px", "validation_ransac_runs")))
+            for n, ds in val_sets.items()
         }
         atomic_write_text(base_path, json.dumps(base_results, indent=1) + "\n")
     base_score = selection_score(base_results)

@@ -69,6 +69,9 @@ default_conf = {
     # a checkpoint to start from (fine-tuning); input channels it lacks start at zero
     "init_weights": None,
     "ransac_threshold_px": 1.0,  # validation: RANSAC on the kept matches
+    # RANSAC runs per validation pair, each a seeded sample (geometry.ransac_pose_errors): the
+    # AUCs count every run, so more runs make the selection score less noisy
+    "validation_ransac_runs": 1,
     "validation_every": 5_000,
     "validation_pairs": 200,  # fixed synthetic pairs, plus every --val file
     "checkpoint_every": 1_000,
@@ -214,10 +217,13 @@ def batch_input(model: MGNet, batch: dict) -> torch.Tensor:
 
 
 @torch.no_grad()
-def validate(model: MGNet, dataset, device, batch_size: int = 8, ransac_threshold_px: float = 1.0) -> dict:
+def validate(
+    model: MGNet, dataset, device, batch_size: int = 8, ransac_threshold_px: float = 1.0, ransac_runs: int = 1
+) -> dict:
     """On held-out pairs: mAP@5/10/20 and AUC@5/10/20 of the pose from the estimated E and
     the kept correspondences, AUC@5/10/20 of the pose from RANSAC on the kept matches
-    (real pairs with intrinsics; threshold in pixels over the mean focal), and precision /
+    (real pairs with intrinsics; threshold in pixels over the mean focal; `ransac_runs`
+    seeded samples per pair, all counted), and precision /
     recall of the kept ones. Deterministic: the collate's order of each pair's
     correspondences, which RANSAC's result depends on, comes from a fixed seed."""
     model.eval()
@@ -243,9 +249,10 @@ def validate(model: MGNet, dataset, device, batch_size: int = 8, ransac_threshol
             true = batch["true_correspondences"][b] if "true_correspondences" in batch else batch["correspondences"][b]
             true = true[keep[b]].numpy()
             focal = mean_focal(batch["K0"][b].numpy(), batch["K1"][b].numpy())
-            ransac_errors.append(
-                max(ransac_pose_errors(true[:, :2], true[:, 2:], R_gt, t_gt, ransac_threshold_px / focal)[0])
+            runs = ransac_pose_errors(
+                true[:, :2], true[:, 2:], R_gt, t_gt, ransac_threshold_px / focal, runs=ransac_runs, seed=0
             )
+            ransac_errors.extend(max(e) for e in runs)
     m = pose_map(errors)
     a = pose_auc(errors)
     results = {
@@ -457,7 +464,14 @@ def main(
         done = out_of_budget()
         if step % conf["validation_every"] == 0 or done:
             results = {
-                name: validate(model, ds, device, 8 if name == "synthetic" else 1, conf["ransac_threshold_px"])
+                name: validate(
+                    model,
+                    ds,
+                    device,
+                    8 if name == "synthetic" else 1,
+                    conf["ransac_threshold_px"],
+                    conf["validation_ransac_runs"],
+                )
                 for name, ds in val_sets.items()
             }
             set_training_mode(model, conf)

@@ -330,3 +330,29 @@ def test_validation_is_deterministic_and_leaves_the_global_rng_alone(tmp_path):
     assert torch.equal(torch.rand(1), untouched)  # the global RNG is where it was
     torch.manual_seed(2)
     assert validate(model, true, "cpu", 1) == first
+
+
+def test_validation_counts_every_ransac_run(tmp_path, monkeypatch):
+    """validation_ransac_runs seeded samples per pair, every one in the RANSAC AUCs."""
+    import mgnet_hloc.train as train_module
+    from mgnet_hloc.geometry import pose_auc
+    from mgnet_hloc.model import MGNet
+    from mgnet_hloc.train import real_validation_sets, validate
+
+    path = _real_file(tmp_path / "val.h5", pairs=3, n=80)
+    torch.manual_seed(0)
+    model = MGNet({"side_information": ["ratio"]})
+    true = real_validation_sets([path], "mutual")["val"]
+    calls = []
+    angles = [2.0, 3.0, 30.0, 1.0, 4.0, 0.5, 6.0, 2.5, 3.5]  # per call, per run
+    errors = iter([(a, a / 2) for a in angles])
+
+    def fake(x0, x1, R, t, threshold, runs=1, seed=0):
+        calls.append((runs, seed))
+        return [next(errors) for _ in range(runs)]
+
+    monkeypatch.setattr(train_module, "ransac_pose_errors", fake)
+    result = validate(model, true, "cpu", 1, ransac_runs=3)
+    assert calls == [(3, 0)] * 3
+    assert result["AUC5_ransac"] == pytest.approx(pose_auc(angles)[0])  # all nine, not one per pair
+    assert pose_auc(angles)[0] != pytest.approx(pose_auc(angles[::3])[0])
