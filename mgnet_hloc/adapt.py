@@ -248,7 +248,9 @@ def main(
     )
 
     device = resolve_device(device)
-    val_sets = real_validation_sets([data / "heldout.h5"], train_conf["file_input"])
+    val_sets = real_validation_sets(
+        [data / "heldout.h5"], train_conf["file_input"], base_ckpt["conf"]["side_information"]
+    )
     base_path = output / "base_validation.json"
     if base_path.exists():
         base_results = json.loads(base_path.read_text())

@@ -20,6 +20,7 @@ import math
 import platform
 import time
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -128,13 +129,20 @@ def load_initial_weights(model: MGNet, path: Path) -> None:
             )
 
 
+def file_conf(file_input: str, side_information: Sequence[str], **options) -> dict:
+    """The OANetDataset conf of `file_input` ("mutual" or "all") for a network with these
+    side inputs: the items hold what it reads."""
+    return {**oanet_confs[file_input], "neighbor_consistency": "neighbor_consistency" in side_information, **options}
+
+
 class RealPairs(torch.utils.data.Dataset):
     """Real validation pairs of an OANet-layout file: the network's input normalized with
     the true or the guessed intrinsics; "true_correspondences" and "K0", "K1" always the
     true ones (the pose is estimated in the true cameras)."""
 
-    def __init__(self, path: Path, file_input: str, intrinsics: str = "true"):
-        self.pairs, self.guessed = OANetDataset(path, oanet_confs[file_input]), intrinsics == "guessed"
+    def __init__(self, path: Path, file_input: str, intrinsics: str = "true", side_information: Sequence[str] = ()):
+        self.pairs = OANetDataset(path, file_conf(file_input, side_information))
+        self.guessed = intrinsics == "guessed"
 
     def __len__(self) -> int:
         return len(self.pairs)
@@ -163,6 +171,7 @@ class MixedPairs(torch.utils.data.IterableDataset):
         num_correspondences: int,
         file_input: str = "mutual",
         guessed_intrinsics_probability: float = 0.0,
+        side_information: Sequence[str] = (),
     ):
         super().__init__()
         self.sources, self.seed, self.n = list(sources), seed, num_correspondences
@@ -170,8 +179,8 @@ class MixedPairs(torch.utils.data.IterableDataset):
         if len(w) != len(self.sources) or (w < 0).any() or w.sum() <= 0:
             raise ValueError(f"data_weights {weights} do not fit the data sources {sources}")
         self.weights = w / w.sum()
-        file_conf = {**oanet_confs[file_input], "guessed_intrinsics_probability": guessed_intrinsics_probability}
-        self.datasets = {s: OANetDataset(Path(s), file_conf) for s in self.sources if s != "synthetic"}
+        conf = file_conf(file_input, side_information, guessed_intrinsics_probability=guessed_intrinsics_probability)
+        self.datasets = {s: OANetDataset(Path(s), conf) for s in self.sources if s != "synthetic"}
 
     def __iter__(self):
         info = torch.utils.data.get_worker_info()
@@ -272,13 +281,16 @@ def validate(
     return results
 
 
-def real_validation_sets(paths: list[Path], file_input: str) -> dict[str, RealPairs]:
+def real_validation_sets(
+    paths: list[Path], file_input: str, side_information: Sequence[str] = ()
+) -> dict[str, RealPairs]:
     """Each real validation file twice: "<stem>" with its true intrinsics and
-    "<stem>-guessed" with the guessed pinhole (as inside HLoc)."""
+    "<stem>-guessed" with the guessed pinhole (as inside HLoc), for a network with these
+    side inputs."""
     sets = {}
     for path in paths:
-        sets[Path(path).stem] = RealPairs(Path(path), file_input, "true")
-        sets[Path(path).stem + "-guessed"] = RealPairs(Path(path), file_input, "guessed")
+        sets[Path(path).stem] = RealPairs(Path(path), file_input, "true", side_information)
+        sets[Path(path).stem + "-guessed"] = RealPairs(Path(path), file_input, "guessed", side_information)
     return sets
 
 
@@ -384,7 +396,7 @@ def main(
         val_sets["synthetic"] = SyntheticValidationSet(
             conf["validation_pairs"], num_correspondences=conf["num_correspondences"]
         )
-    val_sets.update(real_validation_sets(validation_files, conf["file_input"]))
+    val_sets.update(real_validation_sets(validation_files, conf["file_input"], model.conf["side_information"]))
     if not val_sets:
         raise ValueError("a network with side information needs real validation pairs (--val)")
     stream = MixedPairs(
@@ -394,6 +406,7 @@ def main(
         conf["num_correspondences"],
         conf["file_input"],
         conf["guessed_intrinsics_probability"],
+        model.conf["side_information"],
     )
     check_side_inputs(
         model, [*stream.datasets.values(), *(v.pairs for v in val_sets.values() if isinstance(v, RealPairs))]

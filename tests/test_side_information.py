@@ -449,8 +449,9 @@ def test_neighbor_consistency_from_keypoints_equals_the_training_items(tmp_path)
             scales=scales.numpy(),
             oris=oris.numpy(),
         )
-    item = OANetDataset(tmp_path / "set.h5")[0]
+    item = OANetDataset(tmp_path / "set.h5", {"neighbor_consistency": True})[0]
     np.testing.assert_allclose(item["neighbor_consistency"], from_keypoints.numpy())
+    assert "neighbor_consistency" not in OANetDataset(tmp_path / "set.h5")[0]  # only for networks that read it
     with pytest.raises(BadInputError, match=r"'neighbor_consistency'.*keypoints0, keypoints1, scales0"):
         side_inputs(["neighbor_consistency"], {k: v for k, v in have.items() if k != "oris1"}, matches)
 

@@ -131,10 +131,11 @@ def test_plateau_schedule_decays_only_when_asked():
     assert lr_factor(5_000, conf, decays=2) == pytest.approx(0.25)
 
 
-def _real_file(path, pairs=6, n=60, seed=0, mutual_share=1.0, keypoints=False):
+def _real_file(path, pairs=6, n=60, seed=0, mutual_share=1.0, keypoints=False, pixels=False):
     """A small OANet-layout file of synthetic pairs written like the real builder's
     output (intrinsics, image sizes, ratios, mutual flags: a random mutual_share mutual;
-    with keypoints: the keypoints' scales and orientations, inliers' agreeing)."""
+    with keypoints: the keypoints' scales and orientations, inliers' agreeing; with pixels:
+    the matched keypoints in pixels)."""
     import numpy as np
 
     from mgnet_hloc.data.oanet import OANetWriter
@@ -159,6 +160,7 @@ def _real_file(path, pairs=6, n=60, seed=0, mutual_share=1.0, keypoints=False):
                 (640, 480),
                 (640, 480),
                 **(_keypoint_values(rng, inlier) if keypoints else {}),
+                **({"pixels": _pixels(item)} if pixels else {}),
             )
     return path
 
@@ -169,6 +171,14 @@ def _keypoint_values(rng, inlier):
     scales1 = np.where(inlier, 0.7 * scales0, rng.uniform(1, 8, len(inlier)))
     oris1 = np.where(inlier, oris0 + 20, rng.uniform(-180, 180, len(inlier)))
     return {"scales": np.stack([scales0, scales1], 1), "oris": np.stack([oris0, oris1], 1)}
+
+
+def _pixels(item):
+    """(N, 4) pixels of an item's normalized correspondences under its K0, K1."""
+    corr = np.asarray(item["correspondences"], np.float64)
+    return np.concatenate(
+        [corr[:, 2 * i : 2 * i + 2] @ K[:2, :2].T + K[:2, 2] for i, K in enumerate((item["K0"], item["K1"]))], 1
+    )
 
 
 CHANNELS = ["ratio", "log_scale_ratio", "orientation_difference"]
@@ -201,6 +211,21 @@ def test_tiny_run_with_scale_and_orientation_inputs_from_weights_without_them(tm
     plain = _real_file(tmp_path / "plain.h5")
     with pytest.raises(ValueError, match=r"plain.h5 has no group \['oris', 'scales'\].*log_scale_ratio"):
         train(conf, [str(plain)], tmp_path / "out2", [val], device="cpu")
+
+
+@pytest.mark.slow
+def test_tiny_run_with_neighbor_consistency(tmp_path):
+    """The training and validation items of a network that reads neighbor_consistency hold
+    it (computed per item on its whole set): the run trains and validates."""
+    data = _real_file(tmp_path / "train.h5", keypoints=True, pixels=True)
+    val = _real_file(tmp_path / "val.h5", pairs=2, seed=1, keypoints=True, pixels=True)
+    torch.manual_seed(0)
+    conf = {**TINY, "precision": "bf16", "model": {"side_information": [*CHANNELS, "neighbor_consistency"]}}
+    train(conf, [str(data)], tmp_path / "out", [val], device="cpu")
+    model = load_model(tmp_path / "out" / "best.pt", device="cpu")
+    assert model.conf["side_information"][-1] == "neighbor_consistency" and model.input_channels == 9
+    log = [json.loads(line) for line in (tmp_path / "out" / "log.jsonl").read_text().splitlines()]
+    assert {r["set"] for r in log if r["kind"] == "validation"} == {"val", "val-guessed"}
 
 
 @pytest.mark.slow

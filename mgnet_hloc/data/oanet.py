@@ -55,14 +55,26 @@ ITEM_GROUPS = {
 
 confs = {
     # The paper's / OANet's training input: every nearest-neighbour match.
-    "all": {"mutual_only": False, "ratio_threshold": None, "guessed_intrinsics_probability": 0.0},
+    "all": {
+        "mutual_only": False,
+        "ratio_threshold": None,
+        "guessed_intrinsics_probability": 0.0,
+        "neighbor_consistency": False,
+    },
     # What mgnet_hloc's matcher feeds MGNet at inference (mutual nearest neighbours).
-    "mutual": {"mutual_only": True, "ratio_threshold": None, "guessed_intrinsics_probability": 0.0},
+    "mutual": {
+        "mutual_only": True,
+        "ratio_threshold": None,
+        "guessed_intrinsics_probability": 0.0,
+        "neighbor_consistency": False,
+    },
 }
 # guessed_intrinsics_probability: the share of items re-normalized with
 # geometry.guess_intrinsics instead of the file's intrinsics (drawn with torch's RNG, which
 # DataLoader seeds per worker; see mgnet_hloc.data.with_guessed_intrinsics). Image sizes
 # come from size1s / size2s, else are estimated as 2 c + 1 from the principal point.
+# neighbor_consistency: items also hold side_information.neighbor_consistency of the whole
+# set (for networks that read it; it costs a kNN over the set's keypoints per item).
 
 
 def _intrinsics(f: np.ndarray, cx: np.ndarray, cy: np.ndarray) -> np.ndarray:
@@ -141,7 +153,8 @@ class OANetDataset(torch.utils.data.Dataset):
             for group in KEYPOINT_GROUPS:  # pairs written without them have none
                 if group in f and key in f[group]:
                     item[group] = np.asarray(f[group][key], np.float32).reshape(-1, 2)[keep]
-            if all(k in item for k in ITEM_GROUPS["neighbor_consistency"]):  # on the whole set, as at inference
+            if self.conf["neighbor_consistency"] and all(k in item for k in ITEM_GROUPS["neighbor_consistency"]):
+                # on the whole set, as at inference
                 item["neighbor_consistency"] = neighbor_consistency(
                     *(torch.from_numpy(item[k]) for k in ITEM_GROUPS["neighbor_consistency"])
                 ).numpy()
