@@ -209,8 +209,8 @@ def side_inputs(
                 pixels = torch.cat(
                     [torch.as_tensor(have[f"keypoints{i}"]).to(matches.device)[matches[:, i]] for i in (0, 1)], -1
                 )
-                _check(per_match["scales"], "scales", positive=True)
-                _check(per_match["oris"], "oris")
+                for key, values in per_match.items():
+                    _check(values, key, positive=key == "scales")
                 out[name] = neighbor_consistency(pixels, per_match["scales"], per_match["oris"])
                 continue
             raise BadInputError(

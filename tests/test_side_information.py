@@ -283,11 +283,12 @@ def rotated_scaled_pair():
     return extract_features.extract_sift(image, conf), extract_features.extract_sift(copy, conf), (rotate @ resize)[:2]
 
 
-@pytest.mark.slow
-def test_correct_matches_of_a_rotated_scaled_copy_have_its_scale_and_rotation(rotated_scaled_pair):
+def _mutual_matches_and_correct(pair):
+    """Both images' features, their mutual nearest-neighbour matches (M, 2) and which of
+    them the map between the images confirms (within 1.5 px)."""
     from mgnet_hloc.data.augment import map_points
 
-    feats0, feats1, A = rotated_scaled_pair
+    feats0, feats1, A = pair
     desc0, desc1 = (torch.from_numpy(f["descriptors"]) for f in (feats0, feats1))
     nn, _, mutual = nearest_neighbors_with_side_information(desc0, desc1)
     matches = torch.stack([torch.arange(len(nn)), nn], -1)[mutual]
@@ -295,6 +296,12 @@ def test_correct_matches_of_a_rotated_scaled_copy_have_its_scale_and_rotation(ro
         np.linalg.norm(map_points(A, feats0["keypoints"][matches[:, 0]]) - feats1["keypoints"][matches[:, 1]], axis=1)
         < 1.5
     )
+    return feats0, feats1, matches, correct
+
+
+@pytest.mark.slow
+def test_correct_matches_of_a_rotated_scaled_copy_have_its_scale_and_rotation(rotated_scaled_pair):
+    feats0, feats1, matches, correct = _mutual_matches_and_correct(rotated_scaled_pair)
     assert correct.sum() > 100
     have = {f"{k}{i}": torch.from_numpy(f[k]) for i, f in enumerate((feats0, feats1)) for k in ("scales", "oris")}
     side = side_inputs(["log_scale_ratio", "orientation_difference"], have, matches)
@@ -458,16 +465,7 @@ def test_neighbor_consistency_from_keypoints_equals_the_training_items(tmp_path)
 
 @pytest.mark.slow
 def test_correct_matches_of_a_rotated_scaled_copy_agree_with_their_neighbours(rotated_scaled_pair):
-    from mgnet_hloc.data.augment import map_points
-
-    feats0, feats1, A = rotated_scaled_pair
-    desc0, desc1 = (torch.from_numpy(f["descriptors"]) for f in (feats0, feats1))
-    nn, _, mutual = nearest_neighbors_with_side_information(desc0, desc1)
-    matches = torch.stack([torch.arange(len(nn)), nn], -1)[mutual]
-    correct = (
-        np.linalg.norm(map_points(A, feats0["keypoints"][matches[:, 0]]) - feats1["keypoints"][matches[:, 1]], axis=1)
-        < 1.5
-    )
+    feats0, feats1, matches, correct = _mutual_matches_and_correct(rotated_scaled_pair)
     have = {
         f"{k}{i}": torch.from_numpy(f[k])
         for i, f in enumerate((feats0, feats1))
