@@ -11,8 +11,9 @@ OUT/3D-models/database_intrinsics.txt
 OUT/queries/{day,night}_time_queries_with_intrinsics.txt
 OUT/ground_truth.txt                        query poses in the results-file format
 ```
-The Strecha format (`SCENE/images/*.jpg` + `SCENE/gt_dense_cameras/*.camera`) is read
-directly; `write_layout` takes any images with cameras and poses.
+Read are the Strecha format (`SCENE/images/*.jpg` + `SCENE/gt_dense_cameras/*.camera`) and a
+COLMAP model with its image folder (`--model`, `--image_dir`: for example a scene reconstructed
+by `mgnet_hloc.data.reconstruct`); `write_layout` takes any images with cameras and poses.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import pycolmap
 from mgnet_hloc import logger
 from mgnet_hloc.atomic import atomic_path
 
-from .models import add_posed_image, atomic_write_text, format_intrinsics, write_intrinsics, write_nvm
+from .models import add_posed_image, atomic_write_text, format_intrinsics, read_model, write_intrinsics, write_nvm
 from .results import write_poses
 
 NVM_NAME = "aachen_cvpr2018_db.nvm"
@@ -106,14 +107,7 @@ def read_strecha(scene_dir: Path, max_size: int | None = None) -> list[View]:
             )
         except ValueError:
             raise ValueError(f"{cam_path}: expected K (9), distortion (3), R (9), center (3), size (2)") from None
-        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if image is None:
-            raise ValueError(f"cannot read image {path}")
-        image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
-        if max_size and max(image.shape[:2]) > max_size:
-            scale = max_size / max(image.shape[:2])
-            size = (round(image.shape[1] * scale), round(image.shape[0] * scale))
-            image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+        image = read_image(path, max_size)
         h, w = image.shape[:2]
         sx, sy = w / w0, h / h0
         camera = pycolmap.Camera(
@@ -125,6 +119,46 @@ def read_strecha(scene_dir: Path, max_size: int | None = None) -> list[View]:
         rotation = pycolmap.Rotation3d(R_cw.T)
         pose = pycolmap.Rigid3d(rotation, -R_cw.T @ center)
         views.append(View(path.name, image, camera, pose))
+    return views
+
+
+def read_image(path: Path, max_size: int | None) -> np.ndarray:
+    """RGB uint8 image, downscaled (area) so that its longer side is at most `max_size`."""
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise ValueError(f"cannot read image {path}")
+    image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    if max_size and max(image.shape[:2]) > max_size:
+        scale = max_size / max(image.shape[:2])
+        size = (round(image.shape[1] * scale), round(image.shape[0] * scale))
+        image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+    return image
+
+
+def read_colmap(model_dir: Path, image_dir: Path, max_size: int | None = None) -> list[View]:
+    """Registered images of a COLMAP model -> views sorted by name, each with its own camera
+    (rescaled to the image's actual size) and pose; names get the extension .jpg as the
+    layout's images are JPEG."""
+    reconstruction = read_model(model_dir)
+    images = sorted(reconstruction.images.values(), key=lambda im: im.name)
+    views = []
+    for im in images:
+        if not im.has_pose:
+            continue
+        image = read_image(Path(image_dir) / im.name, max_size)
+        source = reconstruction.cameras[im.camera_id]
+        camera = pycolmap.Camera(model=source.model, width=source.width, height=source.height, params=source.params)
+        if (camera.width, camera.height) != (image.shape[1], image.shape[0]):
+            if max_size is None:
+                raise ValueError(
+                    f"{Path(image_dir) / im.name} is {image.shape[1]}x{image.shape[0]} pixels, its camera in "
+                    f"{model_dir} {camera.width}x{camera.height}: not the model's image"
+                )
+            camera.rescale(image.shape[1], image.shape[0])
+        name = Path(im.name).with_suffix(".jpg").name
+        views.append(View(name, image, camera, im.cam_from_world()))
+    if len({v.name for v in views}) != len(views):
+        raise ValueError(f"{model_dir}: image names that differ only by folder or extension")
     return views
 
 
@@ -192,22 +226,33 @@ def write_layout(
 
 
 def main(
-    scene_dir: Path,
+    scene_dir: Path | None,
     output_dir: Path,
     num_queries: int = 3,
     max_size: int | None = None,
     seed: int = 0,
+    model: Path | None = None,
+    image_dir: Path | None = None,
 ) -> Path:
-    """Strecha scene -> Aachen-like layout with `num_queries` day + night queries."""
-    views = read_strecha(scene_dir, max_size)
-    return write_layout(
-        views, spread_queries(len(views), num_queries), output_dir, camera_name=Path(scene_dir).name, seed=seed
-    )
+    """A Strecha scene (`scene_dir`) or a COLMAP model (`model` + `image_dir`) -> Aachen-like
+    layout with `num_queries` day + night queries."""
+    if (scene_dir is None) == (model is None):
+        raise ValueError("give either scene_dir (Strecha) or model (COLMAP, with image_dir)")
+    if model is not None:
+        if image_dir is None:
+            raise ValueError(f"model {model}: image_dir, the folder of its images, is needed")
+        views, camera_name = read_colmap(model, image_dir, max_size), Path(image_dir).resolve().parent.name
+    else:
+        views, camera_name = read_strecha(scene_dir, max_size), Path(scene_dir).name
+    return write_layout(views, spread_queries(len(views), num_queries), output_dir, camera_name=camera_name, seed=seed)
 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--scene_dir", type=Path, required=True, help="Strecha scene folder")
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--scene_dir", type=Path, help="Strecha scene folder")
+    source.add_argument("--model", type=Path, help="COLMAP model folder (with --image_dir)")
+    parser.add_argument("--image_dir", type=Path, help="the images of --model")
     parser.add_argument("--output_dir", type=Path, required=True)
     parser.add_argument("--num_queries", type=int, default=3)
     parser.add_argument("--max_size", type=int, help="downscale images to this longer side")

@@ -46,6 +46,59 @@ def test_make_aachen_like_from_strecha(tmp_path):
     assert night_img.std() < day_img.std()
 
 
+def write_colmap_scene(root, num=5):
+    """Tiny COLMAP model of 96x64 PNG images: SIMPLE_RADIAL cameras (f 80, k 0.01), camera
+    centers (i, 0, -2), identity rotations; image 2 is left unregistered."""
+    (root / "images").mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    model = pycolmap.Reconstruction()
+    for i in range(num):
+        cv2.imwrite(str(root / "images" / f"im{i}.png"), rng.integers(0, 255, (64, 96, 3), dtype=np.uint8))
+        cam = pycolmap.Camera(model="SIMPLE_RADIAL", width=96, height=64, params=[80, 48, 32, 0.01], camera_id=i + 1)
+        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(np.eye(3)), [-i, 0, 2])
+        add_posed_image(model, f"im{i}.png", cam, pose)
+    model.deregister_frame(model.find_image_with_name("im2.png").frame_id)
+    (root / "sparse").mkdir()
+    model.write(root / "sparse")
+
+
+def test_make_aachen_like_from_colmap(tmp_path):
+    write_colmap_scene(tmp_path / "scene")
+    out = make_aachen_like.main(
+        None,
+        tmp_path / "out",
+        num_queries=1,
+        max_size=48,
+        model=tmp_path / "scene/sparse",
+        image_dir=tmp_path / "scene/images",
+    )
+    db = read_nvm(out / "3D-models" / make_aachen_like.NVM_NAME, out / "3D-models" / "database_intrinsics.txt")
+    # registered: im0, im1, im3, im4 (sorted by name); the query is the second of them
+    assert sorted(im.name for im in db.images.values()) == ["db/im0.jpg", "db/im3.jpg", "db/im4.jpg"]
+    im = db.find_image_with_name("db/im3.jpg")
+    np.testing.assert_allclose(im.projection_center(), [3, 0, -2], atol=1e-9)
+    camera = db.cameras[im.camera_id]
+    assert (camera.width, camera.height) == (48, 32)
+    np.testing.assert_allclose(camera.params, [40, 24, 16, 0.01])
+    assert cv2.imread(str(out / "images_upright/db/im3.jpg")).shape == (32, 48, 3)
+    assert list(read_intrinsics(out / make_aachen_like.QUERY_LISTS["night"])) == ["query/night/scene/im1_night.jpg"]
+    np.testing.assert_allclose(read_poses(out / make_aachen_like.GT_NAME)["im1.jpg"].translation, [-1, 0, 2])
+
+
+def test_make_aachen_like_refuses_images_that_do_not_fit_the_model(tmp_path):
+    write_colmap_scene(tmp_path / "scene")
+    cv2.imwrite(str(tmp_path / "scene/images/im3.png"), np.zeros((32, 48, 3), np.uint8))
+    with pytest.raises(ValueError, match=r"im3.png is 48x32 pixels, its camera .* 96x64"):
+        make_aachen_like.main(
+            None, tmp_path / "out", model=tmp_path / "scene/sparse", image_dir=tmp_path / "scene/images"
+        )
+    with pytest.raises(ValueError, match="image_dir"):
+        make_aachen_like.main(None, tmp_path / "out", model=tmp_path / "scene/sparse")
+    with pytest.raises(ValueError, match="either scene_dir"):
+        make_aachen_like.main(tmp_path / "scene", tmp_path / "out", model=tmp_path / "scene/sparse")
+    assert not (tmp_path / "out").exists()
+
+
 def test_spread_queries():
     assert make_aachen_like.spread_queries(11, 3) == [1, 5, 9]
     with pytest.raises(ValueError, match="cannot hold out"):
