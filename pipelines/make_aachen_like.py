@@ -135,10 +135,15 @@ def read_image(path: Path, max_size: int | None) -> np.ndarray:
     return image
 
 
-def read_colmap(model_dir: Path, image_dir: Path, max_size: int | None = None) -> list[View]:
+def read_colmap(
+    model_dir: Path, image_dir: Path, max_size: int | None = None, metres_per_unit: float = 1.0
+) -> list[View]:
     """Registered images of a COLMAP model -> views sorted by name, each with its own camera
-    (rescaled to the image's actual size) and pose; names get the extension .jpg as the
-    layout's images are JPEG."""
+    (rescaled to the image's actual size) and pose, the world scaled by `metres_per_unit`
+    (structure from motion leaves the scale open; the localization thresholds are metres);
+    names get the extension .jpg as the layout's images are JPEG."""
+    if not metres_per_unit > 0:
+        raise ValueError(f"metres_per_unit must be positive, got {metres_per_unit}")
     reconstruction = read_model(model_dir)
     images = sorted(reconstruction.images.values(), key=lambda im: im.name)
     views = []
@@ -156,7 +161,8 @@ def read_colmap(model_dir: Path, image_dir: Path, max_size: int | None = None) -
                 )
             camera.rescale(image.shape[1], image.shape[0])
         name = Path(im.name).with_suffix(".jpg").name
-        views.append(View(name, image, camera, im.cam_from_world()))
+        pose = im.cam_from_world()
+        views.append(View(name, image, camera, pycolmap.Rigid3d(pose.rotation, pose.translation * metres_per_unit)))
     if len({v.name for v in views}) != len(views):
         raise ValueError(f"{model_dir}: image names that differ only by folder or extension")
     return views
@@ -233,6 +239,7 @@ def main(
     seed: int = 0,
     model: Path | None = None,
     image_dir: Path | None = None,
+    metres_per_unit: float = 1.0,
 ) -> Path:
     """A Strecha scene (`scene_dir`) or a COLMAP model (`model` + `image_dir`) -> Aachen-like
     layout with `num_queries` day + night queries."""
@@ -241,7 +248,8 @@ def main(
     if model is not None:
         if image_dir is None:
             raise ValueError(f"model {model}: image_dir, the folder of its images, is needed")
-        views, camera_name = read_colmap(model, image_dir, max_size), Path(image_dir).resolve().parent.name
+        camera_name = Path(image_dir).resolve().parent.name
+        views = read_colmap(model, image_dir, max_size, metres_per_unit)
     else:
         views, camera_name = read_strecha(scene_dir, max_size), Path(scene_dir).name
     return write_layout(views, spread_queries(len(views), num_queries), output_dir, camera_name=camera_name, seed=seed)
@@ -253,6 +261,9 @@ if __name__ == "__main__":
     source.add_argument("--scene_dir", type=Path, help="Strecha scene folder")
     source.add_argument("--model", type=Path, help="COLMAP model folder (with --image_dir)")
     parser.add_argument("--image_dir", type=Path, help="the images of --model")
+    parser.add_argument(
+        "--metres_per_unit", type=float, default=1.0, help="scale of the --model's world (SfM leaves it open)"
+    )
     parser.add_argument("--output_dir", type=Path, required=True)
     parser.add_argument("--num_queries", type=int, default=3)
     parser.add_argument("--max_size", type=int, help="downscale images to this longer side")

@@ -71,18 +71,19 @@ def test_make_aachen_like_from_colmap(tmp_path):
         max_size=48,
         model=tmp_path / "scene/sparse",
         image_dir=tmp_path / "scene/images",
+        metres_per_unit=0.5,
     )
     db = read_nvm(out / "3D-models" / make_aachen_like.NVM_NAME, out / "3D-models" / "database_intrinsics.txt")
     # registered: im0, im1, im3, im4 (sorted by name); the query is the second of them
     assert sorted(im.name for im in db.images.values()) == ["db/im0.jpg", "db/im3.jpg", "db/im4.jpg"]
     im = db.find_image_with_name("db/im3.jpg")
-    np.testing.assert_allclose(im.projection_center(), [3, 0, -2], atol=1e-9)
+    np.testing.assert_allclose(im.projection_center(), [1.5, 0, -1], atol=1e-9)
     camera = db.cameras[im.camera_id]
     assert (camera.width, camera.height) == (48, 32)
     np.testing.assert_allclose(camera.params, [40, 24, 16, 0.01])
     assert cv2.imread(str(out / "images_upright/db/im3.jpg")).shape == (32, 48, 3)
     assert list(read_intrinsics(out / make_aachen_like.QUERY_LISTS["night"])) == ["query/night/scene/im1_night.jpg"]
-    np.testing.assert_allclose(read_poses(out / make_aachen_like.GT_NAME)["im1.jpg"].translation, [-1, 0, 2])
+    np.testing.assert_allclose(read_poses(out / make_aachen_like.GT_NAME)["im1.jpg"].translation, [-0.5, 0, 1])
 
 
 def test_make_aachen_like_refuses_images_that_do_not_fit_the_model(tmp_path):
