@@ -176,7 +176,7 @@ def fountain(device: torch.device, scene: Path, outputs: Path, weights: Sequence
     matcher = MGNetMatcher({"device": str(device)})
     dataset = match_features.FeaturePairsDataset(pairs, features, features, keys=matcher.feature_keys)
     prepared = [matcher.correspondences(dataset[i]) for i in range(len(pairs))]
-    corrs = [c for _, _, c in prepared]
+    corrs = [p.corr for p in prepared]
     reference = [o["scores"] > 0.5 for c in corrs for o in mgnet_outputs(matcher.model, [c])]
     total = sum(len(c) for c in corrs)
     for what, dtype, b in (
@@ -193,7 +193,7 @@ def fountain(device: torch.device, scene: Path, outputs: Path, weights: Sequence
         print(f"  kept / rejected as fp32 alone, {what:>24}: {same / total:.4%} of {total} matches")
     level = logger.level
     logger.setLevel("WARNING")
-    runs = {name: match_features.confs[name] for name in ("NN-mutual", "AdaLAM", "mgnet")}
+    runs = {name: match_features.confs[name] for name in ("NN-mutual", "AdaLAM", "mgnet", "mgnet+adalam")}
     mgnet = match_features.confs["mgnet"]
     for path in weights:
         runs[f"mgnet {Path(path).name}"] = {**mgnet, "model": {**mgnet["model"], "weights": str(path)}}

@@ -11,6 +11,9 @@ settings of each baseline), then per method:
   MGNet                 mutual NN matches scored by MGNet, pose from MGNet's own
                         essential matrix (cheirality on the kept matches), no RANSAC;
   MGNet+RANSAC          RANSAC on the matches MGNet keeps;
+  MGNet+AdaLAM          RANSAC on the matches match_features' "mgnet+adalam" keeps: MGNet's,
+                        and those AdaLAM accepts from its lower adalam_threshold up (not in
+                        the default methods);
   NN-mutual+GT          RANSAC on the mutual NN matches that are ground-truth inliers
                         (a perfect classifier of the default weights' input: the
                         ceiling of any filter of those matches under this protocol;
@@ -61,7 +64,7 @@ from .geometry import (
 )
 from .io import open_h5, read_features
 from .match_features import build_matcher, confs as match_confs, matcher_feature_keys
-from .matcher import mgnet_input, mgnet_outputs, putative_matches
+from .matcher import keep_mask, mgnet_input, mgnet_outputs, putative_matches
 from .model import KEEP_SCORES, keep_score
 from .nearest_neighbor import match_nearest_neighbor, matches0_to_pairs
 from .side_information import KEYPOINT_FEATURES
@@ -69,8 +72,10 @@ from .data import reconstruct
 from .data.build import feature_cache_path, read_manifest, resolve_strecha_scene, scene_features
 from .data.scenes import load_colmap_scene, load_strecha_scene, select_pairs, without_views
 
-METHODS = ("NN-ratio", "NN-mutual", "AdaLAM", "MGNet", "MGNet+RANSAC", "NN-mutual+GT")
+METHODS = ("NN-ratio", "NN-mutual", "AdaLAM", "MGNet", "MGNet+RANSAC", "MGNet+AdaLAM", "NN-mutual+GT")
 DEFAULT_METHODS = METHODS[:5]
+# match_features' "mgnet+adalam": the MGNet score from which AdaLAM's accepted matches are kept
+ADALAM_THRESHOLD = match_confs["mgnet+adalam"]["model"]["adalam_threshold"]
 SWEEP_THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95)
 THRESHOLDS = (5, 10, 20)
 PLOT_LINES = 400  # matches drawn per picture (a random subset)
@@ -263,9 +268,9 @@ def evaluate_pair(
                     threshold = model.conf["keep_threshold"]
                 scores = out["scores"].float().cpu().numpy()
                 matches = matches.numpy()
-                keep = scores > threshold
+                keep = keep_mask(scores, threshold)
                 E_pred = out["essential"].double().cpu().numpy()
-                mgnet_putative = (matches, keep, E_pred, time.perf_counter() - start)
+                mgnet_putative = (matches, scores, keep, E_pred, time.perf_counter() - start)
                 result["mgnet_matches"] = (matches, keep)
                 result["mgnet_scores"] = {
                     "verification": out["verification"].float().cpu().numpy(),
@@ -276,7 +281,10 @@ def evaluate_pair(
                     "kpts1": kpts1,
                 }
                 start = time.perf_counter()
-            matches, keep, E_net, extra_time = mgnet_putative
+            matches, scores, keep, E_net, extra_time = mgnet_putative
+            if method == "MGNet+AdaLAM":
+                adalam_kept = adalam_matches0(feats0, feats1, pair).numpy()[matches[:, 0]] == matches[:, 1]
+                keep = keep_mask(scores, threshold, adalam_kept, ADALAM_THRESHOLD)
             kept = matches[keep]
         x0 = normalize_keypoints(kpts0[kept[:, 0]], K0)
         x1 = normalize_keypoints(kpts1[kept[:, 1]], K1)

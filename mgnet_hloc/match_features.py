@@ -61,6 +61,17 @@ confs = {
         "batch_size": None,  # MGNet pairs per batch; None: BATCH_SIZES of the device
         "model": {"name": "mgnet", **{k: v for k, v in MGNetMatcher.default_conf.items() if k != "device"}},
     },
+    # MGNet and AdaLAM together: AdaLAM's accepted matches kept from MGNet score 0.1 up
+    # (MGNetMatcher's adalam_threshold); about twice mgnet's time on the CPU
+    "mgnet+adalam": {
+        "output": "matches-mgnet-adalam",
+        "batch_size": None,
+        "model": {
+            "name": "mgnet",
+            **{k: v for k, v in MGNetMatcher.default_conf.items() if k != "device"},
+            "adalam_threshold": 0.1,
+        },
+    },
     "NN-ratio": {
         "output": "matches-NN-mutual-ratio.8",
         "model": {"name": "nearest_neighbor", "do_mutual_check": True, "ratio_threshold": 0.8},
@@ -344,16 +355,16 @@ def match_chunk(
 def _score_window(model: MGNetMatcher, prepared: list, batch_size: int):
     """[((name0, name1), MGNetMatcher.correspondences of the pair)] -> [((name0, name1),
     output)]: MGNet on batches of pairs sorted by their number of matches."""
-    prepared = sorted(prepared, key=lambda item: len(item[1][2]))
+    prepared = sorted(prepared, key=lambda item: len(item[1].corr))
     for start in range(0, len(prepared), batch_size):
         batch = prepared[start : start + batch_size]
         try:
-            outputs = mgnet_outputs(model.model, [corr for _, (_, _, corr) in batch], model.autocast_dtype)
+            outputs = mgnet_outputs(model.model, [p.corr for _, p in batch], model.autocast_dtype)
         except Exception as error:
             names = ", ".join(f"({a}, {b})" for (a, b), _ in batch)
             raise RuntimeError(f"Matching the batch of pairs {names} failed: {error}") from error
-        for (pair, (matches0, idx0, _)), out in zip(batch, outputs):
-            yield pair, model.select(matches0, idx0, out["scores"])
+        for (pair, p), out in zip(batch, outputs):
+            yield pair, model.select(p, out["scores"])
 
 
 def _run(

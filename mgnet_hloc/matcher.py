@@ -17,6 +17,10 @@ principal point at the image center, COLMAP's prior). The data loaders apply the
 when training on guessed input (`guessed_intrinsics_probability`); `python -m
 mgnet_hloc.eval_pose --mgnet_intrinsics guessed` measures what the guess costs.
 
+With "adalam_threshold" set (match_features' "mgnet+adalam"), AdaLAM (mgnet_hloc.adalam, HLoc's
+settings) also runs on the pair, and a putative match that AdaLAM accepts is kept from the lower
+MGNet score adalam_threshold up: the network's and AdaLAM's evidence together (see keep_mask).
+
 Precision ("precision" option): "auto" runs MGNet's matrix products in bf16 on CPUs with
 AVX-512 BF16 or AMX and in fp32 elsewhere (on CUDA until the agreement with fp32 is
 measured there; `python -m mgnet_hloc.benchmark` measures it); "fp32", "bf16", "fp16" force
@@ -26,11 +30,13 @@ one. The kNN similarities, the eight-point solve and the verification are always
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 from torch import nn
 
 from . import validation
+from .adalam import AdalamMatcher
 from .checkpoint import load_model
 from .geometry import guess_intrinsics
 from .model import model_input
@@ -139,6 +145,26 @@ def mgnet_outputs(
     return outputs
 
 
+def keep_mask(scores, threshold: float, adalam_kept=None, adalam_threshold: float | None = None):
+    """(M,) which matches are kept: MGNet score > threshold, or, where AdaLAM's decision
+    `adalam_kept` (M,) bool is given, AdaLAM accepts the match and its score > adalam_threshold."""
+    keep = scores > threshold
+    if adalam_kept is not None:
+        keep = keep | (adalam_kept & (scores > adalam_threshold))
+    return keep
+
+
+class PreparedPair(NamedTuple):
+    """One pair made ready for MGNet: matches0 (N0,) the putative matches, idx0 (M,) their
+    keypoints in image 0, corr (M, 4 + s) MGNet's input and adalam_kept (M,) bool, whether
+    AdaLAM accepts each putative match (None without adalam_threshold)."""
+
+    matches0: torch.Tensor
+    idx0: torch.Tensor
+    corr: torch.Tensor
+    adalam_kept: torch.Tensor | None
+
+
 class MGNetMatcher(nn.Module):
     """HLoc-shaped matcher: data with keypoints0/1 (1, N, 2), descriptors0/1 (1, D, N),
     image_size0/1 (1, 2) (w, h), optional intrinsics0/1 (1, 3, 3) and, for weights that take
@@ -157,6 +183,9 @@ class MGNetMatcher(nn.Module):
         "do_mutual_check": None,
         "ratio_threshold": None,
         "distance_threshold": None,
+        # also keep the matches AdaLAM accepts whose score > this (None: AdaLAM is not run;
+        # it reads the keypoints' scales and oris)
+        "adalam_threshold": None,
         "device": None,  # None: CUDA when available, else CPU
         "precision": "auto",  # auto | fp32 | bf16 | fp16 (module docstring)
     }
@@ -175,9 +204,17 @@ class MGNetMatcher(nn.Module):
                 f"nearest-neighbour matches; do_mutual_check={self.conf['do_mutual_check']} would feed them "
                 "another kind. Leave do_mutual_check unset (None)."
             )
-        self.autocast_dtype = autocast_dtype(self.conf["precision"], next(self.model.parameters()).device)
-        extra = [k for k in feature_keys(self.model.conf["side_information"]) if k not in self.feature_keys]
-        self.feature_keys = (*self.feature_keys, *extra)
+        device = next(self.model.parameters()).device
+        self.autocast_dtype = autocast_dtype(self.conf["precision"], device)
+        needed = list(feature_keys(self.model.conf["side_information"]))
+        self.adalam = None
+        if self.conf["adalam_threshold"] is not None:
+            self.conf["adalam_threshold"] = validation.finite_number(
+                self.conf["adalam_threshold"], "MGNetMatcher adalam_threshold"
+            )
+            self.adalam = AdalamMatcher({"device": str(device)})
+            needed += AdalamMatcher.feature_keys
+        self.feature_keys = tuple(dict.fromkeys((*self.feature_keys, *needed)))
 
     def putative_matches(self, desc0: torch.Tensor, desc1: torch.Tensor) -> tuple[torch.Tensor, dict]:
         """(N0,) NN matches0 of (D, N0) and (D, N1) descriptors as the weights expect them,
@@ -187,9 +224,8 @@ class MGNetMatcher(nn.Module):
         )
 
     @torch.no_grad()
-    def correspondences(self, data: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """One pair's data without the batch axis -> matches0 (N0,) of the putative matches,
-        idx0 (M,) their indices in image 0, and MGNet's input (M, 4 + s), on the model's device."""
+    def correspondences(self, data: dict) -> PreparedPair:
+        """One pair's data without the batch axis -> its PreparedPair, on the model's device."""
         device = next(self.model.parameters()).device
         kpts0, kpts1 = data["keypoints0"].to(device), data["keypoints1"].to(device)
         matches0, side = self.putative_matches(data["descriptors0"].to(device), data["descriptors1"].to(device))
@@ -202,11 +238,20 @@ class MGNetMatcher(nn.Module):
         have = {k: v[idx0] for k, v in side.items()}
         have.update({f"{k}{i}": data.get(f"{k}{i}") for k in KEYPOINT_FEATURES for i in (0, 1)})
         what = f"MGNet weights {self.conf['weights']!r}"
-        return matches0, idx0, mgnet_input(self.model.conf, kpts0, kpts1, pairs, K0, K1, have, what)
+        corr = mgnet_input(self.model.conf, kpts0, kpts1, pairs, K0, K1, have, what)
+        adalam_kept = None
+        if self.adalam is not None:
+            missing = [f"{k}{i}" for k in self.adalam.feature_keys for i in (0, 1) if f"{k}{i}" not in data]
+            if missing:
+                raise validation.BadInputError(f"adalam_threshold needs the inputs {missing} (SIFT's scales, oris).")
+            adalam0 = self.adalam({k: data[k][None] for k in self.adalam.required_inputs})["matches0"][0]
+            adalam_kept = adalam0.to(device)[idx0] == matches0[idx0]
+        return PreparedPair(matches0, idx0, corr, adalam_kept)
 
-    def select(self, matches0: torch.Tensor, idx0: torch.Tensor, scores: torch.Tensor) -> dict[str, torch.Tensor]:
-        """matches0 (N0,) and matching_scores0 (N0,) of the matches whose score > threshold."""
-        keep = scores > self.conf["threshold"]
+    def select(self, prepared: PreparedPair, scores: torch.Tensor) -> dict[str, torch.Tensor]:
+        """matches0 (N0,) and matching_scores0 (N0,) (MGNet's scores) of the kept matches (keep_mask)."""
+        matches0, idx0 = prepared.matches0, prepared.idx0
+        keep = keep_mask(scores, self.conf["threshold"], prepared.adalam_kept, self.conf["adalam_threshold"])
         out_matches = torch.full_like(matches0, -1)
         out_matches[idx0[keep]] = matches0[idx0[keep]]
         out_scores = torch.zeros(matches0.shape, device=matches0.device)
@@ -218,6 +263,6 @@ class MGNetMatcher(nn.Module):
         if data["keypoints0"].shape[0] != 1:
             raise ValueError("MGNetMatcher matches one pair at a time (batch size 1).")
         validation.pair_features(data)
-        matches0, idx0, corr = self.correspondences({k: v[0] for k, v in data.items()})
-        scores = mgnet_outputs(self.model, [corr], self.autocast_dtype)[0]["scores"]
-        return {k: v[None] for k, v in self.select(matches0, idx0, scores).items()}
+        prepared = self.correspondences({k: v[0] for k, v in data.items()})
+        scores = mgnet_outputs(self.model, [prepared.corr], self.autocast_dtype)[0]["scores"]
+        return {k: v[None] for k, v in self.select(prepared, scores).items()}

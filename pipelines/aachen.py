@@ -35,7 +35,7 @@ from . import demo, evaluation, localization, make_aachen_like, pairs, triangula
 from .models import add_posed_image, atomic_write_text, read_model, read_nvm
 from .results import read_poses
 
-MATCHERS = ("mgnet", "NN-ratio", "NN-mutual", "AdaLAM")  # confs of mgnet_hloc.match_features
+MATCHERS = ("mgnet", "mgnet+adalam", "NN-ratio", "NN-mutual", "AdaLAM")  # confs of mgnet_hloc.match_features
 
 
 def digest(value) -> str:
@@ -128,7 +128,7 @@ def overlapping_db_images(
 
 def matcher_conf(name: str, weights: str | None, device: str | None) -> dict:
     conf = match_features.confs[name]
-    if name == "mgnet":
+    if conf["model"]["name"] == "mgnet":
         model = dict(conf["model"])
         if weights is not None:
             model["weights"] = None if weights == "random" else weights
@@ -214,7 +214,8 @@ def run(
     num_loc = check_positive_int(num_loc, "num_loc (--num_loc)")
     if query_pairs is not None and not Path(query_pairs).is_file():
         raise FileNotFoundError(f"Query pairs file {query_pairs} does not exist (--query_pairs).")
-    if "mgnet" in matchers:  # a missing or broken checkpoint fails now, not after extraction
+    if any(match_features.confs[m]["model"]["name"] == "mgnet" for m in matchers if m in match_features.confs):
+        # a missing or broken checkpoint fails now, not after extraction
         model_conf = matcher_conf("mgnet", weights, device)["model"]
         load_model(model_conf["weights"], model_conf.get("device"))
     outputs.mkdir(parents=True, exist_ok=True)
@@ -263,13 +264,13 @@ def run(
         matchers = [*matchers, "mgnet-adapted"] if "mgnet-adapted" not in matchers else list(matchers)
     results = {}
     for name in matchers:
-        conf = matcher_conf("mgnet" if name in mgnet_weights else name, mgnet_weights.get(name), device)
+        conf = matcher_conf("mgnet" if name in mgnet_weights else name, mgnet_weights.get(name, weights), device)
         run_dir = outputs / name
         check_provenance(
             run_dir,
             {  # the weights by content; the device changes no result
                 "matcher": {k: v for k, v in conf["model"].items() if k not in ("weights", "device")},
-                "weights": weights_digest(conf["model"]["weights"]) if name in mgnet_weights else None,
+                "weights": weights_digest(conf["model"]["weights"]) if conf["model"]["name"] == "mgnet" else None,
                 "features": features.name,
             },
         )
@@ -314,9 +315,9 @@ def run(
         "retrieval": retrieval,
         "triangulation": {n: json.loads((outputs / n / "sfm" / "summary.json").read_text()) for n in matchers},
         "weights": {  # which MGNet weights localized what
-            n: weights_record(matcher_conf("mgnet", mgnet_weights[n], None)["model"]["weights"])
+            n: weights_record(matcher_conf("mgnet", mgnet_weights.get(n, weights), None)["model"]["weights"])
             for n in matchers
-            if n in mgnet_weights
+            if n in mgnet_weights or match_features.confs[n]["model"]["name"] == "mgnet"
         },
     }
     atomic_write_text(outputs / "report_full.json", json.dumps(report, indent=2) + "\n")

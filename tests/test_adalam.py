@@ -1,5 +1,6 @@
 """AdaLAM (kornia's AdalamFilter with HLoc's settings) as a matcher, in match_features,
-eval_pose and the Aachen pipeline; eval_pose's LO-RANSAC estimator."""
+eval_pose and the Aachen pipeline; MGNet and AdaLAM together ("mgnet+adalam"); eval_pose's
+LO-RANSAC estimator."""
 
 import json
 
@@ -12,6 +13,9 @@ from mgnet_hloc import io
 from mgnet_hloc import match_features as mf
 from mgnet_hloc.adalam import AdalamMatcher
 from mgnet_hloc.eval_pose import PosedPair, adalam_matches0, confs, evaluate_pair
+from mgnet_hloc.matcher import MGNetMatcher, keep_mask, mgnet_outputs
+from mgnet_hloc.model import keep_score
+from mgnet_hloc.validation import BadInputError
 from mgnet_hloc.geometry import estimate_pose_lo_ransac, ransac_pose_errors, relative_pose_error
 from pipelines import aachen
 from test_eval_pose import K, _posed_features, _rotation
@@ -146,6 +150,53 @@ def test_a_dask_task_reads_the_scales_too(tmp_path):
     assert stats["done"] == 1 and stats["skipped"] == []
 
 
+def test_keep_mask_takes_adalams_matches_from_the_lower_threshold():
+    scores = torch.tensor([0.9, 0.3, 0.05, 0.6, 0.2])
+    adalam = torch.tensor([False, True, True, False, False])
+    assert keep_mask(scores, 0.5).tolist() == [True, False, False, True, False]
+    assert keep_mask(scores, 0.5, adalam, 0.1).tolist() == [True, True, False, True, False]
+
+
+def test_mgnet_adalam_keeps_mgnets_matches_and_adalams_above_its_threshold(no_worker_processes, tmp_path):
+    feats = _similar_pair()
+    data = _batch(feats)
+    assert mf.build_matcher(mf.confs["mgnet+adalam"]["model"]).conf["adalam_threshold"] == 0.1
+    # MGNet keeps every inlier of this easy pair at its own threshold: a strict one leaves some to AdaLAM
+    conf = {**mf.confs["mgnet+adalam"]["model"], "threshold": 0.995}
+    both = mf.build_matcher(conf)
+    assert {"scales", "oris"} <= set(mf.matcher_feature_keys(both))
+    # by hand: MGNet's scores of the putative matches, AdaLAM's own decision
+    plain = MGNetMatcher({"threshold": 0.995})
+    prepared = plain.correspondences({k: v[0] for k, v in data.items()})
+    assert prepared.adalam_kept is None
+    scores = mgnet_outputs(plain.model, [prepared.corr], plain.autocast_dtype)[0]["scores"]
+    matches0 = prepared.matches0[prepared.idx0]
+    adalam0 = AdalamMatcher()(data)["matches0"][0][prepared.idx0]
+    expected = (scores > plain.conf["threshold"]) | ((adalam0 == matches0) & (scores > 0.1))
+    out = both(data)
+    kept = torch.nonzero(out["matches0"][0] > -1)[:, 0]
+    assert kept.tolist() == prepared.idx0[expected].tolist()
+    assert torch.equal(out["matches0"][0][kept], matches0[expected])
+    torch.testing.assert_close(out["matching_scores0"][0][kept], scores[expected].float())
+    # AdaLAM adds matches MGNet alone would drop, and the batched path of match_features agrees
+    assert expected.sum() > (scores > plain.conf["threshold"]).sum()
+    io.write_features(tmp_path / "feats.h5", {"a.jpg": feats[0], "b.jpg": feats[1]})
+    (tmp_path / "pairs.txt").write_text("a.jpg b.jpg\n")
+    batched = {**mf.confs["mgnet+adalam"], "batch_size": 2, "model": conf}
+    path = mf.main(batched, tmp_path / "pairs.txt", tmp_path / "feats.h5", matches=tmp_path / "m.h5")
+    matches, _ = io.read_matches(path, "a.jpg", "b.jpg")
+    assert matches[:, 0].tolist() == kept.tolist()
+
+
+def test_mgnet_adalam_names_the_missing_scales():
+    feats = [{k: v for k, v in f.items() if k not in ("scales", "oris")} for f in _similar_pair()]
+    untrained = MGNetMatcher({"weights": None, "adalam_threshold": 0.1})  # its inputs need no scales
+    with pytest.raises(BadInputError, match=r"adalam_threshold needs the inputs \['scales0', 'scales1', 'oris0'"):
+        untrained(_batch(feats))
+    with pytest.raises(ValueError, match="adalam_threshold"):
+        MGNetMatcher({"adalam_threshold": float("nan")})
+
+
 def _with_sift_frames(feats):
     """_posed_features' features with unit scales and zero orientations (a mild viewpoint change)."""
     return [{**f, "scales": np.ones(len(f["keypoints"])), "oris": np.zeros(len(f["keypoints"]))} for f in feats]
@@ -161,6 +212,24 @@ def test_eval_pose_adalam_on_the_features_of_the_other_methods():
     # points spread over 4 m of depth: local affine models explain about half of them, and no outlier
     assert adalam["kept"] == adalam["correct"] >= 30
     assert max(adalam["errors"]) < 0.1
+
+
+def test_eval_pose_mgnet_adalam_adds_adalams_matches_to_mgnets():
+    R, t, feats = _posed_features(unrelated=20)
+    feats = _with_sift_frames(feats)
+    pair = PosedPair("a", "b", K, K, R, t)
+    model = MGNetMatcher().model
+    conf = {**confs["default"], "mgnet_threshold": 0.995}
+    result = evaluate_pair(pair, *feats, ["MGNet+RANSAC", "MGNet+AdaLAM", "AdaLAM"], model, conf)
+    scores = result["mgnet_scores"]
+    final = keep_score(
+        model.conf["keep_score"], *(torch.from_numpy(scores[k])[None] for k in ("verification", "probability"))
+    )[0]
+    matches = scores["matches"]
+    adalam_kept = adalam_matches0(*feats, pair).numpy()[matches[:, 0]] == matches[:, 1]
+    expected = keep_mask(final.numpy(), 0.995, adalam_kept, 0.1)
+    methods = result["methods"]
+    assert methods["MGNet+AdaLAM"]["kept"] == expected.sum() > methods["MGNet+RANSAC"]["kept"]
 
 
 def _noisy_two_view(seed=0):
