@@ -13,8 +13,8 @@ one pair in reduced precision and batches of B = 8 and 32 pairs in the precision
 match_features uses ("auto"); then, with --scene path/to/strecha/fountain-P11 (SIFT 4096
 extracted into --outputs if missing), on its 27 pairs i-(i+1..i+3): the share of matches
 whose keep / reject decision in reduced precision and in a batch equals fp32 alone, and the
-end-to-end milliseconds per pair of match_features with "mgnet" beside "AdaLAM" and
-"NN-mutual" alone, and "mgnet" with each --weights file (other inputs: the time they add).
+end-to-end milliseconds per pair of match_features with "mgnet" beside "AdaLAM",
+"NN-mutual" alone and "mgnet+adalam", and "mgnet" with each --weights file (the time they add).
 Times are medians of --repeats after a warm-up. --compare_plain prints, per N, the fast and
 the plain implementation (edge features [f_i || f_i - f_j] materialised for all k
 neighbours, batch norms as modules, the N x N global adjacency built) with peak memory and
