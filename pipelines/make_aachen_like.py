@@ -64,6 +64,9 @@ class View:
     cam_from_world: pycolmap.Rigid3d
 
 
+NIGHT_VERSION_SPREAD = 0.015  # several night versions of a query: gains this far either side of the conf's
+
+
 def make_night(image: np.ndarray, conf: dict, rng: np.random.Generator) -> np.ndarray:
     """A night version of an RGB uint8 image: dark, low contrast, colour cast, noisy."""
     x = image.astype(np.float32) / 255.0
@@ -184,11 +187,14 @@ def write_layout(
     night_conf: dict | None = None,
     seed: int = 0,
     night_views: list[View] | None = None,
+    night_versions: int = 1,
 ) -> Path:
     """Write the Aachen-like layout of `views`, the ones at `query_indices` as queries.
 
-    Night queries are night versions of the day queries, or `night_views` when given
-    (images already in night condition, e.g. rendered from other viewpoints).
+    Night queries are night versions of the day queries (`night_versions` of each, their
+    gains spread evenly over the conf's +- NIGHT_VERSION_SPREAD, named NAME_night{k}.jpg;
+    one: NAME_night.jpg at the conf's gain), or `night_views` when given (images already in
+    night condition, e.g. rendered from other viewpoints).
     """
     output_dir = Path(output_dir)
     night_conf = night_conf or confs["night"]
@@ -204,9 +210,20 @@ def write_layout(
     if db.num_images() < 2:
         raise ValueError("need at least two database images")
     if night_views is None:
+        if night_versions < 1:
+            raise ValueError(f"night_versions must be at least 1, got {night_versions}")
+        gain = night_conf["gain"]
+        gains = np.linspace(gain - NIGHT_VERSION_SPREAD, gain + NIGHT_VERSION_SPREAD, night_versions)
+        suffixes = [f"_night{k}" for k in range(night_versions)] if night_versions > 1 else ["_night"]
         night_views = [
-            View(Path(q.name).stem + "_night.jpg", make_night(q.image, night_conf, rng), q.camera, q.cam_from_world)
+            View(
+                Path(q.name).stem + suffix + ".jpg",
+                make_night(q.image, {**night_conf, "gain": float(g)} if night_versions > 1 else night_conf, rng),
+                q.camera,
+                q.cam_from_world,
+            )
             for q in queries
+            for suffix, g in zip(suffixes, gains)
         ]
     gt = {}
     for condition, cond_views in (("day", queries), ("night", night_views)):
@@ -240,9 +257,12 @@ def main(
     model: Path | None = None,
     image_dir: Path | None = None,
     metres_per_unit: float = 1.0,
+    night_gain: float | None = None,
+    night_versions: int = 1,
 ) -> Path:
     """A Strecha scene (`scene_dir`) or a COLMAP model (`model` + `image_dir`) -> Aachen-like
-    layout with `num_queries` day + night queries."""
+    layout with `num_queries` day queries and `night_versions` night versions of each, at the
+    night conf's exposure gain or `night_gain` (smaller: darker)."""
     if (scene_dir is None) == (model is None):
         raise ValueError("give either scene_dir (Strecha) or model (COLMAP, with image_dir)")
     if model is not None:
@@ -252,7 +272,16 @@ def main(
         views = read_colmap(model, image_dir, max_size, metres_per_unit)
     else:
         views, camera_name = read_strecha(scene_dir, max_size), Path(scene_dir).name
-    return write_layout(views, spread_queries(len(views), num_queries), output_dir, camera_name=camera_name, seed=seed)
+    night = confs["night"] if night_gain is None else {**confs["night"], "gain": night_gain}
+    return write_layout(
+        views,
+        spread_queries(len(views), num_queries),
+        output_dir,
+        camera_name=camera_name,
+        night_conf=night,
+        seed=seed,
+        night_versions=night_versions,
+    )
 
 
 if __name__ == "__main__":
@@ -267,5 +296,7 @@ if __name__ == "__main__":
     parser.add_argument("--output_dir", type=Path, required=True)
     parser.add_argument("--num_queries", type=int, default=3)
     parser.add_argument("--max_size", type=int, help="downscale images to this longer side")
+    parser.add_argument("--night_gain", type=float, help=f"night exposure gain (default {confs['night']['gain']})")
+    parser.add_argument("--night_versions", type=int, default=1, help="night versions of each day query")
     parser.add_argument("--seed", type=int, default=0)
     main(**vars(parser.parse_args()))
