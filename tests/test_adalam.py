@@ -277,6 +277,7 @@ def test_aachen_demo_reports_adalam(tmp_path):
             "--matcher",
             "NN-ratio",
             "AdaLAM",
+            "mgnet+adalam",
             "--num_covis",
             "2",
             "--num_loc",
@@ -284,7 +285,10 @@ def test_aachen_demo_reports_adalam(tmp_path):
         ]
     )
     report = json.loads((out / "report.json").read_text())
-    assert list(report) == ["NN-ratio", "AdaLAM"] and set(report["AdaLAM"]) == {"day", "night"}
+    assert list(report) == ["NN-ratio", "AdaLAM", "mgnet+adalam"] and set(report["AdaLAM"]) == {"day", "night"}
+    full = json.loads((out / "report_full.json").read_text())
+    assert list(full["weights"]) == ["mgnet+adalam"]  # the weights behind it, by content
+    assert full["weights"]["mgnet+adalam"]["sha1"] == aachen.weights_digest("default")
     assert any(line.startswith("| AdaLAM |") for line in (out / "report.md").read_text().splitlines())
     with h5py.File(out / "AdaLAM" / "matches-db.h5", "r") as fd:
         assert len(fd) > 0
