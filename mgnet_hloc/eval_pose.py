@@ -228,13 +228,25 @@ def evaluate_pair(
 
     all_nn = _nn(desc0, desc1, {"do_mutual_check": False}).numpy()
     result = {"pair": f"{pair.name0} {pair.name1}", "gt_inliers": int(is_inlier(all_nn).sum()), "methods": {}}
-    mgnet_putative = None
+    mgnet_putative = adalam_run = None
+
+    def adalam_once():
+        """AdaLAM's matches0 on the keypoints as stored (as in match_features) and its time:
+        run once per pair, timed into both methods that read it."""
+        nonlocal adalam_run
+        if adalam_run is None:
+            begin = time.perf_counter()
+            adalam_run = (adalam_matches0(feats0, feats1, pair).numpy(), time.perf_counter() - begin)
+        return adalam_run
+
     for method in methods:
         start, extra_time, E_net = time.perf_counter(), 0.0, None
         if method in ("NN-ratio", "NN-mutual"):
             kept = _nn(desc0, desc1, match_confs[method]["model"]).numpy()
-        elif method == "AdaLAM":  # on the keypoints as stored, as in match_features
-            kept = matches0_to_pairs(adalam_matches0(feats0, feats1, pair)).numpy()
+        elif method == "AdaLAM":
+            adalam0, extra_time = adalam_once()
+            start = time.perf_counter()
+            kept = matches0_to_pairs(adalam0)
         elif method == "NN-mutual+GT":
             mutual = _nn(desc0, desc1, match_confs["NN-mutual"]["model"]).numpy()
             kept = mutual[is_inlier(mutual)] if len(mutual) else mutual
@@ -283,8 +295,9 @@ def evaluate_pair(
                 start = time.perf_counter()
             matches, scores, keep, E_net, extra_time = mgnet_putative
             if method == "MGNet+AdaLAM":
-                adalam_kept = adalam_matches0(feats0, feats1, pair).numpy()[matches[:, 0]] == matches[:, 1]
-                keep = keep_mask(scores, threshold, adalam_kept, ADALAM_THRESHOLD)
+                adalam0, adalam_time = adalam_once()
+                start, extra_time = time.perf_counter(), extra_time + adalam_time
+                keep = keep_mask(scores, threshold, adalam0[matches[:, 0]] == matches[:, 1], ADALAM_THRESHOLD)
             kept = matches[keep]
         x0 = normalize_keypoints(kpts0[kept[:, 0]], K0)
         x1 = normalize_keypoints(kpts1[kept[:, 1]], K1)

@@ -61,17 +61,6 @@ confs = {
         "batch_size": None,  # MGNet pairs per batch; None: BATCH_SIZES of the device
         "model": {"name": "mgnet", **{k: v for k, v in MGNetMatcher.default_conf.items() if k != "device"}},
     },
-    # MGNet and AdaLAM together: AdaLAM's accepted matches kept from MGNet score 0.1 up
-    # (MGNetMatcher's adalam_threshold); about twice mgnet's time on the CPU
-    "mgnet+adalam": {
-        "output": "matches-mgnet-adalam",
-        "batch_size": None,
-        "model": {
-            "name": "mgnet",
-            **{k: v for k, v in MGNetMatcher.default_conf.items() if k != "device"},
-            "adalam_threshold": 0.1,
-        },
-    },
     "NN-ratio": {
         "output": "matches-NN-mutual-ratio.8",
         "model": {"name": "nearest_neighbor", "do_mutual_check": True, "ratio_threshold": 0.8},
@@ -84,6 +73,14 @@ confs = {
         "output": "matches-adalam",
         "model": {"name": "adalam", **{k: v for k, v in AdalamMatcher.default_conf.items() if k != "device"}},
     },
+}
+
+# MGNet and AdaLAM together: AdaLAM's accepted matches kept from MGNet score 0.1 up
+# (MGNetMatcher's adalam_threshold); about 2.8 times mgnet's time on the CPU
+confs["mgnet+adalam"] = {
+    **confs["mgnet"],
+    "output": "matches-mgnet-adalam",
+    "model": {**confs["mgnet"]["model"], "adalam_threshold": 0.1},
 }
 
 MATCHERS = {"mgnet": MGNetMatcher, "nearest_neighbor": NearestNeighborMatcher, "adalam": AdalamMatcher}

@@ -126,9 +126,14 @@ def overlapping_db_images(
     return overlap
 
 
+def runs_mgnet(name: str) -> bool:
+    """Whether the match_features conf `name` runs MGNet (and so reads --weights)."""
+    return name in match_features.confs and match_features.confs[name]["model"]["name"] == "mgnet"
+
+
 def matcher_conf(name: str, weights: str | None, device: str | None) -> dict:
     conf = match_features.confs[name]
-    if conf["model"]["name"] == "mgnet":
+    if runs_mgnet(name):
         model = dict(conf["model"])
         if weights is not None:
             model["weights"] = None if weights == "random" else weights
@@ -214,7 +219,7 @@ def run(
     num_loc = check_positive_int(num_loc, "num_loc (--num_loc)")
     if query_pairs is not None and not Path(query_pairs).is_file():
         raise FileNotFoundError(f"Query pairs file {query_pairs} does not exist (--query_pairs).")
-    if any(match_features.confs[m]["model"]["name"] == "mgnet" for m in matchers if m in match_features.confs):
+    if any(runs_mgnet(m) for m in matchers):
         # a missing or broken checkpoint fails now, not after extraction
         model_conf = matcher_conf("mgnet", weights, device)["model"]
         load_model(model_conf["weights"], model_conf.get("device"))
@@ -317,7 +322,7 @@ def run(
         "weights": {  # which MGNet weights localized what
             n: weights_record(matcher_conf("mgnet", mgnet_weights.get(n, weights), None)["model"]["weights"])
             for n in matchers
-            if n in mgnet_weights or match_features.confs[n]["model"]["name"] == "mgnet"
+            if n in mgnet_weights or runs_mgnet(n)
         },
     }
     atomic_write_text(outputs / "report_full.json", json.dumps(report, indent=2) + "\n")

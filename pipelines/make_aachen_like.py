@@ -213,17 +213,19 @@ def write_layout(
         if night_versions < 1:
             raise ValueError(f"night_versions must be at least 1, got {night_versions}")
         gain = night_conf["gain"]
-        gains = np.linspace(gain - NIGHT_VERSION_SPREAD, gain + NIGHT_VERSION_SPREAD, night_versions)
-        suffixes = [f"_night{k}" for k in range(night_versions)] if night_versions > 1 else ["_night"]
+        versions = {"_night": gain}  # name suffix -> exposure gain
+        if night_versions > 1:
+            spread = np.linspace(gain - NIGHT_VERSION_SPREAD, gain + NIGHT_VERSION_SPREAD, night_versions)
+            versions = {f"_night{k}": float(g) for k, g in enumerate(spread)}
         night_views = [
             View(
                 Path(q.name).stem + suffix + ".jpg",
-                make_night(q.image, {**night_conf, "gain": float(g)} if night_versions > 1 else night_conf, rng),
+                make_night(q.image, {**night_conf, "gain": g}, rng),
                 q.camera,
                 q.cam_from_world,
             )
             for q in queries
-            for suffix, g in zip(suffixes, gains)
+            for suffix, g in versions.items()
         ]
     gt = {}
     for condition, cond_views in (("day", queries), ("night", night_views)):
