@@ -11,11 +11,65 @@ the image sizes only through their areas.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import torch
 
 from . import validation
 
 FEATURE_KEYS = ("keypoints", "descriptors", "image_size", "scales", "oris")  # the features.h5 datasets it reads
+
+
+def confidence_scores(inverse_confidence: torch.Tensor, min_confidence: float) -> torch.Tensor:
+    """AdaLAM's inverse confidences 1 / c of accepted matches -> 1 - min_confidence / c: 0 at
+    the acceptance limit, towards 1 for confident ones."""
+    return (1 - min_confidence * inverse_confidence).clamp(min=0)
+
+
+def filter_nearest_neighbors(
+    adalam, kpts0, kpts1, nn, ratio, mutual, scales0, scales1, oris0, oris1, size0, size1
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """AdaLAM (kornia's AdalamFilter `adalam`) on the nearest-neighbour matches of every
+    keypoint of image 0: pixels kpts0 (N0, 2), kpts1 (N1, 2), nn (N0,) the index in image 1,
+    ratio (N0,) Lowe's ratio of the descriptor distances, mutual (N0,) bool, the keypoints'
+    scales and oris (degrees), sizes (w, h) -> accepted (N0,) bool, whether AdaLAM keeps each
+    keypoint's match, and its confidence score (N0,) (confidence_scores; 0 where rejected).
+    The same as kornia's match_and_filter on the descriptors: it scores the matches by the
+    ratio of the squared distances and seeds from the mutual ones. kpts1, scales1 and oris1
+    may also be given per match ((N0, ...), nn = arange(N0)): AdaLAM reads them only there."""
+    device = adalam.config["device"]
+    n0 = len(nn)
+    accepted = torch.zeros(n0, dtype=torch.bool, device=device)
+    score = torch.zeros(n0, device=device)
+    if n0 < 2 or len(kpts1) < 2:  # kornia's match_and_filter matches nothing there
+        return accepted, score
+    as_float = lambda x: torch.as_tensor(x, dtype=torch.float32, device=device).contiguous()  # noqa: E731
+    idxs, inverse_confidence = adalam.filter_matches(
+        as_float(kpts0),
+        as_float(kpts1),
+        torch.as_tensor(nn, device=device).long(),
+        as_float(ratio) ** 2,
+        torch.as_tensor(mutual, device=device).bool(),
+        [float(v) for v in size0],
+        [float(v) for v in size1],
+        as_float(oris0).reshape(-1),
+        as_float(oris1).reshape(-1),
+        as_float(scales0).reshape(-1),
+        as_float(scales1).reshape(-1),
+        return_dist=True,
+    )
+    idxs = idxs.to(device)
+    accepted[idxs[:, 0]] = True
+    score[idxs[:, 0]] = confidence_scores(inverse_confidence[:, 0].to(score), adalam.config["min_confidence"])
+    return accepted, score
+
+
+@lru_cache(maxsize=None)
+def hloc_filter(device: str = "cpu"):
+    """kornia's AdalamFilter with HLoc's "adalam" settings on `device`, built once."""
+    from kornia.feature.adalam import AdalamFilter  # here: importing kornia takes a second
+
+    return AdalamFilter({**AdalamMatcher.default_conf, "device": torch.device(device)})
 
 
 class AdalamMatcher(torch.nn.Module):

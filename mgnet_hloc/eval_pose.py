@@ -259,6 +259,9 @@ def evaluate_pair(
                 side = {k: v[matches[:, 0]] for k, v in side.items()}
                 for i, f in enumerate((feats0, feats1)):  # for weights that take the keypoints' scales, oris
                     side.update({f"{k}{i}": torch.from_numpy(np.asarray(f[k])) for k in KEYPOINT_FEATURES if k in f})
+                    if "adalam" in model.conf["side_information"]:  # AdaLAM runs on all nearest neighbours
+                        size = torch.from_numpy(np.asarray(f["image_size"], np.float64))
+                        side.update({f"descriptors{i}": (desc0, desc1)[i], f"image_size{i}": size})
                 if conf["mgnet_intrinsics"] == "guessed":  # as inside HLoc: raw keypoints, guessed pinhole
                     net_K = [guess_intrinsics(*np.asarray(f["image_size"], np.float64)) for f in (feats0, feats1)]
                     net_kpts = (raw0, raw1)

@@ -137,6 +137,9 @@ def filter_matches(
             if given[f"{key}{i}"] is not None:
                 values = _per_keypoint(given[f"{key}{i}"], n, f"{key}{i}", descriptors=key == "descriptors")
                 have[f"{key}{i}"] = torch.from_numpy(values)
+    for i in (0, 1):
+        if given[f"image_size{i}"] is not None:
+            have[f"image_size{i}"] = torch.as_tensor(np.asarray(given[f"image_size{i}"], np.float64)).reshape(-1)
     device = next(model.parameters()).device
     inputs = mgnet_input(
         model.conf,

@@ -237,6 +237,8 @@ class MGNetMatcher(nn.Module):
         pairs = torch.stack([idx0, matches0[idx0]], -1)
         have = {k: v[idx0] for k, v in side.items()}
         have.update({f"{k}{i}": data.get(f"{k}{i}") for k in KEYPOINT_FEATURES for i in (0, 1)})
+        if "adalam" in self.model.conf["side_information"]:  # AdaLAM runs on all nearest neighbours
+            have.update({f"{k}{i}": data.get(f"{k}{i}") for k in ("descriptors", "image_size") for i in (0, 1)})
         what = f"MGNet weights {self.conf['weights']!r}"
         corr = mgnet_input(self.model.conf, kpts0, kpts1, pairs, K0, K1, have, what)
         adalam_kept = None

@@ -10,7 +10,11 @@ Channels (SIDE_INFORMATION: name -> number of channels), in the order the conf l
   "neighbor_consistency" (1)    the fraction of the match's NEIGHBORS nearest matches (by
                                 their keypoints in image 0) that agree with the similarity
                                 its own two keypoints define (neighbor_consistency): the cue
-                                of AdaLAM's local verification, in a number per match.
+                                of AdaLAM's local verification, in a number per match;
+  "adalam" (2)                  AdaLAM's decision on the match, run on the nearest neighbours
+                                of all keypoints of image 0 with HLoc's settings
+                                (mgnet_hloc.adalam.filter_nearest_neighbors): 1 where it
+                                accepts the match, else 0, and its confidence score.
 
 Scales and orientations follow the feature files, whose conventions are the same in ours
 (mgnet_hloc.extract_features) and in HLoc's SIFT ("dog" extractor, conf "sift"): `scales`
@@ -28,7 +32,9 @@ What a caller has (`side_inputs`' `have`), any of:
       (D, N0), (D, N1) (for ratio and mutual: the matches must be nearest neighbours of
       their keypoint of image 0), "scales0", "scales1", "oris0", "oris1" (N0,), (N1,),
       "keypoints0", "keypoints1" (N0, 2), (N1, 2) in pixels (with scales and oris, for
-      neighbor_consistency, which the training files hold per match: mgnet_hloc.data.oanet).
+      neighbor_consistency, which the training files hold per match: mgnet_hloc.data.oanet),
+      and "image_size0", "image_size1" (w, h) with the descriptors, keypoints, scales and oris
+      for adalam.
 """
 
 from __future__ import annotations
@@ -46,6 +52,7 @@ SIDE_INFORMATION = {
     "log_scale_ratio": 1,
     "orientation_difference": 2,
     "neighbor_consistency": 1,
+    "adalam": 2,
 }
 # The per-match value each channel is computed from (training items' keys, mgnet_hloc.data).
 MATCH_SOURCES = {
@@ -54,6 +61,7 @@ MATCH_SOURCES = {
     "log_scale_ratio": "scales",
     "orientation_difference": "oris",
     "neighbor_consistency": "neighbor_consistency",
+    "adalam": "adalam",
 }
 # Per-keypoint features beyond the descriptors that channels are computed from.
 KEYPOINT_FEATURES = ("scales", "oris")
@@ -64,6 +72,7 @@ FEATURE_SOURCES = {
     "log_scale_ratio": ("scales",),
     "orientation_difference": ("oris",),
     "neighbor_consistency": ("scales", "oris"),
+    "adalam": ("descriptors", "scales", "oris"),
 }
 # neighbor_consistency: how many nearest matches each match is checked against, and when a
 # neighbour agrees (AdaLAM's default thresholds for the changes of orientation and scale).
@@ -140,6 +149,20 @@ def neighbor_consistency(pixels: torch.Tensor, scales: torch.Tensor, oris: torch
     return ((agree & other).sum(1) / other.sum(1).clamp(min=1)).float()
 
 
+def adalam_decision(kpts0, kpts1, nn, ratio, mutual, scales0, scales1, oris0, oris1, size0, size1) -> torch.Tensor:
+    """(N0, 2) the "adalam" channels of the nearest-neighbour match of every keypoint of
+    image 0 (arguments as mgnet_hloc.adalam.filter_nearest_neighbors'): 1 where AdaLAM with
+    HLoc's settings accepts it, else 0, and its confidence score."""
+    from .adalam import filter_nearest_neighbors, hloc_filter
+
+    device = torch.as_tensor(kpts0).device
+    adalam = hloc_filter(str(device))
+    accepted, score = filter_nearest_neighbors(
+        adalam, kpts0, kpts1, nn, ratio, mutual, scales0, scales1, oris0, oris1, size0, size1
+    )
+    return torch.stack([accepted.float(), score.float()], -1).to(device)
+
+
 # The channels computed from both keypoints' values per match (..., M, 2).
 FROM_KEYPOINT_VALUES = {"log_scale_ratio": log_scale_ratio, "orientation_difference": orientation_difference}
 
@@ -156,17 +179,18 @@ def _per_match(matches: torch.Tensor, values0, values1, name: str) -> torch.Tens
     return torch.stack(out, -1)
 
 
-def _check(values: torch.Tensor, name: str, positive: bool = False) -> None:
+def _check(values: torch.Tensor, name: str, positive: bool = False, where: str = "the matched keypoints") -> None:
     """BadInputError naming `name` for non-finite (or, positive: non-positive) values."""
     bad = ~torch.isfinite(values) | ((values <= 0) if positive else torch.zeros_like(values, dtype=torch.bool))
     if bad.any():
         what = "non-finite or non-positive" if positive else "non-finite"
-        raise BadInputError(f"{name} holds {int(bad.sum())} {what} value(s) among the matched keypoints.")
+        raise BadInputError(f"{name} holds {int(bad.sum())} {what} value(s) among {where}.")
 
 
 def _nearest_neighbor_side(matches: torch.Tensor, desc0, desc1) -> dict[str, torch.Tensor]:
     """ratio and mutual (M,) of matches that are each the nearest neighbour of their
-    keypoint of image 0."""
+    keypoint of image 0, and "nearest_neighbors": (nn, ratio, mutual) of every keypoint of
+    image 0 (nearest_neighbors_with_side_information)."""
     from .nearest_neighbor import nearest_neighbors_with_side_information
 
     desc0 = torch.as_tensor(desc0).float().to(matches.device)
@@ -181,7 +205,11 @@ def _nearest_neighbor_side(matches: torch.Tensor, desc0, desc1) -> dict[str, tor
                 "nearest neighbour of their keypoint of image 0 among the descriptors of image 1: their ratio "
                 "and mutual flag are undefined. Pass nearest-neighbour matches, or ratio / mutual by hand."
             )
-    return {"ratio": ratio[matches[:, 0]], "mutual": mutual[matches[:, 0]].float()}
+    return {
+        "ratio": ratio[matches[:, 0]],
+        "mutual": mutual[matches[:, 0]].float(),
+        "nearest_neighbors": (nn, ratio, mutual),
+    }
 
 
 def side_inputs(
@@ -217,6 +245,28 @@ def side_inputs(
                 f"{what} take the side input {name!r} (side_information {list(names)}), which is built from the "
                 f"keypoints and their 'scales' and 'oris' ({', '.join(keys)}); they were not given. HLoc's SIFT "
                 "writes them; or use weights without this input."
+            )
+        if name == "adalam":
+            keys = [f"{k}{i}" for k in ("keypoints", *FEATURE_SOURCES[name], "image_size") for i in (0, 1)]
+            if matches is not None and all(k in have for k in keys):
+                if not computed:
+                    computed = _nearest_neighbor_side(matches, have["descriptors0"], have["descriptors1"])
+                features = {k: torch.as_tensor(have[k]).to(matches.device) for k in keys if "descriptors" not in k}
+                for k in ("scales0", "scales1", "oris0", "oris1"):
+                    _check(features[k].float(), k, positive=k.startswith("scales"), where="the keypoints")
+                decision = adalam_decision(
+                    features["keypoints0"],
+                    features["keypoints1"],
+                    *computed["nearest_neighbors"],
+                    *(features[k] for k in ("scales0", "scales1", "oris0", "oris1")),
+                    *(features[f"image_size{i}"].reshape(-1)[:2].tolist() for i in (0, 1)),
+                )
+                out[name] = decision[matches[:, 0]]
+                continue
+            raise BadInputError(
+                f"{what} take the side input {name!r} (side_information {list(names)}), AdaLAM's decision, which "
+                f"is built from {', '.join(keys)}; they were not given. HLoc's SIFT writes the scales and oris; "
+                "or use weights without this input."
             )
         if source == "descriptors":
             if matches is not None and all(k in have for k in per_keypoint):

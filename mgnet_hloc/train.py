@@ -132,7 +132,8 @@ def load_initial_weights(model: MGNet, path: Path) -> None:
 def file_conf(file_input: str, side_information: Sequence[str], **options) -> dict:
     """The OANetDataset conf of `file_input` ("mutual" or "all") for a network with these
     side inputs: the items hold what it reads."""
-    return {**oanet_confs[file_input], "neighbor_consistency": "neighbor_consistency" in side_information, **options}
+    computed = {name: name in side_information for name in ("neighbor_consistency", "adalam")}
+    return {**oanet_confs[file_input], **computed, **options}
 
 
 class RealPairs(torch.utils.data.Dataset):

@@ -292,3 +292,109 @@ def test_aachen_demo_reports_adalam(tmp_path):
     assert any(line.startswith("| AdaLAM |") for line in (out / "report.md").read_text().splitlines())
     with h5py.File(out / "AdaLAM" / "matches-db.h5", "r") as fd:
         assert len(fd) > 0
+
+
+def _nearest_neighbors(feats):
+    from mgnet_hloc.nearest_neighbor import nearest_neighbors_with_side_information
+
+    return nearest_neighbors_with_side_information(
+        *(torch.from_numpy(f["descriptors"]) for f in feats)
+    )  # nn, ratio, mutual (N0,)
+
+
+def _decision(feats, nn, ratio, mutual, kpts1=None, per_match=False):
+    """filter_nearest_neighbors of the pair with HLoc's settings, image 1's values per
+    keypoint or (per_match) per match of image 0's keypoints, as the training files hold them."""
+    from mgnet_hloc.adalam import filter_nearest_neighbors, hloc_filter
+
+    f0, f1 = ({k: torch.from_numpy(np.asarray(v)) for k, v in f.items()} for f in feats)
+    ones = (f1["keypoints"][nn], f1["scales"][nn], f1["oris"][nn]) if per_match else None
+    k1, s1, o1 = ones or (f1["keypoints"], f1["scales"], f1["oris"])
+    index = torch.arange(len(nn)) if per_match else nn
+    torch.manual_seed(0)  # AdaLAM's RANSACs draw from torch's generator
+    return filter_nearest_neighbors(
+        hloc_filter(), f0["keypoints"], k1, index, ratio, mutual, f0["scales"], s1, f0["oris"], o1, (W, H), (W, H)
+    )
+
+
+def test_adalam_on_our_nearest_neighbours_equals_kornias_match_and_filter():
+    """filter_nearest_neighbors on our NN (ratio of distances, mutual flag) accepts exactly
+    what the "adalam" matcher (kornia's match_and_filter on the descriptors) accepts, with the
+    same confidence scores; the training files' layout (image 1's values per match) too."""
+    feats = _similar_pair()
+    nn, ratio, mutual = _nearest_neighbors(feats)
+    torch.manual_seed(0)
+    out = AdalamMatcher()(_batch(feats))
+    accepted, score = _decision(feats, nn, ratio, mutual)
+    assert torch.equal(accepted, out["matches0"][0] > -1) and accepted.sum() >= 0.95 * INLIERS
+    assert torch.equal(out["matches0"][0][accepted], nn[accepted])
+    torch.testing.assert_close(score, out["matching_scores0"][0])
+    per_match = _decision(feats, nn, ratio, mutual, per_match=True)
+    assert torch.equal(per_match[0], accepted) and torch.equal(per_match[1], score)
+    # kornia matches nothing with fewer than two keypoints in either image
+    few = _decision([_first(feats[0], 50), _first(feats[1], 1)], torch.zeros(50).long(), ratio[:50], mutual[:50])
+    assert not few[0].any() and not few[1].any()
+
+
+def test_adalam_channels_of_the_matcher_equal_the_training_items(tmp_path):
+    """The "adalam" side input (accepted 0 / 1, confidence) that the matcher builds from the
+    features equals what a training item of the same pair holds (computed on all the file's
+    nearest neighbours before the mutual ones are taken), and naming what it lacks."""
+    from mgnet_hloc.data.oanet import OANetDataset, OANetWriter
+    from mgnet_hloc.side_information import side_inputs
+
+    feats = _similar_pair()
+    nn, ratio, mutual = _nearest_neighbors(feats)
+    matches = torch.nonzero(mutual)[:, 0]
+    matches = torch.stack([matches, nn[matches]], -1)
+    have = {f"{k}{i}": torch.from_numpy(np.asarray(v)) for i, f in enumerate(feats) for k, v in f.items()}
+    torch.manual_seed(0)
+    channels = side_inputs(["adalam"], have, matches)["adalam"]
+    accepted, score = _decision(feats, nn, ratio, mutual)
+    assert channels.shape == (len(matches), 2)
+    assert torch.equal(channels[:, 0], accepted[matches[:, 0]].float())
+    assert torch.equal(channels[:, 1], score[matches[:, 0]])
+    pixels = np.concatenate([feats[0]["keypoints"], feats[1]["keypoints"][nn.numpy()]], 1)
+    with OANetWriter(tmp_path / "set.h5") as writer:
+        n = len(nn)
+        writer.write(
+            "a", pixels / 500, np.zeros(n), np.eye(3), np.ones(3), np.eye(3), np.eye(3), ratio.numpy(),
+            mutual.numpy(), (W, H), (W, H), pixels=pixels,
+            scales=np.stack([feats[0]["scales"], feats[1]["scales"][nn.numpy()]], 1),
+            oris=np.stack([feats[0]["oris"], feats[1]["oris"][nn.numpy()]], 1),
+        )  # fmt: skip
+    torch.manual_seed(0)
+    item = OANetDataset(tmp_path / "set.h5", {"mutual_only": True, "adalam": True})[0]
+    np.testing.assert_array_equal(item["adalam"], channels.numpy())
+    assert "adalam" not in OANetDataset(tmp_path / "set.h5")[0]  # only for networks that read it
+    with pytest.raises(BadInputError, match=r"'adalam'.*image_size0"):
+        side_inputs(["adalam"], {k: v for k, v in have.items() if k != "image_size0"}, matches)
+
+
+def test_mgnet_with_the_adalam_channels_in_the_matcher_and_filter_matches(tmp_path):
+    """Weights that take "adalam" get it built by MGNetMatcher (which then reads the
+    scales and oris) and by filter_matches from the features; without the scales the error
+    names the input."""
+    from mgnet_hloc import filter_matches, save_checkpoint
+    from mgnet_hloc.model import MGNet
+
+    torch.manual_seed(0)
+    weights = save_checkpoint(tmp_path / "adalam.pt", MGNet({"side_information": ["ratio", "adalam"]}))
+    matcher = MGNetMatcher({"weights": str(weights), "device": "cpu", "precision": "fp32"})
+    model = matcher.model
+    assert {"scales", "oris", "image_size"} <= set(matcher.feature_keys)
+    feats = _similar_pair()
+    torch.manual_seed(1)
+    out = matcher(_batch(feats))
+    nn, _, mutual = _nearest_neighbors(feats)
+    idx = torch.nonzero(mutual)[:, 0]
+    matches = torch.stack([idx, nn[idx]], -1).numpy()
+    torch.manual_seed(1)
+    keep, scores = filter_matches(feats[0], feats[1], matches, None, None, model=model)
+    kept = np.nonzero(out["matches0"][0].numpy() > -1)[0]
+    np.testing.assert_array_equal(kept, matches[keep, 0])
+    torch.testing.assert_close(out["matching_scores0"][0][kept].numpy(), scores[keep])
+    data = _batch(feats)
+    del data["scales0"]
+    with pytest.raises(BadInputError, match=r"'adalam'.*scales0"):
+        matcher(data)

@@ -214,16 +214,23 @@ def test_tiny_run_with_scale_and_orientation_inputs_from_weights_without_them(tm
 
 
 @pytest.mark.slow
-def test_tiny_run_with_neighbor_consistency(tmp_path):
-    """The training and validation items of a network that reads neighbor_consistency hold
-    it (computed per item on its whole set): the run trains and validates."""
-    data = _real_file(tmp_path / "train.h5", keypoints=True, pixels=True)
+def test_tiny_run_with_neighbor_consistency_and_adalam(tmp_path):
+    """The training and validation items of a network that reads neighbor_consistency and
+    AdaLAM's decision hold them (computed per item on its whole set): the run trains and
+    validates."""
+    data = _real_file(tmp_path / "train.h5", keypoints=True, pixels=True, mutual_share=0.7)
     val = _real_file(tmp_path / "val.h5", pairs=2, seed=1, keypoints=True, pixels=True)
     torch.manual_seed(0)
-    conf = {**TINY, "precision": "bf16", "model": {"side_information": [*CHANNELS, "neighbor_consistency"]}}
+    cues = [*CHANNELS, "neighbor_consistency", "adalam"]
+    conf = {**TINY, "precision": "bf16", "model": {"side_information": cues}}
     train(conf, [str(data)], tmp_path / "out", [val], device="cpu")
     model = load_model(tmp_path / "out" / "best.pt", device="cpu")
-    assert model.conf["side_information"][-1] == "neighbor_consistency" and model.input_channels == 9
+    assert model.conf["side_information"][-2:] == ("neighbor_consistency", "adalam") and model.input_channels == 11
+    from mgnet_hloc.data.oanet import OANetDataset
+    from mgnet_hloc.train import file_conf
+
+    item = OANetDataset(data, file_conf("mutual", cues))[0]
+    assert item["adalam"].shape == (len(item["correspondences"]), 2) and set(item["adalam"][:, 0]) <= {0.0, 1.0}
     log = [json.loads(line) for line in (tmp_path / "out" / "log.jsonl").read_text().splitlines()]
     assert {r["set"] for r in log if r["kind"] == "validation"} == {"val", "val-guessed"}
 

@@ -10,7 +10,8 @@ Every dataset yields items as dicts of numpy arrays:
       correspondences), "ratio", "mutual" (N,) float32 (descriptor distance ratio, mutual
       nearest-neighbour flag), "scales", "oris" (N, 2) float32 (both keypoints' SIFT scales
       and orientations, mgnet_hloc.side_information), "neighbor_consistency" (N,) float32
-      (side_information.neighbor_consistency of the whole set), "pixels" (N, 4) (the
+      (side_information.neighbor_consistency of the whole set), "adalam" (N, 2) float32
+      (side_information.adalam_decision on all nearest neighbours), "pixels" (N, 4) (the
       keypoints in pixels), "image_size0", "image_size1" (2,) (w, h) and "name" (str).
 `collate_pairs` turns a list of them into a batch with exactly N correspondences per pair.
 `with_guessed_intrinsics` re-expresses an item as MGNet sees a pair inside HLoc, where
@@ -33,7 +34,7 @@ PAD_EPIPOLAR_DISTANCE = 1.0
 # Fixed-size arrays that are stacked into batches when every item has them.
 STACKED_KEYS = ("E", "R", "t", "K0", "K1")
 # Per-correspondence side information, (N,) or (N, 2), that collates like the correspondences.
-SIDE_KEYS = ("ratio", "mutual", "scales", "oris", "neighbor_consistency")
+SIDE_KEYS = ("ratio", "mutual", "scales", "oris", "neighbor_consistency", "adalam")
 # What padding entries hold of them where not 0 (a scale of 1: a finite log scale ratio).
 SIDE_PADDING = {"scales": 1.0}
 

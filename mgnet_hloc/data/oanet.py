@@ -34,7 +34,7 @@ import torch
 from ..atomic import atomic_path
 from ..geometry import essential_from_pose
 from ..io import open_h5
-from ..side_information import neighbor_consistency
+from ..side_information import adalam_decision, neighbor_consistency
 from . import with_guessed_intrinsics
 
 REQUIRED_GROUPS = ("xs", "ys", "Rs", "ts")
@@ -51,6 +51,7 @@ ITEM_GROUPS = {
     "scales": ("scales",),
     "oris": ("oris",),
     "neighbor_consistency": ("pixels", "scales", "oris"),
+    "adalam": ("pixels", "ratios", "mutuals", "scales", "oris", *SIZE_GROUPS),
 }
 
 confs = {
@@ -60,6 +61,7 @@ confs = {
         "ratio_threshold": None,
         "guessed_intrinsics_probability": 0.0,
         "neighbor_consistency": False,
+        "adalam": False,
     },
     # What mgnet_hloc's matcher feeds MGNet at inference (mutual nearest neighbours).
     "mutual": {
@@ -67,6 +69,7 @@ confs = {
         "ratio_threshold": None,
         "guessed_intrinsics_probability": 0.0,
         "neighbor_consistency": False,
+        "adalam": False,
     },
 }
 # guessed_intrinsics_probability: the share of items re-normalized with
@@ -75,6 +78,9 @@ confs = {
 # come from size1s / size2s, else are estimated as 2 c + 1 from the principal point.
 # neighbor_consistency: items also hold side_information.neighbor_consistency of the whole
 # set (for networks that read it; it costs a kNN over the set's keypoints per item).
+# adalam: items also hold side_information.adalam_decision, run on all the file's nearest
+# neighbours before any is dropped, as the matcher runs it on all keypoints of image 0 (it
+# costs AdaLAM's filter per item, about 0.3 s on one core for 4,096 matches).
 
 
 def _intrinsics(f: np.ndarray, cx: np.ndarray, cy: np.ndarray) -> np.ndarray:
@@ -131,6 +137,7 @@ class OANetDataset(torch.utils.data.Dataset):
             R = np.asarray(f["Rs"][key], np.float64).reshape(3, 3)
             t = np.asarray(f["ts"][key], np.float64).reshape(3)
             keep = np.ones(len(xs), bool)
+            adalam = self._adalam(f, key, len(xs)) if self.conf["adalam"] else None
             if self.conf["mutual_only"]:
                 keep &= np.asarray(f["mutuals"][key]).reshape(-1).astype(bool)
             if self.conf["ratio_threshold"] is not None:
@@ -158,6 +165,8 @@ class OANetDataset(torch.utils.data.Dataset):
                 item["neighbor_consistency"] = neighbor_consistency(
                     *(torch.from_numpy(item[k]) for k in ITEM_GROUPS["neighbor_consistency"])
                 ).numpy()
+            if adalam is not None:
+                item["adalam"] = adalam[keep]
             item["name"] = f["names"][key].asstr()[()] if "names" in f else f"{self.path.stem}/{index}"
             item["intrinsics"] = "true"
             if "K0" in item:  # (w, h) of both images: stored, else estimated as 2 c + 1
@@ -170,6 +179,31 @@ class OANetDataset(torch.utils.data.Dataset):
         except KeyError as error:
             raise KeyError(f"{self.path}: pair {index} is incomplete ({error})") from None
         return item
+
+    def _adalam(self, f, key: str, n: int) -> np.ndarray | None:
+        """(n, 2) adalam_decision of all of pair `key`'s nearest-neighbour matches (None
+        where the file lacks what it needs: the pixels, ratios, mutual flags, scales, oris
+        and image sizes)."""
+        if not all(g in f and key in f[g] for g in ITEM_GROUPS["adalam"]):
+            return None
+        pixels = np.asarray(f["pixels"][key], np.float32).reshape(-1, 4)
+        scales, oris = (np.asarray(f[g][key], np.float32).reshape(-1, 2) for g in ("scales", "oris"))
+        ratio, mutual = (np.asarray(f[g][key]).reshape(-1) for g in ("ratios", "mutuals"))
+        sizes = [np.asarray(f[g][key], np.float64).reshape(-1)[:2].tolist() for g in SIZE_GROUPS]
+        # the matches are one per keypoint of image 0: image 1's keypoints are given per match
+        decision = adalam_decision(
+            torch.from_numpy(pixels[:, :2]),
+            torch.from_numpy(pixels[:, 2:]),
+            torch.arange(n),
+            torch.from_numpy(ratio.astype(np.float32)),
+            torch.from_numpy(mutual > 0),
+            torch.from_numpy(scales[:, 0]),
+            torch.from_numpy(scales[:, 1]),
+            torch.from_numpy(oris[:, 0]),
+            torch.from_numpy(oris[:, 1]),
+            *sizes,
+        )
+        return decision.numpy()
 
     def __getstate__(self):
         state = dict(self.__dict__)
