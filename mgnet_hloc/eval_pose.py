@@ -12,8 +12,9 @@ settings of each baseline), then per method:
                         essential matrix (cheirality on the kept matches), no RANSAC;
   MGNet+RANSAC          RANSAC on the matches MGNet keeps;
   MGNet+AdaLAM          RANSAC on the matches match_features' "mgnet+adalam" keeps: MGNet's,
-                        and those AdaLAM accepts from its lower adalam_threshold up (not in
-                        the default methods);
+                        and those AdaLAM accepts from its lower adalam_threshold up (AdaLAM
+                        on our nearest neighbours, as MGNetMatcher runs it; not in the
+                        default methods);
   NN-mutual+GT          RANSAC on the mutual NN matches that are ground-truth inliers
                         (a perfect classifier of the default weights' input: the
                         ceiling of any filter of those matches under this protocol;
@@ -67,7 +68,7 @@ from .match_features import build_matcher, confs as match_confs, matcher_feature
 from .matcher import keep_mask, mgnet_input, mgnet_outputs, putative_matches
 from .model import KEEP_SCORES, keep_score
 from .nearest_neighbor import match_nearest_neighbor, matches0_to_pairs
-from .side_information import KEYPOINT_FEATURES
+from .side_information import KEYPOINT_FEATURES, adalam_from_features
 from .data import reconstruct
 from .data.build import feature_cache_path, read_manifest, resolve_strecha_scene, scene_features
 from .data.scenes import load_colmap_scene, load_strecha_scene, select_pairs, without_views
@@ -228,25 +229,14 @@ def evaluate_pair(
 
     all_nn = _nn(desc0, desc1, {"do_mutual_check": False}).numpy()
     result = {"pair": f"{pair.name0} {pair.name1}", "gt_inliers": int(is_inlier(all_nn).sum()), "methods": {}}
-    mgnet_putative = adalam_run = None
-
-    def adalam_once():
-        """AdaLAM's matches0 on the keypoints as stored (as in match_features) and its time:
-        run once per pair, timed into both methods that read it."""
-        nonlocal adalam_run
-        if adalam_run is None:
-            begin = time.perf_counter()
-            adalam_run = (adalam_matches0(feats0, feats1, pair).numpy(), time.perf_counter() - begin)
-        return adalam_run
+    mgnet_putative = None
 
     for method in methods:
         start, extra_time, E_net = time.perf_counter(), 0.0, None
         if method in ("NN-ratio", "NN-mutual"):
             kept = _nn(desc0, desc1, match_confs[method]["model"]).numpy()
         elif method == "AdaLAM":
-            adalam0, extra_time = adalam_once()
-            start = time.perf_counter()
-            kept = matches0_to_pairs(adalam0)
+            kept = matches0_to_pairs(adalam_matches0(feats0, feats1, pair).numpy())
         elif method == "NN-mutual+GT":
             mutual = _nn(desc0, desc1, match_confs["NN-mutual"]["model"]).numpy()
             kept = mutual[is_inlier(mutual)] if len(mutual) else mutual
@@ -254,14 +244,28 @@ def evaluate_pair(
             if model is None:
                 raise ValueError(f"Method {method} needs an MGNet model.")
             if mgnet_putative is None:  # NN + network once, timed into both MGNet methods
-                matches0, side = putative_matches(desc0, desc1, model.conf)
+                # AdaLAM's decision on all nearest neighbours, as MGNetMatcher makes it: once, for
+                # the weights' input and MGNet+AdaLAM's keep rule
+                runs_adalam = "adalam" in model.conf["side_information"] or "MGNet+AdaLAM" in methods
+                matches0, side = putative_matches(desc0, desc1, model.conf, nearest_neighbors=runs_adalam)
+                nearest = side.pop("nearest_neighbors", None)
                 matches = matches0_to_pairs(matches0)
                 side = {k: v[matches[:, 0]] for k, v in side.items()}
                 for i, f in enumerate((feats0, feats1)):  # for weights that take the keypoints' scales, oris
                     side.update({f"{k}{i}": torch.from_numpy(np.asarray(f[k])) for k in KEYPOINT_FEATURES if k in f})
-                    if "adalam" in model.conf["side_information"]:  # AdaLAM runs on all nearest neighbours
-                        size = torch.from_numpy(np.asarray(f["image_size"], np.float64))
-                        side.update({f"descriptors{i}": (desc0, desc1)[i], f"image_size{i}": size})
+                adalam, adalam_time = None, 0.0
+                if runs_adalam:
+                    begin = time.perf_counter()
+                    stored = {
+                        f"{k}{i}": torch.from_numpy(np.asarray(f[k], np.float32))
+                        for i, f in enumerate((feats0, feats1))
+                        for k in ("keypoints", *KEYPOINT_FEATURES, "image_size")
+                        if k in f
+                    }
+                    adalam = adalam_from_features(stored, nearest, f"pair {pair.name0} {pair.name1}: AdaLAM")
+                    side["adalam"] = adalam = adalam[matches[:, 0]]
+                    if "adalam" not in model.conf["side_information"]:  # MGNet+AdaLAM's time only
+                        adalam_time = time.perf_counter() - begin
                 if conf["mgnet_intrinsics"] == "guessed":  # as inside HLoc: raw keypoints, guessed pinhole
                     net_K = [guess_intrinsics(*np.asarray(f["image_size"], np.float64)) for f in (feats0, feats1)]
                     net_kpts = (raw0, raw1)
@@ -285,7 +289,9 @@ def evaluate_pair(
                 matches = matches.numpy()
                 keep = keep_mask(scores, threshold)
                 E_pred = out["essential"].double().cpu().numpy()
-                mgnet_putative = (matches, scores, keep, E_pred, time.perf_counter() - start)
+                adalam_kept = None if adalam is None else adalam[:, 0].cpu().numpy() > 0
+                mgnet_time = time.perf_counter() - start - adalam_time
+                mgnet_putative = (matches, scores, keep, adalam_kept, E_pred, mgnet_time, adalam_time)
                 result["mgnet_matches"] = (matches, keep)
                 result["mgnet_scores"] = {
                     "verification": out["verification"].float().cpu().numpy(),
@@ -296,11 +302,10 @@ def evaluate_pair(
                     "kpts1": kpts1,
                 }
                 start = time.perf_counter()
-            matches, scores, keep, E_net, extra_time = mgnet_putative
+            matches, scores, keep, adalam_kept, E_net, extra_time, adalam_time = mgnet_putative
             if method == "MGNet+AdaLAM":
-                adalam0, adalam_time = adalam_once()
-                start, extra_time = time.perf_counter(), extra_time + adalam_time
-                keep = keep_mask(scores, threshold, adalam0[matches[:, 0]] == matches[:, 1], ADALAM_THRESHOLD)
+                keep = keep_mask(scores, threshold, adalam_kept, ADALAM_THRESHOLD)
+                extra_time += adalam_time
             kept = matches[keep]
         x0 = normalize_keypoints(kpts0[kept[:, 0]], K0)
         x1 = normalize_keypoints(kpts1[kept[:, 1]], K1)

@@ -40,7 +40,7 @@ from .adalam import AdalamMatcher
 from .checkpoint import load_model
 from .geometry import guess_intrinsics
 from .model import model_input
-from .side_information import KEYPOINT_FEATURES, feature_keys, side_inputs
+from .side_information import ADALAM_FEATURES, KEYPOINT_FEATURES, adalam_from_features, feature_keys, side_inputs
 from .nearest_neighbor import nearest_neighbor_matches0, nearest_neighbors_with_side_information
 
 PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
@@ -95,14 +95,21 @@ def mgnet_input(
 
 
 def putative_matches(
-    desc0: torch.Tensor, desc1: torch.Tensor, model_conf: dict, ratio_threshold=None, distance_threshold=None
+    desc0: torch.Tensor,
+    desc1: torch.Tensor,
+    model_conf: dict,
+    ratio_threshold=None,
+    distance_threshold=None,
+    nearest_neighbors: bool = False,
 ) -> tuple[torch.Tensor, dict]:
     """Nearest-neighbour matches0 (N0,) of (D, N0) and (D, N1) descriptors as the weights
     expect them (model_conf["input_matches"]: "mutual" or "all" nearest neighbours), after
     HLoc's optional ratio and distance tests, and their descriptor side information
-    {"ratio", "mutual": (N0,)} when the weights take either (else {})."""
+    {"ratio", "mutual": (N0,)} when the weights take either (else {}); with
+    nearest_neighbors, also "nearest_neighbors": (nn, ratio, mutual) of every keypoint of
+    image 0 (nearest_neighbors_with_side_information, what AdaLAM filters)."""
     mutual_check = model_conf["input_matches"] == "mutual"
-    if not {"ratio", "mutual"} & set(model_conf["side_information"]):
+    if not nearest_neighbors and not {"ratio", "mutual"} & set(model_conf["side_information"]):
         matches0, _ = nearest_neighbor_matches0(desc0, desc1, ratio_threshold, mutual_check, distance_threshold)
         return matches0, {}
     nn_index, ratio, mutual = nearest_neighbors_with_side_information(desc0, desc1)
@@ -113,7 +120,12 @@ def putative_matches(
         sim = (desc0.float() * desc1.float().to(desc0.device)[:, nn_index]).sum(0)
         keep &= 2 * (1 - sim) <= distance_threshold**2
     matches0 = torch.where(keep, nn_index, nn_index.new_tensor(-1))
-    return matches0, {"ratio": ratio, "mutual": mutual.float()}
+    side = {}
+    if {"ratio", "mutual"} & set(model_conf["side_information"]):
+        side = {"ratio": ratio, "mutual": mutual.float()}
+    if nearest_neighbors:
+        side["nearest_neighbors"] = (nn_index, ratio, mutual)
+    return matches0, side
 
 
 @torch.no_grad()
@@ -207,20 +219,26 @@ class MGNetMatcher(nn.Module):
         device = next(self.model.parameters()).device
         self.autocast_dtype = autocast_dtype(self.conf["precision"], device)
         needed = list(feature_keys(self.model.conf["side_information"]))
-        self.adalam = None
         if self.conf["adalam_threshold"] is not None:
             self.conf["adalam_threshold"] = validation.finite_number(
                 self.conf["adalam_threshold"], "MGNetMatcher adalam_threshold"
             )
-            self.adalam = AdalamMatcher({"device": str(device)})
+        # AdaLAM's decision on all nearest neighbours: an input of the weights or the keep rule's
+        self.runs_adalam = self.conf["adalam_threshold"] is not None or "adalam" in self.model.conf["side_information"]
+        if self.runs_adalam:
             needed += AdalamMatcher.feature_keys
         self.feature_keys = tuple(dict.fromkeys((*self.feature_keys, *needed)))
 
     def putative_matches(self, desc0: torch.Tensor, desc1: torch.Tensor) -> tuple[torch.Tensor, dict]:
         """(N0,) NN matches0 of (D, N0) and (D, N1) descriptors as the weights expect them,
-        and their side information."""
+        and their side information (with all nearest neighbours where AdaLAM runs)."""
         return putative_matches(
-            desc0, desc1, self.model.conf, self.conf["ratio_threshold"], self.conf["distance_threshold"]
+            desc0,
+            desc1,
+            self.model.conf,
+            self.conf["ratio_threshold"],
+            self.conf["distance_threshold"],
+            nearest_neighbors=self.runs_adalam,
         )
 
     @torch.no_grad()
@@ -235,19 +253,19 @@ class MGNetMatcher(nn.Module):
         )
         idx0 = torch.nonzero(matches0 > -1)[:, 0]
         pairs = torch.stack([idx0, matches0[idx0]], -1)
+        nearest = side.pop("nearest_neighbors", None)
         have = {k: v[idx0] for k, v in side.items()}
         have.update({f"{k}{i}": data.get(f"{k}{i}") for k in KEYPOINT_FEATURES for i in (0, 1)})
-        if "adalam" in self.model.conf["side_information"]:  # AdaLAM runs on all nearest neighbours
-            have.update({f"{k}{i}": data.get(f"{k}{i}") for k in ("descriptors", "image_size") for i in (0, 1)})
         what = f"MGNet weights {self.conf['weights']!r}"
+        adalam = None
+        if self.runs_adalam:  # once per pair, on all nearest neighbours
+            needs = "MGNetMatcher's adalam_threshold"
+            if "adalam" in self.model.conf["side_information"]:
+                needs = f"{what}, which take the side input 'adalam',"
+            adalam = adalam_from_features({k: data.get(k) for k in ADALAM_FEATURES}, nearest, needs)[idx0]
+            have["adalam"] = adalam
         corr = mgnet_input(self.model.conf, kpts0, kpts1, pairs, K0, K1, have, what)
-        adalam_kept = None
-        if self.adalam is not None:
-            missing = [f"{k}{i}" for k in self.adalam.feature_keys for i in (0, 1) if f"{k}{i}" not in data]
-            if missing:
-                raise validation.BadInputError(f"adalam_threshold needs the inputs {missing} (SIFT's scales, oris).")
-            adalam0 = self.adalam({k: data[k][None] for k in self.adalam.required_inputs})["matches0"][0]
-            adalam_kept = adalam0.to(device)[idx0] == matches0[idx0]
+        adalam_kept = adalam[:, 0] > 0 if self.conf["adalam_threshold"] is not None else None
         return PreparedPair(matches0, idx0, corr, adalam_kept)
 
     def select(self, prepared: PreparedPair, scores: torch.Tensor) -> dict[str, torch.Tensor]:

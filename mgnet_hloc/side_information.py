@@ -163,6 +163,34 @@ def adalam_decision(kpts0, kpts1, nn, ratio, mutual, scales0, scales1, oris0, or
     return torch.stack([accepted.float(), score.float()], -1).to(device)
 
 
+ADALAM_FEATURES = tuple(f"{k}{i}" for k in ("keypoints", "scales", "oris", "image_size") for i in (0, 1))
+
+
+def adalam_from_features(features: Mapping, nearest_neighbors, what: str) -> torch.Tensor:
+    """(N0, 2) adalam_decision of every keypoint of image 0 from a pair's per-keypoint
+    ADALAM_FEATURES (keypoints in pixels, SIFT scales and oris, image sizes (w, h)) and the
+    nearest neighbours (nn, ratio, mutual) of its descriptors
+    (nearest_neighbors_with_side_information). A missing or bad feature is a BadInputError
+    naming it (`what` says who needs them)."""
+    missing = [k for k in ADALAM_FEATURES if features.get(k) is None]
+    if missing:
+        raise BadInputError(
+            f"{what} need AdaLAM's decision, built from {', '.join(ADALAM_FEATURES)}; "
+            f"{', '.join(missing)} not given. HLoc's SIFT writes the scales and oris."
+        )
+    nn = nearest_neighbors[0]
+    values = {k: torch.as_tensor(features[k]).to(nn.device) for k in ADALAM_FEATURES}
+    for k in ("scales0", "scales1", "oris0", "oris1"):
+        _check(values[k].float(), k, positive=k.startswith("scales"), where="the keypoints")
+    return adalam_decision(
+        values["keypoints0"],
+        values["keypoints1"],
+        *nearest_neighbors,
+        *(values[k] for k in ("scales0", "scales1", "oris0", "oris1")),
+        *(values[f"image_size{i}"].reshape(-1)[:2].tolist() for i in (0, 1)),
+    )
+
+
 # The channels computed from both keypoints' values per match (..., M, 2).
 FROM_KEYPOINT_VALUES = {"log_scale_ratio": log_scale_ratio, "orientation_difference": orientation_difference}
 
@@ -247,27 +275,16 @@ def side_inputs(
                 "writes them; or use weights without this input."
             )
         if name == "adalam":
-            keys = [f"{k}{i}" for k in ("keypoints", *FEATURE_SOURCES[name], "image_size") for i in (0, 1)]
-            if matches is not None and all(k in have for k in keys):
-                if not computed:
-                    computed = _nearest_neighbor_side(matches, have["descriptors0"], have["descriptors1"])
-                features = {k: torch.as_tensor(have[k]).to(matches.device) for k in keys if "descriptors" not in k}
-                for k in ("scales0", "scales1", "oris0", "oris1"):
-                    _check(features[k].float(), k, positive=k.startswith("scales"), where="the keypoints")
-                decision = adalam_decision(
-                    features["keypoints0"],
-                    features["keypoints1"],
-                    *computed["nearest_neighbors"],
-                    *(features[k] for k in ("scales0", "scales1", "oris0", "oris1")),
-                    *(features[f"image_size{i}"].reshape(-1)[:2].tolist() for i in (0, 1)),
+            if matches is None or not all(k in have for k in ("descriptors0", "descriptors1")):
+                raise BadInputError(
+                    f"{what} take the side input {name!r} (side_information {list(names)}), AdaLAM's decision on "
+                    "the nearest neighbours of the descriptors (descriptors0, descriptors1), which were not given."
                 )
-                out[name] = decision[matches[:, 0]]
-                continue
-            raise BadInputError(
-                f"{what} take the side input {name!r} (side_information {list(names)}), AdaLAM's decision, which "
-                f"is built from {', '.join(keys)}; they were not given. HLoc's SIFT writes the scales and oris; "
-                "or use weights without this input."
-            )
+            if not computed:
+                computed = _nearest_neighbor_side(matches, have["descriptors0"], have["descriptors1"])
+            needs = f"{what}, which take the side input {name!r},"
+            out[name] = adalam_from_features(have, computed["nearest_neighbors"], needs)[matches[:, 0]]
+            continue
         if source == "descriptors":
             if matches is not None and all(k in have for k in per_keypoint):
                 if not computed:

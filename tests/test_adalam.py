@@ -11,7 +11,7 @@ import torch
 
 from mgnet_hloc import io
 from mgnet_hloc import match_features as mf
-from mgnet_hloc.adalam import AdalamMatcher
+from mgnet_hloc.adalam import AdalamMatcher, filter_nearest_neighbors, hloc_filter
 from mgnet_hloc.eval_pose import PosedPair, adalam_matches0, confs, evaluate_pair
 from mgnet_hloc.matcher import MGNetMatcher, keep_mask, mgnet_outputs
 from mgnet_hloc.model import keep_score
@@ -191,7 +191,7 @@ def test_mgnet_adalam_keeps_mgnets_matches_and_adalams_above_its_threshold(no_wo
 def test_mgnet_adalam_names_the_missing_scales():
     feats = [{k: v for k, v in f.items() if k not in ("scales", "oris")} for f in _similar_pair()]
     untrained = MGNetMatcher({"weights": None, "adalam_threshold": 0.1})  # its inputs need no scales
-    with pytest.raises(BadInputError, match=r"adalam_threshold needs the inputs \['scales0', 'scales1', 'oris0'"):
+    with pytest.raises(BadInputError, match=r"adalam_threshold need AdaLAM's decision.*; scales0, scales1, oris0"):
         untrained(_batch(feats))
     with pytest.raises(ValueError, match="adalam_threshold"):
         MGNetMatcher({"adalam_threshold": float("nan")})
@@ -220,14 +220,24 @@ def test_eval_pose_mgnet_adalam_adds_adalams_matches_to_mgnets():
     pair = PosedPair("a", "b", K, K, R, t)
     model = MGNetMatcher().model
     conf = {**confs["default"], "mgnet_threshold": 0.995}
+    torch.manual_seed(0)  # AdaLAM's draws: its decision for MGNet+AdaLAM is the first
     result = evaluate_pair(pair, *feats, ["MGNet+RANSAC", "MGNet+AdaLAM", "AdaLAM"], model, conf)
     scores = result["mgnet_scores"]
     final = keep_score(
         model.conf["keep_score"], *(torch.from_numpy(scores[k])[None] for k in ("verification", "probability"))
     )[0]
     matches = scores["matches"]
-    adalam_kept = adalam_matches0(*feats, pair).numpy()[matches[:, 0]] == matches[:, 1]
-    expected = keep_mask(final.numpy(), 0.995, adalam_kept, 0.1)
+    feats_t = [{k: torch.from_numpy(np.asarray(v, np.float32)) for k, v in f.items()} for f in feats]
+    torch.manual_seed(0)
+    accepted, _ = filter_nearest_neighbors(
+        hloc_filter(),
+        feats_t[0]["keypoints"],
+        feats_t[1]["keypoints"],
+        *_nearest_neighbors(feats),
+        *(feats_t[i][k] for k in ("scales", "oris") for i in (0, 1)),
+        *(f["image_size"].tolist() for f in feats),
+    )
+    expected = keep_mask(final.numpy(), 0.995, accepted.numpy()[matches[:, 0]], 0.1)
     methods = result["methods"]
     assert methods["MGNet+AdaLAM"]["kept"] == expected.sum() > methods["MGNet+RANSAC"]["kept"]
 
@@ -302,11 +312,9 @@ def _nearest_neighbors(feats):
     )  # nn, ratio, mutual (N0,)
 
 
-def _decision(feats, nn, ratio, mutual, kpts1=None, per_match=False):
+def _decision(feats, nn, ratio, mutual, per_match=False):
     """filter_nearest_neighbors of the pair with HLoc's settings, image 1's values per
     keypoint or (per_match) per match of image 0's keypoints, as the training files hold them."""
-    from mgnet_hloc.adalam import filter_nearest_neighbors, hloc_filter
-
     f0, f1 = ({k: torch.from_numpy(np.asarray(v)) for k, v in f.items()} for f in feats)
     ones = (f1["keypoints"][nn], f1["scales"][nn], f1["oris"][nn]) if per_match else None
     k1, s1, o1 = ones or (f1["keypoints"], f1["scales"], f1["oris"])
