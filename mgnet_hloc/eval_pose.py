@@ -65,7 +65,7 @@ from .geometry import (
 )
 from .io import open_h5, read_features
 from .match_features import build_matcher, confs as match_confs, matcher_feature_keys
-from .matcher import keep_mask, mgnet_input, mgnet_outputs, putative_matches
+from .matcher import adalam_additions, keep_mask, mgnet_input, mgnet_outputs, putative_matches
 from .model import KEEP_SCORES, keep_score
 from .nearest_neighbor import match_nearest_neighbor, matches0_to_pairs
 from .side_information import KEYPOINT_FEATURES, adalam_from_features
@@ -77,6 +77,7 @@ METHODS = ("NN-ratio", "NN-mutual", "AdaLAM", "MGNet", "MGNet+RANSAC", "MGNet+Ad
 DEFAULT_METHODS = METHODS[:5]
 # match_features' "mgnet+adalam": the MGNet score from which AdaLAM's accepted matches are kept
 ADALAM_THRESHOLD = match_confs["mgnet+adalam"]["model"]["adalam_threshold"]
+ADALAM_NON_MUTUAL = match_confs["mgnet+adalam"]["model"].get("adalam_non_mutual", False)
 SWEEP_THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95)
 THRESHOLDS = (5, 10, 20)
 PLOT_LINES = 400  # matches drawn per picture (a random subset)
@@ -253,7 +254,7 @@ def evaluate_pair(
                 side = {k: v[matches[:, 0]] for k, v in side.items()}
                 for i, f in enumerate((feats0, feats1)):  # for weights that take the keypoints' scales, oris
                     side.update({f"{k}{i}": torch.from_numpy(np.asarray(f[k])) for k in KEYPOINT_FEATURES if k in f})
-                adalam, adalam_time = None, 0.0
+                adalam, added, adalam_time = None, None, 0.0
                 if runs_adalam:
                     begin = time.perf_counter()
                     stored = {
@@ -262,8 +263,9 @@ def evaluate_pair(
                         for k in ("keypoints", *KEYPOINT_FEATURES, "image_size")
                         if k in f
                     }
-                    adalam = adalam_from_features(stored, nearest, f"pair {pair.name0} {pair.name1}: AdaLAM")
-                    side["adalam"] = adalam = adalam[matches[:, 0]]
+                    decision = adalam_from_features(stored, nearest, f"pair {pair.name0} {pair.name1}: AdaLAM")
+                    side["adalam"] = adalam = decision[matches[:, 0]]
+                    added = matches0_to_pairs(adalam_additions(decision, matches0, nearest[0])[0]).numpy()
                     if "adalam" not in model.conf["side_information"]:  # MGNet+AdaLAM's time only
                         adalam_time = time.perf_counter() - begin
                 if conf["mgnet_intrinsics"] == "guessed":  # as inside HLoc: raw keypoints, guessed pinhole
@@ -291,7 +293,7 @@ def evaluate_pair(
                 E_pred = out["essential"].double().cpu().numpy()
                 adalam_kept = None if adalam is None else adalam[:, 0].cpu().numpy() > 0
                 mgnet_time = time.perf_counter() - start - adalam_time
-                mgnet_putative = (matches, scores, keep, adalam_kept, E_pred, mgnet_time, adalam_time)
+                mgnet_putative = (matches, scores, keep, adalam_kept, added, E_pred, mgnet_time, adalam_time)
                 result["mgnet_matches"] = (matches, keep)
                 result["mgnet_scores"] = {
                     "verification": out["verification"].float().cpu().numpy(),
@@ -302,11 +304,13 @@ def evaluate_pair(
                     "kpts1": kpts1,
                 }
                 start = time.perf_counter()
-            matches, scores, keep, adalam_kept, E_net, extra_time, adalam_time = mgnet_putative
-            if method == "MGNet+AdaLAM":
-                keep = keep_mask(scores, threshold, adalam_kept, ADALAM_THRESHOLD)
-                extra_time += adalam_time
+            matches, scores, keep, adalam_kept, added, E_net, extra_time, adalam_time = mgnet_putative
             kept = matches[keep]
+            if method == "MGNet+AdaLAM":
+                kept = matches[keep_mask(scores, threshold, adalam_kept, ADALAM_THRESHOLD)]
+                if ADALAM_NON_MUTUAL:
+                    kept = np.concatenate([kept, added])
+                extra_time += adalam_time
         x0 = normalize_keypoints(kpts0[kept[:, 0]], K0)
         x1 = normalize_keypoints(kpts1[kept[:, 1]], K1)
         if method == "MGNet":

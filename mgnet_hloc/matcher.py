@@ -166,15 +166,28 @@ def keep_mask(scores, threshold: float, adalam_kept=None, adalam_threshold: floa
     return keep
 
 
+def adalam_additions(decision: torch.Tensor, matches0: torch.Tensor, nn: torch.Tensor):
+    """adalam_non_mutual's matches: AdaLAM's decision (N0, 2) ("adalam" channels of every
+    keypoint of image 0), the putative matches0 (N0,) and the nearest neighbours nn (N0,) ->
+    matches0 (N0,) of the nearest neighbours AdaLAM accepts that are not putative matches (-1
+    elsewhere) and their scores (N0,): AdaLAM's confidence."""
+    added = (decision[:, 0] > 0) & (matches0 == -1)
+    return torch.where(added, nn, -1), torch.where(added, decision[:, 1], 0.0)
+
+
 class PreparedPair(NamedTuple):
     """One pair made ready for MGNet: matches0 (N0,) the putative matches, idx0 (M,) their
-    keypoints in image 0, corr (M, 4 + s) MGNet's input and adalam_kept (M,) bool, whether
-    AdaLAM accepts each putative match (None without adalam_threshold)."""
+    keypoints in image 0, corr (M, 4 + s) MGNet's input, adalam_kept (M,) bool, whether
+    AdaLAM accepts each putative match (None without adalam_threshold), and added0, added_scores0
+    (N0,): the matches AdaLAM accepts among the nearest neighbours that are not putative
+    matches (-1 elsewhere) and their AdaLAM confidence (None without adalam_non_mutual)."""
 
     matches0: torch.Tensor
     idx0: torch.Tensor
     corr: torch.Tensor
     adalam_kept: torch.Tensor | None
+    added0: torch.Tensor | None = None
+    added_scores0: torch.Tensor | None = None
 
 
 class MGNetMatcher(nn.Module):
@@ -198,6 +211,9 @@ class MGNetMatcher(nn.Module):
         # also keep the matches AdaLAM accepts whose score > this (None: AdaLAM is not run;
         # it reads the keypoints' scales and oris)
         "adalam_threshold": None,
+        # also keep the matches AdaLAM accepts among the nearest neighbours that MGNet does not
+        # score (not mutual, for weights on mutual matches), with AdaLAM's confidence as score
+        "adalam_non_mutual": False,
         "device": None,  # None: CUDA when available, else CPU
         "precision": "auto",  # auto | fp32 | bf16 | fp16 (module docstring)
     }
@@ -223,8 +239,15 @@ class MGNetMatcher(nn.Module):
             self.conf["adalam_threshold"] = validation.finite_number(
                 self.conf["adalam_threshold"], "MGNetMatcher adalam_threshold"
             )
+        if not isinstance(self.conf["adalam_non_mutual"], bool):
+            value = self.conf["adalam_non_mutual"]
+            raise ValueError(f"MGNetMatcher adalam_non_mutual must be True or False, not {value!r}.")
         # AdaLAM's decision on all nearest neighbours: an input of the weights or the keep rule's
-        self.runs_adalam = self.conf["adalam_threshold"] is not None or "adalam" in self.model.conf["side_information"]
+        self.runs_adalam = (
+            self.conf["adalam_threshold"] is not None
+            or self.conf["adalam_non_mutual"]
+            or "adalam" in self.model.conf["side_information"]
+        )
         if self.runs_adalam:
             needed += AdalamMatcher.feature_keys
         self.feature_keys = tuple(dict.fromkeys((*self.feature_keys, *needed)))
@@ -257,25 +280,31 @@ class MGNetMatcher(nn.Module):
         have = {k: v[idx0] for k, v in side.items()}
         have.update({f"{k}{i}": data.get(f"{k}{i}") for k in KEYPOINT_FEATURES for i in (0, 1)})
         what = f"MGNet weights {self.conf['weights']!r}"
-        adalam = None
+        adalam = added0 = added_scores0 = None
         if self.runs_adalam:  # once per pair, on all nearest neighbours
-            needs = "MGNetMatcher's adalam_threshold"
+            needs = "MGNetMatcher's adalam_threshold / adalam_non_mutual"
             if "adalam" in self.model.conf["side_information"]:
                 needs = f"{what}, which take the side input 'adalam',"
-            adalam = adalam_from_features({k: data.get(k) for k in ADALAM_FEATURES}, nearest, needs)[idx0]
-            have["adalam"] = adalam
+            decision = adalam_from_features({k: data.get(k) for k in ADALAM_FEATURES}, nearest, needs)
+            adalam = have["adalam"] = decision[idx0]
+            if self.conf["adalam_non_mutual"]:
+                added0, added_scores0 = adalam_additions(decision, matches0, nearest[0])
         corr = mgnet_input(self.model.conf, kpts0, kpts1, pairs, K0, K1, have, what)
         adalam_kept = adalam[:, 0] > 0 if self.conf["adalam_threshold"] is not None else None
-        return PreparedPair(matches0, idx0, corr, adalam_kept)
+        return PreparedPair(matches0, idx0, corr, adalam_kept, added0, added_scores0)
 
     def select(self, prepared: PreparedPair, scores: torch.Tensor) -> dict[str, torch.Tensor]:
-        """matches0 (N0,) and matching_scores0 (N0,) (MGNet's scores) of the kept matches (keep_mask)."""
+        """matches0 (N0,) and matching_scores0 (N0,) (MGNet's scores) of the kept matches
+        (keep_mask), and the added ones of adalam_non_mutual (AdaLAM's confidence)."""
         matches0, idx0 = prepared.matches0, prepared.idx0
         keep = keep_mask(scores, self.conf["threshold"], prepared.adalam_kept, self.conf["adalam_threshold"])
         out_matches = torch.full_like(matches0, -1)
         out_matches[idx0[keep]] = matches0[idx0[keep]]
         out_scores = torch.zeros(matches0.shape, device=matches0.device)
         out_scores[idx0[keep]] = scores[keep].float()
+        if prepared.added0 is not None:
+            added = prepared.added0 > -1
+            out_matches[added], out_scores[added] = prepared.added0[added], prepared.added_scores0[added].float()
         return {"matches0": out_matches, "matching_scores0": out_scores}
 
     @torch.no_grad()

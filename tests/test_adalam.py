@@ -312,14 +312,14 @@ def _nearest_neighbors(feats):
     )  # nn, ratio, mutual (N0,)
 
 
-def _decision(feats, nn, ratio, mutual, per_match=False):
+def _decision(feats, nn, ratio, mutual, per_match=False, seed=0):
     """filter_nearest_neighbors of the pair with HLoc's settings, image 1's values per
     keypoint or (per_match) per match of image 0's keypoints, as the training files hold them."""
     f0, f1 = ({k: torch.from_numpy(np.asarray(v)) for k, v in f.items()} for f in feats)
     ones = (f1["keypoints"][nn], f1["scales"][nn], f1["oris"][nn]) if per_match else None
     k1, s1, o1 = ones or (f1["keypoints"], f1["scales"], f1["oris"])
     index = torch.arange(len(nn)) if per_match else nn
-    torch.manual_seed(0)  # AdaLAM's RANSACs draw from torch's generator
+    torch.manual_seed(seed)  # AdaLAM's RANSACs draw from torch's generator
     return filter_nearest_neighbors(
         hloc_filter(), f0["keypoints"], k1, index, ratio, mutual, f0["scales"], s1, f0["oris"], o1, (W, H), (W, H)
     )
@@ -406,3 +406,39 @@ def test_mgnet_with_the_adalam_channels_in_the_matcher_and_filter_matches(tmp_pa
     del data["scales0"]
     with pytest.raises(BadInputError, match=r"'adalam'.*scales0"):
         matcher(data)
+
+
+def test_adalam_non_mutual_adds_the_nearest_neighbours_adalam_accepts_that_mgnet_never_scores():
+    """adalam_non_mutual: MGNet's kept mutual matches stay as they are, and the non-mutual
+    nearest neighbours that AdaLAM accepts join them with AdaLAM's confidence as score (here
+    second keypoints 0.5 px beside 20 inliers of image 0, whose nearest neighbour is the same
+    keypoint of image 1); eval_pose's MGNet+AdaLAM keeps the same when the conf says so."""
+    feats = _similar_pair()
+    rng = np.random.default_rng(1)
+    copies = np.arange(20)
+    f0 = dict(feats[0])
+    f0["keypoints"] = np.concatenate([f0["keypoints"], f0["keypoints"][copies] + 0.5]).astype(np.float32)
+    d = f0["descriptors"][:, copies] + 0.05 * rng.normal(size=(128, 20))
+    f0["descriptors"] = np.concatenate([f0["descriptors"], d / np.linalg.norm(d, axis=0)], 1).astype(np.float32)
+    for k in ("scales", "oris", "scores"):
+        f0[k] = np.concatenate([f0[k], f0[k][copies]])
+    feats = [f0, feats[1]]
+    nn, ratio, mutual = _nearest_neighbors(feats)
+    assert not mutual[INLIERS + OUTLIERS :].all()
+    conf = {"weights": None, "threshold": 0.5, "device": "cpu", "precision": "fp32"}
+    torch.manual_seed(0)
+    plain = MGNetMatcher(conf)
+    torch.manual_seed(2)
+    base = plain(_batch(feats))
+    torch.manual_seed(0)
+    adding = MGNetMatcher({**conf, "adalam_non_mutual": True})
+    torch.manual_seed(2)
+    out = adding(_batch(feats))
+    accepted, score = _decision(feats, nn, ratio, mutual, seed=2)  # seeded as the matcher's AdaLAM
+    added = accepted & ~mutual
+    assert added.sum() >= 10  # most of the copies
+    expected = torch.where(added, nn, base["matches0"][0])
+    assert torch.equal(out["matches0"][0], expected)
+    torch.testing.assert_close(out["matching_scores0"][0], torch.where(added, score, base["matching_scores0"][0]))
+    with pytest.raises(ValueError, match="adalam_non_mutual must be True or False"):
+        MGNetMatcher({**conf, "adalam_non_mutual": "yes"})
