@@ -191,7 +191,8 @@ def test_mgnet_adalam_keeps_mgnets_matches_and_adalams_above_its_threshold(no_wo
 def test_mgnet_adalam_names_the_missing_scales():
     feats = [{k: v for k, v in f.items() if k not in ("scales", "oris")} for f in _similar_pair()]
     untrained = MGNetMatcher({"weights": None, "adalam_threshold": 0.1})  # its inputs need no scales
-    with pytest.raises(BadInputError, match=r"adalam_threshold / adalam_non_mutual need AdaLAM's decision.*; scales0, sc"):
+    message = r"adalam_threshold / adalam_non_mutual need AdaLAM's decision.*; scales0, scales1, oris0, oris1 not"
+    with pytest.raises(BadInputError, match=message):
         untrained(_batch(feats))
     with pytest.raises(ValueError, match="adalam_threshold"):
         MGNetMatcher({"adalam_threshold": float("nan")})
