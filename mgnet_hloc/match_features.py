@@ -76,7 +76,7 @@ confs = {
 }
 
 # MGNet and AdaLAM together: AdaLAM's accepted matches kept from MGNet score 0.1 up
-# (MGNetMatcher's adalam_threshold); about 2.8 times mgnet's time on the CPU
+# (MGNetMatcher's adalam_threshold); AdaLAM's time comes on top of mgnet's (model card)
 confs["mgnet+adalam"] = {
     **confs["mgnet"],
     "output": "matches-mgnet-adalam",
