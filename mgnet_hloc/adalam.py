@@ -132,7 +132,7 @@ class AdalamMatcher(torch.nn.Module):
             s = torch.zeros(n0, device=kpts0.device)
             idxs = idxs.to(kpts0.device)
             m[idxs[:, 0]] = idxs[:, 1]
-            s[idxs[:, 0]] = (1 - self.conf["min_confidence"] * dists[:, 0].to(s)).clamp(min=0)
+            s[idxs[:, 0]] = confidence_scores(dists[:, 0].to(s), self.conf["min_confidence"])
             matches0.append(m)
             scores0.append(s)
         return {"matches0": torch.stack(matches0), "matching_scores0": torch.stack(scores0)}
