@@ -20,6 +20,10 @@ mgnet_hloc.eval_pose --mgnet_intrinsics guessed` measures what the guess costs.
 With "adalam_threshold" set (match_features' "mgnet+adalam"), AdaLAM (mgnet_hloc.adalam, HLoc's
 settings) also runs on the pair, and a putative match that AdaLAM accepts is kept from the lower
 MGNet score adalam_threshold up: the network's and AdaLAM's evidence together (see keep_mask).
+With "adalam_non_mutual", the nearest neighbours AdaLAM accepts that are not putative matches
+join the output (adalam_additions). AdaLAM runs once per pair, on the nearest neighbours of all
+keypoints of image 0 that the putative matches come from, also for weights that read its
+decision as the side input "adalam".
 
 Precision ("precision" option): "auto" runs MGNet's matrix products in bf16 on CPUs with
 AVX-512 BF16 or AMX and in fp32 elsewhere (on CUDA until the agreement with fp32 is
