@@ -136,12 +136,18 @@ class OANetDataset(torch.utils.data.Dataset):
             ys = ys.reshape(len(xs), -1)[:, 0] if ys.size else ys.reshape(0)
             R = np.asarray(f["Rs"][key], np.float64).reshape(3, 3)
             t = np.asarray(f["ts"][key], np.float64).reshape(3)
+            # the per-match groups of the whole set, before any match is dropped
+            full = {side: np.asarray(f[side][key]).reshape(-1) for side in SIDE_GROUPS if side in f}
+            if "pixels" in f:
+                full["pixels"] = np.asarray(f["pixels"][key], np.float32).reshape(-1, 4)
+            for group in KEYPOINT_GROUPS:  # pairs written without them have none
+                if group in f and key in f[group]:
+                    full[group] = np.asarray(f[group][key], np.float32).reshape(-1, 2)
             keep = np.ones(len(xs), bool)
-            adalam = self._adalam(f, key, len(xs)) if self.conf["adalam"] else None
             if self.conf["mutual_only"]:
-                keep &= np.asarray(f["mutuals"][key]).reshape(-1).astype(bool)
+                keep &= full["mutuals"].astype(bool)
             if self.conf["ratio_threshold"] is not None:
-                keep &= np.asarray(f["ratios"][key]).reshape(-1) < self.conf["ratio_threshold"]
+                keep &= full["ratios"] < self.conf["ratio_threshold"]
             item = {
                 "correspondences": xs[keep],
                 "epipolar_distance": ys[keep],
@@ -152,19 +158,14 @@ class OANetDataset(torch.utils.data.Dataset):
             if all(g in f for g in INTRINSICS_GROUPS):
                 item["K0"] = _intrinsics(f["f1s"][key], f["cx1s"][key], f["cy1s"][key]).astype(np.float32)
                 item["K1"] = _intrinsics(f["f2s"][key], f["cx2s"][key], f["cy2s"][key]).astype(np.float32)
-            if "pixels" in f:
-                item["pixels"] = np.asarray(f["pixels"][key], np.float32).reshape(-1, 4)[keep]
-            for side in SIDE_GROUPS:
-                if side in f:
-                    item[side[:-1]] = np.asarray(f[side][key], np.float32).reshape(-1)[keep]
-            for group in KEYPOINT_GROUPS:  # pairs written without them have none
-                if group in f and key in f[group]:
-                    item[group] = np.asarray(f[group][key], np.float32).reshape(-1, 2)[keep]
+            for group, values in full.items():  # ratios -> "ratio", mutuals -> "mutual"
+                item[group[:-1] if group in SIDE_GROUPS else group] = values.astype(np.float32)[keep]
             if self.conf["neighbor_consistency"] and all(k in item for k in ITEM_GROUPS["neighbor_consistency"]):
                 # on the whole set, as at inference
                 item["neighbor_consistency"] = neighbor_consistency(
                     *(torch.from_numpy(item[k]) for k in ITEM_GROUPS["neighbor_consistency"])
                 ).numpy()
+            adalam = self._adalam(full, f, key) if self.conf["adalam"] else None
             if adalam is not None:
                 item["adalam"] = adalam[keep]
             item["name"] = f["names"][key].asstr()[()] if "names" in f else f"{self.path.stem}/{index}"
@@ -180,27 +181,26 @@ class OANetDataset(torch.utils.data.Dataset):
             raise KeyError(f"{self.path}: pair {index} is incomplete ({error})") from None
         return item
 
-    def _adalam(self, f, key: str, n: int) -> np.ndarray | None:
-        """(n, 2) adalam_decision of all of pair `key`'s nearest-neighbour matches (None
-        where the file lacks what it needs: the pixels, ratios, mutual flags, scales, oris
-        and image sizes)."""
-        if not all(g in f and key in f[g] for g in ITEM_GROUPS["adalam"]):
+    def _adalam(self, full: dict, f, key: str) -> np.ndarray | None:
+        """(N, 2) adalam_decision of all of pair `key`'s nearest-neighbour matches, from their
+        per-match groups `full` (pixels, ratios, mutuals, scales, oris) and the image sizes
+        (None where the file lacks any of them)."""
+        sizes_stored = all(g in f and key in f[g] for g in SIZE_GROUPS)
+        if not sizes_stored or not all(g in full for g in ITEM_GROUPS["adalam"] if g not in SIZE_GROUPS):
             return None
-        pixels = np.asarray(f["pixels"][key], np.float32).reshape(-1, 4)
-        scales, oris = (np.asarray(f[g][key], np.float32).reshape(-1, 2) for g in ("scales", "oris"))
-        ratio, mutual = (np.asarray(f[g][key]).reshape(-1) for g in ("ratios", "mutuals"))
+        pixels, scales, oris = (torch.from_numpy(full[g]) for g in ("pixels", "scales", "oris"))
         sizes = [np.asarray(f[g][key], np.float64).reshape(-1)[:2].tolist() for g in SIZE_GROUPS]
         # the matches are one per keypoint of image 0: image 1's keypoints are given per match
         decision = adalam_decision(
-            torch.from_numpy(pixels[:, :2]),
-            torch.from_numpy(pixels[:, 2:]),
-            torch.arange(n),
-            torch.from_numpy(ratio.astype(np.float32)),
-            torch.from_numpy(mutual > 0),
-            torch.from_numpy(scales[:, 0]),
-            torch.from_numpy(scales[:, 1]),
-            torch.from_numpy(oris[:, 0]),
-            torch.from_numpy(oris[:, 1]),
+            pixels[:, :2],
+            pixels[:, 2:],
+            torch.arange(len(pixels)),
+            torch.from_numpy(full["ratios"].astype(np.float32)),
+            torch.from_numpy(full["mutuals"] > 0),
+            scales[:, 0],
+            scales[:, 1],
+            oris[:, 0],
+            oris[:, 1],
             *sizes,
         )
         return decision.numpy()
