@@ -68,7 +68,7 @@ from .match_features import build_matcher, confs as match_confs, matcher_feature
 from .matcher import adalam_additions, keep_mask, mgnet_input, mgnet_outputs, putative_matches
 from .model import KEEP_SCORES, keep_score
 from .nearest_neighbor import match_nearest_neighbor, matches0_to_pairs
-from .side_information import KEYPOINT_FEATURES, adalam_from_features
+from .side_information import ADALAM_FEATURE_KEYS, KEYPOINT_FEATURES, adalam_from_features
 from .data import reconstruct
 from .data.build import feature_cache_path, read_manifest, resolve_strecha_scene, scene_features
 from .data.scenes import load_colmap_scene, load_strecha_scene, select_pairs, without_views
@@ -236,7 +236,7 @@ def evaluate_pair(
         start, extra_time, E_net = time.perf_counter(), 0.0, None
         if method in ("NN-ratio", "NN-mutual"):
             kept = _nn(desc0, desc1, match_confs[method]["model"]).numpy()
-        elif method == "AdaLAM":
+        elif method == "AdaLAM":  # on the keypoints as stored, as in match_features
             kept = matches0_to_pairs(adalam_matches0(feats0, feats1, pair).numpy())
         elif method == "NN-mutual+GT":
             mutual = _nn(desc0, desc1, match_confs["NN-mutual"]["model"]).numpy()
@@ -257,15 +257,16 @@ def evaluate_pair(
                 adalam, added, adalam_time = None, None, 0.0
                 if runs_adalam:
                     begin = time.perf_counter()
-                    stored = {
+                    stored = {  # the features as stored, as MGNetMatcher reads them
                         f"{k}{i}": torch.from_numpy(np.asarray(f[k], np.float32))
                         for i, f in enumerate((feats0, feats1))
-                        for k in ("keypoints", *KEYPOINT_FEATURES, "image_size")
+                        for k in ADALAM_FEATURE_KEYS
                         if k in f
                     }
                     decision = adalam_from_features(stored, nearest, f"pair {pair.name0} {pair.name1}: AdaLAM")
                     side["adalam"] = adalam = decision[matches[:, 0]]
-                    added = matches0_to_pairs(adalam_additions(decision, matches0, nearest[0])[0]).numpy()
+                    if ADALAM_NON_MUTUAL:
+                        added = matches0_to_pairs(adalam_additions(decision, matches0, nearest[0])[0]).numpy()
                     if "adalam" not in model.conf["side_information"]:  # MGNet+AdaLAM's time only
                         adalam_time = time.perf_counter() - begin
                 if conf["mgnet_intrinsics"] == "guessed":  # as inside HLoc: raw keypoints, guessed pinhole

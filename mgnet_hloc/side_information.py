@@ -163,7 +163,8 @@ def adalam_decision(kpts0, kpts1, nn, ratio, mutual, scales0, scales1, oris0, or
     return torch.stack([accepted.float(), score.float()], -1).to(device)
 
 
-ADALAM_FEATURES = tuple(f"{k}{i}" for k in ("keypoints", "scales", "oris", "image_size") for i in (0, 1))
+ADALAM_FEATURE_KEYS = ("keypoints", *KEYPOINT_FEATURES, "image_size")  # per image, beside the descriptors
+ADALAM_FEATURES = tuple(f"{k}{i}" for k in ADALAM_FEATURE_KEYS for i in (0, 1))
 
 
 def adalam_from_features(features: Mapping, nearest_neighbors, what: str) -> torch.Tensor:
