@@ -267,7 +267,7 @@ def run(
                 )
             )
         matchers = [*matchers, "mgnet-adapted"] if "mgnet-adapted" not in matchers else list(matchers)
-    results = {}
+    results, localized_from = {}, {}  # localized_from: (model, query matches) of each matcher
     for name in matchers:
         conf = matcher_conf("mgnet" if name in mgnet_weights else name, mgnet_weights.get(name, weights), device)
         run_dir = outputs / name
@@ -303,6 +303,7 @@ def run(
             results[name] = localization.main(
                 sfm, query_lists, loc_pairs, features, loc_matches, results_path, localization_conf
             )
+        localized_from[name] = (sfm, loc_matches)
 
     gt = Path(gt) if gt else dataset / make_aachen_like.GT_NAME
     if not gt.exists():
@@ -313,7 +314,15 @@ def run(
         )
         return None
     with stage("evaluation"):
-        summaries = evaluation.main(results, gt, outputs, query_lists)
+        max_error = localization_conf["estimation"]["ransac"]["max_error"]
+        gt_poses = read_poses(gt)
+        correspondences = {
+            n: evaluation.correspondence_accuracy(sfm, queries, loc_pairs, features, m, gt_poses, max_error)
+            for n, (sfm, m) in localized_from.items()
+        }
+        summaries = evaluation.main(
+            results, gt, outputs, query_lists, correspondences=correspondences, max_error_px=max_error
+        )
         retrieval = evaluation_of_retrieval(reference, queries, gt, loc_pairs)
     report = {
         "accuracy": summaries,

@@ -4,7 +4,10 @@ Position error = ||c_est - c_gt|| (camera centers), rotation error = angle of R_
 A query is a failure when it is missing from the results file or its localization log says
 it failed (HLoc then writes a stand-in pose, which must not count as a success).
 Reports the percentage of queries within each (metres, degrees) threshold, the median errors
-of the localized queries and the failures, as markdown, JSON and cumulative error curves.
+of the localized queries and the failures, as markdown, JSON and cumulative error curves;
+given each run's 2D-3D correspondences (`correspondence_accuracy`), also how many of them the
+ground-truth pose reprojects within the localization's RANSAC threshold: what a matcher
+handed the absolute pose solver.
 """
 
 from __future__ import annotations
@@ -19,6 +22,9 @@ from mgnet_hloc import logger
 from mgnet_hloc.atomic import atomic_path
 from mgnet_hloc.geometry import rotation_angle_deg
 
+from mgnet_hloc.io import open_h5, parse_pairs, read_features
+
+from .localization import correspondences_2d3d
 from .models import atomic_write_text, read_intrinsics
 from .results import read_log, read_poses
 
@@ -90,6 +96,81 @@ def evaluate(results: Path, gt: dict, conditions: dict[str, str] | None = None) 
     return summary, errors
 
 
+def correspondence_accuracy(
+    sfm, queries: dict, retrieval: Path, features: Path, matches: Path, gt: dict, max_error_px: float
+) -> dict[str, tuple[int, int]]:
+    """{query: (2D-3D correspondences, correct ones)} for each query of `queries` ({name:
+    pycolmap.Camera}) with a ground-truth pose in `gt` (by file name): its correspondences as
+    localization makes them from the retrieved images (pipelines.localization), correct where
+    the ground-truth pose projects the 3D point within max_error_px of the keypoint."""
+    retrieved: dict[str, list[str]] = {}
+    for q, d in parse_pairs(retrieval):
+        retrieved.setdefault(q, []).append(d)
+    ids = {im.name: im.image_id for im in sfm.images.values()}
+    counts, cache = {}, {}
+    with open_h5(features) as ffd, open_h5(matches) as mfd:
+        for name, camera in queries.items():
+            pose = gt.get(name.split("/")[-1])
+            if pose is None:
+                continue
+            db_ids = [ids[n] for n in retrieved.get(name, []) if n in ids]
+            kp_idx, point_ids, _ = correspondences_2d3d(sfm, db_ids, name, ffd, mfd, cache)
+            if not len(kp_idx):
+                counts[name] = (0, 0)
+                continue
+            keypoints = read_features(ffd, name)["keypoints"].astype(np.float64)[kp_idx] + 0.5  # COLMAP pixels
+            xyz = np.array([sfm.points3D[int(i)].xyz for i in point_ids])
+            in_camera = pose * xyz
+            error = np.full(len(xyz), np.inf)
+            ahead = in_camera[:, 2] > 0
+            if ahead.any():
+                error[ahead] = np.linalg.norm(camera.img_from_cam(in_camera[ahead]) - keypoints[ahead], axis=1)
+            counts[name] = (len(xyz), int((error <= max_error_px).sum()))
+    return counts
+
+
+def summarize_correspondences(counts: dict[str, tuple[int, int]], conditions: dict[str, str]) -> dict:
+    """Per condition: queries, correspondences and correct ones in all, their share, and the
+    median number of correct correspondences per query."""
+    groups: dict[str, list] = {}
+    for name, count in counts.items():
+        groups.setdefault(conditions.get(name.split("/")[-1], "all"), []).append(count)
+    summary = {}
+    for cond, values in sorted(groups.items()):
+        v = np.asarray(values, np.int64).reshape(-1, 2)
+        total, correct = int(v[:, 0].sum()), int(v[:, 1].sum())
+        summary[cond] = {
+            "num_queries": len(v),
+            "correspondences": total,
+            "correct": correct,
+            "precision": correct / total if total else 0.0,
+            "median_correct": float(np.median(v[:, 1])),
+        }
+    return summary
+
+
+def format_correspondence_table(summaries: dict[str, dict], max_error_px: float) -> str:
+    """Markdown table: per run and condition, correct / all 2D-3D correspondences, their share and
+    the median number of correct ones per query."""
+    conds = sorted({c for s in summaries.values() for c in s}, key=lambda c: (c != "day", c))
+    header = ["run"] + [f"{c}: correct / 2D-3D (share), median correct per query" for c in conds]
+    rows = [
+        f"2D-3D correspondences the ground-truth poses reproject within {max_error_px:g} px:",
+        "",
+        "| " + " | ".join(header) + " |",
+        "|" + "---|" * len(header),
+    ]
+    for run, summary in summaries.items():
+        cells = [run]
+        for c in conds:
+            s = summary.get(c)
+            cells.append(
+                f"{s['correct']} / {s['correspondences']} ({s['precision']:.2f}), {s['median_correct']:g}" if s else "-"
+            )
+        rows.append("| " + " | ".join(cells) + " |")
+    return "\n".join(rows) + "\n"
+
+
 def format_table(summaries: dict[str, dict], thresholds=THRESHOLDS) -> str:
     """Markdown table, one row per run, one column group per condition."""
     conds = sorted({c for s in summaries.values() for c in s}, key=lambda c: (c != "day", c))
@@ -156,9 +237,13 @@ def main(
     output_dir: Path,
     query_lists: list[Path] | None = None,
     name: str = "report",
+    correspondences: dict[str, dict] | None = None,
+    max_error_px: float | None = None,
 ) -> dict[str, dict]:
     """Evaluate one or several results files ({run label: path}) against `gt`; writes
-    NAME.md, NAME.json and NAME.png in `output_dir` and returns the summaries."""
+    NAME.md, NAME.json and NAME.png in `output_dir` and returns the summaries. With
+    `correspondences` ({run label: correspondence_accuracy}, computed at max_error_px),
+    NAME.md also holds their table and each summary their summarize_correspondences."""
     gt_poses = read_poses(gt)
     if not gt_poses:
         raise ValueError(f"{gt}: no ground-truth poses")
@@ -168,6 +253,12 @@ def main(
         summaries[run], errors[run] = evaluate(path, gt_poses, conditions)
     output_dir = Path(output_dir)
     table = format_table(summaries)
+    if correspondences:
+        found = {run: summarize_correspondences(counts, conditions) for run, counts in correspondences.items()}
+        for run, summary in found.items():
+            for cond, values in summary.items():
+                summaries[run].setdefault(cond, {})["correspondences"] = values
+        table += "\n" + format_correspondence_table(found, max_error_px)
     atomic_write_text(output_dir / f"{name}.md", table)
     atomic_write_text(output_dir / f"{name}.json", json.dumps(summaries, indent=2) + "\n")
     plot_curves(errors, conditions, output_dir / f"{name}.png")

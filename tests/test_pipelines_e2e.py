@@ -92,8 +92,15 @@ def test_demo_end_to_end(demo_run):
     day = np.mean([e["num_inliers"] for n, e in log.items() if "/day/" in n])
     night = np.mean([e["num_inliers"] for n, e in log.items() if "/night/" in n])
     assert night < day
+    # What each matcher handed the pose solver (the correspondences localization used), and
+    # for queries localized within 0.25 m, 2 deg, many of them correct.
+    found = acc["day"]["correspondences"]
+    assert found["num_queries"] == len([n for n in log if "/day/" in n])
+    assert 0 < found["correct"] <= found["correspondences"] and found["median_correct"] >= 10
+    assert found["correspondences"] == sum(e["num_2d3d"] for n, e in log.items() if "/day/" in n)
     table = (outputs / "report.md").read_text().splitlines()
     assert table[2].startswith("| NN-ratio | 100.0/100.0/100.0/100.0 |") and table[3].startswith("| mgnet |")
+    assert "2D-3D correspondences the ground-truth poses reproject within 12 px:" in table
     assert (outputs / "report.png").exists()
 
 

@@ -6,7 +6,9 @@ import numpy as np
 import pycolmap
 import pytest
 
-from pipelines.evaluation import format_table, main, pose_errors, summarize
+from mgnet_hloc.io import write_features, write_matches
+from pipelines.evaluation import correspondence_accuracy, format_table, main, pose_errors, summarize
+from pipelines.models import add_posed_image
 from pipelines.results import log_path, read_poses, write_poses
 
 
@@ -92,3 +94,67 @@ def test_main_two_runs_side_by_side(tmp_path):
     assert json.loads((tmp_path / "out" / "report.json").read_text()) == summaries
     assert (tmp_path / "out" / "report.png").stat().st_size > 1000
     assert format_table(summaries) == "\n".join(table) + "\n"
+
+
+def test_correspondence_accuracy_counts_what_the_gt_pose_reprojects(tmp_path):
+    """Five 3D points seen by one database image and matched by a night query whose GT
+    camera sits at the origin: exact, 5 px off and 11.9 px off count; 12.5 px off and a point
+    behind the camera do not. A day query without retrieved images has none."""
+    cam = pycolmap.Camera(model="PINHOLE", width=100, height=100, params=[100, 100, 50, 50])
+    xyz = np.array([[0.0, 0.0, 10.0], [1.0, 0.0, 10.0], [0.0, 1.0, 10.0], [1.0, 1.0, 10.0], [0.0, 0.0, -10.0]])
+    rec = pycolmap.Reconstruction()
+    db_id = add_posed_image(rec, "db/a.jpg", cam, pose([0.0, 0.0, -1.0]), np.zeros((5, 2)))
+    for k, point in enumerate(xyz):
+        track = pycolmap.Track()
+        track.add_element(db_id, k)
+        rec.add_point3D(point, track)
+    projected = np.array([[50.0, 50.0], [60.0, 50.0], [50.0, 60.0], [60.0, 60.0], [50.0, 50.0]])  # pixel edges
+    offsets = np.array([[0.0, 0.0], [3.0, 4.0], [0.0, 11.9], [12.5, 0.0], [0.0, 0.0]])
+    query, day = "query/night/cam/n0.jpg", "query/day/cam/d0.jpg"
+    features = tmp_path / "feats.h5"
+    write_features(
+        features,
+        {  # keypoints as HLoc stores them: pixel centres at integers, 0.5 less than COLMAP's
+            name: {"keypoints": kpts, "descriptors": np.zeros((128, 5)), "image_size": np.array([100, 100])}
+            for name, kpts in ((query, projected + offsets - 0.5), (day, projected), ("db/a.jpg", projected))
+        },
+        as_half=False,
+    )
+    matches = tmp_path / "matches.h5"
+    write_matches(matches, {(query, "db/a.jpg"): (np.arange(5), np.ones(5))})
+    (tmp_path / "pairs.txt").write_text(f"{query} db/a.jpg\n")
+    gt = {"n0.jpg": pose([0.0, 0.0, 0.0]), "d0.jpg": pose([0.0, 0.0, 0.0])}
+    queries = {query: cam, day: cam, "query/night/cam/no-gt.jpg": cam}
+    counts = correspondence_accuracy(rec, queries, tmp_path / "pairs.txt", features, matches, gt, 12.0)
+    assert counts == {query: (5, 3), day: (0, 0)}
+    assert correspondence_accuracy(rec, queries, tmp_path / "pairs.txt", features, matches, gt, 4.0)[query] == (5, 1)
+
+
+def test_main_reports_correspondences(tmp_path):
+    (tmp_path / "day.txt").write_text("query/day/cam/d0.jpg PINHOLE 10 10 5 5 5 5\n")
+    (tmp_path / "night.txt").write_text(
+        "query/night/cam/n0.jpg PINHOLE 10 10 5 5 5 5\nquery/night/cam/n1.jpg PINHOLE 10 10 5 5 5 5\n"
+    )
+    gt = {n: pose([1, 1, 1]) for n in ("d0.jpg", "n0.jpg", "n1.jpg")}
+    write_poses(gt, tmp_path / "gt.txt")
+    write_poses(gt, tmp_path / "a.txt")
+    counts = {"query/day/cam/d0.jpg": (40, 30), "query/night/cam/n0.jpg": (10, 2), "query/night/cam/n1.jpg": (0, 0)}
+    summaries = main(
+        {"A": tmp_path / "a.txt"},
+        tmp_path / "gt.txt",
+        tmp_path / "out",
+        [tmp_path / "day.txt", tmp_path / "night.txt"],
+        correspondences={"A": counts},
+        max_error_px=12.0,
+    )
+    assert summaries["A"]["night"]["correspondences"] == {
+        "num_queries": 2,
+        "correspondences": 10,
+        "correct": 2,
+        "precision": 0.2,
+        "median_correct": 1.0,
+    }
+    assert summaries["A"]["day"]["correspondences"]["precision"] == 0.75
+    table = (tmp_path / "out" / "report.md").read_text().splitlines()
+    assert table[4].endswith("reproject within 12 px:")
+    assert table[-1] == "| A | 30 / 40 (0.75), 30 | 2 / 10 (0.20), 1 |"
