@@ -101,8 +101,9 @@ def correspondence_accuracy(
 ) -> dict[str, tuple[int, int]]:
     """{query: (2D-3D correspondences, correct ones)} for each query of `queries` ({name:
     pycolmap.Camera}) with a ground-truth pose in `gt` (by file name): its correspondences as
-    localization makes them from the retrieved images (pipelines.localization), correct where
-    the ground-truth pose projects the 3D point within max_error_px of the keypoint."""
+    localization makes them from all retrieved images together (pipelines.localization without
+    covisibility clustering), correct where the ground-truth pose projects the 3D point within
+    max_error_px of the keypoint."""
     retrieved: dict[str, list[str]] = {}
     for q, d in parse_pairs(retrieval):
         retrieved.setdefault(q, []).append(d)
