@@ -87,6 +87,9 @@ confs = {
             "max_minutes": 6.0,
             "geometric_loss_start": 0,
             "validation_every": 25,
+            # RANSAC runs per held-out pair: a held-out set has tens of pairs, and with one
+            # run the scores of successive checkpoints differ by RANSAC's noise alone
+            "validation_ransac_runs": 5,
             "checkpoint_every": 25,
             "log_every": 5,
             "num_workers": 0,
