@@ -172,6 +172,7 @@ def run(
     adapt: int | None = None,
     adapt_conf: dict | str = "default",
     adapt_minutes: float | None = None,
+    localization_runs: int = 1,
 ) -> dict | None:
     """The whole pipeline; returns the report (accuracy per matcher and condition, retrieval
     recall, triangulation summaries) when ground truth is known, else None.
@@ -183,7 +184,9 @@ def run(
     "localization/MATCHER", "evaluation"), e.g. pipelines.scale's timer. adapt: that many
     steps (at most adapt_minutes) of mgnet_hloc.adapt on the database images before
     matching; its weights run as the matcher "mgnet-adapted", for the database and the
-    query pairs."""
+    query pairs. localization_runs: each matcher localizes the queries that many times,
+    with absolute pose RANSAC seeded 0, 1, ... (the first run's results file is the one to
+    submit; the report pools all runs)."""
     if isinstance(scheduler, (str, Path)):  # one cluster for every stage
         from mgnet_hloc import distributed
 
@@ -206,6 +209,7 @@ def run(
                 adapt,
                 adapt_conf,
                 adapt_minutes,
+                localization_runs,
             )
     stage = stage or (lambda name: contextlib.nullcontext())
     dataset, outputs = Path(dataset), Path(outputs)
@@ -217,6 +221,7 @@ def run(
         )
     num_covis = check_positive_int(num_covis, "num_covis (--num_covis)")
     num_loc = check_positive_int(num_loc, "num_loc (--num_loc)")
+    localization_runs = check_positive_int(localization_runs, "localization_runs (--localization_runs)")
     if query_pairs is not None and not Path(query_pairs).is_file():
         raise FileNotFoundError(f"Query pairs file {query_pairs} does not exist (--query_pairs).")
     if any(runs_mgnet(m) for m in matchers):
@@ -281,7 +286,14 @@ def run(
         )
         check_provenance(run_dir / "sfm", {"pairs": db_pairs.name, "triangulation": triangulation_conf})
         results_path = run_dir / f"Aachen_mgnet-hloc_{name}_{loc_name}"
-        check_provenance(results_path, {"localization": localization_conf})
+        seeded = {  # results file -> its localization conf (RANSAC seed k)
+            results_path if k == 0 else results_path.with_name(f"{results_path.stem}_seed{k}.txt"): (
+                localization.with_seed(localization_conf, k)
+            )
+            for k in range(localization_runs)
+        }
+        for path, loc_conf in seeded.items():
+            check_provenance(path, {"localization": loc_conf})
         with stage(f"matching-db/{name}"):
             sfm_matches = match_features.main(
                 conf, db_pairs, features, matches=run_dir / "matches-db.h5", intrinsics=intrinsics, scheduler=scheduler
@@ -300,9 +312,10 @@ def run(
                 scheduler=scheduler,
             )
         with stage(f"localization/{name}"):
-            results[name] = localization.main(
-                sfm, query_lists, loc_pairs, features, loc_matches, results_path, localization_conf
-            )
+            results[name] = [
+                localization.main(sfm, query_lists, loc_pairs, features, loc_matches, path, loc_conf)
+                for path, loc_conf in seeded.items()
+            ]
         localized_from[name] = (sfm, loc_matches)
 
     gt = Path(gt) if gt else dataset / make_aachen_like.GT_NAME
@@ -310,7 +323,7 @@ def run(
         logger.info(
             "No ground truth (%s): submit %s to visuallocalization.net.",
             gt,
-            ", ".join(str(p) for p in results.values()),
+            ", ".join(str(paths[0]) for paths in results.values()),
         )
         return None
     with stage("evaluation"):
@@ -478,6 +491,14 @@ def main(argv=None):
     )
     add_option(
         parser,
+        "--localization_runs",
+        "--localization-runs",
+        type=positive_int,
+        default=1,
+        help="localize each query this many times with RANSAC seeds 0, 1, ...; the report pools them",
+    )
+    add_option(
+        parser,
         "--adapt_conf",
         "--adapt-conf",
         default="default",
@@ -488,7 +509,9 @@ def main(argv=None):
     dataset = prepare_dataset(args.dataset, args.scene, args.outputs, args.scene_max_size, args.demo)
     loc_conf = {
         **localization.confs["default"],
-        "estimation": {"ransac": {"max_error": args.ransac_thresh}},
+        "estimation": {
+            "ransac": {**localization.confs["default"]["estimation"]["ransac"], "max_error": args.ransac_thresh}
+        },
         "covisibility_clustering": args.covisibility_clustering,
     }
     run(
@@ -508,6 +531,7 @@ def main(argv=None):
         adapt=args.adapt,
         adapt_conf=args.adapt_conf,
         adapt_minutes=args.adapt_minutes,
+        localization_runs=args.localization_runs,
     )
 
 

@@ -4,7 +4,9 @@ Position error = ||c_est - c_gt|| (camera centers), rotation error = angle of R_
 A query is a failure when it is missing from the results file or its localization log says
 it failed (HLoc then writes a stand-in pose, which must not count as a success).
 Reports the percentage of queries within each (metres, degrees) threshold, the median errors
-of the localized queries and the failures, as markdown, JSON and cumulative error curves;
+of the localized queries and the failures, as markdown, JSON and cumulative error curves
+(several localizations of the same queries with other RANSAC seeds pool: each query counts
+once per localization);
 given each run's 2D-3D correspondences (`correspondence_accuracy`), also how many of them the
 ground-truth pose reprojects within the localization's RANSAC threshold: what a matcher
 handed the absolute pose solver.
@@ -82,16 +84,19 @@ def conditions_from_query_lists(query_lists: list[Path]) -> dict[str, str]:
     return conditions
 
 
-def evaluate(results: Path, gt: dict, conditions: dict[str, str] | None = None) -> tuple[dict, dict]:
-    """(summary per condition, errors per query) of one results file."""
-    estimates = read_poses(results)
-    log = read_log(results) or {}
-    failed = {name for name, entry in log.items() if not entry.get("success", True)}
-    errors = pose_errors(estimates, gt, failed)
+def evaluate(
+    results: Path | list[Path], gt: dict, conditions: dict[str, str] | None = None
+) -> tuple[dict, list[tuple[str, tuple[float, float]]]]:
+    """(summary per condition, [(query, errors)]) of one results file, or of several
+    localizations of the same queries (RANSAC seeds) pooled: each query counts once per file."""
     conditions = conditions or {}
-    groups: dict[str, list] = {}
-    for name, err in errors.items():
-        groups.setdefault(conditions.get(name, "all"), []).append(err)
+    errors, groups = [], {}
+    for path in [results] if isinstance(results, (str, Path)) else results:
+        log = read_log(path) or {}
+        failed = {name for name, entry in log.items() if not entry.get("success", True)}
+        for name, err in pose_errors(read_poses(path), gt, failed).items():
+            errors.append((name, err))
+            groups.setdefault(conditions.get(name, "all"), []).append(err)
     summary = {cond: summarize(errs) for cond, errs in sorted(groups.items())}
     return summary, errors
 
@@ -201,19 +206,22 @@ def format_table(summaries: dict[str, dict], thresholds=THRESHOLDS) -> str:
     return "\n".join(rows) + "\n"
 
 
-def plot_curves(errors: dict[str, dict], conditions: dict[str, str], path: Path) -> None:
-    """Cumulative position and rotation error curves, per condition, one line per run."""
+def plot_curves(errors: dict[str, list], conditions: dict[str, str], path: Path) -> None:
+    """Cumulative position and rotation error curves, per condition, one line per run
+    (errors: {run: [(query, errors)]}, as `evaluate` returns them)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    conds = sorted({conditions.get(n, "all") for errs in errors.values() for n in errs}, key=lambda c: (c != "day", c))
+    conds = sorted(
+        {conditions.get(n, "all") for errs in errors.values() for n, _ in errs}, key=lambda c: (c != "day", c)
+    )
     fig, axes = plt.subplots(len(conds), 2, figsize=(10, 3.5 * len(conds)), squeeze=False)
     limits = ((1e-3, 10.0), (1e-2, 10.0))  # log axes: metres, degrees
     for row, cond in zip(axes, conds):
         for run, errs in errors.items():
-            e = np.array([v for n, v in errs.items() if conditions.get(n, "all") == cond]).reshape(-1, 2)
+            e = np.array([v for n, v in errs if conditions.get(n, "all") == cond]).reshape(-1, 2)
             for col, (low, high) in enumerate(limits):
                 x = np.clip(np.sort(e[:, col]), low, high * 10)  # failures (inf) off the right edge
                 y = 100.0 * np.arange(1, len(x) + 1) / max(len(x), 1)
@@ -233,7 +241,7 @@ def plot_curves(errors: dict[str, dict], conditions: dict[str, str], path: Path)
 
 
 def main(
-    results: dict[str, Path],
+    results: dict[str, Path | list[Path]],
     gt: Path,
     output_dir: Path,
     query_lists: list[Path] | None = None,
@@ -241,7 +249,8 @@ def main(
     correspondences: dict[str, dict] | None = None,
     max_error_px: float | None = None,
 ) -> dict[str, dict]:
-    """Evaluate one or several results files ({run label: path}) against `gt`; writes
+    """Evaluate one or several results files ({run label: path, or a list of paths: the
+    same queries localized with several RANSAC seeds, pooled}) against `gt`; writes
     NAME.md, NAME.json and NAME.png in `output_dir` and returns the summaries. With
     `correspondences` ({run label: correspondence_accuracy}, computed at max_error_px),
     NAME.md also holds their table and each summary their summarize_correspondences."""

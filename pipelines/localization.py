@@ -30,7 +30,8 @@ from .results import format_pose, log_path, write_poses
 
 confs = {
     "default": {
-        "estimation": {"ransac": {"max_error": 12.0}},
+        # seeded: the same matches give the same poses (pycolmap's default, -1, draws anew)
+        "estimation": {"ransac": {"max_error": 12.0, "random_seed": 0}},
         "refinement": {},
         "min_inliers": 0,  # fewer inliers than this is a failure
         "covisibility_clustering": False,  # HLoc's default
@@ -213,6 +214,14 @@ def read_query_lists(paths: list[Path]) -> dict[str, pycolmap.Camera]:
     return queries
 
 
+def with_seed(conf: dict, seed: int) -> dict:
+    """`conf` with absolute pose RANSAC seeded by `seed`."""
+    return {
+        **conf,
+        "estimation": {**conf["estimation"], "ransac": {**conf["estimation"]["ransac"], "random_seed": seed}},
+    }
+
+
 def main(
     reference_sfm: Path | pycolmap.Reconstruction,
     queries: list[Path],
@@ -273,7 +282,7 @@ if __name__ == "__main__":
     args = parser.parse_args()
     conf = {
         **confs["default"],
-        "estimation": {"ransac": {"max_error": args.ransac_thresh}},
+        "estimation": {"ransac": {**confs["default"]["estimation"]["ransac"], "max_error": args.ransac_thresh}},
         "covisibility_clustering": args.covisibility_clustering,
     }
     main(

@@ -129,6 +129,35 @@ def test_demo_rerun_recomputes_nothing(demo_run, checkpoint):
     assert again["accuracy"] == report["accuracy"]
 
 
+def test_more_localization_runs_are_seeded_and_pooled(demo_run, checkpoint, tmp_path):
+    """localization_runs=2: the seed-0 results stay as they were, a second file localized with
+    seed 1 joins them in the report, and that file comes out the same when localized again."""
+    dataset, outputs, report = demo_run
+    first = outputs / "NN-ratio" / "Aachen_mgnet-hloc_NN-ratio_pairs-query-bow3.txt"
+    before = first.read_text()
+    kwargs = dict(num_covis=4, num_loc=3, weights=str(checkpoint), device="cpu", feature_conf=small_sift(512))
+    pooled = aachen.run(dataset, outputs, ["NN-ratio"], localization_runs=2, **kwargs)
+    assert first.read_text() == before
+    second = first.with_name("Aachen_mgnet-hloc_NN-ratio_pairs-query-bow3_seed1.txt")
+    for cond in ("day", "night"):
+        assert (
+            pooled["accuracy"]["NN-ratio"][cond]["num_queries"]
+            == 2 * report["accuracy"]["NN-ratio"][cond]["num_queries"]
+        )
+    again = aachen.localization.main(
+        outputs / "NN-ratio" / "sfm" / "model",
+        sorted((dataset / "queries").glob("*_queries_with_intrinsics.txt")),
+        outputs / "pairs-query-bow3.txt",
+        outputs / "feats-sift-n512.h5",
+        outputs / "NN-ratio" / "matches-query.h5",
+        tmp_path / "seed1.txt",
+        aachen.localization.with_seed(aachen.localization.confs["default"], 1),
+    )
+    assert again.read_text() == second.read_text()
+    with pytest.raises(ValueError, match="localization_runs"):
+        aachen.run(dataset, outputs, ["NN-ratio"], localization_runs=0, **kwargs)
+
+
 @pytest.mark.slow
 @pytest.mark.shared_data
 def test_fountain_p11_end_to_end(tmp_path, checkpoint):

@@ -158,3 +158,24 @@ def test_main_reports_correspondences(tmp_path):
     table = (tmp_path / "out" / "report.md").read_text().splitlines()
     assert table[4].endswith("reproject within 12 px:")
     assert table[-1] == "| A | 30 / 40 (0.75), 30 | 2 / 10 (0.20), 1 |"
+
+
+def test_several_localizations_of_the_same_queries_pool(tmp_path):
+    (tmp_path / "night.txt").write_text(
+        "query/night/cam/n0.jpg PINHOLE 10 10 5 5 5 5\nquery/night/cam/n1.jpg PINHOLE 10 10 5 5 5 5\n"
+    )
+    gt = {n: pose([1, 1, 1]) for n in ("n0.jpg", "n1.jpg")}
+    write_poses(gt, tmp_path / "gt.txt")
+    write_poses(gt, tmp_path / "seed0.txt")  # both within every threshold
+    write_poses({"n0.jpg": pose([1, 1, 1]), "n1.jpg": pose([9, 9, 9])}, tmp_path / "seed1.txt")  # one
+    write_poses({"n0.jpg": pose([1, 1, 1])}, tmp_path / "seed2.txt")  # one, n1 missing: failed
+    summaries = main(
+        {"A": [tmp_path / f"seed{k}.txt" for k in range(3)]},
+        tmp_path / "gt.txt",
+        tmp_path / "out",
+        [tmp_path / "night.txt"],
+    )
+    night = summaries["A"]["night"]
+    assert night["num_queries"] == 6 and night["failures"] == 1
+    assert night["recall"]["0.25m,2deg"] == pytest.approx(100 * 4 / 6)
+    assert (tmp_path / "out" / "report.md").read_text().splitlines()[2].endswith("| 1/6 |")
