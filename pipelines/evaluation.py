@@ -4,12 +4,11 @@ Position error = ||c_est - c_gt|| (camera centers), rotation error = angle of R_
 A query is a failure when it is missing from the results file or its localization log says
 it failed (HLoc then writes a stand-in pose, which must not count as a success).
 Reports the percentage of queries within each (metres, degrees) threshold, the median errors
-of the localized queries and the failures, as markdown, JSON and cumulative error curves
-(several localizations of the same queries with other RANSAC seeds pool: each query counts
-once per localization);
-given each run's 2D-3D correspondences (`correspondence_accuracy`), also how many of them the
-ground-truth pose reprojects within the localization's RANSAC threshold: what a matcher
-handed the absolute pose solver.
+of the localized queries and the failures, as markdown, JSON and cumulative error curves.
+Several localizations of the same queries (other RANSAC seeds) pool: each query counts once
+per localization. Given each run's 2D-3D correspondences (`correspondence_accuracy`), the
+report also says how many of them the ground-truth pose reprojects within the localization's
+RANSAC threshold: what a matcher handed the absolute pose solver.
 """
 
 from __future__ import annotations
@@ -23,7 +22,6 @@ import numpy as np
 from mgnet_hloc import logger
 from mgnet_hloc.atomic import atomic_path
 from mgnet_hloc.geometry import rotation_angle_deg
-
 from mgnet_hloc.io import open_h5, parse_pairs, read_features
 
 from .localization import correspondences_2d3d
