@@ -274,10 +274,24 @@ def main(
     return summaries
 
 
+def runs_from_arguments(items: list[str]) -> dict[str, Path | list[Path]]:
+    """{run label: results file} from LABEL=PATH or PATH (labelled by its stem); a label
+    given several times pools its files (the same queries localized with other RANSAC seeds)."""
+    runs: dict[str, list[Path]] = {}
+    for item in map(str, items):
+        label, _, path = item.rpartition("=")
+        runs.setdefault(label or Path(path).stem, []).append(Path(path))
+    return {label: paths[0] if len(paths) == 1 else paths for label, paths in runs.items()}
+
+
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument(
-        "--results", type=Path, nargs="+", required=True, help="results files; LABEL=PATH to name a run"
+        "--results",
+        type=Path,
+        nargs="+",
+        required=True,
+        help="results files; LABEL=PATH to name a run (a label given again pools its files)",
     )
     parser.add_argument("--gt", type=Path, required=True)
     parser.add_argument("--output_dir", type=Path, required=True)
@@ -286,8 +300,4 @@ if __name__ == "__main__":
     )
     parser.add_argument("--name", default="report")
     args = parser.parse_args()
-    runs = {}
-    for item in map(str, args.results):
-        label, _, path = item.rpartition("=")
-        runs[label or Path(path).stem] = Path(path)
-    main(runs, args.gt, args.output_dir, args.query_lists, args.name)
+    main(runs_from_arguments(args.results), args.gt, args.output_dir, args.query_lists, args.name)

@@ -1,13 +1,21 @@
 """Results-file format and localization-accuracy maths on hand-made poses."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pycolmap
 import pytest
 
 from mgnet_hloc.io import write_features, write_matches
-from pipelines.evaluation import correspondence_accuracy, format_table, main, pose_errors, summarize
+from pipelines.evaluation import (
+    correspondence_accuracy,
+    format_table,
+    main,
+    pose_errors,
+    runs_from_arguments,
+    summarize,
+)
 from pipelines.models import add_posed_image
 from pipelines.results import log_path, read_poses, write_poses
 
@@ -179,3 +187,8 @@ def test_several_localizations_of_the_same_queries_pool(tmp_path):
     assert night["num_queries"] == 6 and night["failures"] == 1
     assert night["recall"]["0.25m,2deg"] == pytest.approx(100 * 4 / 6)
     assert (tmp_path / "out" / "report.md").read_text().splitlines()[2].endswith("| 1/6 |")
+
+
+def test_results_arguments_label_runs_and_pool_a_repeated_label():
+    runs = runs_from_arguments(["A=out/a.txt", "out/b.txt", "A=out/a_seed1.txt", "x=y=z.txt"])
+    assert runs == {"A": [Path("out/a.txt"), Path("out/a_seed1.txt")], "b": Path("out/b.txt"), "x=y": Path("z.txt")}
