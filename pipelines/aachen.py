@@ -336,7 +336,7 @@ def run(
         summaries = evaluation.main(
             results, gt, outputs, query_lists, correspondences=correspondences, max_error_px=max_error
         )
-        retrieval = evaluation_of_retrieval(reference, queries, gt, loc_pairs)
+        retrieval = evaluation_of_retrieval(reference, queries, gt_poses, loc_pairs)
     report = {
         "accuracy": summaries,
         "retrieval": retrieval,
@@ -380,9 +380,9 @@ def adapt_weights(
     )
 
 
-def evaluation_of_retrieval(reference, queries, gt: Path, loc_pairs: Path) -> dict:
-    """Recall of the 5 GT-nearest database images among the retrieved ones."""
-    overlap = overlapping_db_images(reference, queries, read_poses(gt))
+def evaluation_of_retrieval(reference, queries, gt_poses: dict, loc_pairs: Path) -> dict:
+    """Recall of the 5 GT-nearest database images among the retrieved ones (gt_poses: by file name)."""
+    overlap = overlapping_db_images(reference, queries, gt_poses)
     recall = pairs.retrieval_recall(parse_pairs(loc_pairs), overlap)
     logger.info("Retrieval (%s): recall of the 5 GT-nearest database images %.2f.", loc_pairs.name, recall)
     return {"pairs": loc_pairs.name, "recall_of_5_nearest": recall}
@@ -507,13 +507,7 @@ def main(argv=None):
     )
     args = parser.parse_args(argv)
     dataset = prepare_dataset(args.dataset, args.scene, args.outputs, args.scene_max_size, args.demo)
-    loc_conf = {
-        **localization.confs["default"],
-        "estimation": {
-            "ransac": {**localization.confs["default"]["estimation"]["ransac"], "max_error": args.ransac_thresh}
-        },
-        "covisibility_clustering": args.covisibility_clustering,
-    }
+    loc_conf = localization.conf_from_options(args.ransac_thresh, args.covisibility_clustering)
     run(
         dataset,
         args.outputs,

@@ -22,9 +22,9 @@ import numpy as np
 from mgnet_hloc import logger
 from mgnet_hloc.atomic import atomic_path
 from mgnet_hloc.geometry import rotation_angle_deg
-from mgnet_hloc.io import open_h5, parse_pairs, read_features
+from mgnet_hloc.io import open_h5
 
-from .localization import correspondences_2d3d
+from .localization import correspondences_2d3d, query_keypoints, retrieved_images
 from .models import atomic_write_text, read_intrinsics
 from .results import read_log, read_poses
 
@@ -107,9 +107,7 @@ def correspondence_accuracy(
     localization makes them from all retrieved images together (pipelines.localization without
     covisibility clustering), correct where the ground-truth pose projects the 3D point within
     max_error_px of the keypoint."""
-    retrieved: dict[str, list[str]] = {}
-    for q, d in parse_pairs(retrieval):
-        retrieved.setdefault(q, []).append(d)
+    retrieved = retrieved_images(retrieval)
     ids = {im.name: im.image_id for im in sfm.images.values()}
     counts, cache = {}, {}
     with open_h5(features) as ffd, open_h5(matches) as mfd:
@@ -122,7 +120,7 @@ def correspondence_accuracy(
             if not len(kp_idx):
                 counts[name] = (0, 0)
                 continue
-            keypoints = read_features(ffd, name)["keypoints"].astype(np.float64)[kp_idx] + 0.5  # COLMAP pixels
+            keypoints = query_keypoints(ffd, name)[kp_idx]
             xyz = np.array([sfm.points3D[int(i)].xyz for i in point_ids])
             in_camera = pose * xyz
             error = np.full(len(xyz), np.inf)

@@ -169,7 +169,7 @@ def localize_query(
     if not db_ids:
         entry["reason"] = "no retrieved database image in the model"
         return {**entry, "time_s": time.perf_counter() - start}
-    kpq = read_features(features_fd, query)["keypoints"].astype(np.float64) + 0.5  # COLMAP pixels
+    kpq = query_keypoints(features_fd, query)
     groups = covisibility_clusters(rec, db_ids, cache) if conf.get("covisibility_clustering") else [db_ids]
     ret, counts, with_points = None, None, 0
     for group in groups:
@@ -214,6 +214,28 @@ def read_query_lists(paths: list[Path]) -> dict[str, pycolmap.Camera]:
     return queries
 
 
+def query_keypoints(features_fd, query: str) -> np.ndarray:
+    """(N, 2) keypoints of `query` in COLMAP's pixels (HLoc stores pixel centres at integers)."""
+    return read_features(features_fd, query)["keypoints"].astype(np.float64) + 0.5
+
+
+def retrieved_images(retrieval: Path) -> dict[str, list[str]]:
+    """{query: its retrieved database images, in the pairs file's order}."""
+    retrieved: dict[str, list[str]] = {}
+    for q, d in parse_pairs(retrieval):
+        retrieved.setdefault(q, []).append(d)
+    return retrieved
+
+
+def conf_from_options(ransac_thresh: float, covisibility_clustering: bool) -> dict:
+    """The default conf with the command-line options of this module and pipelines.aachen."""
+    return {
+        **confs["default"],
+        "estimation": {"ransac": {**confs["default"]["estimation"]["ransac"], "max_error": ransac_thresh}},
+        "covisibility_clustering": covisibility_clustering,
+    }
+
+
 def with_seed(conf: dict, seed: int) -> dict:
     """`conf` with absolute pose RANSAC seeded by `seed`."""
     return {
@@ -235,9 +257,7 @@ def main(
     """Localize the queries of the `queries` lists; writes `results` and its log."""
     results = Path(results)
     queries = read_query_lists([Path(q) for q in queries])
-    retrieved: dict[str, list[str]] = {}
-    for q, d in parse_pairs(retrieval):
-        retrieved.setdefault(q, []).append(d)
+    retrieved = retrieved_images(retrieval)
     rec = reference_sfm if isinstance(reference_sfm, pycolmap.Reconstruction) else read_model(reference_sfm)
     ids = {im.name: im.image_id for im in rec.images.values()}
     log_file = log_path(results)
@@ -280,11 +300,7 @@ if __name__ == "__main__":
     parser.add_argument("--covisibility_clustering", action="store_true")
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args()
-    conf = {
-        **confs["default"],
-        "estimation": {"ransac": {**confs["default"]["estimation"]["ransac"], "max_error": args.ransac_thresh}},
-        "covisibility_clustering": args.covisibility_clustering,
-    }
+    conf = conf_from_options(args.ransac_thresh, args.covisibility_clustering)
     main(
         args.reference_sfm,
         args.queries,
