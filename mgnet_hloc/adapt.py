@@ -95,7 +95,6 @@ confs = {
             "num_workers": 0,
             "precision": "bf16",
             "guessed_intrinsics_probability": 0.5,
-            "file_input": "mutual",
         },
     },
 }
@@ -184,6 +183,7 @@ def main(
     reference, images, features, output = Path(reference), Path(images), Path(features), Path(output)
     base = DEFAULT_WEIGHTS if weights == "default" else Path(weights)
     base_ckpt = read_checkpoint(base)
+    train_conf["file_input"] = base_ckpt["conf"]["input_matches"]  # train on what the weights take
     if not images.is_dir():
         raise FileNotFoundError(f"Image folder {images} does not exist (--images).")
     if not features.is_file():

@@ -8,8 +8,9 @@ settings of each baseline), then per method:
   NN-ratio, NN-mutual   pose by RANSAC on the essential matrix of the matches;
   AdaLAM                RANSAC on the matches AdaLAM keeps (match_features' "AdaLAM"
                         conf: HLoc's settings, the SIFT scales and orientations);
-  MGNet                 mutual NN matches scored by MGNet, pose from MGNet's own
-                        essential matrix (cheirality on the kept matches), no RANSAC;
+  MGNet                 the weights' putative matches (their input_matches) scored by MGNet,
+                        pose from MGNet's own essential matrix (cheirality on the kept
+                        matches), no RANSAC;
   MGNet+RANSAC          RANSAC on the matches MGNet keeps;
   MGNet+AdaLAM          RANSAC on the matches match_features' "mgnet+adalam" keeps: MGNet's,
                         and those AdaLAM accepts from its lower adalam_threshold up (AdaLAM
@@ -65,7 +66,15 @@ from .geometry import (
 )
 from .io import open_h5, read_features
 from .match_features import build_matcher, confs as match_confs, matcher_feature_keys
-from .matcher import adalam_additions, keep_mask, mgnet_input, mgnet_outputs, putative_matches
+from .matcher import (
+    adalam_additions,
+    keep_mask,
+    mgnet_input,
+    mgnet_outputs,
+    putative_matches,
+    runs_adalam_for,
+    with_adalam_accepted,
+)
 from .model import KEEP_SCORES, keep_score
 from .nearest_neighbor import match_nearest_neighbor, matches0_to_pairs
 from .side_information import ADALAM_FEATURE_KEYS, KEYPOINT_FEATURES, adalam_from_features
@@ -247,14 +256,10 @@ def evaluate_pair(
             if mgnet_putative is None:  # NN + network once, timed into both MGNet methods
                 # AdaLAM's decision on all nearest neighbours, as MGNetMatcher makes it: once, for
                 # the weights' input and MGNet+AdaLAM's keep rule
-                runs_adalam = "adalam" in model.conf["side_information"] or "MGNet+AdaLAM" in methods
-                matches0, side = putative_matches(desc0, desc1, model.conf, nearest_neighbors=runs_adalam)
-                nearest = side.pop("nearest_neighbors", None)
-                matches = matches0_to_pairs(matches0)
-                side = {k: v[matches[:, 0]] for k, v in side.items()}
-                for i, f in enumerate((feats0, feats1)):  # for weights that take the keypoints' scales, oris
-                    side.update({f"{k}{i}": torch.from_numpy(np.asarray(f[k])) for k in KEYPOINT_FEATURES if k in f})
-                adalam, added, adalam_time = None, None, 0.0
+                runs_adalam = runs_adalam_for(model.conf) or "MGNet+AdaLAM" in methods
+                matches0, per_keypoint = putative_matches(desc0, desc1, model.conf, nearest_neighbors=runs_adalam)
+                nearest = per_keypoint.pop("nearest_neighbors", None)
+                adalam, decision, added, adalam_time = None, None, None, 0.0
                 if runs_adalam:
                     begin = time.perf_counter()
                     stored = {  # the features as stored, as MGNetMatcher reads them
@@ -264,11 +269,18 @@ def evaluate_pair(
                         if k in f
                     }
                     decision = adalam_from_features(stored, nearest, f"pair {pair.name0} {pair.name1}: AdaLAM")
-                    side["adalam"] = adalam = decision[matches[:, 0]]
+                    if model.conf["input_matches"] == "mutual+adalam":
+                        matches0 = with_adalam_accepted(matches0, decision, nearest[0])
                     if ADALAM_NON_MUTUAL:
                         added = matches0_to_pairs(adalam_additions(decision, matches0, nearest[0])[0]).numpy()
-                    if "adalam" not in model.conf["side_information"]:  # MGNet+AdaLAM's time only
+                    if not runs_adalam_for(model.conf):  # MGNet+AdaLAM's time only
                         adalam_time = time.perf_counter() - begin
+                matches = matches0_to_pairs(matches0)
+                side = {k: v[matches[:, 0]] for k, v in per_keypoint.items()}
+                for i, f in enumerate((feats0, feats1)):  # for weights that take the keypoints' scales, oris
+                    side.update({f"{k}{i}": torch.from_numpy(np.asarray(f[k])) for k in KEYPOINT_FEATURES if k in f})
+                if decision is not None:
+                    side["adalam"] = adalam = decision[matches[:, 0]]
                 if conf["mgnet_intrinsics"] == "guessed":  # as inside HLoc: raw keypoints, guessed pinhole
                     net_K = [guess_intrinsics(*np.asarray(f["image_size"], np.float64)) for f in (feats0, feats1)]
                     net_kpts = (raw0, raw1)
@@ -569,7 +581,7 @@ def evaluate_set(
             correct = result["mgnet_scores"]["correct"]
             title = (
                 f"{name}: {pair.name0} - {pair.name1} ({min(len(matches), PLOT_LINES)} lines shown)\n"
-                f"MGNet keeps {keep.sum()} of {len(matches)} mutual NN ({(keep & correct).sum()} correct: green, "
+                f"MGNet keeps {keep.sum()} of {len(matches)} input matches ({(keep & correct).sum()} correct: green, "
                 f"{(keep & ~correct).sum()} wrong: red),\n"
                 f"rejects {(~keep & correct).sum()} correct (yellow), {(~keep & ~correct).sum()} wrong (blue)"
             )

@@ -68,7 +68,8 @@ def filter_matches(
     (cos, sin), which take precedence. An input the weights take that can be built from
     nothing given raises BadInputError naming it.
     The matches should be of the kind the weights were trained on
-    (model.conf["input_matches"]: mutual or all nearest neighbours). Returns keep (M,) bool
+    (model.conf["input_matches"]: mutual or all nearest neighbours, or the mutual ones and the
+    other ones AdaLAM accepts). Returns keep (M,) bool
     and scores (M,) float32 in [0, 1].
     Wrong shapes, non-integer indices, NaN / inf values, keypoints far outside the image or
     the intrinsics' field of view, a singular K and a non-finite threshold raise

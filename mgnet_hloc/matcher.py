@@ -6,7 +6,8 @@ ratio test is at most a side input there): the network is the outlier filter, an
 ratio test would first throw away inliers it could have kept. The mutual check removes
 many-to-one matches, which can never all be right, and HLoc applies it in all its NN
 baselines. What the weights take is in their conf and the matcher builds exactly that:
-"input_matches" (mutual or all nearest neighbours) and "side_information" (the descriptor
+"input_matches" (mutual or all nearest neighbours, or the mutual ones and the other nearest
+neighbours AdaLAM accepts: with_adalam_accepted) and "side_information" (the descriptor
 ratio, the mutual flag, the keypoints' scale ratio and orientation difference, from the
 features' scales and oris: mgnet_hloc.side_information); HLoc's ratio and distance tests
 can be added on top (conf).
@@ -107,12 +108,13 @@ def putative_matches(
     nearest_neighbors: bool = False,
 ) -> tuple[torch.Tensor, dict]:
     """Nearest-neighbour matches0 (N0,) of (D, N0) and (D, N1) descriptors as the weights
-    expect them (model_conf["input_matches"]: "mutual" or "all" nearest neighbours), after
+    expect them before AdaLAM (model_conf["input_matches"]: "mutual" or "all" nearest
+    neighbours; "mutual+adalam" gives the mutual ones, see with_adalam_accepted), after
     HLoc's optional ratio and distance tests, and their descriptor side information
     {"ratio", "mutual": (N0,)} when the weights take either (else {}); with
     nearest_neighbors, also "nearest_neighbors": (nn, ratio, mutual) of every keypoint of
     image 0 (nearest_neighbors_with_side_information, what AdaLAM filters)."""
-    mutual_check = model_conf["input_matches"] == "mutual"
+    mutual_check = model_conf["input_matches"] in ("mutual", "mutual+adalam")
     if not nearest_neighbors and not {"ratio", "mutual"} & set(model_conf["side_information"]):
         matches0, _ = nearest_neighbor_matches0(desc0, desc1, ratio_threshold, mutual_check, distance_threshold)
         return matches0, {}
@@ -168,6 +170,19 @@ def keep_mask(scores, threshold: float, adalam_kept=None, adalam_threshold: floa
     if adalam_kept is not None:
         keep = keep | (adalam_kept & (scores > adalam_threshold))
     return keep
+
+
+def runs_adalam_for(model_conf: dict) -> bool:
+    """Whether weights of this conf need AdaLAM's decision: as an input channel or to build
+    their input matches."""
+    return "adalam" in model_conf["side_information"] or model_conf["input_matches"] == "mutual+adalam"
+
+
+def with_adalam_accepted(matches0: torch.Tensor, decision: torch.Tensor, nn: torch.Tensor) -> torch.Tensor:
+    """The input matches0 (N0,) of weights with input_matches "mutual+adalam": the putative
+    (mutual) matches0 (N0,) and the nearest neighbours nn (N0,) that AdaLAM accepts
+    (decision (N0, 2), the "adalam" channels of every keypoint of image 0); -1 elsewhere."""
+    return torch.where((matches0 > -1) | (decision[:, 0] > 0), nn, -1)
 
 
 def adalam_additions(decision: torch.Tensor, matches0: torch.Tensor, nn: torch.Tensor):
@@ -250,7 +265,7 @@ class MGNetMatcher(nn.Module):
         self.runs_adalam = (
             self.conf["adalam_threshold"] is not None
             or self.conf["adalam_non_mutual"]
-            or "adalam" in self.model.conf["side_information"]
+            or runs_adalam_for(self.model.conf)
         )
         if self.runs_adalam:
             needed += AdalamMatcher.feature_keys
@@ -278,21 +293,27 @@ class MGNetMatcher(nn.Module):
             intrinsics_or_guess(data.get(f"intrinsics{i}"), data.get(f"image_size{i}"), f"intrinsics{i}")
             for i in (0, 1)
         )
-        idx0 = torch.nonzero(matches0 > -1)[:, 0]
-        pairs = torch.stack([idx0, matches0[idx0]], -1)
         nearest = side.pop("nearest_neighbors", None)
-        have = {k: v[idx0] for k, v in side.items()}
-        have.update({f"{k}{i}": data.get(f"{k}{i}") for k in KEYPOINT_FEATURES for i in (0, 1)})
         what = f"MGNet weights {self.conf['weights']!r}"
-        adalam = added0 = added_scores0 = None
+        decision = added0 = added_scores0 = None
         if self.runs_adalam:  # once per pair, on all nearest neighbours
             needs = "MGNetMatcher's adalam_threshold / adalam_non_mutual"
             if "adalam" in self.model.conf["side_information"]:
                 needs = f"{what}, which take the side input 'adalam',"
+            elif self.model.conf["input_matches"] == "mutual+adalam":
+                needs = f"{what}, whose input holds the matches AdaLAM accepts (input_matches 'mutual+adalam'),"
             decision = adalam_from_features({k: data.get(k) for k in ADALAM_FEATURES}, nearest, needs)
-            adalam = have["adalam"] = decision[idx0]
+            if self.model.conf["input_matches"] == "mutual+adalam":
+                matches0 = with_adalam_accepted(matches0, decision, nearest[0])
             if self.conf["adalam_non_mutual"]:
                 added0, added_scores0 = adalam_additions(decision, matches0, nearest[0])
+        idx0 = torch.nonzero(matches0 > -1)[:, 0]
+        pairs = torch.stack([idx0, matches0[idx0]], -1)
+        have = {k: v[idx0] for k, v in side.items()}
+        have.update({f"{k}{i}": data.get(f"{k}{i}") for k in KEYPOINT_FEATURES for i in (0, 1)})
+        adalam = None
+        if decision is not None:
+            adalam = have["adalam"] = decision[idx0]
         corr = mgnet_input(self.model.conf, kpts0, kpts1, pairs, K0, K1, have, what)
         adalam_kept = adalam[:, 0] > 0 if self.conf["adalam_threshold"] is not None else None
         return PreparedPair(matches0, idx0, corr, adalam_kept, added0, added_scores0)

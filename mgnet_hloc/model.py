@@ -87,7 +87,8 @@ default_conf = {
     # sin: two channels) of the two keypoints' SIFT scales and orientations.
     "side_information": (),
     # The putative matches the weights were trained on, which the matcher builds for them:
-    # "mutual" or "all" nearest neighbours (no effect on the network itself).
+    # "mutual" or "all" nearest neighbours, or "mutual+adalam": the mutual ones and the other
+    # nearest neighbours that AdaLAM accepts (no effect on the network itself).
     "input_matches": "mutual",
     # What "scores" is, the number a match is kept by (score > keep_threshold):
     # "verification" the soft epipolar check against the estimated E, "probability" the
@@ -97,6 +98,7 @@ default_conf = {
     "keep_threshold": 0.5,
 }
 KEEP_SCORES = ("verification", "probability", "combined", "adaptive")
+INPUT_MATCHES = ("mutual", "all", "mutual+adalam")
 
 GLOBAL_GRAPHS = ("gcn", "gaa", "gaia", "gsda")
 LOCAL_GRAPHS = ("implicit", "explicit")
@@ -499,8 +501,8 @@ class MGNet(nn.Module):
         conf["side_information"] = tuple(conf["side_information"])
         if conf["keep_score"] not in KEEP_SCORES:
             raise ValueError(f"keep_score must be one of {KEEP_SCORES}, not {conf['keep_score']!r}")
-        if conf["input_matches"] not in ("mutual", "all"):
-            raise ValueError(f"input_matches must be 'mutual' or 'all', not {conf['input_matches']!r}")
+        if conf["input_matches"] not in INPUT_MATCHES:
+            raise ValueError(f"input_matches must be one of {INPUT_MATCHES}, not {conf['input_matches']!r}")
         if any(name not in SIDE_INFORMATION for name in conf["side_information"]) or len(
             set(conf["side_information"])
         ) != len(conf["side_information"]):

@@ -60,7 +60,9 @@ default_conf = {
     "geometric_loss_start": 20_000,  # OANet / CLNet start L_e once the classifier is sane
     "data_weights": None,  # sampling weight per --data source (default: equal)
     # Which matches of an OANet-layout file to train on: "mutual" nearest neighbours (what
-    # mgnet_hloc's matcher feeds MGNet) or "all" nearest neighbours (OANet's input).
+    # mgnet_hloc's matcher feeds MGNet), "all" nearest neighbours (OANet's input) or
+    # "mutual+adalam" (the mutual ones and the other ones AdaLAM accepts); the weights'
+    # input_matches.
     "file_input": "mutual",
     # share of file items normalized with the guessed pinhole (HLoc passes no intrinsics)
     "guessed_intrinsics_probability": 0.0,
@@ -130,7 +132,7 @@ def load_initial_weights(model: MGNet, path: Path) -> None:
 
 
 def file_conf(file_input: str, side_information: Sequence[str], **options) -> dict:
-    """The OANetDataset conf of `file_input` ("mutual" or "all") for a network with these
+    """The OANetDataset conf of `file_input` (a key of data.oanet.confs) for a network with these
     side inputs: the items hold what it reads."""
     computed = {name: name in side_information for name in ("neighbor_consistency", "adalam")}
     return {**oanet_confs[file_input], **computed, **options}

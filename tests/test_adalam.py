@@ -13,7 +13,7 @@ from mgnet_hloc import io
 from mgnet_hloc import match_features as mf
 from mgnet_hloc.adalam import AdalamMatcher, filter_nearest_neighbors, hloc_filter
 from mgnet_hloc.eval_pose import PosedPair, adalam_matches0, confs, evaluate_pair
-from mgnet_hloc.matcher import MGNetMatcher, keep_mask, mgnet_outputs
+from mgnet_hloc.matcher import MGNetMatcher, keep_mask, mgnet_outputs, with_adalam_accepted
 from mgnet_hloc.model import keep_score
 from mgnet_hloc.validation import BadInputError
 from mgnet_hloc.geometry import estimate_pose_lo_ransac, ransac_pose_errors, relative_pose_error
@@ -409,21 +409,87 @@ def test_mgnet_with_the_adalam_channels_in_the_matcher_and_filter_matches(tmp_pa
         matcher(data)
 
 
+def _with_copies(feats, n=20):
+    """The pair with second keypoints 0.5 px beside the first n inliers of image 0 (descriptors
+    a little noisier): their nearest neighbour is the inlier's twin, which is not theirs."""
+    rng = np.random.default_rng(1)
+    copies = np.arange(n)
+    f0 = dict(feats[0])
+    f0["keypoints"] = np.concatenate([f0["keypoints"], f0["keypoints"][copies] + 0.5]).astype(np.float32)
+    d = f0["descriptors"][:, copies] + 0.05 * rng.normal(size=(128, n))
+    f0["descriptors"] = np.concatenate([f0["descriptors"], d / np.linalg.norm(d, axis=0)], 1).astype(np.float32)
+    for k in ("scales", "oris", "scores"):
+        f0[k] = np.concatenate([f0[k], f0[k][copies]])
+    return [f0, feats[1]]
+
+
+def test_with_adalam_accepted_adds_the_nearest_neighbours_adalam_accepts():
+    matches0 = torch.tensor([-1, 3, -1, -1, 0])
+    decision = torch.tensor([[1.0, 0.7], [0.0, 0.0], [0.0, 0.0], [1.0, 0.2], [1.0, 0.9]])
+    nn = torch.tensor([5, 3, 2, 7, 0])
+    assert with_adalam_accepted(matches0, decision, nn).tolist() == [5, 3, -1, 7, 0]
+
+
+def test_mutual_adalam_input_in_the_matcher_eval_pose_and_the_training_items(tmp_path):
+    """Weights with input_matches "mutual+adalam" score the mutual nearest neighbours and the
+    other ones AdaLAM accepts (here most of the 20 copies), with the mutual flag as a channel:
+    in MGNetMatcher (threshold -1: every input match is output), in eval_pose, and in the
+    training items of a file holding all of the pair's nearest neighbours."""
+    from mgnet_hloc import save_checkpoint
+    from mgnet_hloc.data.oanet import OANetDataset, OANetWriter
+    from mgnet_hloc.model import MGNet
+    from mgnet_hloc.train import file_conf
+
+    feats = _with_copies(_similar_pair())
+    nn, ratio, mutual = _nearest_neighbors(feats)
+    accepted, _ = _decision(feats, nn, ratio, mutual, seed=2)
+    expected = mutual | accepted
+    assert (accepted & ~mutual).sum() >= 10
+    torch.manual_seed(0)
+    cues = ["ratio", "mutual"]
+    weights = save_checkpoint(tmp_path / "w.pt", MGNet({"side_information": cues, "input_matches": "mutual+adalam"}))
+    matcher = MGNetMatcher({"weights": str(weights), "threshold": -1.0, "device": "cpu", "precision": "fp32"})
+    assert {"scales", "oris", "image_size"} <= set(matcher.feature_keys)
+    torch.manual_seed(2)
+    out = matcher(_batch(feats))
+    assert torch.equal(out["matches0"][0], torch.where(expected, nn, -1))
+    data = _batch(feats)
+    del data["oris1"]
+    with pytest.raises(BadInputError, match=r"input_matches 'mutual\+adalam'.*oris1 not given"):
+        matcher(data)
+    # eval_pose: the same input matches (AdaLAM's draws seeded alike)
+    pair = PosedPair("a", "b", K, K, np.eye(3), np.array([1.0, 0.0, 0.0]))
+    torch.manual_seed(2)
+    result = evaluate_pair(pair, *feats, ["MGNet+RANSAC"], matcher.model, confs["default"])
+    idx0 = torch.nonzero(expected)[:, 0]
+    np.testing.assert_array_equal(result["mgnet_matches"][0], torch.stack([idx0, nn[idx0]], -1).numpy())
+    # training items: all nearest neighbours in the file, the mutual ones and AdaLAM's taken
+    n = len(nn)
+    pixels = np.concatenate([feats[0]["keypoints"], feats[1]["keypoints"][nn.numpy()]], 1)
+    with OANetWriter(tmp_path / "set.h5") as writer:
+        writer.write(
+            "a", pixels / 500, np.zeros(n), np.eye(3), np.ones(3), np.eye(3), np.eye(3), ratio.numpy(),
+            mutual.numpy(), (W, H), (W, H), pixels=pixels,
+            scales=np.stack([feats[0]["scales"], feats[1]["scales"][nn.numpy()]], 1),
+            oris=np.stack([feats[0]["oris"], feats[1]["oris"][nn.numpy()]], 1),
+        )  # fmt: skip
+    torch.manual_seed(2)
+    item = OANetDataset(tmp_path / "set.h5", file_conf("mutual+adalam", cues))[0]
+    np.testing.assert_array_equal(item["correspondences"], pixels[expected.numpy()] / 500)
+    np.testing.assert_array_equal(item["mutual"], mutual[expected].float().numpy())
+    assert "adalam" not in item  # not an input of these weights
+    with OANetWriter(tmp_path / "bare.h5") as writer:
+        writer.write("a", pixels / 500, np.zeros(n), np.eye(3), np.ones(3), np.eye(3), np.eye(3), ratio.numpy())
+    with pytest.raises(ValueError, match=r"bare.h5 has no group\(s\) \[.*'scales'.*adalam_accepted"):
+        OANetDataset(tmp_path / "bare.h5", file_conf("mutual+adalam", cues))
+
+
 def test_adalam_non_mutual_adds_the_nearest_neighbours_adalam_accepts_that_mgnet_never_scores():
     """adalam_non_mutual: MGNet's kept mutual matches stay as they are, and the non-mutual
     nearest neighbours that AdaLAM accepts join them with AdaLAM's confidence as score (here
     second keypoints 0.5 px beside 20 inliers of image 0, whose nearest neighbour is the same
     keypoint of image 1); eval_pose's MGNet+AdaLAM keeps the same when the conf says so."""
-    feats = _similar_pair()
-    rng = np.random.default_rng(1)
-    copies = np.arange(20)
-    f0 = dict(feats[0])
-    f0["keypoints"] = np.concatenate([f0["keypoints"], f0["keypoints"][copies] + 0.5]).astype(np.float32)
-    d = f0["descriptors"][:, copies] + 0.05 * rng.normal(size=(128, 20))
-    f0["descriptors"] = np.concatenate([f0["descriptors"], d / np.linalg.norm(d, axis=0)], 1).astype(np.float32)
-    for k in ("scales", "oris", "scores"):
-        f0[k] = np.concatenate([f0[k], f0[k][copies]])
-    feats = [f0, feats[1]]
+    feats = _with_copies(_similar_pair())
     nn, ratio, mutual = _nearest_neighbors(feats)
     assert not mutual[INLIERS + OUTLIERS :].all()
     conf = {"weights": None, "threshold": 0.5, "device": "cpu", "precision": "fp32"}

@@ -1,6 +1,7 @@
 """mgnet_hloc.adapt: a tiny map (the "tiny" demo scene's 5 database images) adapts without
 its queries, its weights record the map and load in the matcher and in HLoc."""
 
+import json
 import shutil
 
 import h5py
@@ -162,3 +163,23 @@ def test_missing_database_features_are_named(tiny_map, tmp_path):
         pass
     with pytest.raises(ValueError, match="lacks 5 database images.*db/0000.jpg"):
         adapt.main(reference, images, features, tmp_path / "out", TINY, intrinsics=intrinsics, device="cpu")
+
+
+def test_weights_on_mutual_and_adalam_accepted_matches_adapt_on_their_input(tiny_map, tmp_path):
+    """Base weights with input_matches "mutual+adalam" are adapted on that input and keep it."""
+    from mgnet_hloc.model import MGNet
+
+    root, args, intrinsics, _ = tiny_map
+    default = load_model("default", "cpu")
+    conf = {
+        **default.conf,
+        "input_matches": "mutual+adalam",
+        "side_information": [*default.conf["side_information"], "mutual"],
+    }
+    torch.manual_seed(0)
+    base = save_checkpoint(tmp_path / "base.pt", MGNet(conf))
+    out = adapt.main(*args, tmp_path / "out", TINY, weights=base, intrinsics=intrinsics, device="cpu")
+    ckpt = read_checkpoint(out)
+    assert ckpt["conf"]["input_matches"] == "mutual+adalam"
+    assert json.loads((tmp_path / "out" / "adapt.json").read_text())["train"]["file_input"] == "mutual+adalam"
+    assert MGNetMatcher({"weights": str(out), "device": "cpu"}).runs_adalam

@@ -236,6 +236,24 @@ def test_tiny_run_with_neighbor_consistency_and_adalam(tmp_path):
 
 
 @pytest.mark.slow
+def test_tiny_run_on_mutual_and_adalam_accepted_matches(tmp_path):
+    """file_input "mutual+adalam": the run trains and validates on the mutual nearest
+    neighbours and the other ones AdaLAM accepts, and its weights say so (the matcher builds
+    that input for them)."""
+    from mgnet_hloc.matcher import MGNetMatcher
+
+    data = _real_file(tmp_path / "train.h5", keypoints=True, pixels=True, mutual_share=0.7)
+    val = _real_file(tmp_path / "val.h5", pairs=2, seed=1, keypoints=True, pixels=True, mutual_share=0.7)
+    torch.manual_seed(0)
+    conf = {**TINY, "file_input": "mutual+adalam", "model": {"side_information": [*CHANNELS, "mutual"]}}
+    train(conf, [str(data)], tmp_path / "out", [val], device="cpu")
+    matcher = MGNetMatcher({"weights": str(tmp_path / "out" / "best.pt"), "device": "cpu"})
+    assert matcher.model.conf["input_matches"] == "mutual+adalam" and matcher.runs_adalam
+    log = [json.loads(line) for line in (tmp_path / "out" / "log.jsonl").read_text().splitlines()]
+    assert {r["set"] for r in log if r["kind"] == "validation"} == {"val", "val-guessed"}
+
+
+@pytest.mark.slow
 def test_tiny_real_run_bf16_side_information_from_initial_weights(tmp_path):
     from mgnet_hloc import save_checkpoint
     from mgnet_hloc.model import MGNet

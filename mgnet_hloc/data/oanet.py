@@ -58,6 +58,7 @@ confs = {
     # The paper's / OANet's training input: every nearest-neighbour match.
     "all": {
         "mutual_only": False,
+        "adalam_accepted": False,
         "ratio_threshold": None,
         "guessed_intrinsics_probability": 0.0,
         "neighbor_consistency": False,
@@ -66,6 +67,17 @@ confs = {
     # What mgnet_hloc's matcher feeds MGNet at inference (mutual nearest neighbours).
     "mutual": {
         "mutual_only": True,
+        "adalam_accepted": False,
+        "ratio_threshold": None,
+        "guessed_intrinsics_probability": 0.0,
+        "neighbor_consistency": False,
+        "adalam": False,
+    },
+    # Mutual nearest neighbours and the other nearest neighbours that AdaLAM accepts (the
+    # matcher's input for weights with input_matches "mutual+adalam").
+    "mutual+adalam": {
+        "mutual_only": True,
+        "adalam_accepted": True,
         "ratio_threshold": None,
         "guessed_intrinsics_probability": 0.0,
         "neighbor_consistency": False,
@@ -81,6 +93,8 @@ confs = {
 # adalam: items also hold side_information.adalam_decision, run on all the file's nearest
 # neighbours before any is dropped, as the matcher runs it on all keypoints of image 0 (it
 # costs AdaLAM's filter per item, about 0.3 s on one core for 4,096 matches).
+# adalam_accepted: mutual_only also keeps the nearest neighbours that AdaLAM accepts (its
+# decision computed as for adalam, whether or not the items hold it).
 
 
 def _intrinsics(f: np.ndarray, cx: np.ndarray, cy: np.ndarray) -> np.ndarray:
@@ -106,6 +120,11 @@ class OANetDataset(torch.utils.data.Dataset):
             self.length = len(f["xs"])
             if self.conf["mutual_only"] and "mutuals" not in f:
                 raise ValueError(f"{self.path} has no 'mutuals' group, needed by mutual_only")
+            if self.conf["adalam_accepted"] and not all(g in f for g in ITEM_GROUPS["adalam"]):
+                missing = [g for g in ITEM_GROUPS["adalam"] if g not in f]
+                raise ValueError(
+                    f"{self.path} has no group(s) {missing}, needed for AdaLAM's decision (adalam_accepted)"
+                )
             if self.conf["ratio_threshold"] is not None and "ratios" not in f:
                 raise ValueError(f"{self.path} has no 'ratios' group, needed by ratio_threshold")
             if not 0.0 <= self.conf["guessed_intrinsics_probability"] <= 1.0:
@@ -143,9 +162,15 @@ class OANetDataset(torch.utils.data.Dataset):
             for group in KEYPOINT_GROUPS:  # pairs written without them have none
                 if group in f and key in f[group]:
                     full[group] = np.asarray(f[group][key], np.float32).reshape(-1, 2)
+            needs_adalam = self.conf["adalam"] or self.conf["adalam_accepted"]
+            adalam = self._adalam(full, f, key) if needs_adalam else None
+            if self.conf["adalam_accepted"] and adalam is None:
+                raise KeyError("its pixels, ratios, mutuals, scales, oris or image sizes, for AdaLAM's decision")
             keep = np.ones(len(xs), bool)
             if self.conf["mutual_only"]:
                 keep &= full["mutuals"].astype(bool)
+                if self.conf["adalam_accepted"]:
+                    keep |= adalam[:, 0] > 0
             if self.conf["ratio_threshold"] is not None:
                 keep &= full["ratios"] < self.conf["ratio_threshold"]
             item = {
@@ -165,8 +190,7 @@ class OANetDataset(torch.utils.data.Dataset):
                 item["neighbor_consistency"] = neighbor_consistency(
                     *(torch.from_numpy(item[k]) for k in ITEM_GROUPS["neighbor_consistency"])
                 ).numpy()
-            adalam = self._adalam(full, f, key) if self.conf["adalam"] else None
-            if adalam is not None:
+            if self.conf["adalam"] and adalam is not None:
                 item["adalam"] = adalam[keep]
             item["name"] = f["names"][key].asstr()[()] if "names" in f else f"{self.path.stem}/{index}"
             item["intrinsics"] = "true"
