@@ -244,7 +244,7 @@ class MGNetMatcher(nn.Module):
         if self.conf["threshold"] is None:
             self.conf["threshold"] = self.model.conf["keep_threshold"]
         self.conf["threshold"] = validation.finite_number(self.conf["threshold"], "MGNetMatcher threshold")
-        expected = self.model.conf["input_matches"] == "mutual"
+        expected = self.model.conf["input_matches"] in ("mutual", "mutual+adalam")
         if self.conf["do_mutual_check"] is not None and bool(self.conf["do_mutual_check"]) != expected:
             raise ValueError(
                 f"MGNet weights {self.conf['weights']!r} were trained on {self.model.conf['input_matches']} "

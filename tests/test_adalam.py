@@ -448,7 +448,10 @@ def test_mutual_adalam_input_in_the_matcher_eval_pose_and_the_training_items(tmp
     torch.manual_seed(0)
     cues = ["ratio", "mutual"]
     weights = save_checkpoint(tmp_path / "w.pt", MGNet({"side_information": cues, "input_matches": "mutual+adalam"}))
-    matcher = MGNetMatcher({"weights": str(weights), "threshold": -1.0, "device": "cpu", "precision": "fp32"})
+    conf = {"weights": str(weights), "threshold": -1.0, "device": "cpu", "precision": "fp32"}
+    matcher = MGNetMatcher({**conf, "do_mutual_check": True})  # the mutual check comes before AdaLAM's
+    with pytest.raises(ValueError, match="do_mutual_check=False would feed them another kind"):
+        MGNetMatcher({**conf, "do_mutual_check": False})
     assert {"scales", "oris", "image_size"} <= set(matcher.feature_keys)
     torch.manual_seed(2)
     out = matcher(_batch(feats))
