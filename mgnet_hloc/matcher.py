@@ -99,6 +99,12 @@ def mgnet_input(
     return model_input(corr, names, **side_inputs(names, have, matches.to(corr.device), what))
 
 
+def mutual_check_of(model_conf: dict) -> bool:
+    """Whether the putative matches of weights of this conf are mutual nearest neighbours
+    (before the ones AdaLAM accepts are added, for input_matches "mutual+adalam")."""
+    return model_conf["input_matches"] in ("mutual", "mutual+adalam")
+
+
 def putative_matches(
     desc0: torch.Tensor,
     desc1: torch.Tensor,
@@ -114,7 +120,7 @@ def putative_matches(
     {"ratio", "mutual": (N0,)} when the weights take either (else {}); with
     nearest_neighbors, also "nearest_neighbors": (nn, ratio, mutual) of every keypoint of
     image 0 (nearest_neighbors_with_side_information, what AdaLAM filters)."""
-    mutual_check = model_conf["input_matches"] in ("mutual", "mutual+adalam")
+    mutual_check = mutual_check_of(model_conf)
     if not nearest_neighbors and not {"ratio", "mutual"} & set(model_conf["side_information"]):
         matches0, _ = nearest_neighbor_matches0(desc0, desc1, ratio_threshold, mutual_check, distance_threshold)
         return matches0, {}
@@ -244,7 +250,7 @@ class MGNetMatcher(nn.Module):
         if self.conf["threshold"] is None:
             self.conf["threshold"] = self.model.conf["keep_threshold"]
         self.conf["threshold"] = validation.finite_number(self.conf["threshold"], "MGNetMatcher threshold")
-        expected = self.model.conf["input_matches"] in ("mutual", "mutual+adalam")
+        expected = mutual_check_of(self.model.conf)
         if self.conf["do_mutual_check"] is not None and bool(self.conf["do_mutual_check"]) != expected:
             raise ValueError(
                 f"MGNet weights {self.conf['weights']!r} were trained on {self.model.conf['input_matches']} "
