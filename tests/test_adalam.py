@@ -345,11 +345,28 @@ def test_adalam_on_our_nearest_neighbours_equals_kornias_match_and_filter():
     assert not few[0].any() and not few[1].any()
 
 
+def _write_nearest_neighbors(path, feats, nn, ratio, mutual):
+    """A training file of one pair holding all its nearest neighbours (image 1's keypoint,
+    scale and orientation per match, as the builders write them); returns their pixels."""
+    from mgnet_hloc.data.oanet import OANetWriter
+
+    pixels = np.concatenate([feats[0]["keypoints"], feats[1]["keypoints"][nn.numpy()]], 1)
+    with OANetWriter(path) as writer:
+        n = len(nn)
+        writer.write(
+            "a", pixels / 500, np.zeros(n), np.eye(3), np.ones(3), np.eye(3), np.eye(3), ratio.numpy(),
+            mutual.numpy(), (W, H), (W, H), pixels=pixels,
+            scales=np.stack([feats[0]["scales"], feats[1]["scales"][nn.numpy()]], 1),
+            oris=np.stack([feats[0]["oris"], feats[1]["oris"][nn.numpy()]], 1),
+        )  # fmt: skip
+    return pixels
+
+
 def test_adalam_channels_of_the_matcher_equal_the_training_items(tmp_path):
     """The "adalam" side input (accepted 0 / 1, confidence) that the matcher builds from the
     features equals what a training item of the same pair holds (computed on all the file's
     nearest neighbours before the mutual ones are taken), and naming what it lacks."""
-    from mgnet_hloc.data.oanet import OANetDataset, OANetWriter
+    from mgnet_hloc.data.oanet import OANetDataset
     from mgnet_hloc.side_information import side_inputs
 
     feats = _similar_pair()
@@ -363,15 +380,7 @@ def test_adalam_channels_of_the_matcher_equal_the_training_items(tmp_path):
     assert channels.shape == (len(matches), 2)
     assert torch.equal(channels[:, 0], accepted[matches[:, 0]].float())
     assert torch.equal(channels[:, 1], score[matches[:, 0]])
-    pixels = np.concatenate([feats[0]["keypoints"], feats[1]["keypoints"][nn.numpy()]], 1)
-    with OANetWriter(tmp_path / "set.h5") as writer:
-        n = len(nn)
-        writer.write(
-            "a", pixels / 500, np.zeros(n), np.eye(3), np.ones(3), np.eye(3), np.eye(3), ratio.numpy(),
-            mutual.numpy(), (W, H), (W, H), pixels=pixels,
-            scales=np.stack([feats[0]["scales"], feats[1]["scales"][nn.numpy()]], 1),
-            oris=np.stack([feats[0]["oris"], feats[1]["oris"][nn.numpy()]], 1),
-        )  # fmt: skip
+    _write_nearest_neighbors(tmp_path / "set.h5", feats, nn, ratio, mutual)
     torch.manual_seed(0)
     item = OANetDataset(tmp_path / "set.h5", {"mutual_only": True, "adalam": True})[0]
     np.testing.assert_array_equal(item["adalam"], channels.numpy())
@@ -467,15 +476,8 @@ def test_mutual_adalam_input_in_the_matcher_eval_pose_and_the_training_items(tmp
     idx0 = torch.nonzero(expected)[:, 0]
     np.testing.assert_array_equal(result["mgnet_matches"][0], torch.stack([idx0, nn[idx0]], -1).numpy())
     # training items: all nearest neighbours in the file, the mutual ones and AdaLAM's taken
+    pixels = _write_nearest_neighbors(tmp_path / "set.h5", feats, nn, ratio, mutual)
     n = len(nn)
-    pixels = np.concatenate([feats[0]["keypoints"], feats[1]["keypoints"][nn.numpy()]], 1)
-    with OANetWriter(tmp_path / "set.h5") as writer:
-        writer.write(
-            "a", pixels / 500, np.zeros(n), np.eye(3), np.ones(3), np.eye(3), np.eye(3), ratio.numpy(),
-            mutual.numpy(), (W, H), (W, H), pixels=pixels,
-            scales=np.stack([feats[0]["scales"], feats[1]["scales"][nn.numpy()]], 1),
-            oris=np.stack([feats[0]["oris"], feats[1]["oris"][nn.numpy()]], 1),
-        )  # fmt: skip
     torch.manual_seed(2)
     item = OANetDataset(tmp_path / "set.h5", file_conf("mutual+adalam", cues))[0]
     np.testing.assert_array_equal(item["correspondences"], pixels[expected.numpy()] / 500)

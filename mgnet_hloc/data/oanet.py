@@ -120,8 +120,8 @@ class OANetDataset(torch.utils.data.Dataset):
             self.length = len(f["xs"])
             if self.conf["mutual_only"] and "mutuals" not in f:
                 raise ValueError(f"{self.path} has no 'mutuals' group, needed by mutual_only")
-            if self.conf["adalam_accepted"] and not all(g in f for g in ITEM_GROUPS["adalam"]):
-                missing = [g for g in ITEM_GROUPS["adalam"] if g not in f]
+            missing = [g for g in ITEM_GROUPS["adalam"] if g not in f]
+            if self.conf["adalam_accepted"] and missing:
                 raise ValueError(
                     f"{self.path} has no group(s) {missing}, needed for AdaLAM's decision (adalam_accepted)"
                 )
