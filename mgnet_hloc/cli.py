@@ -1,0 +1,61 @@
+"""What every command-line entry point shares.
+
+Each entry module has `parser() -> argparse.ArgumentParser` (made with `make_parser`: usage as
+`python -m <module>`, every option's default in its help) and `cli(argv=None) -> int`,
+decorated with `entry_point`, that parses argv and calls the module's Python `main`; its
+`__main__` block is `sys.exit(cli())`. A user error (bad input, a missing or unreadable file,
+an unknown conf) ends the command with one line `error: ...` on stderr and exit status 1;
+set MGNET_HLOC_TRACEBACK=1 to see the traceback instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import os
+import sys
+from typing import Callable
+
+TRACEBACK_VARIABLE = "MGNET_HLOC_TRACEBACK"
+# What a user's input or files can cause; anything else is a bug and keeps its traceback.
+USER_ERRORS = (ValueError, OSError, KeyError, LookupError)
+
+
+def make_parser(module: str, doc: str | None) -> argparse.ArgumentParser:
+    """The parser of `python -m module`: its description the docstring's first line, each
+    option's help followed by its default."""
+    return argparse.ArgumentParser(
+        prog=f"python -m {module}",
+        description=(doc or "").strip().split("\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+
+
+def error_line(error: BaseException) -> str:
+    """One line that says what went wrong: the error's message (a KeyError's key unquoted)."""
+    message = error.args[0] if isinstance(error, KeyError) and error.args else str(error)
+    message = " ".join(str(message).split()) or type(error).__name__
+    return f"error: {message}"
+
+
+def entry_point(cli: Callable[[list[str] | None], object]) -> Callable[[list[str] | None], int]:
+    """Wrap a module's cli(argv): exit status 0 when it returns, 1 with `error_line` on stderr
+    for a user error (USER_ERRORS), 130 on Ctrl-C; the traceback where TRACEBACK_VARIABLE is set."""
+
+    @functools.wraps(cli)
+    def wrapper(argv: list[str] | None = None) -> int:
+        try:
+            cli(argv)
+        except KeyboardInterrupt:
+            if os.environ.get(TRACEBACK_VARIABLE):
+                raise
+            print("error: interrupted", file=sys.stderr)
+            return 130
+        except USER_ERRORS as error:
+            if os.environ.get(TRACEBACK_VARIABLE):
+                raise
+            print(error_line(error), file=sys.stderr)
+            return 1
+        return 0
+
+    return wrapper
