@@ -1,0 +1,181 @@
+"""The code's layers and sizes (issue 31): the library never imports the application,
+its modules import each other without a cycle, and no function grows past MAX_LINES.
+
+Imports are read with `ast` from every module, those inside functions included (a lazy
+import is still a dependency)."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGE = "mgnet_hloc"
+APPLICATION = "pipelines"
+MAX_LINES = 80
+
+
+def module_files(package: str) -> dict[str, Path]:
+    """{dotted module name: file} for every .py file of a package folder."""
+    modules = {}
+    for path in sorted((ROOT / package).rglob("*.py")):
+        parts = path.relative_to(ROOT).with_suffix("").parts
+        modules[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+    return modules
+
+
+def imported_modules(module: str, path: Path, known: set[str]) -> set[str]:
+    """The absolute names of what `module` imports anywhere in its file: each imported
+    module, its parent packages (Python runs them first), and for `from X import name`
+    the submodule X.name where that is one of `known`; also constant-string
+    importlib.import_module / __import__ calls."""
+    is_package = path.name == "__init__.py"
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            names.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = resolve(module, is_package, node.level, node.module)
+            names.add(base)
+            names.update(f"{base}.{alias.name}" for alias in node.names if f"{base}.{alias.name}" in known)
+        elif isinstance(node, ast.Call) and dynamic_import(node):
+            names.add(node.args[0].value)
+    return {parent for name in names for parent in parents(name)}
+
+
+def resolve(module: str, is_package: bool, level: int, name: str | None) -> str:
+    """The absolute module of a (possibly relative) `from ... import`."""
+    if not level:
+        return name
+    package = module.split(".") if is_package else module.split(".")[:-1]
+    base = package[: len(package) - (level - 1)]
+    return ".".join(base + ([name] if name else []))
+
+
+def dynamic_import(call: ast.Call) -> bool:
+    """importlib.import_module("x") or __import__("x"), with a constant absolute name."""
+    func = call.func
+    name = func.attr if isinstance(func, ast.Attribute) else getattr(func, "id", None)
+    return (
+        name in ("import_module", "__import__")
+        and bool(call.args)
+        and isinstance(call.args[0], ast.Constant)
+        and isinstance(call.args[0].value, str)
+        and not call.args[0].value.startswith(".")
+    )
+
+
+def parents(name: str) -> list[str]:
+    """a.b.c -> [a, a.b, a.b.c]."""
+    parts = name.split(".")
+    return [".".join(parts[: k + 1]) for k in range(len(parts))]
+
+
+def import_graph() -> dict[str, set[str]]:
+    """{module of the package: the modules of the package it imports}."""
+    files = module_files(PACKAGE)
+    graph = {}
+    for module, path in files.items():
+        graph[module] = {name for name in imported_modules(module, path, set(files)) if name in files} - {module}
+    return graph
+
+
+def find_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """One cycle (a path back to its start) per strongly connected set of modules."""
+    index, low, on_stack, stack, cycles = {}, {}, set(), [], []
+
+    def connect(node: str) -> None:
+        index[node] = low[node] = len(index)
+        stack.append(node)
+        on_stack.add(node)
+        for succ in sorted(graph[node]):
+            if succ not in index:
+                connect(succ)
+                low[node] = min(low[node], low[succ])
+            elif succ in on_stack:
+                low[node] = min(low[node], index[succ])
+        if low[node] == index[node]:
+            component = set()
+            while node not in component:
+                component.add(stack.pop())
+            on_stack.difference_update(component)
+            if len(component) > 1:
+                cycles.append(cycle_through(node, component, graph))
+
+    for node in sorted(graph):
+        if node not in index:
+            connect(node)
+    return cycles
+
+
+def cycle_through(start: str, component: set[str], graph: dict[str, set[str]]) -> list[str]:
+    """A shortest import path from start back to start inside one strongly connected set."""
+    previous, frontier = {}, [start]
+    while frontier:
+        following = []
+        for node in frontier:
+            for succ in sorted(graph[node] & component):
+                if succ == start:
+                    path = [node]
+                    while path[-1] != start:
+                        path.append(previous[path[-1]])
+                    return [*reversed(path), start]
+                if succ not in previous:
+                    previous[succ] = node
+                    following.append(succ)
+        frontier = following
+    raise AssertionError(f"no cycle through {start}")
+
+
+def long_functions(paths: list[Path], max_lines: int, root: Path = ROOT) -> list[str]:
+    """`path:line name (N lines)` for every function or method (nested ones too) whose
+    def line to the end of its body spans more than max_lines lines."""
+    found = []
+    for path in paths:
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                lines = node.end_lineno - node.lineno + 1
+                if lines > max_lines:
+                    found.append(f"{path.relative_to(root)}:{node.lineno} {node.name} ({lines} lines)")
+    return found
+
+
+def test_the_package_never_imports_the_application():
+    files = module_files(PACKAGE)
+    offenders = [
+        f"{module} imports {name}"
+        for module, path in files.items()
+        for name in sorted(imported_modules(module, path, set(files)))
+        if name == APPLICATION
+    ]
+    assert not offenders, f"{PACKAGE} must not depend on {APPLICATION}:\n" + "\n".join(offenders)
+
+
+def test_the_package_has_no_import_cycle():
+    cycles = find_cycles(import_graph())
+    assert not cycles, "import cycles:\n" + "\n".join(" -> ".join(cycle) for cycle in cycles)
+
+
+def test_no_function_is_longer_than_the_limit():
+    paths = [path for folder in (PACKAGE, APPLICATION) for path in sorted((ROOT / folder).rglob("*.py"))]
+    found = long_functions(paths, MAX_LINES)
+    assert not found, f"functions over {MAX_LINES} lines:\n" + "\n".join(found)
+
+
+def test_the_checks_see_what_they_look_for(tmp_path):
+    """The helpers find a cycle, a lazy relative import and a long function (def line to
+    the end of the body, decorators aside)."""
+    graph = {"p.a": {"p.b"}, "p.b": {"p.c"}, "p.c": {"p.a"}, "p.d": {"p.a"}}
+    assert find_cycles(graph) == [["p.a", "p.b", "p.c", "p.a"]]
+    assert find_cycles({"p.a": {"p.b"}, "p.b": set()}) == []
+    source = tmp_path / "m.py"
+    source.write_text("def f():\n    from ..q import r\n    import importlib\n    importlib.import_module('x.y')\n")
+    assert imported_modules("p.s.m", source, {"p.q.r"}) == {"p", "p.q", "p.q.r", "importlib", "x", "x.y"}
+    assert resolve("p.s", True, 1, None) == "p.s" and resolve("p.s.m", False, 2, "t") == "p.t"
+    source.write_text(
+        "@decorator\n@decorator\ndef short():\n"
+        + "    x = 1\n" * 4
+        + "class C:\n    def long(self):\n"
+        + "        x = 1\n" * 5
+    )
+    assert long_functions([source], 5, tmp_path) == ["m.py:9 long (6 lines)"]
