@@ -59,9 +59,17 @@ def read_checkpoint(path: Path) -> dict:
         )
     if not path.is_file():
         raise CheckpointError(f"MGNet checkpoint {path} does not exist.")
+    with open(path, "rb") as f:
+        magic = f.read(4)
+    if magic[:2] != b"PK" and magic[:1] != b"\x80":  # torch's zip format, or a legacy pickle
+        raise CheckpointError(
+            f"{path} is not an MGNet checkpoint: not a torch file "
+            f"({'it is empty' if not magic else f'it starts with {magic!r}'}; "
+            "checkpoints are written by mgnet_hloc.train and mgnet_hloc.export)."
+        )
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # truncated, not a torch file, or holds pickled code
+    except Exception as e:  # truncated, or holds pickled code
         raise CheckpointError(
             f"MGNet checkpoint {path} cannot be read safely (truncated, not a torch file, "
             f"or it contains objects other than tensors and plain data): {e}"

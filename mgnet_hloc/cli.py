@@ -13,7 +13,9 @@ from __future__ import annotations
 import argparse
 import functools
 import os
+import signal
 import sys
+import threading
 from typing import Callable
 
 TRACEBACK_VARIABLE = "MGNET_HLOC_TRACEBACK"
@@ -21,10 +23,17 @@ TRACEBACK_VARIABLE = "MGNET_HLOC_TRACEBACK"
 USER_ERRORS = (ValueError, OSError, KeyError, LookupError)
 
 
+class _Parser(argparse.ArgumentParser):
+    """An unknown option or a bad value is one line `error: ...` on stderr, exit status 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"error: {message} (see {self.prog} --help)\n")
+
+
 def make_parser(module: str, doc: str | None) -> argparse.ArgumentParser:
     """The parser of `python -m module`: its description the docstring's first line, each
     option's help followed by its default."""
-    return argparse.ArgumentParser(
+    return _Parser(
         prog=f"python -m {module}",
         description=(doc or "").strip().split("\n")[0],
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
@@ -38,12 +47,20 @@ def error_line(error: BaseException) -> str:
     return f"error: {message}"
 
 
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
 def entry_point(cli: Callable[[list[str] | None], object]) -> Callable[[list[str] | None], int]:
     """Wrap a module's cli(argv): exit status 0 when it returns, 1 with `error_line` on stderr
-    for a user error (USER_ERRORS), 130 on Ctrl-C; the traceback where TRACEBACK_VARIABLE is set."""
+    for a user error (USER_ERRORS), 130 on Ctrl-C (and on SIGTERM, which is turned into a
+    KeyboardInterrupt so that every `finally` runs); the traceback where TRACEBACK_VARIABLE is set."""
 
     @functools.wraps(cli)
     def wrapper(argv: list[str] | None = None) -> int:
+        previous = None
+        if threading.current_thread() is threading.main_thread():
+            previous = signal.signal(signal.SIGTERM, _interrupt)
         try:
             cli(argv)
         except KeyboardInterrupt:
@@ -56,6 +73,9 @@ def entry_point(cli: Callable[[list[str] | None], object]) -> Callable[[list[str
                 raise
             print(error_line(error), file=sys.stderr)
             return 1
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGTERM, previous)
         return 0
 
     return wrapper

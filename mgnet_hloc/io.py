@@ -17,8 +17,8 @@ merged into a copy of the main file that replaces it (atomic_path again). A kill
 leaves the main file intact plus the parts written so far; the next write merges them.
 Several processes may write one file: part names are unique per process, and writing a
 part, merging and listing keys hold an exclusive lock on `<file>.lock` (fcntl.flock, released
-by the system when a process dies), so no process merges into or deletes what another
-is writing.
+by the system when a process dies; the file exists only while the lock is held), so no
+process merges into or deletes what another is writing.
 """
 
 from __future__ import annotations
@@ -262,6 +262,37 @@ def _write_group(fd: h5py.File, key: str, datasets: Mapping[str, np.ndarray], at
             grp[dset].attrs[k] = v
 
 
+@contextmanager
+def exclusive_lock(path: Path):
+    """Hold an exclusive fcntl.flock on the file `path`, created for the purpose and removed
+    before the lock is released, so no lock file stays behind (one that a killed process
+    left is removed by the next holder). A process that opened the file before its holder
+    removed it finds, once it holds the lock, that `path` is no longer that file, and tries
+    again on the new one."""
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            try:
+                same = os.stat(path).st_ino == os.fstat(fd).st_ino
+            except FileNotFoundError:
+                same = False
+        except BaseException:
+            os.close(fd)
+            raise
+        if same:
+            break
+        os.close(fd)
+    try:
+        yield
+    finally:
+        try:
+            os.unlink(path)
+        except FileNotFoundError:
+            pass
+        os.close(fd)  # releases the lock
+
+
 class H5Appender:
     """Adds items (groups of datasets) to an HLoc-layout HDF5 file, atomically per item.
 
@@ -297,13 +328,10 @@ class H5Appender:
 
     @contextmanager
     def _locked(self):
-        """Exclusive lock of the target among processes (the lock file stays in place)."""
-        with open(self.lock_path, "a") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)
-            try:
-                yield
-            finally:
-                fcntl.flock(lock, fcntl.LOCK_UN)
+        """Exclusive lock of the target among processes; the lock file exists only while
+        the lock is held (see `exclusive_lock`)."""
+        with exclusive_lock(self.lock_path):
+            yield
 
     def add(self, key: str, datasets: Mapping[str, np.ndarray], attrs: Mapping | None = None):
         self.buffer.append((key, dict(datasets), dict(attrs or {})))
