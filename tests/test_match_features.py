@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from mgnet_hloc import io
+from mgnet_hloc import io, load_model
 from mgnet_hloc import match_features as mf
 from mgnet_hloc.validation import all_finite
 
@@ -269,27 +269,40 @@ def test_mgnet_batches_give_the_unbatched_matches(tmp_path, monkeypatch, caplog)
     feats = _write_scene(tmp_path / "f.h5", sizes)
     pairs = _pairs(tmp_path / "p.txt", [(a, b) for i, a in enumerate(NAMES) for b in NAMES[i + 1 :]])
     monkeypatch.setattr(mf, "SORT_WINDOW", 1)  # several windows, the last one short
+    # float32 sums of other shapes (a batch of 3, other thread counts) round differently, and
+    # exp(-ln 2 d / 1e-4) amplifies float-level differences of E (test_model.py): a few scores
+    # of these random pairs move by a few hundredths, most not at all. So a score next to the
+    # keep threshold may land on either side of it (101 kept against 100 with 2 threads on an
+    # AMD EPYC). What is meant: the same putative matches, close scores, and the same decision
+    # for every match whose scores are farther than that tolerance from the threshold. With
+    # threshold -1 every putative match is written with its score, so both runs' full scores
+    # are compared and the weights' threshold is applied here.
+    keep_threshold = load_model("default", device="cpu").conf["keep_threshold"]
+    tolerance = 6e-2  # the largest score change tolerated, and the margin around the threshold
     out = {}
     for batch_size in (1, 3):
         conf = {
             **mf.confs["mgnet"],
             "batch_size": batch_size,
-            "model": {**mf.confs["mgnet"]["model"], "device": "cpu", "precision": "fp32"},
+            "model": {**mf.confs["mgnet"]["model"], "device": "cpu", "precision": "fp32", "threshold": -1.0},
         }
         with caplog.at_level(logging.INFO, logger="mgnet_hloc"):
             out[batch_size] = mf.main(conf, pairs, feats, matches=tmp_path / f"b{batch_size}.h5")
     assert "Matched 10 pairs" in caplog.text and "3 pairs per batch" in caplog.text
-    differences = []
+    differences, kept, undecided = [], 0, 0
     for i, a in enumerate(NAMES):
         for b in NAMES[i + 1 :]:
             (m1, s1), (m3, s3) = (io.read_matches(out[bs], a, b) for bs in (1, 3))
-            np.testing.assert_array_equal(m3, m1)
+            np.testing.assert_array_equal(m3, m1)  # the same putative (mutual nearest neighbour) matches
             differences.append(np.abs(s3.astype(np.float64) - s1))
-    # exp(-ln 2 d / 1e-4) amplifies float-level differences of E (test_model.py): a few
-    # scores of these random pairs move by a few hundredths, most not at all.
+            clear = (np.abs(s1 - keep_threshold) > tolerance) & (np.abs(s3 - keep_threshold) > tolerance)
+            np.testing.assert_array_equal((s3 > keep_threshold)[clear], (s1 > keep_threshold)[clear])
+            kept += int((s1 > keep_threshold).sum())
+            undecided += int((~clear).sum())
     differences = np.concatenate(differences)
-    assert differences.max() < 6e-2 and differences.mean() < 5e-3, (differences.max(), differences.mean())
-    assert len(differences) > 100  # the default weights keep many of the true matches
+    assert differences.max() < tolerance and differences.mean() < 5e-3, (differences.max(), differences.mean())
+    assert kept > 100  # the default weights keep many of the true matches
+    assert undecided < 0.05 * len(differences), (undecided, len(differences))  # few next to the threshold
     with pytest.raises(ValueError, match="batch_size"):
         mf.main({**mf.confs["mgnet"], "batch_size": -2}, pairs, feats, matches=tmp_path / "bad.h5")
 
