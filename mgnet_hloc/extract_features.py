@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import pprint
+import sys
 import warnings
 from pathlib import Path
 
@@ -21,6 +22,7 @@ import torch
 from tqdm import tqdm
 
 from . import logger
+from .cli import entry_point, make_parser
 from .io import H5Appender, features_for_writing
 
 confs = {
@@ -301,24 +303,28 @@ def main(
     return feature_path
 
 
-def _parse_args(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--image_dir", type=Path, required=True)
-    parser.add_argument("--export_dir", type=Path)
-    parser.add_argument("--conf", default="sift-4096", choices=list(confs))
-    parser.add_argument("--image_list", type=Path)
-    parser.add_argument("--feature_path", type=Path)
-    parser.add_argument("--overwrite", action="store_true")
+def parser() -> argparse.ArgumentParser:
+    parser = make_parser("mgnet_hloc.extract_features", __doc__)
+    parser.add_argument("--image_dir", type=Path, required=True, help="the folder the image names start at")
+    parser.add_argument("--export_dir", type=Path, help="output folder (of EXPORT_DIR/<conf's output>.h5)")
+    parser.add_argument("--conf", default="sift-4096", choices=list(confs), help="extraction conf")
+    parser.add_argument("--image_list", type=Path, help="file of image names, one a line (default: all images)")
+    parser.add_argument("--feature_path", type=Path, help="the features file (default: in --export_dir)")
+    parser.add_argument("--overwrite", action="store_true", help="extract images already in the file again")
     parser.add_argument(
         "--scheduler",
         help="a Dask scheduler's address (tcp://host:8786) or local:N "
         "(N local worker processes): chunks of images go to its workers",
     )
-    return parser.parse_args(argv)
+    return parser
 
 
-if __name__ == "__main__":
-    args = _parse_args()
+@entry_point
+def cli(argv: list[str] | None = None) -> None:
+    """`python -m mgnet_hloc.extract_features` with these arguments."""
+    args = parser().parse_args(argv)
+    if args.export_dir is None and args.feature_path is None:
+        raise ValueError("give --export_dir or --feature_path: where to write the features")
     main(
         confs[args.conf],
         args.image_dir,
@@ -328,3 +334,7 @@ if __name__ == "__main__":
         args.overwrite,
         scheduler=args.scheduler,
     )
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

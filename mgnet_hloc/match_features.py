@@ -26,6 +26,7 @@ import json
 import os
 import pprint
 import queue
+import sys
 import threading
 import time
 from collections import OrderedDict
@@ -38,6 +39,7 @@ from tqdm import tqdm
 
 from . import logger
 from . import validation
+from .cli import entry_point, make_parser
 from .adalam import AdalamMatcher
 from .io import (
     H5Appender,
@@ -467,34 +469,44 @@ def _run(
     return {"done": done, "skipped": skipped}
 
 
-def _parse_args(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--pairs", type=Path, required=True)
-    parser.add_argument("--export_dir", type=Path)
-    parser.add_argument("--features", type=str, default="feats-sift-n4096")
-    parser.add_argument("--matches", type=Path)
-    parser.add_argument("--features_ref", type=Path)
-    parser.add_argument("--conf", default="mgnet", choices=list(confs))
-    parser.add_argument("--weights", help="MGNet checkpoint (conf mgnet; default: the package's)")
+def parser() -> argparse.ArgumentParser:
+    parser = make_parser("mgnet_hloc.match_features", __doc__)
+    parser.add_argument("--pairs", type=Path, required=True, help="pairs file: two image names a line")
+    parser.add_argument("--export_dir", type=Path, help="output folder; with it --features may be a name in it")
+    parser.add_argument(
+        "--features",
+        type=str,
+        default="feats-sift-n4096",
+        help="features file: a path, or the stem of EXPORT_DIR/FEATURES.h5 (as in HLoc)",
+    )
+    parser.add_argument("--matches", type=Path, help="matches file (default: named after the inputs in --export_dir)")
+    parser.add_argument("--features_ref", type=Path, help="features of each pair's second image (default: --features)")
+    parser.add_argument("--conf", default="mgnet", choices=list(confs), help="matcher conf")
+    parser.add_argument(
+        "--weights", help="MGNet's weights: a checkpoint path, 'default' or 'none' (untrained; default: the conf's)"
+    )
     parser.add_argument("--batch_size", type=int, help="MGNet pairs per batch (default: by device)")
     parser.add_argument(
-        "--precision", choices=["auto", "fp32", "bf16", "fp16"], help="MGNet's precision (conf mgnet; default: auto)"
+        "--precision", choices=["auto", "fp32", "bf16", "fp16"], help="MGNet's precision (default: the conf's, auto)"
     )
-    parser.add_argument("--overwrite", action="store_true")
+    parser.add_argument("--overwrite", action="store_true", help="match pairs already in the matches file again")
     parser.add_argument(
         "--scheduler",
         help="a Dask scheduler's address (tcp://host:8786) or local:N "
         "(N local worker processes): chunks of pairs go to its workers",
     )
-    return parser.parse_args(argv)
+    return parser
 
 
-if __name__ == "__main__":
-    args = _parse_args()
+@entry_point
+def cli(argv: list[str] | None = None) -> None:
+    """`python -m mgnet_hloc.match_features` with these arguments."""
+    args = parser().parse_args(argv)
     conf = confs[args.conf]
-    for key in ("weights", "precision"):
-        if getattr(args, key):
-            conf = {**conf, "model": {**conf["model"], key: getattr(args, key)}}
+    if args.weights is not None:
+        conf = {**conf, "model": {**conf["model"], "weights": None if args.weights == "none" else args.weights}}
+    if args.precision:
+        conf = {**conf, "model": {**conf["model"], "precision": args.precision}}
     if args.batch_size:
         conf = {**conf, "batch_size": args.batch_size}
     main(
@@ -507,3 +519,7 @@ if __name__ == "__main__":
         args.overwrite,
         scheduler=args.scheduler,
     )
+
+
+if __name__ == "__main__":
+    sys.exit(cli())
