@@ -1,7 +1,7 @@
 """Inference speed of MGNet and of matching end to end.
 
     python -m mgnet_hloc.benchmark [--device cpu|cuda] [--sizes 1000 2048 4096] [--repeats 5] \\
-        [--scene path/to/strecha/fountain-P11 [--weights other.pt ...]]
+        [--strecha path/to/strecha/fountain-P11 [--weights other.pt ...]]
     python -m mgnet_hloc.benchmark --compare_plain   # the fast beside the plain implementation
     python -m mgnet_hloc.benchmark --training configs/train-cpu-real-ratio.json  # steps per second
     python -m mgnet_hloc.benchmark --compile   # torch.compile beside the eager network
@@ -10,8 +10,8 @@ One run prints: a 10-GFLOP matrix product in fp32 and in the reduced precision (
 CPU and on CUDA cards that have it, else fp16) as yardsticks of the machine; then, for each N,
 milliseconds per pair and pairs per second of MGNet (default weights) for one pair in fp32,
 one pair in reduced precision and batches of B = 8 and 32 pairs in the precision that
-match_features uses ("auto"); then, with --scene path/to/strecha/fountain-P11 (SIFT 4096
-extracted into --outputs if missing), on its 27 pairs i-(i+1..i+3): the share of matches
+match_features uses ("auto"); then, with --strecha path/to/strecha/fountain-P11 (SIFT 4096
+extracted into --export_dir if missing), on its 27 pairs i-(i+1..i+3): the share of matches
 whose keep / reject decision in reduced precision and in a batch equals fp32 alone, and the
 end-to-end milliseconds per pair of match_features with "mgnet" beside "AdaLAM",
 "NN-mutual" alone and "mgnet+adalam", and "mgnet" with each --weights file (the time they add).
@@ -44,6 +44,7 @@ from pathlib import Path
 import torch
 
 from .checkpoint import load_model, resolve_device
+from .cli import entry_point, make_parser
 from .model import MGNet
 
 IMPLEMENTATIONS = ("fast", "plain")
@@ -121,8 +122,9 @@ def timed(fn, device: torch.device, repeats: int) -> float:
     return statistics.median(times)
 
 
-def yardstick(device: torch.device, repeats: int) -> None:
+def yardstick(device: torch.device, repeats: int) -> dict:
     n = 1710  # 2 n^3 = 10.0 GFLOP
+    result = {}
     for dtype in (torch.float32, reduced_dtype(device)):
         a, b = (torch.randn(n, n, device=device, dtype=dtype) for _ in range(2))
         ms = timed(lambda a=a, b=b: a @ b, device, repeats)
@@ -130,15 +132,18 @@ def yardstick(device: torch.device, repeats: int) -> None:
             f"  {n}^2 matrix product ({2 * n**3 / 1e9:.1f} GFLOP) {str(dtype)[6:]:>8}: {ms:8.1f} ms = "
             f"{2 * n**3 / ms / 1e6:7.0f} GFLOP/s"
         )
+        result[str(dtype)[6:]] = ms
+    return result
 
 
-def speed(model, device: torch.device, sizes, repeats: int) -> None:
+def speed(model, device: torch.device, sizes, repeats: int) -> list[dict]:
     from .matcher import autocast_dtype, mgnet_outputs
 
     auto = autocast_dtype("auto", device)
     cases = [("fp32", 1, None), (str(reduced_dtype(device))[6:], 1, reduced_dtype(device))]
     cases += [(str(auto)[6:] if auto else "fp32", b, auto) for b in (8, 32)]
     print(f"  {'N':>5} {'precision':>9} {'B':>3} | {'ms/pair':>8} {'pairs/s':>8}")
+    rows = []
     for n in sizes:
         for name, b, dtype in cases:
             corrs = list(make_inputs(n, b, channels=model.input_channels).to(device).unbind(0))
@@ -151,9 +156,11 @@ def speed(model, device: torch.device, sizes, repeats: int) -> None:
                 / b
             )
             print(f"  {n:>5} {name:>9} {b:>3} | {ms:>8.1f} {1000 / ms:>8.1f}")
+            rows.append({"N": n, "precision": name, "B": b, "ms_per_pair": ms})
+    return rows
 
 
-def fountain(device: torch.device, scene: Path, outputs: Path, weights: Sequence[str] = ()) -> None:
+def fountain(device: torch.device, scene: Path, outputs: Path, weights: Sequence[str] = ()) -> dict:
     """Agreement of reduced precision and batches with fp32 alone, and match_features end
     to end with MGNet (default weights, then each of `weights`) beside AdaLAM and NN-mutual,
     on the 27 fountain-P11 pairs i-(i+1..i+3)."""
@@ -162,7 +169,7 @@ def fountain(device: torch.device, scene: Path, outputs: Path, weights: Sequence
     from .matcher import MGNetMatcher, mgnet_outputs
 
     if not (scene / "images").is_dir():
-        raise FileNotFoundError(f"Strecha scene folder {scene} has no images/ (--scene).")
+        raise FileNotFoundError(f"Strecha scene folder {scene} has no images/ (--strecha).")
     outputs.mkdir(parents=True, exist_ok=True)
     features = outputs / "feats-sift-n4096.h5"
     if not features.exists():
@@ -179,6 +186,7 @@ def fountain(device: torch.device, scene: Path, outputs: Path, weights: Sequence
     corrs = [p.corr for p in prepared]
     reference = [o["scores"] > 0.5 for c in corrs for o in mgnet_outputs(matcher.model, [c])]
     total = sum(len(c) for c in corrs)
+    agreement = {}
     for what, dtype, b in (
         ("reduced precision", reduced_dtype(device), 1),
         ("fp32, B = 8", None, 8),
@@ -191,6 +199,7 @@ def fountain(device: torch.device, scene: Path, outputs: Path, weights: Sequence
             for i, o in zip(group, mgnet_outputs(matcher.model, [corrs[i] for i in group], dtype)):
                 same += int(((o["scores"] > 0.5) == reference[i]).sum())
         print(f"  kept / rejected as fp32 alone, {what:>24}: {same / total:.4%} of {total} matches")
+        agreement[what] = same / total
     level = logger.level
     logger.setLevel("WARNING")
     runs = {name: match_features.confs[name] for name in ("NN-mutual", "AdaLAM", "mgnet", "mgnet+adalam")}
@@ -210,6 +219,7 @@ def fountain(device: torch.device, scene: Path, outputs: Path, weights: Sequence
     print(f"  mgnet / AdaLAM: {rates['mgnet'] / rates['AdaLAM']:.2f}x")
     for name in list(rates)[3:]:
         print(f"  {name} / mgnet: {rates[name] / rates['mgnet']:.3f}x")
+    return {"scene": scene.name, "pairs": len(pairs), "matches": total, "same_as_fp32": agreement, "ms_per_pair": rates}
 
 
 def main(
@@ -226,17 +236,30 @@ def main(
         + (f" ({torch.cuda.get_device_name(dev)})" if dev.type == "cuda" else "")
     )
     print("Yardstick:")
-    yardstick(dev, repeats)
+    results = {"kind": "benchmark", "device": device, "repeats": repeats, "yardstick_ms": yardstick(dev, repeats)}
     print("MGNet, default weights, random correspondences:")
     model = load_model("default", device)
-    speed(model, dev, sizes, repeats)
+    results["mgnet"] = speed(model, dev, sizes, repeats)
     if scene is not None:
         print(f"{Path(scene).name}, pairs i-(i+1..i+3), SIFT 4096:")
-        fountain(dev, Path(scene), Path(outputs), weights)
+        results["end_to_end"] = fountain(dev, Path(scene), Path(outputs), weights)
+    write_results(Path(outputs) / "results.json", results, ["default", *weights])
+    return results
 
 
-def training_speed(config: Path, device: str = "cpu", steps: int = 10) -> dict:
-    """Training steps per second in fp32 and bf16 on one fixed batch, side by side."""
+def write_results(path: Path, results: dict, weights=None) -> None:
+    """The results with the run's provenance (machine, torch, commit, weights, command)."""
+    from .atomic import atomic_write_text
+    from .provenance import run_record
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps({**results, "provenance": run_record(weights)}, indent=1) + "\n")
+    print(f"Wrote {path}")
+
+
+def training_speed(config: Path, device: str = "cpu", steps: int = 10, outputs: Path | None = None) -> dict:
+    """Training steps per second in fp32 and bf16 on one fixed batch, side by side; written to
+    outputs/training_speed.json when `outputs` is given."""
     from .data import collate_pairs
     from .data.synthetic import pair_rng, sample_pair
     from .losses import mgnet_loss
@@ -275,6 +298,11 @@ def training_speed(config: Path, device: str = "cpu", steps: int = 10) -> dict:
         results[precision] = {"steps_per_s": rate, "loss": float(loss.detach())}
         print(f"  {precision}: {rate:.2f} steps/s, loss after {steps + 2} steps {float(loss.detach()):.4f}")
     print(f"  bf16 / fp32: {results['bf16']['steps_per_s'] / results['fp32']['steps_per_s']:.2f}x")
+    if outputs is not None:
+        write_results(
+            Path(outputs) / "training_speed.json",
+            {"kind": "training_speed", "config": str(config), "steps": steps, "precisions": results},
+        )
     return results
 
 
@@ -328,8 +356,9 @@ def compiled_speed(
     return rows
 
 
-def compare_plain(sizes=(1000, 2048, 4096), repeats: int = 5, devices=None) -> list[dict]:
-    """The fast and the plain implementation side by side (B = 1, fp32)."""
+def compare_plain(sizes=(1000, 2048, 4096), repeats: int = 5, devices=None, outputs: Path | None = None) -> list[dict]:
+    """The fast and the plain implementation side by side (B = 1, fp32); the rows are written
+    to outputs/compare_plain.json when `outputs` is given."""
     devices = devices or (["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"])
     print(
         f"MGNet inference, B = 1, torch {torch.__version__}, {torch.get_num_threads()} CPU threads"
@@ -363,35 +392,48 @@ def compare_plain(sizes=(1000, 2048, 4096), repeats: int = 5, devices=None) -> l
                 f"{device:6} {n:>5} | {fast['ms']:>8.1f} {plain['ms']:>9.1f} {plain['ms'] / fast['ms']:>7.2f}x | "
                 f"{fast['peak_mb']:>8.0f} {plain['peak_mb']:>9.0f} | {d_logit:>13.2e} {d_score:>13.2e}"
             )
+    if outputs is not None:
+        write_results(Path(outputs) / "compare_plain.json", {"kind": "compare_plain", "repeats": repeats, "rows": rows})
     return rows
 
 
-if __name__ == "__main__":
-    if len(sys.argv) > 1 and sys.argv[1] == "--worker":
-        n, implementation, device, repeats = sys.argv[2:6]
-        result = measure(int(n), implementation, device, int(repeats))
-        print(json.dumps(result))
-        sys.exit(0)
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
-    parser.add_argument("--sizes", type=int, nargs="+", default=[1000, 2048, 4096])
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--outputs", type=Path, default=Path("outputs/benchmark"))
+def parser() -> argparse.ArgumentParser:
+    parser = make_parser("mgnet_hloc.benchmark", __doc__)
+    parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="where MGNet runs")
+    parser.add_argument("--sizes", type=int, nargs="+", default=[1000, 2048, 4096], help="correspondences per pair")
+    parser.add_argument("--repeats", type=int, default=5, help="timed runs per measurement")
+    parser.add_argument("--export_dir", type=Path, default=Path("outputs/benchmark"), help="output folder")
     parser.add_argument(
-        "--scene", type=Path, help="the Strecha fountain-P11 folder (images/): agreement and end to end"
+        "--strecha", type=Path, help="the Strecha fountain-P11 folder (images/): agreement and end to end"
     )
     parser.add_argument(
-        "--weights", nargs="+", default=[], help="with --scene: mgnet end to end with these weights too"
+        "--weights", nargs="+", default=[], help="with --strecha: mgnet end to end with these checkpoints too"
     )
-    parser.add_argument("--compare_plain", action="store_true")
+    parser.add_argument("--compare_plain", action="store_true", help="the fast beside the plain implementation")
     parser.add_argument("--training", type=Path, metavar="CONFIG", help="training steps per second, fp32 and bf16")
     parser.add_argument("--compile", action="store_true", help="torch.compile beside the eager network")
-    args = parser.parse_args()
+    return parser
+
+
+@entry_point
+def cli(argv: list[str] | None = None) -> None:
+    """`python -m mgnet_hloc.benchmark` with these arguments (`--worker N IMPLEMENTATION DEVICE
+    REPEATS`: one measurement in this process, printed as JSON, for `measure_in_subprocess`)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["--worker"]:
+        n, implementation, device, repeats = argv[1:5]
+        print(json.dumps(measure(int(n), implementation, device, int(repeats))))
+        return
+    args = parser().parse_args(argv)
     if args.training:
-        training_speed(args.training, args.device, args.repeats)
+        training_speed(args.training, args.device, args.repeats, args.outputs)
     elif args.compile:
         compiled_speed(args.device, args.sizes, args.repeats)
     elif args.compare_plain:
-        compare_plain(args.sizes, args.repeats, [args.device])
+        compare_plain(args.sizes, args.repeats, [args.device], args.outputs)
     else:
-        main(args.device, args.sizes, args.repeats, args.outputs, args.scene, args.weights)
+        main(args.device, args.sizes, args.repeats, args.export_dir, args.strecha, args.weights)
+
+
+if __name__ == "__main__":
+    sys.exit(cli())
