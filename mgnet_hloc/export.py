@@ -11,10 +11,12 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import sys
 from pathlib import Path
 
 from . import logger
 from .checkpoint import model_from_checkpoint, save_checkpoint
+from .cli import entry_point, make_parser
 from .model import KEEP_SCORES, MGNet
 from .validation import model_conf_problems
 
@@ -51,12 +53,22 @@ def main(
     return path
 
 
-if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--checkpoint", type=Path, required=True)
-    parser.add_argument("--output", type=Path, required=True)
-    parser.add_argument("--keep_score", choices=KEEP_SCORES)
-    parser.add_argument("--keep_threshold", type=float)
+def parser() -> argparse.ArgumentParser:
+    parser = make_parser("mgnet_hloc.export", __doc__)
+    parser.add_argument("--checkpoint", type=Path, required=True, help="training checkpoint (mgnet_hloc.train)")
+    parser.add_argument("--output", type=Path, required=True, help="the weights file to write")
+    parser.add_argument("--keep_score", choices=KEEP_SCORES, help="keep rule's score (default: the checkpoint's)")
+    parser.add_argument("--keep_threshold", type=float, help="keep rule's threshold (default: the checkpoint's)")
     parser.add_argument("--made_by", help="the commands that made the checkpoint, kept in its metadata")
-    args = parser.parse_args()
+    return parser
+
+
+@entry_point
+def cli(argv: list[str] | None = None) -> None:
+    """`python -m mgnet_hloc.export` with these arguments."""
+    args = parser().parse_args(argv)
     main(args.checkpoint, args.output, args.keep_score, args.keep_threshold, args.made_by)
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

@@ -6,23 +6,25 @@ matching with COLMAP's geometric verification, incremental mapping; the largest 
 kept. A model that registers too few images or points, or whose mean reprojection error is
 too large, is refused: the poses of a weak model would label correspondences wrongly.
 
-  python -m mgnet_hloc.data.reconstruct --images photos/ --output recon/
+  python -m mgnet_hloc.data.reconstruct --image_dir photos/ --export_dir recon/
   python -m mgnet_hloc.data.build --photos photos/ --output train.h5   # the same, then pairs
 
-The model goes to OUTPUT/sparse (binary COLMAP files), a summary to OUTPUT/summary.json;
-an existing OUTPUT/sparse is reused.
+The model goes to EXPORT_DIR/sparse (binary COLMAP files), a summary to
+EXPORT_DIR/summary.json; an existing EXPORT_DIR/sparse is reused.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
 import pycolmap
 
 from .. import extract_features, logger
+from ..cli import entry_point, make_parser
 
 confs = {
     "default": {
@@ -134,10 +136,22 @@ def main(image_dir: Path, output: Path, conf: dict | None = None) -> Path:
     return sparse
 
 
+def parser() -> argparse.ArgumentParser:
+    parser = make_parser("mgnet_hloc.data.reconstruct", __doc__)
+    parser.add_argument("--image_dir", type=Path, required=True, help="the folder of unposed photos")
+    parser.add_argument("--export_dir", type=Path, required=True, help="output folder (sparse/, summary.json)")
+    parser.add_argument(
+        "--matching", choices=("exhaustive", "sequential"), default="exhaustive", help="which image pairs to match"
+    )
+    return parser
+
+
+@entry_point
+def cli(argv: list[str] | None = None) -> None:
+    """`python -m mgnet_hloc.data.reconstruct` with these arguments."""
+    args = parser().parse_args(argv)
+    main(args.image_dir, args.export_dir, {"matching": args.matching})
+
+
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--images", type=Path, required=True)
-    parser.add_argument("--output", type=Path, required=True)
-    parser.add_argument("--matching", choices=("exhaustive", "sequential"), default="exhaustive")
-    args = parser.parse_args()
-    main(args.images, args.output, {"matching": args.matching})
+    sys.exit(cli())
