@@ -44,6 +44,9 @@ from typing import Mapping, Sequence
 
 import torch
 
+from .adalam import filter_nearest_neighbors, hloc_filter
+from .knn import knn_indices
+from .nearest_neighbor import nearest_neighbors_with_side_information
 from .validation import BadInputError
 
 SIDE_INFORMATION = {
@@ -123,8 +126,6 @@ def neighbor_consistency(pixels: torch.Tensor, scales: torch.Tensor, oris: torch
     change); neighbour j agrees when that maps p0_j within MAX_RELATIVE_ERROR x s_i |p0_j - p0_i|
     of p1_j and its own orientation and scale changes are within MAX_ORIENTATION_CHANGE_DEG
     and a factor MAX_SCALE_CHANGE_FACTOR of match i's. 0 for a match without neighbours."""
-    from .model import knn_indices
-
     m = len(pixels)
     if m < 2:
         return torch.zeros(m, dtype=torch.float32, device=pixels.device)
@@ -153,8 +154,6 @@ def adalam_decision(kpts0, kpts1, nn, ratio, mutual, scales0, scales1, oris0, or
     """(N0, 2) the "adalam" channels of the nearest-neighbour match of every keypoint of
     image 0 (arguments as mgnet_hloc.adalam.filter_nearest_neighbors'): 1 where AdaLAM with
     HLoc's settings accepts it, else 0, and its confidence score."""
-    from .adalam import filter_nearest_neighbors, hloc_filter
-
     device = torch.as_tensor(kpts0).device
     adalam = hloc_filter(str(device))
     accepted, score = filter_nearest_neighbors(
@@ -220,8 +219,6 @@ def _nearest_neighbor_side(matches: torch.Tensor, desc0, desc1) -> dict[str, tor
     """ratio and mutual (M,) of matches that are each the nearest neighbour of their
     keypoint of image 0, and "nearest_neighbors": (nn, ratio, mutual) of every keypoint of
     image 0 (nearest_neighbors_with_side_information)."""
-    from .nearest_neighbor import nearest_neighbors_with_side_information
-
     desc0 = torch.as_tensor(desc0).float().to(matches.device)
     desc1 = torch.as_tensor(desc1).float().to(matches.device)
     nn, ratio, mutual = nearest_neighbors_with_side_information(desc0, desc1)

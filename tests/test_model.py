@@ -367,15 +367,15 @@ def test_mask_all_valid_is_no_mask_and_bad_masks_are_named(model):
 
 
 def test_knn_chunks_equal_one_product(monkeypatch):
-    from mgnet_hloc import model as model_module
+    from mgnet_hloc import knn
 
     x = torch.randn(2, 16, 1000, generator=torch.Generator().manual_seed(0))
     mask = torch.ones(2, 1000, dtype=torch.bool)
     mask[1, 10:] = False  # 10 valid nodes, 24 neighbours: the nearest repeats
-    whole = model_module.knn_indices(x, 24, mask)
-    monkeypatch.setattr(model_module, "KNN_CHUNK_ENTRIES", 2 * 1000 * 7)  # chunks of 7 rows
-    assert torch.equal(model_module.knn_indices(x, 24, mask), whole)
-    assert torch.equal(model_module.knn_indices(x, 24), model_module.knn_indices(x, 24, None))
+    whole = knn.knn_indices(x, 24, mask)
+    monkeypatch.setattr(knn, "KNN_CHUNK_ENTRIES", 2 * 1000 * 7)  # chunks of 7 rows
+    assert torch.equal(knn.knn_indices(x, 24, mask), whole)
+    assert torch.equal(knn.knn_indices(x, 24), knn.knn_indices(x, 24, None))
     assert (whole[1, :10] < 10).all() and set(whole[1, 3].tolist()) == set(range(10))
     assert (whole[1, :10, 0] == torch.arange(10)).all()  # self is the nearest
 
@@ -404,10 +404,10 @@ def test_folded_context_norm_is_the_three_steps():
 
 
 def test_chunks_are_cache_sized_on_the_cpu_only():
-    from mgnet_hloc import model as model_module
+    from mgnet_hloc import knn
 
-    assert model_module.chunk_entries(torch.device("cpu"), 1234) == 1234
-    assert model_module.chunk_entries(torch.device("cuda"), 1234) == model_module.ACCELERATOR_CHUNK_ENTRIES
+    assert knn.chunk_entries(torch.device("cpu"), 1234) == 1234
+    assert knn.chunk_entries(torch.device("cuda"), 1234) == knn.ACCELERATOR_CHUNK_ENTRIES
 
 
 def test_edge_chunks_equal_the_edges_with_batch_norms(monkeypatch, model):
