@@ -23,6 +23,7 @@ import argparse
 import hashlib
 import json
 import pprint
+import sys
 import zlib
 from contextlib import nullcontext
 from pathlib import Path
@@ -34,6 +35,7 @@ from tqdm import tqdm
 
 from .. import logger
 from .. import extract_features
+from ..cli import entry_point, make_parser
 from ..geometry import essential_from_pose, relative_pose, symmetric_epipolar_distance_np
 from ..io import H5Appender, features_for_writing, open_h5, read_features
 from ..nearest_neighbor import nearest_neighbors_with_side_information
@@ -370,11 +372,18 @@ def main(
     return output
 
 
-def _parse_args(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def parser() -> argparse.ArgumentParser:
+    parser = make_parser("mgnet_hloc.data.build", __doc__)
     parser.add_argument("--strecha", nargs="*", default=[], help="Strecha scene folders, or names under --strecha_dir")
     parser.add_argument("--strecha_dir", type=Path, help="the folder of Strecha scenes that scene names refer to")
-    parser.add_argument("--colmap", nargs=2, action="append", default=[], metavar=("MODEL_DIR", "IMAGE_DIR"))
+    parser.add_argument(
+        "--colmap",
+        nargs=2,
+        action="append",
+        default=[],
+        metavar=("MODEL_DIR", "IMAGE_DIR"),
+        help="a COLMAP model and its images (repeatable)",
+    )
     parser.add_argument(
         "--photos",
         action="append",
@@ -384,29 +393,33 @@ def _parse_args(argv=None):
     )
     parser.add_argument("--manifest", type=Path, help="JSON list of sources (see read_manifest)")
     parser.add_argument("--root", type=Path, help="folder that the manifest's relative paths start from")
-    parser.add_argument("--output", type=Path, required=True)
-    parser.add_argument("--cache_dir", type=Path)
-    parser.add_argument("--conf", default="sift-nn", choices=list(confs))
-    parser.add_argument("--max_rotation_deg", type=float)
+    parser.add_argument("--output", type=Path, required=True, help="the OANet-layout .h5 file to write")
+    parser.add_argument("--cache_dir", type=Path, help="folder of the scenes' features, kept between runs")
+    parser.add_argument("--conf", default="sift-nn", choices=list(confs), help="the data recipe")
+    parser.add_argument(
+        "--max_rotation_deg", type=float, help="largest relative rotation of a pair (default: the conf's)"
+    )
     parser.add_argument("--augmentations", type=int, help="extra augmented correspondence sets per pair")
     parser.add_argument(
-        "--features",
+        "--feature_conf",
         choices=list(extract_features.confs),
-        help="SIFT settings (default: the conf's, sift-4096; sift: HLoc's)",
+        help="SIFT settings (extraction conf; default: the conf's, sift-4096; sift: HLoc's)",
     )
     parser.add_argument("--one_direction", action="store_true", help="only (i, j) with i < j")
-    return parser.parse_args(argv)
+    return parser
 
 
-if __name__ == "__main__":
-    args = _parse_args()
+@entry_point
+def cli(argv: list[str] | None = None) -> None:
+    """`python -m mgnet_hloc.data.build` with these arguments."""
+    args = parser().parse_args(argv)
     overrides = {}
     if args.max_rotation_deg is not None:
         overrides["max_rotation_deg"] = args.max_rotation_deg
     if args.augmentations is not None:
         overrides["augmentations"] = args.augmentations
-    if args.features is not None:
-        overrides["features"] = args.features
+    if args.feature_conf is not None:
+        overrides["features"] = args.feature_conf
     if args.one_direction:
         overrides["both_directions"] = False
     main(
@@ -420,3 +433,7 @@ if __name__ == "__main__":
         args.root,
         args.strecha_dir,
     )
+
+
+if __name__ == "__main__":
+    sys.exit(cli())
