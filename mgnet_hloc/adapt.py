@@ -1,10 +1,10 @@
 """Adapt MGNet to a map before localizing in it: fine-tune on the map's own database pairs.
 
-    python -m mgnet_hloc.adapt --reference sfm_reference --images images_upright \\
-        --features feats-sift-4096.h5 --output outputs/adapt --steps 300 --minutes 6
+    python -m mgnet_hloc.adapt --reference sfm_reference --image_dir images_upright \\
+        --features feats-sift-4096.h5 --export_dir outputs/adapt --steps 300 --minutes 6
 
 The reference model (a COLMAP model folder, or an NVM file with --intrinsics, as
-pipelines.models reads them) gives the database images with their poses and cameras. Every
+mgnet_hloc.nvm reads them) gives the database images with their poses and cameras. Every
 covisible pair of them (relative rotation <= max_rotation_deg, and at least min_covisible
 shared 3D points where the model has points) is a training pair labelled by its known
 poses (mgnet_hloc.data.build), once from the given features and once per augmentation
@@ -17,7 +17,7 @@ base weights are scored on the same pairs first, so the result is never worse th
 than the base. Only the database images named by the reference model and
 their entries in the features file are read; queries and their ground truth never.
 
-Written to --output: data/ (the training and held-out sets, the augmented SIFT), train/
+Written to --export_dir: data/ (the training and held-out sets, the augmented SIFT), train/
 (mgnet_hloc.train's last.pt, best.pt, log.jsonl, loss_curve.png), base_validation.json
 and mgnet_adapted.pt, a checkpoint whose metadata["adaptation"] records the map (digests
 of the reference model and of the database images), the steps, the data and the base
@@ -31,6 +31,7 @@ import argparse
 import hashlib
 import json
 import pprint
+import sys
 from pathlib import Path
 
 import h5py
@@ -38,10 +39,12 @@ import h5py
 from . import logger
 from . import extract_features
 from .atomic import atomic_write_text
+from .cli import entry_point, make_parser
 from .checkpoint import DEFAULT_WEIGHTS, model_from_checkpoint, read_checkpoint, resolve_device, save_checkpoint
 from .data import build
 from .data.oanet import OANetWriter
 from .data.scenes import load_colmap_scene, select_pairs
+from .nvm import read_nvm
 from .provenance import record_or_compare
 from .train import default_conf as train_defaults, main as train, real_validation_sets, selection_score, validate
 
@@ -129,8 +132,6 @@ def reference_model(reference: Path, output: Path, intrinsics: Path | None = Non
         raise FileNotFoundError(f"Reference model {reference}: not a COLMAP model folder nor an .nvm file.")
     if intrinsics is None:
         raise ValueError(f"Reference model {reference} is an NVM file: give its intrinsics list (--intrinsics).")
-    from pipelines.models import read_nvm
-
     model_dir = output / "reference"
     if not (model_dir / "images.bin").exists():
         tmp = output / "reference.tmp"
@@ -314,36 +315,38 @@ def main(
     return out
 
 
-def _parse_args(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def parser() -> argparse.ArgumentParser:
+    parser = make_parser("mgnet_hloc.adapt", __doc__)
     parser.add_argument("--reference", type=Path, required=True, help="COLMAP model folder, or an .nvm file")
     parser.add_argument("--intrinsics", type=Path, help="the NVM's intrinsics list (database_intrinsics.txt)")
-    parser.add_argument("--images", type=Path, required=True, help="the folder the model's image names start at")
+    parser.add_argument("--image_dir", type=Path, required=True, help="the folder the model's image names start at")
     parser.add_argument("--features", type=Path, required=True, help="HLoc-layout features of the database images")
-    parser.add_argument("--output", type=Path, required=True)
-    parser.add_argument("--weights", default="default", help="checkpoint to adapt (default: the package's)")
-    parser.add_argument("--conf", default="default", choices=list(confs))
+    parser.add_argument("--export_dir", type=Path, required=True, help="output folder (data/, train/, the weights)")
+    parser.add_argument("--weights", default="default", help="checkpoint to adapt ('default': the package's)")
+    parser.add_argument("--conf", default="default", choices=list(confs), help="the adaptation recipe")
     parser.add_argument(
-        "--sift",
+        "--feature_conf",
         default="sift-4096",
         choices=list(extract_features.confs),
-        help="the SIFT settings of --features, for the augmented images",
+        help="the extraction conf of --features, for the augmented images",
     )
     parser.add_argument("--steps", type=int, help="training steps (default: the conf's)")
     parser.add_argument("--minutes", type=float, help="training time budget (default: the conf's)")
     parser.add_argument("--device", help="default: CUDA when available")
-    return parser.parse_args(argv)
+    return parser
 
 
-if __name__ == "__main__":
-    args = _parse_args()
+@entry_point
+def cli(argv: list[str] | None = None) -> None:
+    """`python -m mgnet_hloc.adapt` with these arguments."""
+    args = parser().parse_args(argv)
     conf = confs[args.conf]
-    conf = {**conf, "build": {**conf["build"], "features": args.sift}}
+    conf = {**conf, "build": {**conf["build"], "features": args.feature_conf}}
     main(
         args.reference,
-        args.images,
+        args.image_dir,
         args.features,
-        args.output,
+        args.export_dir,
         conf,
         args.weights,
         args.intrinsics,
@@ -351,3 +354,7 @@ if __name__ == "__main__":
         args.minutes,
         args.device,
     )
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

@@ -14,8 +14,8 @@ from mgnet_hloc.checkpoint import DEFAULT_WEIGHTS, read_checkpoint
 from mgnet_hloc.data.oanet import OANetDataset
 from mgnet_hloc.io import read_features
 from mgnet_hloc.matcher import MGNetMatcher
+from mgnet_hloc.nvm import read_intrinsics
 from pipelines import demo, make_aachen_like
-from pipelines.models import read_intrinsics
 from test_hloc_plugin import _run
 
 SIFT = {

@@ -1,10 +1,12 @@
-"""NVM_V3 / intrinsics reading and writing (pipelines.models)."""
+"""NVM_V3 / intrinsics reading and writing (mgnet_hloc.nvm) and the conversion between NVM and
+COLMAP (pipelines.models)."""
 
 import numpy as np
 import pycolmap
 import pytest
 
-from pipelines.models import add_posed_image, main, read_intrinsics, read_model, read_nvm, write_intrinsics, write_nvm
+from mgnet_hloc.nvm import add_posed_image, read_intrinsics, read_nvm, write_intrinsics, write_nvm
+from pipelines.models import main, read_model
 
 # A 90-degree rotation about z: quaternion (w, x, y, z) = (cos 45, 0, 0, sin 45).
 S = np.sqrt(0.5)
