@@ -30,13 +30,23 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"error: {message} (see {self.prog} --help)\n")
 
 
+class _DefaultsHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Each option's help followed by its default, unless the help already says it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        help = action.help or ""
+        if "default" in help.lower() or action.default is argparse.SUPPRESS:
+            return help
+        return super()._get_help_string(action)
+
+
 def make_parser(module: str, doc: str | None) -> argparse.ArgumentParser:
     """The parser of `python -m module`: its description the docstring's first line, each
     option's help followed by its default."""
     return _Parser(
         prog=f"python -m {module}",
         description=(doc or "").strip().split("\n")[0],
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=_DefaultsHelpFormatter,
     )
 
 
