@@ -40,6 +40,7 @@ from __future__ import annotations
 import argparse
 import json
 import pprint
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,6 +52,7 @@ from tqdm import tqdm
 
 from . import extract_features, logger
 from .atomic import atomic_write_text
+from .cli import entry_point, make_parser
 from .geometry import (
     POSE_ESTIMATORS,
     guess_intrinsics,
@@ -689,25 +691,38 @@ def main(
     return evaluations
 
 
-def _parse_args(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def parser() -> argparse.ArgumentParser:
+    parser = make_parser("mgnet_hloc.eval_pose", __doc__)
     parser.add_argument(
         "--strecha", nargs="*", type=Path, default=[], help="Strecha-format scene folders, or names under --strecha_dir"
     )
     parser.add_argument("--strecha_dir", type=Path, help="the folder of Strecha scenes that scene names refer to")
-    parser.add_argument("--colmap", type=Path, action="append", default=[], help="COLMAP model folder (repeatable)")
-    parser.add_argument("--images", type=Path, action="append", default=[], help="the images of each --colmap model")
+    parser.add_argument(
+        "--colmap",
+        nargs=2,
+        type=Path,
+        action="append",
+        default=[],
+        metavar=("MODEL_DIR", "IMAGE_DIR"),
+        help="a COLMAP model and its images (repeatable)",
+    )
     parser.add_argument("--manifest", type=Path, help="data manifest of scenes to evaluate (configs/data-val.json)")
     parser.add_argument("--root", type=Path, help="folder that the manifest's relative paths start from")
     parser.add_argument("--sweep", action="store_true", help="sweep MGNet's keep score and threshold (plot + table)")
     parser.add_argument("--pairs", type=Path, help="SuperGlue pairs_with_gt file")
     parser.add_argument("--image_dir", type=Path, help="images of the pairs file")
-    parser.add_argument("--output", type=Path, required=True)
-    parser.add_argument("--weights", default="default", help='"default", a checkpoint path, or "none" (untrained)')
-    parser.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS), choices=list(METHODS))
-    parser.add_argument("--max_rotation_deg", type=float)
+    parser.add_argument("--export_dir", type=Path, required=True, help="output folder (results.json, plots/)")
+    parser.add_argument("--weights", default="default", help="'default', a checkpoint path, or 'none' (untrained)")
     parser.add_argument(
-        "--features", choices=list(extract_features.confs), help="SIFT settings (default sift-4096; sift: HLoc's)"
+        "--methods", nargs="+", default=list(DEFAULT_METHODS), choices=list(METHODS), help="the filters to compare"
+    )
+    parser.add_argument(
+        "--max_rotation_deg", type=float, help="largest relative rotation of a Strecha pair (default: the conf's)"
+    )
+    parser.add_argument(
+        "--feature_conf",
+        choices=list(extract_features.confs),
+        help="SIFT settings (extraction conf; default sift-4096; sift: HLoc's)",
     )
     parser.add_argument("--ransac_runs", type=int, help="RANSAC runs per pair, each a new sample (default 1)")
     parser.add_argument(
@@ -715,25 +730,31 @@ def _parse_args(argv=None):
         choices=list(POSE_ESTIMATORS),
         help="pose RANSAC: OpenCV's five-point (default) or pycolmap's LO-RANSAC with refinement",
     )
-    parser.add_argument("--num_plots", type=int)
-    parser.add_argument("--mgnet_threshold", type=float, help="keep matches with MGNet score above (default 0.5)")
+    parser.add_argument("--num_plots", type=int, help="pictures of kept and rejected matches (default: the conf's)")
+    parser.add_argument(
+        "--mgnet_threshold",
+        type=float,
+        help="keep matches with MGNet score above this (default: the weights' keep_threshold)",
+    )
     parser.add_argument(
         "--mgnet_intrinsics",
         choices=["true", "guessed"],
         help="normalize MGNet's input with the true K (default) or the guessed pinhole, as in HLoc",
     )
-    return parser.parse_args(argv)
+    return parser
 
 
-if __name__ == "__main__":
-    args = _parse_args()
+@entry_point
+def cli(argv: list[str] | None = None) -> None:
+    """`python -m mgnet_hloc.eval_pose` with these arguments."""
+    args = parser().parse_args(argv)
     overrides = {
         k: v
         for k, v in (
             ("max_rotation_deg", args.max_rotation_deg),
             ("num_plots", args.num_plots),
             ("mgnet_threshold", args.mgnet_threshold),
-            ("features", args.features),
+            ("features", args.feature_conf),
             ("ransac_runs", args.ransac_runs),
             ("estimator", args.estimator),
             ("mgnet_intrinsics", args.mgnet_intrinsics),
@@ -742,18 +763,20 @@ if __name__ == "__main__":
     }
     if args.sweep:
         overrides["sweep"] = True
-    if len(args.colmap) != len(args.images):
-        raise SystemExit(f"--colmap given {len(args.colmap)} times but --images {len(args.images)} times")
     main(
-        args.output,
+        args.export_dir,
         args.strecha,
         args.pairs,
         args.image_dir,
         None if args.weights.lower() == "none" else args.weights,
         args.methods,
         overrides,
-        list(zip(args.colmap, args.images)),
+        [tuple(c) for c in args.colmap],
         args.manifest,
         args.root,
         args.strecha_dir,
     )
+
+
+if __name__ == "__main__":
+    sys.exit(cli())
