@@ -426,11 +426,11 @@ def cli(argv: list[str] | None = None) -> None:
         return
     args = parser().parse_args(argv)
     if args.training:
-        training_speed(args.training, args.device, args.repeats, args.outputs)
+        training_speed(args.training, args.device, args.repeats, args.export_dir)
     elif args.compile:
         compiled_speed(args.device, args.sizes, args.repeats)
     elif args.compare_plain:
-        compare_plain(args.sizes, args.repeats, [args.device], args.outputs)
+        compare_plain(args.sizes, args.repeats, [args.device], args.export_dir)
     else:
         main(args.device, args.sizes, args.repeats, args.export_dir, args.strecha, args.weights)
 
