@@ -28,7 +28,7 @@ import pycolmap
 from mgnet_hloc import adapt as adaptation, extract_features, load_model, logger, match_features
 from mgnet_hloc.checkpoint import DEFAULT_WEIGHTS
 from mgnet_hloc.io import parse_pairs
-from mgnet_hloc.provenance import record_or_compare
+from mgnet_hloc.provenance import record_or_compare, run_record
 from mgnet_hloc.validation import add_option, check_positive_int, positive_int
 
 from . import demo, evaluation, localization, make_aachen_like, pairs, triangulation
@@ -347,6 +347,7 @@ def run(
             if n in mgnet_weights or runs_mgnet(n)
         },
     }
+    report["provenance"] = run_record(sorted({r["path"] for r in report["weights"].values() if r["path"] != "random"}))
     atomic_write_text(outputs / "report_full.json", json.dumps(report, indent=2) + "\n")
     return report
 

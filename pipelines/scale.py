@@ -37,6 +37,7 @@ import numpy as np
 import pycolmap
 
 from mgnet_hloc import extract_features, logger, match_features
+from mgnet_hloc.provenance import run_record
 from mgnet_hloc.validation import positive_int
 from mgnet_hloc.io import H5Appender, list_h5_names, open_h5, parse_pairs, unique_pairs
 
@@ -565,6 +566,23 @@ def compare_scheduler(root: Path, num_db: int, scheduler: str, matchers: list[st
         lines.append(f"| {stage} | {t0:.1f} | {t1:.1f} | {t0 / t1:.2f}x | {equal} of {items} |")
     report = "\n".join(lines)
     atomic_write_text(work / "report.md", report + "\n")
+    record = {
+        "label": label,
+        "workers": workers,
+        "start_s": start_s,
+        "images": num_images,
+        "pairs": num_pairs,
+        "stages": {
+            stage: {
+                "one_process_s": r["one process"][0],
+                "scheduler_s": r[label][0],
+                **dict(zip(("equal", "items"), equal_items(r["one process"][1], r[label][1]))),
+            }
+            for stage, r in rows.items()
+        },
+        "provenance": run_record(weights or "default"),
+    }
+    atomic_write_text(work / "report.json", json.dumps(record, indent=1) + "\n")
     logger.info("One process against %s:\n%s", label, report)
     return rows
 
@@ -646,6 +664,7 @@ def main(argv=None):
         "gpu_pairs_per_s": args.gpu_pairs_per_s,
         "extrapolated": extrapolated,
         "aachen": AACHEN,
+        "provenance": run_record(args.weights or "default"),
     }
     atomic_write_text(args.outputs / "scale.json", json.dumps(summary, indent=1) + "\n")
     atomic_write_text(args.outputs / "scale.md", report)

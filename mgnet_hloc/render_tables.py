@@ -1,0 +1,327 @@
+"""Markdown tables rendered from committed results files, never typed.
+
+    python -m mgnet_hloc.render_tables           # rewrite every marked table
+    python -m mgnet_hloc.render_tables --check   # exit 1, naming each table that differs
+
+A markdown file marks a table with
+
+    <!-- table: docs/results/benchmark.json mgnet -->
+    ...what the renderer wrote...
+    <!-- end table -->
+
+The path (relative to the repository root) is a results file that a measuring command wrote:
+`mgnet_hloc.eval_pose` (results.json), `mgnet_hloc.benchmark` (results.json,
+compare_plain.json, training_speed.json), `pipelines.scale` (scale.json; its
+`--compare_scheduler` run's report.json) or `pipelines.aachen` (report_full.json), or the
+folder `training`, whose runs' log.jsonl and config.json make the table of training runs.
+The words after the path select what the table shows (per kind, below). Each table ends with
+a line naming the machine, torch, commit, weights and command of its results file. A region
+whose results file is not committed yet renders one line saying so, and is not an error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+MARKED_FILES = ("README.md", "docs/*.md", "mgnet_hloc/weights/README.md", "training/README.md")
+REGION = re.compile(r"(<!-- table: (?P<spec>[^>]*?) -->\n)(?P<body>.*?)(<!-- end table -->)", re.S)
+
+
+def _row(cells) -> str:
+    return "| " + " | ".join(str(c) for c in cells) + " |"
+
+
+def _table(head, rows) -> str:
+    return "\n".join([_row(head), "|" + "---|" * len(head), *(_row(r) for r in rows)])
+
+
+def _options(words: list[str]) -> tuple[list[str], dict[str, str]]:
+    """Selector words: plain words and key=value options."""
+    plain = [w for w in words if "=" not in w]
+    return plain, dict(w.split("=", 1) for w in words if "=" in w)
+
+
+def provenance_line(results: dict) -> str:
+    """One line: where and with what the results were measured."""
+    p = results.get("provenance")
+    if not p:
+        return "*No provenance recorded in the results file.*"
+    weights = ", ".join(
+        f"{Path(k).name} {v[:12] if v else '(missing)'}" for k, v in p.get("weights_sha256", {}).items()
+    )
+    commit = (p.get("commit") or "outside git")[:12] + ("-dirty" if str(p.get("commit")).endswith("-dirty") else "")
+    threads = p.get("omp_num_threads") or p.get("torch_threads")
+    return (
+        f"*Measured {p.get('date', '?')[:10]} on {p.get('cpu')} ({p.get('cores')} cores, {threads} threads"
+        + (f", {p['cuda_device']}" if p.get("cuda_device") else "")
+        + f"), torch {p.get('torch')}, commit {commit}"
+        + (f", weights {weights}" if weights else "")
+        + f": `{' '.join(p.get('command', []))}`*"
+    )
+
+
+def _f(value, digits: int = 3) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def _short(value: float) -> str:
+    """0.97 -> .97 (precision and recall in table cells)."""
+    return f"{value:.2f}".lstrip("0") if value < 1 else f"{value:.2f}"
+
+
+def format_eval_pose(results: dict, words: list[str]) -> str:
+    """mgnet_hloc.eval_pose: a row per scene (pairs), a column per method (`methods=A,B`, in
+    that order; default all), cells AUC@5/10/20 and (P, R) of the kept matches (`pr=none`: no
+    P, R; `pr=A,B`: only these methods)."""
+    _, opts = _options(words)
+    evaluations = results["evaluations"]
+    methods = opts["methods"].split(",") if "methods" in opts else list(evaluations[0]["table"])
+    with_pr = methods if "pr" not in opts else [] if opts["pr"] == "none" else opts["pr"].split(",")
+    rows = []
+    for e in evaluations:
+        cells = [f"{e['name']} ({e['num_pairs']})"]
+        for m in methods:
+            row = e["table"].get(m)
+            if row is None:
+                cells.append("-")
+                continue
+            cell = "/".join(f"{v:.3f}" for v in row["auc"])
+            if m in with_pr:
+                cell += f" ({_short(row['precision'])}, {_short(row['recall'])})"
+            cells.append(cell)
+        rows.append(cells)
+    conf = results.get("conf", {})
+    head = [f"scene (pairs), {conf.get('estimator', 'opencv')}, {conf.get('ransac_runs', 1)} runs"] + methods
+    return _table(head, rows)
+
+
+def format_benchmark(results: dict, words: list[str]) -> str:
+    """mgnet_hloc.benchmark: `mgnet` (default): ms per pair (pairs/s) per N and case;
+    `end_to_end`: match_features per matcher on the scene; `yardstick`: the matrix products;
+    `agreement`: share of keep / reject decisions equal to fp32 alone."""
+    plain, _ = _options(words)
+    what = plain[0] if plain else "mgnet"
+    if what == "yardstick":
+        return _table(["10-GFLOP matrix product", "ms"], [[k, f"{v:.1f}"] for k, v in results["yardstick_ms"].items()])
+    if what == "end_to_end":
+        e = results["end_to_end"]
+        rows = [[k, f"{v:.1f}", f"{1000 / v:.1f}"] for k, v in e["ms_per_pair"].items()]
+        return _table([f"match_features, {e['scene']} ({e['pairs']} pairs)", "ms/pair", "pairs/s"], rows)
+    if what == "agreement":
+        e = results["end_to_end"]
+        rows = [[k, f"{100 * v:.2f} %"] for k, v in e["same_as_fp32"].items()]
+        return _table([f"{e['scene']}, {e['matches']} mutual matches", "kept / rejected as fp32 alone"], rows)
+    cases = list(dict.fromkeys((r["precision"], r["B"]) for r in results["mgnet"]))
+    by_n = {}
+    for r in results["mgnet"]:
+        by_n.setdefault(r["N"], {})[(r["precision"], r["B"])] = r["ms_per_pair"]
+    rows = [
+        [n] + [f"{ms[c]:.1f} ms ({1000 / ms[c]:.1f}/s)" if c in ms else "-" for c in cases] for n, ms in by_n.items()
+    ]
+    return _table(["N"] + [f"{p}, B = {b}" for p, b in cases], rows)
+
+
+def format_compare_plain(results: dict, words: list[str]) -> str:
+    """mgnet_hloc.benchmark --compare_plain: per device and N, the fast and the plain network."""
+    rows = [
+        [
+            r["device"],
+            r["N"],
+            f"{r['fast_ms']:.1f}",
+            f"{r['plain_ms']:.1f}",
+            f"{r['plain_ms'] / r['fast_ms']:.2f}x",
+            f"{r['fast_peak_mb']:.0f}",
+            f"{r['plain_peak_mb']:.0f}",
+            f"{r['max_logit_diff']:.1e} / {r['max_score_diff']:.1e}",
+        ]
+        for r in results["rows"]
+    ]
+    head = ["device", "N", "fast ms", "plain ms", "speed-up", "fast MiB", "plain MiB", "max diff logit / score"]
+    return _table(head, rows)
+
+
+def format_training_speed(results: dict, words: list[str]) -> str:
+    """mgnet_hloc.benchmark --training CONFIG: steps per second per precision."""
+    rows = [[k, f"{v['steps_per_s']:.2f}", f"{v['loss']:.4f}"] for k, v in results["precisions"].items()]
+    return _table([f"training, {Path(results['config']).name}", "steps/s", "loss"], rows)
+
+
+def format_scale(results: dict, words: list[str]) -> str:
+    """pipelines.scale's scale.json: its own report (every size, exponents, Aachen)."""
+    from pipelines.scale import format_report
+
+    return format_report(results["measured"], results["extrapolated"], results["calibration"]).rstrip("\n")
+
+
+def format_compare_scheduler(results: dict, words: list[str]) -> str:
+    """pipelines.scale --compare_scheduler's report.json: one process against the scheduler."""
+    label = results["label"]
+    rows = [
+        [stage, f"{s['one_process_s']:.1f}", f"{s['scheduler_s']:.1f}", f"{s['one_process_s'] / s['scheduler_s']:.2f}x"]
+        + [f"{s['equal']} of {s['items']}"]
+        for stage, s in results["stages"].items()
+    ]
+    head = [
+        f"stage ({results['images']} images, {results['pairs']} pairs)",
+        "one process s",
+        f"`{label}` s",
+        "speed-up",
+        "equal items",
+    ]
+    return _table(head, rows)
+
+
+def format_aachen(results: dict, words: list[str]) -> str:
+    """pipelines.aachen's report_full.json: its accuracy table (pipelines.evaluation)."""
+    from pipelines.evaluation import format_table
+
+    return format_table(results["accuracy"]).rstrip("\n")
+
+
+def shipped_run(weights: Path | None = None) -> str | None:
+    """The training run whose checkpoint the default weights were exported from (their
+    metadata's `exported_from`: .../<run>/best.pt)."""
+    from .checkpoint import DEFAULT_WEIGHTS, read_checkpoint
+
+    source = read_checkpoint(weights or DEFAULT_WEIGHTS).get("metadata", {}).get("exported_from")
+    return Path(source).parent.name if source else None
+
+
+def training_run(log: Path) -> dict:
+    """Steps, hours and the best selection score of one training log: the last training
+    step, the trainer's clock there (it resumes with a checkpoint's), the best score."""
+    records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+    train = [r for r in records if r.get("kind") == "train"]
+    selections = [r for r in records if r.get("kind") == "selection"]
+    best = max(selections, key=lambda r: r["score"]) if selections else None
+    validation = next((r for r in records if r.get("kind") == "validation"), None)
+    return {
+        "validation_pairs": validation and validation.get("pairs"),
+        "steps": train[-1]["step"] if train else None,
+        "hours": train[-1]["elapsed_s"] / 3600 if train else None,
+        "validations": len(selections),
+        "best": best and {"step": best["step"], "score": best["score"]},
+        "scores": [r["score"] for r in selections],
+    }
+
+
+def format_training(folder: Path, words: list[str]) -> str:
+    """The runs under `training/`: what each started from (training/runs.json), steps and hours
+    from its log, its best selection score (range over its validations) and whether the
+    default weights come from it (their checkpoint's metadata)."""
+    notes = json.loads((folder / "runs.json").read_text())
+    shipped = shipped_run()
+    rows = []
+    runs = sorted(p.name for p in folder.iterdir() if p.is_dir())
+    for run in [r for r in notes if r in runs] + [r for r in runs if r not in notes]:  # runs.json's order first
+        note = notes.get(run, {})
+        log = folder / run / "log.jsonl"
+        stats = training_run(log) if log.exists() else None
+        config = f"`training/{run}/config.json`" if (folder / run / "config.json").exists() else note.get("config", "-")
+        if stats is None:
+            numbers = ["no log", "-", "-", "-", "-"]
+        else:
+            best = stats["best"]
+            numbers = [
+                f"{stats['steps']:,}",
+                f"{stats['hours']:.2f}",
+                f"{best['score']:.3f} (step {best['step']:,})" if best else "-",
+                f"{min(stats['scores']):.3f}-{max(stats['scores']):.3f} ({stats['validations']})" if best else "-",
+                stats["validation_pairs"] or "-",
+            ]
+        status = "**the default weights**" if run == shipped else note.get("status", "not shipped")
+        rows.append([f"`{run}/`", note.get("init", "-"), note.get("what", "-"), config] + numbers + [status])
+    head = ["run", "from", "what", "config", "steps", "hours", "best selection (step)", "range (validations)"]
+    head += ["validation pairs", "became"]
+    return _table(head, rows)
+
+
+def kind_of(results: dict) -> str:
+    if "evaluations" in results:
+        return "eval_pose"
+    if "measured" in results and "extrapolated" in results:
+        return "scale"
+    if "accuracy" in results:
+        return "aachen"
+    if "label" in results and "stages" in results:
+        return "compare_scheduler"
+    return results.get("kind", "unknown")
+
+
+FORMATTERS = {
+    "eval_pose": format_eval_pose,
+    "benchmark": format_benchmark,
+    "compare_plain": format_compare_plain,
+    "training_speed": format_training_speed,
+    "scale": format_scale,
+    "compare_scheduler": format_compare_scheduler,
+    "aachen": format_aachen,
+}
+
+
+def render(spec: str, root: Path | None = None) -> str:
+    """The body of the region `<!-- table: spec -->`: the table, then its provenance line."""
+    root = Path(root or ROOT)
+    path, *words = spec.split()
+    source = root / path
+    if path.rstrip("/") == "training" and source.is_dir():
+        return format_training(source, words) + "\n\n*Rendered from `training/*/log.jsonl` and `training/runs.json`.*\n"
+    if not source.exists():
+        return f"*Not measured yet: `{path}` is not committed; the command named above writes it.*\n"
+    results = json.loads(source.read_text())
+    kind = kind_of(results)
+    if kind not in FORMATTERS:
+        raise ValueError(f"{path}: no table for results of kind {kind!r} (known: {', '.join(FORMATTERS)})")
+    return FORMATTERS[kind](results, words) + "\n\n" + provenance_line(results) + "\n"
+
+
+def render_text(text: str, root: Path | None = None) -> str:
+    """`text` with every marked region rewritten."""
+    return REGION.sub(lambda m: m.group(1) + render(m.group("spec"), root) + m.group(4), text)
+
+
+def marked_files(root: Path | None = None) -> list[Path]:
+    root = Path(root or ROOT)
+    return sorted({p for pattern in MARKED_FILES for p in root.glob(pattern) if p.is_file()})
+
+
+def differences(root: Path | None = None) -> list[str]:
+    """'file: table spec' for each marked table whose committed text is not its rendering."""
+    root = Path(root or ROOT)
+    out = []
+    for path in marked_files(root):
+        text = path.read_text()
+        for m in REGION.finditer(text):
+            if m.group("body") != render(m.group("spec"), root):
+                out.append(f"{path.relative_to(root)}: <!-- table: {m.group('spec')} -->")
+    return out
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--check", action="store_true", help="change nothing; exit 1 if a table differs")
+    args = parser.parse_args(argv)
+    if args.check:
+        stale = differences()
+        for line in stale:
+            print(f"differs from its results file: {line}")
+        if stale:
+            print("Run python -m mgnet_hloc.render_tables to render them.")
+        return 1 if stale else 0
+    for path in marked_files():
+        text = path.read_text()
+        new = render_text(text)
+        if new != text:
+            path.write_text(new)
+            print(f"rendered {path.relative_to(ROOT)}")
+    print("Tables rendered; python -m mgnet_hloc.render_tables --check compares them.")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,173 @@
+"""Tables in the docs are renderings of committed results files: the committed markdown equals
+what the renderer makes of them, and each formatter makes exactly the table it should."""
+
+import json
+
+from mgnet_hloc import render_tables as rt
+
+PROVENANCE = {
+    "cpu": "Some CPU",
+    "cores": 2,
+    "torch_threads": 2,
+    "omp_num_threads": "1",
+    "torch": "2.13.0+cpu",
+    "cuda_device": None,
+    "commit": "0123456789abcdef0123456789abcdef01234567-dirty",
+    "weights_sha256": {"default": "ab" * 32},
+    "command": ["python", "-m", "mgnet_hloc.benchmark", "--sizes", "1000"],
+    "date": "2026-12-20T15:00:00",
+}
+
+
+def test_committed_tables_equal_their_rendering():
+    stale = rt.differences()
+    assert not stale, "Run python -m mgnet_hloc.render_tables; these differ from their results files:\n" + "\n".join(
+        stale
+    )
+
+
+def test_check_mode_names_a_stale_table_and_rendering_fixes_it(tmp_path, monkeypatch):
+    (tmp_path / "docs" / "results").mkdir(parents=True)
+    results = {"kind": "training_speed", "config": "configs/x.json", "steps": 3, "precisions": {}}
+    results["precisions"] = {"fp32": {"steps_per_s": 0.5, "loss": 0.61234}, "bf16": {"steps_per_s": 1.0, "loss": 0.6}}
+    (tmp_path / "docs" / "results" / "t.json").write_text(json.dumps(results))
+    doc = tmp_path / "docs" / "x.md"
+    doc.write_text("# X\n\n<!-- table: docs/results/t.json -->\n| typed | by hand |\n<!-- end table -->\nafter\n")
+    monkeypatch.setattr(rt, "ROOT", tmp_path)
+    assert rt.differences() == ["docs/x.md: <!-- table: docs/results/t.json -->"]
+    assert rt.main(["--check"]) == 1
+    assert rt.main([]) == 0
+    assert rt.differences() == [] and rt.main(["--check"]) == 0
+    assert doc.read_text() == (
+        "# X\n\n<!-- table: docs/results/t.json -->\n"
+        "| training, x.json | steps/s | loss |\n|---|---|---|\n| fp32 | 0.50 | 0.6123 |\n| bf16 | 1.00 | 0.6000 |\n\n"
+        "*No provenance recorded in the results file.*\n<!-- end table -->\nafter\n"
+    )
+
+
+def test_missing_results_file_renders_a_line_not_an_error(tmp_path):
+    assert rt.render("docs/results/validation-x.json", tmp_path) == (
+        "*Not measured yet: `docs/results/validation-x.json` is not committed; the command named above writes it.*\n"
+    )
+
+
+def test_provenance_line():
+    assert rt.provenance_line({"provenance": PROVENANCE}) == (
+        "*Measured 2026-12-20 on Some CPU (2 cores, 1 threads), torch 2.13.0+cpu, commit 0123456789ab-dirty, "
+        "weights default abababababab: `python -m mgnet_hloc.benchmark --sizes 1000`*"
+    )
+
+
+def test_eval_pose_table():
+    table = {
+        "NN-ratio": {"auc": [0.9081, 0.95, 0.975], "precision": 0.991, "recall": 0.72},
+        "MGNet+RANSAC": {"auc": [0.918, 0.959, 0.98], "precision": 0.97, "recall": 0.9},
+    }
+    results = {
+        "conf": {"estimator": "opencv", "ransac_runs": 10},
+        "evaluations": [{"name": "fountain-P11", "num_pairs": 40, "table": table}],
+    }
+    assert rt.format_eval_pose(results, ["methods=MGNet+RANSAC,NN-ratio,AdaLAM", "pr=MGNet+RANSAC"]) == (
+        "| scene (pairs), opencv, 10 runs | MGNet+RANSAC | NN-ratio | AdaLAM |\n|---|---|---|---|\n"
+        "| fountain-P11 (40) | 0.918/0.959/0.980 (.97, .90) | 0.908/0.950/0.975 | - |"
+    )
+    assert rt.format_eval_pose(results, []).splitlines()[2] == (
+        "| fountain-P11 (40) | 0.908/0.950/0.975 (.99, .72) | 0.918/0.959/0.980 (.97, .90) |"
+    )
+
+
+def test_benchmark_tables():
+    results = {
+        "kind": "benchmark",
+        "yardstick_ms": {"float32": 46.94, "bfloat16": 7.8},
+        "mgnet": [
+            {"N": 1000, "precision": "fp32", "B": 1, "ms_per_pair": 50.0},
+            {"N": 1000, "precision": "bfloat16", "B": 8, "ms_per_pair": 25.0},
+            {"N": 2048, "precision": "fp32", "B": 1, "ms_per_pair": 100.0},
+        ],
+        "end_to_end": {
+            "scene": "fountain-P11",
+            "pairs": 27,
+            "matches": 1000,
+            "same_as_fp32": {"reduced precision": 0.99934},
+            "ms_per_pair": {"NN-mutual": 80.0, "mgnet": 200.0},
+        },
+    }
+    assert rt.format_benchmark(results, []) == (
+        "| N | fp32, B = 1 | bfloat16, B = 8 |\n|---|---|---|\n"
+        "| 1000 | 50.0 ms (20.0/s) | 25.0 ms (40.0/s) |\n| 2048 | 100.0 ms (10.0/s) | - |"
+    )
+    assert rt.format_benchmark(results, ["end_to_end"]) == (
+        "| match_features, fountain-P11 (27 pairs) | ms/pair | pairs/s |\n|---|---|---|\n"
+        "| NN-mutual | 80.0 | 12.5 |\n| mgnet | 200.0 | 5.0 |"
+    )
+    assert rt.format_benchmark(results, ["yardstick"]) == (
+        "| 10-GFLOP matrix product | ms |\n|---|---|\n| float32 | 46.9 |\n| bfloat16 | 7.8 |"
+    )
+    assert rt.format_benchmark(results, ["agreement"]) == (
+        "| fountain-P11, 1000 mutual matches | kept / rejected as fp32 alone |\n|---|---|\n"
+        "| reduced precision | 99.93 % |"
+    )
+
+
+def test_compare_plain_table():
+    row = {"device": "cpu", "N": 1000, "fast_ms": 50.0, "plain_ms": 100.0, "fast_peak_mb": 45.2, "plain_peak_mb": 114.0}
+    row.update(max_logit_diff=3e-5, max_score_diff=1.1e-3)
+    assert rt.format_compare_plain({"kind": "compare_plain", "rows": [row]}, []).splitlines()[2] == (
+        "| cpu | 1000 | 50.0 | 100.0 | 2.00x | 45 | 114 | 3.0e-05 / 1.1e-03 |"
+    )
+
+
+def test_compare_scheduler_table():
+    results = {
+        "label": "local:2",
+        "images": 486,
+        "pairs": 2086,
+        "stages": {"extraction": {"one_process_s": 12.9, "scheduler_s": 6.45, "equal": 486, "items": 486}},
+    }
+    assert rt.format_compare_scheduler(results, []) == (
+        "| stage (486 images, 2086 pairs) | one process s | `local:2` s | speed-up | equal items |\n"
+        "|---|---|---|---|---|\n| extraction | 12.9 | 6.5 | 2.00x | 486 of 486 |"
+    )
+
+
+def test_scale_and_aachen_tables_are_their_commands_own_reports():
+    from pipelines import evaluation, scale
+
+    stage = {
+        "seconds": 2.0,
+        "cpu_seconds": 2.0,
+        "peak_mib": 100.0,
+        "output_bytes": 2**20,
+        "items": 10,
+        "unit": "images",
+    }
+    measured = [{"num_db": 10, "keypoints_per_image": 100, "stages": {"extraction": stage}}]
+    extrapolated = scale.extrapolate(measured, None, None)
+    results = {"measured": measured, "extrapolated": extrapolated, "calibration": None}
+    assert rt.format_scale(results, []) == scale.format_report(measured, extrapolated, None).rstrip("\n")
+    summary = {"day": evaluation.summarize([(0.1, 1.0), (10.0, 20.0)])}
+    assert rt.format_aachen({"accuracy": {"mgnet": summary}}, []) == evaluation.format_table({"mgnet": summary}).rstrip(
+        "\n"
+    )
+
+
+def test_training_table_from_logs(tmp_path):
+    run = tmp_path / "training" / "r1"
+    run.mkdir(parents=True)
+    records = [
+        {"kind": "train", "step": 10, "elapsed_s": 36.0},
+        {"kind": "validation", "set": "val", "step": 250, "pairs": 155},
+        {"kind": "selection", "step": 250, "score": 0.5},
+        {"kind": "selection", "step": 500, "score": 0.6},
+        {"kind": "train", "step": 3500, "elapsed_s": 1620.0},
+    ]
+    (run / "log.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    (tmp_path / "training" / "runs.json").write_text(json.dumps({"r1": {"init": "x", "what": "y", "status": "z"}}))
+    assert rt.format_training(tmp_path / "training", []).splitlines()[2] == (
+        "| `r1/` | x | y | - | 3,500 | 0.45 | 0.600 (step 500) | 0.500-0.600 (2) | 155 | z |"
+    )
+
+
+def test_shipped_run_is_read_from_the_default_weights():
+    assert rt.shipped_run() == "consistency"
