@@ -1,7 +1,7 @@
 """Train MGNet: the paper's recipe, resumable, with validation, logs and a loss curve.
 
     python -m mgnet_hloc.train --config configs/train-paper.json --data synthetic \
-        --data strecha-train.h5 --output outputs/train
+        --data strecha-train.h5 --export_dir outputs/train
 
 `--data` takes "synthetic" (the unlimited generator) or OANet-layout HDF5 files (the
 YFCC100M / SUN3D dumps of OANet, CLNet and U-Match, or files written by
@@ -18,6 +18,7 @@ import argparse
 import json
 import math
 import platform
+import sys
 import time
 from pathlib import Path
 from typing import Sequence
@@ -28,6 +29,7 @@ from tqdm import tqdm
 
 from . import logger
 from .checkpoint import read_checkpoint, resolve_device, save_checkpoint
+from .cli import entry_point, make_parser
 from .data import INLIER_THRESHOLD, PairCollator, check_padding, with_guessed_intrinsics
 from .data.oanet import ITEM_GROUPS, OANetDataset, confs as oanet_confs
 from .data.synthetic import SyntheticValidationSet, sample_pair, pair_rng
@@ -526,19 +528,31 @@ def main(
     return output / "best.pt"
 
 
-if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def parser() -> argparse.ArgumentParser:
+    parser = make_parser("mgnet_hloc.train", __doc__)
     parser.add_argument("--config", type=Path, help="JSON file of options over the paper's recipe")
     parser.add_argument(
         "--data", action="append", required=True, help='"synthetic" or an OANet-layout .h5 (repeatable)'
     )
     parser.add_argument("--val", action="append", type=Path, default=[], help="held-out OANet-layout .h5 (repeatable)")
-    parser.add_argument("--output", type=Path, required=True)
-    parser.add_argument("--device", default=None)
+    parser.add_argument(
+        "--export_dir", type=Path, required=True, help="output folder (last.pt, best.pt, log.jsonl, loss_curve.png)"
+    )
+    parser.add_argument("--device", default=None, help="default: CUDA when available")
     parser.add_argument("--init_weights", type=Path, help="checkpoint to start from (fine-tuning)")
-    parser.add_argument("--max_steps", "--max-steps", type=int, default=None)
-    args = parser.parse_args()
+    parser.add_argument("--max_steps", type=int, default=None, help="training steps (default: the config's)")
+    return parser
+
+
+@entry_point
+def cli(argv: list[str] | None = None) -> None:
+    """`python -m mgnet_hloc.train` with these arguments."""
+    args = parser().parse_args(argv)
     conf = read_config(args.config) if args.config else {}
     if args.init_weights:
         conf["init_weights"] = str(args.init_weights)
-    main(conf, args.data, args.output, args.val, args.device, args.max_steps)
+    main(conf, args.data, args.export_dir, args.val, args.device, args.max_steps)
+
+
+if __name__ == "__main__":
+    sys.exit(cli())
