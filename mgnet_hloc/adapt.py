@@ -4,7 +4,7 @@
         --features feats-sift-4096.h5 --export_dir outputs/adapt --steps 300 --minutes 6
 
 The reference model (a COLMAP model folder, or an NVM file with --intrinsics, as
-pipelines.models reads them) gives the database images with their poses and cameras. Every
+mgnet_hloc.nvm reads them) gives the database images with their poses and cameras. Every
 covisible pair of them (relative rotation <= max_rotation_deg, and at least min_covisible
 shared 3D points where the model has points) is a training pair labelled by its known
 poses (mgnet_hloc.data.build), once from the given features and once per augmentation
@@ -44,6 +44,7 @@ from .checkpoint import DEFAULT_WEIGHTS, model_from_checkpoint, read_checkpoint,
 from .data import build
 from .data.oanet import OANetWriter
 from .data.scenes import load_colmap_scene, select_pairs
+from .nvm import read_nvm
 from .provenance import record_or_compare
 from .train import default_conf as train_defaults, main as train, real_validation_sets, selection_score, validate
 
@@ -131,8 +132,6 @@ def reference_model(reference: Path, output: Path, intrinsics: Path | None = Non
         raise FileNotFoundError(f"Reference model {reference}: not a COLMAP model folder nor an .nvm file.")
     if intrinsics is None:
         raise ValueError(f"Reference model {reference} is an NVM file: give its intrinsics list (--intrinsics).")
-    from pipelines.models import read_nvm
-
     model_dir = output / "reference"
     if not (model_dir / "images.bin").exists():
         tmp = output / "reference.tmp"
