@@ -10,6 +10,7 @@ are held out as day queries; night queries are rendered from nearby viewpoints a
 from __future__ import annotations
 
 import argparse
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,6 +19,7 @@ import numpy as np
 import pycolmap
 
 from mgnet_hloc import logger
+from mgnet_hloc.cli import entry_point, make_parser
 
 from .make_aachen_like import View, confs as layout_confs, make_night, write_layout
 
@@ -198,9 +200,19 @@ def main(output_dir: Path, conf: dict | str = "default") -> Path:
     )
 
 
+def parser() -> argparse.ArgumentParser:
+    parser = make_parser("pipelines.demo", __doc__)
+    parser.add_argument("--export_dir", type=Path, required=True, help="the dataset folder to write (Aachen layout)")
+    parser.add_argument("--conf", default="default", choices=list(confs), help="demo scene variant")
+    return parser
+
+
+@entry_point
+def cli(argv: list[str] | None = None) -> None:
+    """`python -m pipelines.demo` with these arguments."""
+    args = parser().parse_args(argv)
+    main(args.export_dir, args.conf)
+
+
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--output_dir", type=Path, required=True)
-    parser.add_argument("--conf", default="default", choices=list(confs))
-    args = parser.parse_args()
-    main(args.output_dir, args.conf)
+    sys.exit(cli())

@@ -15,12 +15,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
 
 from mgnet_hloc import logger
 from mgnet_hloc.atomic import atomic_path
+from mgnet_hloc.cli import entry_point, make_parser
 from mgnet_hloc.geometry import rotation_angle_deg
 from mgnet_hloc.io import open_h5
 
@@ -282,8 +284,8 @@ def runs_from_arguments(items: list[str]) -> dict[str, Path | list[Path]]:
     return {label: paths[0] if len(paths) == 1 else paths for label, paths in runs.items()}
 
 
-if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def parser() -> argparse.ArgumentParser:
+    parser = make_parser("pipelines.evaluation", __doc__)
     parser.add_argument(
         "--results",
         type=Path,
@@ -291,11 +293,21 @@ if __name__ == "__main__":
         required=True,
         help="results files; LABEL=PATH to name a run (a label given again pools its files)",
     )
-    parser.add_argument("--gt", type=Path, required=True)
-    parser.add_argument("--output_dir", type=Path, required=True)
+    parser.add_argument("--gt", type=Path, required=True, help="ground-truth poses in the results format")
+    parser.add_argument("--export_dir", type=Path, required=True, help="output folder (NAME.md, NAME.json, NAME.png)")
     parser.add_argument(
         "--query_lists", type=Path, nargs="*", help="queries/*_with_intrinsics.txt, for the day / night split"
     )
-    parser.add_argument("--name", default="report")
-    args = parser.parse_args()
-    main(runs_from_arguments(args.results), args.gt, args.output_dir, args.query_lists, args.name)
+    parser.add_argument("--name", default="report", help="the report files' stem")
+    return parser
+
+
+@entry_point
+def cli(argv: list[str] | None = None) -> None:
+    """`python -m pipelines.evaluation` with these arguments."""
+    args = parser().parse_args(argv)
+    main(runs_from_arguments(args.results), args.gt, args.export_dir, args.query_lists, args.name)
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

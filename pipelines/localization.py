@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -23,6 +24,7 @@ import pycolmap
 from tqdm import tqdm
 
 from mgnet_hloc import logger
+from mgnet_hloc.cli import entry_point, make_parser
 from mgnet_hloc.io import MissingItemError, open_h5, parse_pairs, read_features, read_matches
 
 from .models import atomic_write_text, read_intrinsics, read_model
@@ -288,18 +290,28 @@ def main(
     return results
 
 
-if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--reference_sfm", type=Path, required=True)
+def parser() -> argparse.ArgumentParser:
+    parser = make_parser("pipelines.localization", __doc__)
+    parser.add_argument("--reference_sfm", type=Path, required=True, help="the triangulated COLMAP model")
     parser.add_argument("--queries", type=Path, nargs="+", required=True, help="query lists with intrinsics")
-    parser.add_argument("--retrieval", type=Path, required=True)
-    parser.add_argument("--features", type=Path, required=True)
-    parser.add_argument("--matches", type=Path, required=True)
-    parser.add_argument("--results", type=Path, required=True)
-    parser.add_argument("--ransac_thresh", type=float, default=12.0)
-    parser.add_argument("--covisibility_clustering", action="store_true")
-    parser.add_argument("--overwrite", action="store_true")
-    args = parser.parse_args()
+    parser.add_argument("--retrieval", type=Path, required=True, help="pairs file: query, retrieved database image")
+    parser.add_argument("--features", type=Path, required=True, help="features file (HLoc layout)")
+    parser.add_argument("--matches", type=Path, required=True, help="matches file of the retrieval pairs")
+    parser.add_argument("--results", type=Path, required=True, help="the results file to write")
+    parser.add_argument("--ransac_thresh", type=float, default=12.0, help="absolute pose RANSAC max error (px)")
+    parser.add_argument(
+        "--covisibility_clustering",
+        action="store_true",
+        help="localize against each cluster of co-visible retrieved images, keep the best",
+    )
+    parser.add_argument("--overwrite", action="store_true", help="localize again over an existing results file")
+    return parser
+
+
+@entry_point
+def cli(argv: list[str] | None = None) -> None:
+    """`python -m pipelines.localization` with these arguments."""
+    args = parser().parse_args(argv)
     conf = conf_from_options(args.ransac_thresh, args.covisibility_clustering)
     main(
         args.reference_sfm,
@@ -311,3 +323,7 @@ if __name__ == "__main__":
         conf,
         args.overwrite,
     )
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

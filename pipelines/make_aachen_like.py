@@ -11,7 +11,7 @@ OUT/3D-models/database_intrinsics.txt
 OUT/queries/{day,night}_time_queries_with_intrinsics.txt
 OUT/ground_truth.txt                        query poses in the results-file format
 ```
-Read are the Strecha format (`SCENE/images/*.jpg` + `SCENE/gt_dense_cameras/*.camera`) and a
+Read are the Strecha format (`--strecha SCENE`: `SCENE/images/*.jpg` + `SCENE/gt_dense_cameras/*.camera`) and a
 COLMAP model with its image folder (`--model`, `--image_dir`: for example a scene reconstructed
 by `mgnet_hloc.data.reconstruct`); `write_layout` takes any images with cameras and poses.
 """
@@ -19,6 +19,7 @@ by `mgnet_hloc.data.reconstruct`); `write_layout` takes any images with cameras 
 from __future__ import annotations
 
 import argparse
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,6 +29,7 @@ import pycolmap
 
 from mgnet_hloc import logger
 from mgnet_hloc.atomic import atomic_path
+from mgnet_hloc.cli import entry_point, make_parser
 
 from .models import add_posed_image, atomic_write_text, format_intrinsics, read_model, write_intrinsics, write_nvm
 from .results import write_poses
@@ -286,19 +288,30 @@ def main(
     )
 
 
-if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def parser() -> argparse.ArgumentParser:
+    parser = make_parser("pipelines.make_aachen_like", __doc__)
     source = parser.add_mutually_exclusive_group(required=True)
-    source.add_argument("--scene_dir", type=Path, help="Strecha scene folder")
+    source.add_argument("--strecha", type=Path, help="Strecha scene folder")
     source.add_argument("--model", type=Path, help="COLMAP model folder (with --image_dir)")
     parser.add_argument("--image_dir", type=Path, help="the images of --model")
     parser.add_argument(
         "--metres_per_unit", type=float, default=1.0, help="scale of the --model's world (SfM leaves it open)"
     )
-    parser.add_argument("--output_dir", type=Path, required=True)
-    parser.add_argument("--num_queries", type=int, default=3)
-    parser.add_argument("--max_size", type=int, help="downscale images to this longer side")
+    parser.add_argument("--export_dir", type=Path, required=True, help="the dataset folder to write (Aachen layout)")
+    parser.add_argument("--num_queries", type=int, default=3, help="day queries taken from the posed images")
+    parser.add_argument("--max_size", type=int, help="downscale images to this longer side (default: as they are)")
     parser.add_argument("--night_gain", type=float, help=f"night exposure gain (default {confs['night']['gain']})")
     parser.add_argument("--night_versions", type=int, default=1, help="night versions of each day query")
-    parser.add_argument("--seed", type=int, default=0)
-    main(**vars(parser.parse_args()))
+    parser.add_argument("--seed", type=int, default=0, help="seed of the query choice and the night noise")
+    return parser
+
+
+@entry_point
+def cli(argv: list[str] | None = None) -> None:
+    """`python -m pipelines.make_aachen_like` with these arguments."""
+    args = vars(parser().parse_args(argv))
+    main(args.pop("strecha"), args.pop("export_dir"), **args)
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

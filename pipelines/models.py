@@ -7,11 +7,13 @@ from __future__ import annotations
 import argparse
 import mmap
 import struct
+import sys
 from pathlib import Path
 
 import pycolmap
 
 from mgnet_hloc import logger
+from mgnet_hloc.cli import entry_point, make_parser
 from mgnet_hloc.atomic import atomic_write_text  # noqa: F401 (the pipelines import it from here)
 from mgnet_hloc.nvm import (  # noqa: F401 (the pipelines import them from here)
     add_posed_image,
@@ -129,10 +131,20 @@ def main(
     return reconstruction
 
 
-if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=main.__doc__)
+def parser() -> argparse.ArgumentParser:
+    parser = make_parser("pipelines.models", main.__doc__)
     parser.add_argument("--input", type=Path, required=True, help=".nvm file or COLMAP model folder")
     parser.add_argument("--output", type=Path, required=True, help=".nvm file or COLMAP model folder")
-    parser.add_argument("--intrinsics", type=Path, help="NAME MODEL W H PARAMS... list")
-    parser.add_argument("--skip_points", action="store_true")
-    main(**vars(parser.parse_args()))
+    parser.add_argument("--intrinsics", type=Path, help="NAME MODEL W H PARAMS... list (with an .nvm)")
+    parser.add_argument("--skip_points", action="store_true", help="the cameras and images only, no 3D points")
+    return parser
+
+
+@entry_point
+def cli(argv: list[str] | None = None) -> None:
+    """`python -m pipelines.models` with these arguments."""
+    main(**vars(parser().parse_args(argv)))
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

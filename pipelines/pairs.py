@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import sys
 from collections import Counter
 from pathlib import Path
 
@@ -21,6 +22,7 @@ import pycolmap
 from tqdm import tqdm
 
 from mgnet_hloc import logger
+from mgnet_hloc.cli import entry_point, make_parser
 from mgnet_hloc.io import list_h5_names, open_h5, parse_pairs, read_features
 from mgnet_hloc.validation import check_positive_int, positive_int
 
@@ -305,24 +307,34 @@ def _image_names(features: Path, prefix: str) -> list[str]:
     return [n for n in list_h5_names(features) if n.startswith(prefix)]
 
 
-if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--output", type=Path, required=True)
-    parser.add_argument("--num_matched", type=positive_int, required=True)
+def parser() -> argparse.ArgumentParser:
+    parser = make_parser("pipelines.pairs", __doc__)
+    parser.add_argument("--output", type=Path, required=True, help="the pairs file to write")
+    parser.add_argument("--num_matched", type=positive_int, required=True, help="pairs per image")
     parser.add_argument("--model", type=Path, help="COLMAP model: covisibility pairs")
     parser.add_argument("--features", type=Path, help="features.h5: retrieval of query/* against db/*")
-    parser.add_argument("--pairs_file", type=Path, help="given retrieval pairs to filter")
-    args = parser.parse_args()
+    parser.add_argument("--pairs", type=Path, help="given retrieval pairs to filter (with --features)")
+    return parser
+
+
+@entry_point
+def cli(argv: list[str] | None = None) -> None:
+    """`python -m pipelines.pairs` with these arguments."""
+    args = parser().parse_args(argv)
     if args.model is not None:
         main(args.output, args.num_matched, model=args.model)
     else:
         if args.features is None:
-            parser.error("give --model (covisibility) or --features (retrieval)")
+            raise ValueError("give --model (covisibility) or --features (retrieval)")
         main(
             args.output,
             args.num_matched,
             features=args.features,
             query_names=_image_names(args.features, "query/"),
             db_names=_image_names(args.features, "db/"),
-            pairs_file=args.pairs_file,
+            pairs_file=args.pairs,
         )
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+import sys
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -22,6 +23,7 @@ import pycolmap
 from tqdm import tqdm
 
 from mgnet_hloc import logger
+from mgnet_hloc.cli import entry_point, make_parser
 from mgnet_hloc.geometry import epipolar_line_distances, essential_from_pose
 from mgnet_hloc.io import MissingItemError, open_h5, parse_pairs, read_features, read_matches, unique_pairs
 
@@ -221,18 +223,26 @@ def main(
     return triangulated
 
 
-if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--sfm_dir", type=Path, required=True)
+def parser() -> argparse.ArgumentParser:
+    parser = make_parser("pipelines.triangulation", __doc__)
+    parser.add_argument("--sfm_dir", type=Path, required=True, help="output folder of the triangulated model")
     parser.add_argument("--reference", type=Path, required=True, help="COLMAP model with the known poses")
-    parser.add_argument("--image_dir", type=Path, required=True)
-    parser.add_argument("--pairs", type=Path, required=True)
-    parser.add_argument("--features", type=Path, required=True)
-    parser.add_argument("--matches", type=Path, required=True)
-    parser.add_argument("--conf", default="poses", choices=list(confs))
-    parser.add_argument("--overwrite", action="store_true")
-    parser.add_argument("--verbose", action="store_true")
-    args = parser.parse_args()
+    parser.add_argument("--image_dir", type=Path, required=True, help="the folder the image names start at")
+    parser.add_argument("--pairs", type=Path, required=True, help="pairs file of the matches")
+    parser.add_argument("--features", type=Path, required=True, help="features file (HLoc layout)")
+    parser.add_argument("--matches", type=Path, required=True, help="matches file (HLoc layout)")
+    parser.add_argument(
+        "--conf", default="poses", choices=list(confs), help="two-view verification (poses: epipolar, known poses)"
+    )
+    parser.add_argument("--overwrite", action="store_true", help="triangulate again over an existing --sfm_dir")
+    parser.add_argument("--verbose", action="store_true", help="COLMAP's own log")
+    return parser
+
+
+@entry_point
+def cli(argv: list[str] | None = None) -> None:
+    """`python -m pipelines.triangulation` with these arguments."""
+    args = parser().parse_args(argv)
     main(
         args.sfm_dir,
         args.reference,
@@ -244,3 +254,7 @@ if __name__ == "__main__":
         args.overwrite,
         args.verbose,
     )
+
+
+if __name__ == "__main__":
+    sys.exit(cli())
