@@ -20,6 +20,7 @@ import math
 import platform
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
@@ -350,6 +351,33 @@ def unknown_options(conf: dict) -> list[str]:
     return sorted(k for k in conf if k not in default_conf and not k.startswith("_"))
 
 
+@dataclass
+class Progress:
+    """What a checkpoint saves beside the weights, and a resumed run continues from."""
+
+    step: int = 0
+    best: float = -1.0  # the best selection score so far (best.pt's)
+    elapsed: float = 0.0  # training seconds, resumed runs included
+    decays: int = 0  # learning-rate decays the plateau schedule called for
+    stale: int = 0  # validations since the last better one
+
+
+@dataclass
+class Run:
+    """A training run once set up: the network, its optimizer and schedule, the data."""
+
+    conf: dict
+    output: Path
+    device: torch.device
+    model: MGNet
+    optimizer: torch.optim.Optimizer
+    progress: Progress
+    scheduler: torch.optim.lr_scheduler.LRScheduler = None
+    val_sets: dict = field(default_factory=dict)
+    loader: torch.utils.data.DataLoader = None
+    metadata: dict = field(default_factory=dict)
+
+
 def main(
     conf: dict,
     data: list[str],
@@ -359,6 +387,22 @@ def main(
     max_steps: int | None = None,
 ) -> Path:
     """Train until conf["max_steps"] (or max_steps) or conf["max_minutes"]; returns the path of best.pt."""
+    conf = training_conf(conf, data, max_steps)
+    output = Path(output)
+    output.mkdir(parents=True, exist_ok=True)
+    run = set_up(conf, data, output, validation_files, resolve_device(device or None))
+    train_loop(run)
+    if not (output / "best.pt").exists():
+        save_progress(run, output / "best.pt")
+    logger.info(
+        f"Trained {run.progress.step} steps in {run.progress.elapsed / 3600:.2f} h; best validation score "
+        f"{run.progress.best:.3f}; checkpoints in {output}."
+    )
+    return output / "best.pt"
+
+
+def training_conf(conf: dict, data: list[str], max_steps: int | None = None) -> dict:
+    """The recipe with conf's options over it; an error for an unknown option or missing data."""
     unknown = unknown_options(conf)
     if unknown:  # a misspelt option would silently train with the default
         raise ValueError(f"Unknown training options {unknown}; known: {sorted(default_conf)}.")
@@ -370,40 +414,70 @@ def main(
     for source in data:
         if source != "synthetic" and not Path(source).is_file():
             raise FileNotFoundError(f"training data file {source} does not exist")
-    output = Path(output)
-    output.mkdir(parents=True, exist_ok=True)
-    device = resolve_device(device or None)
+    return conf
+
+
+def set_up(conf: dict, data: list[str], output: Path, validation_files: list[Path], device: torch.device) -> Run:
+    """The network (resumed from output/last.pt, else from conf["init_weights"] if any), its
+    optimizer and learning-rate schedule, the validation sets and the training stream."""
     torch.manual_seed(conf["seed"])
     check_padding(conf["padding"])  # before any work, not in the first batch
     model = MGNet({**conf["model"], "input_matches": conf["file_input"]}).to(device)
     set_training_mode(model, conf)
     optimizer = torch.optim.Adam(model.parameters(), lr=conf["lr"])
-    step, best, elapsed, decays, stale = 0, -1.0, 0.0, 0, 0
-    last = output / "last.pt"
+    run = Run(conf, output, device, model, optimizer, resume(model, optimizer, output / "last.pt", conf))
+    # step 0: a fresh schedule; on resume, continue from the saved step (the optimizer state
+    # holds each group's initial_lr)
+    run.scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda s: lr_factor(s, conf, run.progress.decays), last_epoch=run.progress.step - 1
+    )
+    run.val_sets = validation_sets(conf, model, validation_files)
+    run.loader = training_loader(conf, model, data, run.progress.step, run.val_sets)
+    run.metadata = {
+        "conf": conf,
+        "data": list(data),
+        "device": str(device),
+        "torch": str(torch.__version__),
+        "machine": f"{platform.machine()} {platform.processor() or ''} {torch.get_num_threads()} threads".strip(),
+    }
+    return run
+
+
+def resume(model: MGNet, optimizer: torch.optim.Optimizer, last: Path, conf: dict) -> Progress:
+    """Load last.pt's weights, optimizer state and progress when it exists (else the
+    initial weights of conf["init_weights"], if any); returns the progress."""
     if last.exists():
         ckpt = read_checkpoint(last)
         model.load_state_dict(ckpt["state_dict"])
         optimizer.load_state_dict(ckpt["optimizer"])
-        step, best, elapsed = ckpt["step"], ckpt["best"], ckpt.get("elapsed_s", 0.0)
-        decays, stale = ckpt.get("decays", 0), ckpt.get("stale", 0)
-        logger.info(f"Resuming from {last} at step {step}.")
-    elif conf["init_weights"]:
+        logger.info(f"Resuming from {last} at step {ckpt['step']}.")
+        return Progress(
+            ckpt["step"], ckpt["best"], ckpt.get("elapsed_s", 0.0), ckpt.get("decays", 0), ckpt.get("stale", 0)
+        )
+    if conf["init_weights"]:
         load_initial_weights(model, Path(conf["init_weights"]))
         logger.info(f"Starting from the weights of {conf['init_weights']}.")
-    # step 0: a fresh schedule; on resume, continue from the saved step (the optimizer state
-    # holds each group's initial_lr)
-    schedule = {"decays": decays}
-    scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda s: lr_factor(s, conf, schedule["decays"]), last_epoch=step - 1
-    )
-    val_sets = {}
+    return Progress()
+
+
+def validation_sets(conf: dict, model: MGNet, validation_files: list[Path]) -> dict:
+    """The fixed synthetic pairs (for a network without side inputs) and every real file."""
+    sets = {}
     if not model.conf["side_information"]:  # synthetic pairs have no descriptors
-        val_sets["synthetic"] = SyntheticValidationSet(
+        sets["synthetic"] = SyntheticValidationSet(
             conf["validation_pairs"], num_correspondences=conf["num_correspondences"]
         )
-    val_sets.update(real_validation_sets(validation_files, conf["file_input"], model.conf["side_information"]))
-    if not val_sets:
+    sets.update(real_validation_sets(validation_files, conf["file_input"], model.conf["side_information"]))
+    if not sets:
         raise ValueError("a network with side information needs real validation pairs (--val)")
+    return sets
+
+
+def training_loader(
+    conf: dict, model: MGNet, data: list[str], step: int, val_sets: dict
+) -> torch.utils.data.DataLoader:
+    """Batches of the sources' stream, seeded by the step resumed from; every file checked
+    to hold what the network's side inputs are computed from."""
     stream = MixedPairs(
         data,
         conf["data_weights"],
@@ -416,116 +490,141 @@ def main(
     check_side_inputs(
         model, [*stream.datasets.values(), *(v.pairs for v in val_sets.values() if isinstance(v, RealPairs))]
     )
-    loader = torch.utils.data.DataLoader(
+    return torch.utils.data.DataLoader(
         stream,
         batch_size=conf["batch_size"],
         num_workers=conf["num_workers"],
         collate_fn=PairCollator(conf["num_correspondences"], conf["padding"]),
         persistent_workers=conf["num_workers"] > 0,
     )
-    metadata = {
-        "conf": conf,
-        "data": list(data),
-        "device": str(device),
-        "torch": str(torch.__version__),
-        "machine": f"{platform.machine()} {platform.processor() or ''} {torch.get_num_threads()} threads".strip(),
-    }
 
-    def checkpoint(path: Path):
-        save_checkpoint(
-            path,
-            model,
-            {**metadata, "step": step, "elapsed_s": elapsed},
-            optimizer=optimizer.state_dict(),
-            step=step,
-            best=best,
-            elapsed_s=elapsed,
-            decays=schedule["decays"],
-            stale=stale,
-        )
 
-    autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=conf["precision"] == "bf16")
-    log = open(output / "log.jsonl", "a")
-    progress = tqdm(total=conf["max_steps"], initial=step, desc="train", dynamic_ncols=True)
-    t_last = time.time()
-    running = []
-
-    def out_of_budget() -> bool:
-        return step >= conf["max_steps"] or (conf["max_minutes"] is not None and elapsed > 60 * conf["max_minutes"])
-
-    for batch in loader:
-        if out_of_budget():
-            break
-        batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
-        with autocast:
-            out = model(batch_input(model, batch), batch["mask"] if conf["padding"] == "zeros" else None)
-        losses = mgnet_loss(out, batch, conf["loss"], use_geometric=step >= conf["geometric_loss_start"])
-        optimizer.zero_grad()
-        losses["total"].backward()
-        optimizer.step()
-        scheduler.step()
-        step += 1
-        now = time.time()
-        elapsed += now - t_last
-        t_last = now
-        running.append({k: float(v.detach()) for k, v in losses.items()})
-        progress.update(1)
-        if step % conf["log_every"] == 0:
-            row = {k: float(np.mean([r[k] for r in running])) for k in running[0]}
-            if not all(math.isfinite(v) for v in row.values()):
-                raise FloatingPointError(f"training diverged at step {step}: {row}")
-            running = []
-            row.update(kind="train", step=step, lr=scheduler.get_last_lr()[0], elapsed_s=elapsed)
-            log.write(json.dumps(row) + "\n")
-            log.flush()
-            progress.set_postfix(loss=f"{row['total']:.3f}", lr=f"{row['lr']:.1e}")
-        done = out_of_budget()
-        if step % conf["validation_every"] == 0 or done:
-            results = {
-                name: validate(
-                    model,
-                    ds,
-                    device,
-                    8 if name == "synthetic" else 1,
-                    conf["ransac_threshold_px"],
-                    conf["validation_ransac_runs"],
-                )
-                for name, ds in val_sets.items()
-            }
-            set_training_mode(model, conf)
-            score = selection_score(results)
-            for name, r in results.items():
-                log.write(json.dumps({"kind": "validation", "set": name, "step": step, **r}) + "\n")
-                logger.info(
-                    f"step {step} validation {name}: " + ", ".join(f"{k} {v:.3f}" for k, v in r.items() if k != "pairs")
-                )
-            log.write(json.dumps({"kind": "selection", "step": step, "score": score}) + "\n")
-            log.flush()
-            if score > best:
-                best, stale = score, 0
-                checkpoint(output / "best.pt")
-            elif step >= conf["warmup_steps"]:
-                stale += 1
-                if conf["schedule"] == "plateau" and stale >= conf["patience"]:
-                    schedule["decays"] += 1
-                    stale = 0
-                    logger.info(
-                        f"step {step}: no better validation for {conf['patience']} rounds, "
-                        f"learning rate x{conf['decay_factor']}"
-                    )
-            plot_log(output / "log.jsonl", output / "loss_curve.png")
-        if step % conf["checkpoint_every"] == 0 or done:
-            checkpoint(last)
-        if done:
-            break
-    progress.close()
-    log.close()
-    if not (output / "best.pt").exists():
-        checkpoint(output / "best.pt")
-    logger.info(
-        f"Trained {step} steps in {elapsed / 3600:.2f} h; best validation score {best:.3f}; checkpoints in {output}."
+def save_progress(run: Run, path: Path) -> None:
+    """A checkpoint of the network, the optimizer and the progress."""
+    p = run.progress
+    save_checkpoint(
+        path,
+        run.model,
+        {**run.metadata, "step": p.step, "elapsed_s": p.elapsed},
+        optimizer=run.optimizer.state_dict(),
+        step=p.step,
+        best=p.best,
+        elapsed_s=p.elapsed,
+        decays=p.decays,
+        stale=p.stale,
     )
-    return output / "best.pt"
+
+
+def out_of_budget(conf: dict, progress: Progress) -> bool:
+    """Whether max_steps are done or max_minutes of training time spent."""
+    return progress.step >= conf["max_steps"] or (
+        conf["max_minutes"] is not None and progress.elapsed > 60 * conf["max_minutes"]
+    )
+
+
+def train_loop(run: Run) -> None:
+    """Train step by step, logging the losses every log_every steps, validating (and
+    writing best.pt when better) every validation_every steps and writing last.pt every
+    checkpoint_every steps, each also once the budget is spent."""
+    conf, progress, output = run.conf, run.progress, run.output
+    t_last, running = time.time(), []
+    with (
+        open(output / "log.jsonl", "a") as log,
+        tqdm(total=conf["max_steps"], initial=progress.step, desc="train", dynamic_ncols=True) as bar,
+    ):
+        for batch in run.loader:
+            if out_of_budget(conf, progress):
+                break
+            running.append(train_step(run, batch))
+            now = time.time()
+            progress.elapsed += now - t_last
+            t_last = now
+            bar.update(1)
+            if progress.step % conf["log_every"] == 0:
+                row = log_losses(run, log, running)
+                running = []
+                bar.set_postfix(loss=f"{row['total']:.3f}", lr=f"{row['lr']:.1e}")
+            done = out_of_budget(conf, progress)
+            if progress.step % conf["validation_every"] == 0 or done:
+                if record_score(progress, validation_round(run, log), conf):
+                    save_progress(run, output / "best.pt")
+                plot_log(output / "log.jsonl", output / "loss_curve.png")
+            if progress.step % conf["checkpoint_every"] == 0 or done:
+                save_progress(run, output / "last.pt")
+            if done:
+                break
+
+
+def train_step(run: Run, batch: dict) -> dict[str, float]:
+    """One optimizer and schedule step on a batch; returns its loss terms."""
+    conf, model = run.conf, run.model
+    batch = {k: v.to(run.device) if torch.is_tensor(v) else v for k, v in batch.items()}
+    with torch.autocast(run.device.type, dtype=torch.bfloat16, enabled=conf["precision"] == "bf16"):
+        out = model(batch_input(model, batch), batch["mask"] if conf["padding"] == "zeros" else None)
+    losses = mgnet_loss(out, batch, conf["loss"], use_geometric=run.progress.step >= conf["geometric_loss_start"])
+    run.optimizer.zero_grad()
+    losses["total"].backward()
+    run.optimizer.step()
+    run.scheduler.step()
+    run.progress.step += 1
+    return {k: float(v.detach()) for k, v in losses.items()}
+
+
+def log_losses(run: Run, log, running: list[dict[str, float]]) -> dict:
+    """Write the mean loss terms of the steps since the last row (an error when one is not
+    finite: training diverged); returns the row."""
+    step = run.progress.step
+    row = {k: float(np.mean([r[k] for r in running])) for k in running[0]}
+    if not all(math.isfinite(v) for v in row.values()):
+        raise FloatingPointError(f"training diverged at step {step}: {row}")
+    row.update(kind="train", step=step, lr=run.scheduler.get_last_lr()[0], elapsed_s=run.progress.elapsed)
+    log.write(json.dumps(row) + "\n")
+    log.flush()
+    return row
+
+
+def validation_round(run: Run, log) -> float:
+    """Validate on every set and log the results and their selection score; returns the score."""
+    conf, step = run.conf, run.progress.step
+    results = {
+        name: validate(
+            run.model,
+            ds,
+            run.device,
+            8 if name == "synthetic" else 1,
+            conf["ransac_threshold_px"],
+            conf["validation_ransac_runs"],
+        )
+        for name, ds in run.val_sets.items()
+    }
+    set_training_mode(run.model, conf)
+    score = selection_score(results)
+    for name, r in results.items():
+        log.write(json.dumps({"kind": "validation", "set": name, "step": step, **r}) + "\n")
+        scores = ", ".join(f"{k} {v:.3f}" for k, v in r.items() if k != "pairs")
+        logger.info(f"step {step} validation {name}: {scores}")
+    log.write(json.dumps({"kind": "selection", "step": step, "score": score}) + "\n")
+    log.flush()
+    return score
+
+
+def record_score(progress: Progress, score: float, conf: dict) -> bool:
+    """The choice of best.pt: True when a validation's selection score beats the best so
+    far (a tie keeps the earlier checkpoint). Otherwise, after the warm-up, one more stale
+    validation; with the "plateau" schedule `patience` of them decay the learning rate."""
+    if score > progress.best:
+        progress.best, progress.stale = score, 0
+        return True
+    if progress.step >= conf["warmup_steps"]:
+        progress.stale += 1
+        if conf["schedule"] == "plateau" and progress.stale >= conf["patience"]:
+            progress.decays += 1
+            progress.stale = 0
+            logger.info(
+                f"step {progress.step}: no better validation for {conf['patience']} rounds, "
+                f"learning rate x{conf['decay_factor']}"
+            )
+    return False
 
 
 def parser() -> argparse.ArgumentParser:
