@@ -68,27 +68,16 @@ from .geometry import (
 )
 from .io import open_h5, read_features
 from .match_features import build_matcher, confs as match_confs, matcher_feature_keys
-from .matcher import (
-    adalam_additions,
-    keep_mask,
-    mgnet_input,
-    mgnet_outputs,
-    putative_matches,
-    runs_adalam_for,
-    with_adalam_accepted,
-)
+from .matcher import MGNetMatcher, mgnet_outputs
 from .model import KEEP_SCORES, keep_score
 from .nearest_neighbor import match_nearest_neighbor, matches0_to_pairs
-from .side_information import ADALAM_FEATURE_KEYS, KEYPOINT_FEATURES, adalam_from_features
+from .side_information import KEYPOINT_FEATURES
 from .data import reconstruct
 from .data.build import feature_cache_path, read_manifest, resolve_strecha_scene, scene_features
 from .data.scenes import load_colmap_scene, load_strecha_scene, select_pairs, without_views
 
 METHODS = ("NN-ratio", "NN-mutual", "AdaLAM", "MGNet", "MGNet+RANSAC", "MGNet+AdaLAM", "NN-mutual+GT")
 DEFAULT_METHODS = METHODS[:5]
-# match_features' "mgnet+adalam": the MGNet score from which AdaLAM's accepted matches are kept
-ADALAM_THRESHOLD = match_confs["mgnet+adalam"]["model"]["adalam_threshold"]
-ADALAM_NON_MUTUAL = match_confs["mgnet+adalam"]["model"].get("adalam_non_mutual", False)
 SWEEP_THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95)
 THRESHOLDS = (5, 10, 20)
 PLOT_LINES = 400  # matches drawn per picture (a random subset)
@@ -105,6 +94,7 @@ confs = {
         "ransac_runs": 1,
         "inlier_threshold_px": 4.0,
         "mgnet_threshold": None,  # keep score > this; None: the weights' keep_threshold
+        "mgnet_precision": "auto",  # MGNetMatcher's precision option (auto: as the matcher runs)
         # MGNet's input normalized with the true K, or with geometry.guess_intrinsics as
         # inside HLoc (which passes no intrinsics); the pose always uses the true K.
         "mgnet_intrinsics": "true",
@@ -220,20 +210,96 @@ def adalam_matches0(feats0: dict, feats1: dict, pair: PosedPair) -> torch.Tensor
     return matcher(data)["matches0"][0]
 
 
+# The matcher conf of match_features that each MGNet method runs (MGNetMatcher around the
+# evaluated model): its nearest neighbours, side inputs, AdaLAM options and keep rule.
+MGNET_METHOD_CONFS = {"MGNet": "mgnet", "MGNet+RANSAC": "mgnet", "MGNet+AdaLAM": "mgnet+adalam"}
+
+
+def mgnet_matcher(model: torch.nn.Module, conf: dict, conf_name: str) -> MGNetMatcher:
+    """match_features' conf `conf_name` around `model`, with the evaluation's threshold and
+    precision (mgnet_threshold, mgnet_precision: None and "auto" are the matcher's defaults)."""
+    options = {k: v for k, v in match_confs[conf_name]["model"].items() if k not in ("name", "weights")}
+    options.update(threshold=conf["mgnet_threshold"], precision=conf["mgnet_precision"], weights="evaluated")
+    return MGNetMatcher(options, model=model)
+
+
+@dataclass
+class MGNetRun:
+    """One MGNet conf on a pair: pairs (M, 2) its putative matches, keep (M,) MGNet's decision
+    on them, kept (K, 2) the matches the matcher outputs (AdaLAM's additions included), the
+    network's outputs (numpy) and the time of nearest neighbours, network and selection."""
+
+    pairs: np.ndarray
+    keep: np.ndarray
+    kept: np.ndarray
+    outputs: dict
+    time: float
+
+
+def run_mgnet(matcher: MGNetMatcher, data: dict) -> MGNetRun:
+    """MGNetMatcher's own steps on one pair (forward without the batch axis), timed."""
+    start = time.perf_counter()
+    prepared = matcher.correspondences(data)
+    out = mgnet_outputs(matcher.model, [prepared.corr], matcher.autocast_dtype)[0]
+    kept = matches0_to_pairs(matcher.select(prepared, out["scores"])["matches0"])
+    keep = matcher.keep(prepared, out["scores"])
+    elapsed = time.perf_counter() - start
+    outputs = {k: v.double().cpu().numpy() if k == "essential" else v.float().cpu().numpy() for k, v in out.items()}
+    return MGNetRun(prepared.pairs.cpu().numpy(), keep.cpu().numpy(), kept.cpu().numpy(), outputs, elapsed)
+
+
+def mgnet_pair_data(feats0: dict, feats1: dict, kpts: tuple, pair: PosedPair, mgnet_intrinsics: str):
+    """MGNetMatcher's input of the pair (features without the batch axis) and the intrinsics
+    its coordinates are normalized with: the undistorted keypoints and the true K, or ("guessed",
+    as inside HLoc) the stored keypoints and the pinhole guessed from the image size."""
+    if mgnet_intrinsics not in ("true", "guessed"):
+        raise ValueError(f"mgnet_intrinsics must be 'true' or 'guessed', got {mgnet_intrinsics!r}")
+    data = {}
+    for i, f in enumerate((feats0, feats1)):
+        keys = ["descriptors", "image_size", *(k for k in KEYPOINT_FEATURES if k in f)]
+        data.update({f"{k}{i}": torch.from_numpy(np.asarray(f[k], np.float32)) for k in keys})
+        data[f"keypoints{i}"] = torch.from_numpy(np.asarray(f["keypoints"], np.float64))
+    if mgnet_intrinsics == "guessed":
+        return data, [guess_intrinsics(*np.asarray(f["image_size"], np.float64)) for f in (feats0, feats1)]
+    for i, (kp, K) in enumerate(zip(kpts, (pair.K0, pair.K1))):
+        data[f"keypoints{i}"], data[f"intrinsics{i}"] = torch.from_numpy(kp), torch.from_numpy(np.asarray(K))
+    return data, [np.asarray(pair.K0, np.float64), np.asarray(pair.K1, np.float64)]
+
+
+def _pose_errors(method: str, x0, x1, pair: PosedPair, conf: dict, E_cam=None) -> list:
+    """[(rotation, translation) error] of each RANSAC run on the kept normalized matches; for
+    "MGNet" the pose from the network's own E (brought to the true cameras, E_cam)."""
+    if method == "MGNet":
+        pose = recover_pose(E_cam, x0, x1)
+        return [(np.inf, np.inf) if pose is None else relative_pose_error(*pose, pair.R, pair.t)]
+    threshold = conf["ransac_threshold_px"] / mean_focal(pair.K0, pair.K1)
+    return ransac_pose_errors(
+        x0,
+        x1,
+        pair.R,
+        pair.t,
+        threshold,
+        conf["ransac_confidence"],
+        conf["ransac_runs"],
+        conf["seed"],
+        conf["estimator"],
+    )
+
+
 def evaluate_pair(
     pair: PosedPair, feats0: dict, feats1: dict, methods: Sequence[str], model: Optional[torch.nn.Module], conf: dict
 ) -> dict:
-    """Per method: pose errors, kept / correct counts, time; plus the GT-inlier count."""
+    """Per method: pose errors, kept / correct counts, time; plus the GT-inlier count. The
+    MGNet methods run MGNetMatcher with match_features' confs (MGNET_METHOD_CONFS)."""
     K0, K1 = np.asarray(pair.K0, np.float64), np.asarray(pair.K1, np.float64)
-    raw0 = np.asarray(feats0["keypoints"], np.float64)
-    raw1 = np.asarray(feats1["keypoints"], np.float64)
-    kpts0 = undistorted_pixels(raw0, K0, pair.normalize0)
-    kpts1 = undistorted_pixels(raw1, K1, pair.normalize1)
+    kpts0 = undistorted_pixels(np.asarray(feats0["keypoints"], np.float64), K0, pair.normalize0)
+    kpts1 = undistorted_pixels(np.asarray(feats1["keypoints"], np.float64), K1, pair.normalize1)
     desc0 = torch.from_numpy(np.asarray(feats0["descriptors"], np.float32))
     desc1 = torch.from_numpy(np.asarray(feats1["descriptors"], np.float32))
-    ransac_threshold = conf["ransac_threshold_px"] / mean_focal(K0, K1)
 
     def is_inlier(matches):
+        if not len(matches):
+            return np.zeros(0, bool)
         return (
             pixel_epipolar_distance(kpts0[matches[:, 0]], kpts1[matches[:, 1]], K0, K1, pair.R, pair.t)
             < conf["inlier_threshold_px"]
@@ -241,10 +307,9 @@ def evaluate_pair(
 
     all_nn = _nn(desc0, desc1, {"do_mutual_check": False}).numpy()
     result = {"pair": f"{pair.name0} {pair.name1}", "gt_inliers": int(is_inlier(all_nn).sum()), "methods": {}}
-    mgnet_putative = None
-
+    runs: dict[str, MGNetRun] = {}  # per MGNet conf, run once
     for method in methods:
-        start, extra_time, E_net = time.perf_counter(), 0.0, None
+        start, extra_time, E_cam = time.perf_counter(), 0.0, None
         if method in ("NN-ratio", "NN-mutual"):
             kept = _nn(desc0, desc1, match_confs[method]["model"]).numpy()
         elif method == "AdaLAM":  # on the keypoints as stored, as in match_features
@@ -255,109 +320,34 @@ def evaluate_pair(
         else:
             if model is None:
                 raise ValueError(f"Method {method} needs an MGNet model.")
-            if mgnet_putative is None:  # NN + network once, timed into both MGNet methods
-                # AdaLAM's decision on all nearest neighbours, as MGNetMatcher makes it: once, for
-                # the weights' input and MGNet+AdaLAM's keep rule
-                runs_adalam = runs_adalam_for(model.conf) or "MGNet+AdaLAM" in methods
-                matches0, per_keypoint = putative_matches(desc0, desc1, model.conf, nearest_neighbors=runs_adalam)
-                nearest = per_keypoint.pop("nearest_neighbors", None)
-                adalam, decision, added, adalam_time = None, None, None, 0.0
-                if runs_adalam:
-                    begin = time.perf_counter()
-                    stored = {  # the features as stored, as MGNetMatcher reads them
-                        f"{k}{i}": torch.from_numpy(np.asarray(f[k], np.float32))
-                        for i, f in enumerate((feats0, feats1))
-                        for k in ADALAM_FEATURE_KEYS
-                        if k in f
-                    }
-                    decision = adalam_from_features(stored, nearest, f"pair {pair.name0} {pair.name1}: AdaLAM")
-                    if model.conf["input_matches"] == "mutual+adalam":
-                        matches0 = with_adalam_accepted(matches0, decision, nearest[0])
-                    if ADALAM_NON_MUTUAL:
-                        added = matches0_to_pairs(adalam_additions(decision, matches0, nearest[0])[0]).numpy()
-                    if not runs_adalam_for(model.conf):  # MGNet+AdaLAM's time only
-                        adalam_time = time.perf_counter() - begin
-                matches = matches0_to_pairs(matches0)
-                side = {k: v[matches[:, 0]] for k, v in per_keypoint.items()}
-                for i, f in enumerate((feats0, feats1)):  # for weights that take the keypoints' scales, oris
-                    side.update({f"{k}{i}": torch.from_numpy(np.asarray(f[k])) for k in KEYPOINT_FEATURES if k in f})
-                if decision is not None:
-                    side["adalam"] = adalam = decision[matches[:, 0]]
-                if conf["mgnet_intrinsics"] == "guessed":  # as inside HLoc: raw keypoints, guessed pinhole
-                    net_K = [guess_intrinsics(*np.asarray(f["image_size"], np.float64)) for f in (feats0, feats1)]
-                    net_kpts = (raw0, raw1)
-                elif conf["mgnet_intrinsics"] == "true":
-                    net_K, net_kpts = [K0, K1], (kpts0, kpts1)
-                else:
-                    raise ValueError(f"mgnet_intrinsics must be 'true' or 'guessed', got {conf['mgnet_intrinsics']!r}")
-                device = next(model.parameters()).device
-                inputs = mgnet_input(
-                    model.conf,
-                    *(torch.from_numpy(k).to(device) for k in net_kpts),
-                    matches.to(device),
-                    *(torch.from_numpy(K) for K in net_K),
-                    {k: v.to(device) for k, v in side.items()},
-                )
-                out = mgnet_outputs(model, [inputs])[0]
-                threshold = conf["mgnet_threshold"]
-                if threshold is None:
-                    threshold = model.conf["keep_threshold"]
-                scores = out["scores"].float().cpu().numpy()
-                matches = matches.numpy()
-                keep = keep_mask(scores, threshold)
-                E_pred = out["essential"].double().cpu().numpy()
-                adalam_kept = None if adalam is None else adalam[:, 0].cpu().numpy() > 0
-                mgnet_time = time.perf_counter() - start - adalam_time
-                mgnet_putative = (matches, scores, keep, adalam_kept, added, E_pred, mgnet_time, adalam_time)
-                result["mgnet_matches"] = (matches, keep)
-                result["mgnet_scores"] = {
-                    "verification": out["verification"].float().cpu().numpy(),
-                    "probability": out["probabilities"].float().cpu().numpy(),
-                    "correct": is_inlier(matches) if len(matches) else np.zeros(0, bool),
-                    "matches": matches,
-                    "kpts0": kpts0,
-                    "kpts1": kpts1,
-                }
-                start = time.perf_counter()
-            matches, scores, keep, adalam_kept, added, E_net, extra_time, adalam_time = mgnet_putative
-            kept = matches[keep]
-            if method == "MGNet+AdaLAM":
-                kept = matches[keep_mask(scores, threshold, adalam_kept, ADALAM_THRESHOLD)]
-                if ADALAM_NON_MUTUAL:
-                    kept = np.concatenate([kept, added])
-                extra_time += adalam_time
-        x0 = normalize_keypoints(kpts0[kept[:, 0]], K0)
-        x1 = normalize_keypoints(kpts1[kept[:, 1]], K1)
-        if method == "MGNet":
+            data, net_K = mgnet_pair_data(feats0, feats1, (kpts0, kpts1), pair, conf["mgnet_intrinsics"])
+            name = MGNET_METHOD_CONFS[method]
+            if name not in runs:
+                runs[name] = run_mgnet(mgnet_matcher(model, conf, name), data)
+            run, start = runs[name], time.perf_counter()
+            kept, extra_time = run.kept, run.time
             # MGNet's E relates its own input coordinates: bring it to the true cameras.
-            E_cam = (
-                E_net
-                if conf["mgnet_intrinsics"] == "true"
-                else K1.T @ np.linalg.inv(net_K[1]).T @ E_net @ np.linalg.inv(net_K[0]) @ K0
-            )
-            pose = recover_pose(E_cam, x0, x1)
-            errors = [(np.inf, np.inf) if pose is None else relative_pose_error(*pose, pair.R, pair.t)]
-        else:
-            errors = ransac_pose_errors(
-                x0,
-                x1,
-                pair.R,
-                pair.t,
-                ransac_threshold,
-                conf["ransac_confidence"],
-                conf["ransac_runs"],
-                conf["seed"],
-                conf["estimator"],
-            )
-        elapsed = time.perf_counter() - start + extra_time
-        correct = is_inlier(kept) if len(kept) else np.zeros(0, bool)
+            E_cam = K1.T @ np.linalg.inv(net_K[1]).T @ run.outputs["essential"] @ np.linalg.inv(net_K[0]) @ K0
+        x0, x1 = normalize_keypoints(kpts0[kept[:, 0]], K0), normalize_keypoints(kpts1[kept[:, 1]], K1)
+        errors = _pose_errors(method, x0, x1, pair, conf, E_cam)
         result["methods"][method] = {
             "error_R": errors[0][0],
             "error_t": errors[0][1],
             "errors": [max(e) for e in errors],
             "kept": int(len(kept)),
-            "correct": int(correct.sum()),
-            "time": elapsed,
+            "correct": int(is_inlier(kept).sum()),
+            "time": time.perf_counter() - start + extra_time,
+        }
+    if runs:  # the scores of the putative matches, for the keep-rule sweep and the pictures
+        run = runs.get("mgnet", next(iter(runs.values())))
+        result["mgnet_matches"] = (run.pairs, run.keep)
+        result["mgnet_scores"] = {
+            "verification": run.outputs["verification"],
+            "probability": run.outputs["probabilities"],
+            "correct": is_inlier(run.pairs),
+            "matches": run.pairs,
+            "kpts0": kpts0,
+            "kpts1": kpts1,
         }
     return result
 
@@ -741,6 +731,11 @@ def parser() -> argparse.ArgumentParser:
         choices=["true", "guessed"],
         help="normalize MGNet's input with the true K (default) or the guessed pinhole, as in HLoc",
     )
+    parser.add_argument(
+        "--mgnet_precision",
+        choices=["auto", "fp32", "bf16", "fp16"],
+        help="MGNet's matrix products (default auto: as MGNetMatcher runs them, bf16 on CPUs with fast bf16)",
+    )
     return parser
 
 
@@ -758,6 +753,7 @@ def cli(argv: list[str] | None = None) -> None:
             ("ransac_runs", args.ransac_runs),
             ("estimator", args.estimator),
             ("mgnet_intrinsics", args.mgnet_intrinsics),
+            ("mgnet_precision", args.mgnet_precision),
         )
         if v is not None
     }

@@ -9,7 +9,7 @@ import torch
 
 from . import logger, validation
 from .checkpoint import load_model
-from .matcher import intrinsics_or_guess, mgnet_input, mgnet_outputs
+from .matcher import MGNetMatcher, intrinsics_or_guess, mgnet_outputs
 from .side_information import KEYPOINT_FEATURES, SIDE_INFORMATION
 
 _default_models: dict = {}
@@ -50,6 +50,7 @@ def filter_matches(
     scales1: np.ndarray | None = None,
     oris0: np.ndarray | None = None,
     oris1: np.ndarray | None = None,
+    precision: str = "auto",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Score matches with MGNet and say which to keep.
 
@@ -59,7 +60,9 @@ def filter_matches(
     fill the arguments below that are not given; matches (M, 2): index pairs into them;
     K0, K1: 3x3 intrinsics, or None to use the pinhole guessed from image_size0/1 (w, h).
     model: an MGNet (default: the package's weights, loaded once); threshold: keep score >
-    threshold (default: the weights' keep_threshold, as MGNetMatcher).
+    threshold (default: the weights' keep_threshold, as MGNetMatcher); precision: MGNetMatcher's
+    option (auto: bf16 on CPUs with fast bf16, else fp32). The matches are scored by
+    MGNetMatcher's own steps (mgnet_hloc.matcher.prepare_pair), as inside HLoc.
     The side information the weights take (model.conf["side_information"]) is built from
     the features: ratio and mutual from descriptors0/1 (the matches must then be nearest
     neighbours of their keypoint of image 0), log_scale_ratio and orientation_difference
@@ -75,17 +78,39 @@ def filter_matches(
     the intrinsics' field of view, a singular K and a non-finite threshold raise
     mgnet_hloc.validation.BadInputError (a ValueError) naming the argument.
     """
-    given = {
-        "descriptors0": descriptors0,
-        "descriptors1": descriptors1,
-        "scales0": scales0,
-        "scales1": scales1,
-        "oris0": oris0,
-        "oris1": oris1,
-        "image_size0": image_size0,
-        "image_size1": image_size1,
-    }
-    points = []
+    arguments = {"descriptors0": descriptors0, "descriptors1": descriptors1, "scales0": scales0, "scales1": scales1}
+    arguments.update({"oris0": oris0, "oris1": oris1, "image_size0": image_size0, "image_size1": image_size1})
+    given = _given_features(kpts0, kpts1, arguments)
+    kpts0, kpts1 = (validation.keypoints(given[f"keypoints{i}"], f"kpts{i}") for i in (0, 1))
+    matches = validation.index_pairs(matches, "matches", len(kpts0), len(kpts1))
+    validation.keypoints_in_image(kpts0, given["image_size0"], "kpts0")
+    validation.keypoints_in_image(kpts1, given["image_size1"], "kpts1")
+    if threshold is not None:
+        threshold = validation.finite_number(threshold, "threshold")
+    K0, K1 = intrinsics_or_guess(K0, given["image_size0"], "K0"), intrinsics_or_guess(K1, given["image_size1"], "K1")
+    weights = "default" if model is None else "given to filter_matches"
+    if model is None:
+        if "default" not in _default_models:
+            _default_models["default"] = load_model("default")
+        model = _default_models["default"]
+    if len(matches) == 0:
+        return np.zeros(0, bool), np.zeros(0, np.float32)
+    _warn_if_not_one_to_one(matches, model.conf)
+    data = {"keypoints0": torch.from_numpy(kpts0), "keypoints1": torch.from_numpy(kpts1), "intrinsics0": K0}
+    data["intrinsics1"] = K1
+    data.update(_per_keypoint_features(given, (len(kpts0), len(kpts1))))
+    by_hand = {"ratio": ratio, "mutual": mutual, "log_scale_ratio": log_scale_ratio}
+    data.update(_channels_by_hand({**by_hand, "orientation_difference": orientation_difference}, len(matches)))
+    matcher = MGNetMatcher({"weights": weights, "threshold": threshold, "precision": precision}, model=model)
+    prepared = matcher.correspondences(data, torch.from_numpy(matches))
+    scores = mgnet_outputs(model, [prepared.corr], matcher.autocast_dtype)[0]["scores"].float()
+    return matcher.keep(prepared, scores).cpu().numpy(), scores.cpu().numpy()
+
+
+def _given_features(kpts0, kpts1, arguments: Mapping) -> dict:
+    """keypoints0/1 and each FEATURE_KEYS entry <key>0 / <key>1: the argument where given
+    (arguments), else the features dict's value where kpts0 / kpts1 is one."""
+    given = {f"{key}{i}": arguments[f"{key}{i}"] for key in FEATURE_KEYS for i in (0, 1)}
     for i, kpts in enumerate((kpts0, kpts1)):
         if isinstance(kpts, Mapping):
             if "keypoints" not in kpts:
@@ -94,62 +119,45 @@ def filter_matches(
                 if given[f"{key}{i}"] is None and kpts.get(key) is not None:
                     given[f"{key}{i}"] = kpts[key]
             kpts = kpts["keypoints"]
-        points.append(validation.keypoints(kpts, f"kpts{i}"))
-    kpts0, kpts1 = points
-    matches = validation.index_pairs(matches, "matches", len(kpts0), len(kpts1))
-    validation.keypoints_in_image(kpts0, given["image_size0"], "kpts0")
-    validation.keypoints_in_image(kpts1, given["image_size1"], "kpts1")
-    if threshold is not None:
-        threshold = validation.finite_number(threshold, "threshold")
-    K0, K1 = intrinsics_or_guess(K0, given["image_size0"], "K0"), intrinsics_or_guess(K1, given["image_size1"], "K1")
-    if model is None:
-        if "default" not in _default_models:
-            _default_models["default"] = load_model("default")
-        model = _default_models["default"]
-    if threshold is None:
-        threshold = model.conf["keep_threshold"]
-    if len(matches) == 0:
-        return np.zeros(0, bool), np.zeros(0, np.float32)
-    if model.conf["input_matches"] == "mutual":
-        repeated = len(matches) - min(len(np.unique(matches[:, 0])), len(np.unique(matches[:, 1])))
-        if repeated:
-            logger.warning(
-                f"filter_matches: {repeated} of {len(matches)} matches share a keypoint with another match, but "
-                "these MGNet weights were trained on mutual nearest neighbours (one-to-one); their scores "
-                "are reliable only for such input (mgnet_hloc.nearest_neighbor.match_nearest_neighbor, "
-                "mutual_check=True)."
-            )
-    have = {}
-    by_hand = {
-        "ratio": ratio,
-        "mutual": mutual,
-        "log_scale_ratio": log_scale_ratio,
-        "orientation_difference": orientation_difference,
-    }
-    for name, values in by_hand.items():
-        if values is not None:
-            values = np.asarray(values, np.float32)
-            width = SIDE_INFORMATION[name]
-            if values.size != len(matches) * width:
-                raise ValueError(f"{name} has {values.size // width} values for {len(matches)} matches.")
-            have[name] = torch.from_numpy(values.reshape((len(matches), width) if width > 1 else len(matches)))
-    for i, n in enumerate((len(kpts0), len(kpts1))):
+        given[f"keypoints{i}"] = kpts
+    return given
+
+
+def _warn_if_not_one_to_one(matches: np.ndarray, model_conf: dict) -> None:
+    """A warning where weights trained on mutual nearest neighbours get many-to-one matches."""
+    if model_conf["input_matches"] != "mutual":
+        return
+    repeated = len(matches) - min(len(np.unique(matches[:, 0])), len(np.unique(matches[:, 1])))
+    if repeated:
+        logger.warning(
+            f"filter_matches: {repeated} of {len(matches)} matches share a keypoint with another match, but "
+            "these MGNet weights were trained on mutual nearest neighbours (one-to-one); their scores "
+            "are reliable only for such input (mgnet_hloc.nearest_neighbor.match_nearest_neighbor, "
+            "mutual_check=True)."
+        )
+
+
+def _per_keypoint_features(given: dict, counts: tuple[int, int]) -> dict[str, torch.Tensor]:
+    """The given descriptors, scales, oris and image sizes of both images as tensors, checked."""
+    out = {}
+    for i, n in enumerate(counts):
         for key in ("descriptors", *KEYPOINT_FEATURES):
             if given[f"{key}{i}"] is not None:
                 values = _per_keypoint(given[f"{key}{i}"], n, f"{key}{i}", descriptors=key == "descriptors")
-                have[f"{key}{i}"] = torch.from_numpy(values)
-    for i in (0, 1):
+                out[f"{key}{i}"] = torch.from_numpy(values)
         if given[f"image_size{i}"] is not None:
-            have[f"image_size{i}"] = torch.as_tensor(np.asarray(given[f"image_size{i}"], np.float64)).reshape(-1)
-    device = next(model.parameters()).device
-    inputs = mgnet_input(
-        model.conf,
-        torch.from_numpy(kpts0).to(device),
-        torch.from_numpy(kpts1).to(device),
-        torch.from_numpy(matches).to(device),
-        K0,
-        K1,
-        {k: v.to(device) for k, v in have.items()},
-    )
-    scores = mgnet_outputs(model, [inputs])[0]["scores"].float().cpu().numpy()
-    return scores > threshold, scores
+            out[f"image_size{i}"] = torch.as_tensor(np.asarray(given[f"image_size{i}"], np.float64)).reshape(-1)
+    return out
+
+
+def _channels_by_hand(channels: dict, num_matches: int) -> dict[str, torch.Tensor]:
+    """The side channels given per match, (M,) or (M, width), checked against the match count."""
+    out = {}
+    for name, values in channels.items():
+        if values is not None:
+            values = np.asarray(values, np.float32)
+            width = SIDE_INFORMATION[name]
+            if values.size != num_matches * width:
+                raise ValueError(f"{name} has {values.size // width} values for {num_matches} matches.")
+            out[name] = torch.from_numpy(values.reshape((num_matches, width) if width > 1 else num_matches))
+    return out

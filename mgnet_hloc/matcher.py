@@ -45,8 +45,15 @@ from .adalam import AdalamMatcher
 from .checkpoint import load_model
 from .geometry import guess_intrinsics
 from .model import model_input
-from .side_information import ADALAM_FEATURES, KEYPOINT_FEATURES, adalam_from_features, feature_keys, side_inputs
-from .nearest_neighbor import nearest_neighbor_matches0, nearest_neighbors_with_side_information
+from .side_information import (
+    ADALAM_FEATURES,
+    KEYPOINT_FEATURES,
+    SIDE_INFORMATION,
+    adalam_from_features,
+    feature_keys,
+    side_inputs,
+)
+from .nearest_neighbor import matches0_to_pairs, nearest_neighbor_matches0, nearest_neighbors_with_side_information
 
 PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 
@@ -200,19 +207,107 @@ def adalam_additions(decision: torch.Tensor, matches0: torch.Tensor, nn: torch.T
     return torch.where(added, nn, -1), torch.where(added, decision[:, 1], 0.0)
 
 
-class PreparedPair(NamedTuple):
-    """One pair made ready for MGNet: matches0 (N0,) the putative matches, idx0 (M,) their
-    keypoints in image 0, corr (M, 4 + s) MGNet's input, adalam_kept (M,) bool, whether
-    AdaLAM accepts each putative match (None without adalam_threshold), and added0, added_scores0
-    (N0,): the matches AdaLAM accepts among the nearest neighbours that are not putative
-    matches (-1 elsewhere) and their AdaLAM confidence (None without adalam_non_mutual)."""
+# The matcher options that decide MGNet's input and the kept set beside the weights and the
+# threshold (MGNetMatcher.default_conf, HLoc's names for the nearest-neighbour tests).
+MATCH_OPTIONS = {
+    "ratio_threshold": None,
+    "distance_threshold": None,
+    "adalam_threshold": None,
+    "adalam_non_mutual": False,
+}
 
-    matches0: torch.Tensor
-    idx0: torch.Tensor
+
+class PreparedPair(NamedTuple):
+    """One pair made ready for MGNet: pairs (M, 2) the putative matches (index pairs), corr
+    (M, 4 + s) MGNet's input, num_keypoints0 N0 of image 0, adalam_kept (M,) bool, whether AdaLAM accepts each putative
+    match (None without adalam_threshold), and added (A, 2), added_scores (A,): the nearest
+    neighbours AdaLAM accepts that are not putative matches and their AdaLAM confidence (None
+    without adalam_non_mutual)."""
+
+    pairs: torch.Tensor
     corr: torch.Tensor
-    adalam_kept: torch.Tensor | None
-    added0: torch.Tensor | None = None
-    added_scores0: torch.Tensor | None = None
+    num_keypoints0: int
+    adalam_kept: torch.Tensor | None = None
+    added: torch.Tensor | None = None
+    added_scores: torch.Tensor | None = None
+
+
+def runs_adalam_with(model_conf: dict, options: dict) -> bool:
+    """Whether AdaLAM runs on a pair for these weights and matcher options."""
+    return options["adalam_threshold"] is not None or options["adalam_non_mutual"] or runs_adalam_for(model_conf)
+
+
+def _adalam_needs(model_conf: dict, what: str) -> str:
+    """Who needs AdaLAM's decision, for the error that names missing features."""
+    if "adalam" in model_conf["side_information"]:
+        return f"{what}, which take the side input 'adalam',"
+    if model_conf["input_matches"] == "mutual+adalam":
+        return f"{what}, whose input holds the matches AdaLAM accepts (input_matches 'mutual+adalam'),"
+    return "MGNetMatcher's adalam_threshold / adalam_non_mutual"
+
+
+def _nearest_neighbor_input(model_conf: dict, data: dict, options: dict, what: str):
+    """The putative matches (M, 2) the weights take, their per-match side inputs and, where
+    AdaLAM runs, its decision on them (M, 2) and adalam_non_mutual's additions."""
+    runs_adalam = runs_adalam_with(model_conf, options)
+    matches0, side = putative_matches(
+        data["descriptors0"],
+        data["descriptors1"],
+        model_conf,
+        options["ratio_threshold"],
+        options["distance_threshold"],
+        nearest_neighbors=runs_adalam,
+    )
+    nearest = side.pop("nearest_neighbors", None)
+    decision = added = None
+    if runs_adalam:  # once per pair, on all nearest neighbours
+        features = {k: data.get(k) for k in ADALAM_FEATURES}
+        decision = adalam_from_features(features, nearest, _adalam_needs(model_conf, what))
+        if model_conf["input_matches"] == "mutual+adalam":
+            matches0 = with_adalam_accepted(matches0, decision, nearest[0])
+        if options["adalam_non_mutual"]:
+            added0, added_scores0 = adalam_additions(decision, matches0, nearest[0])
+            added = (matches0_to_pairs(added0), added_scores0[added0 > -1])
+    pairs = matches0_to_pairs(matches0)
+    have = {k: v[pairs[:, 0]] for k, v in side.items()}
+    if decision is not None:
+        have["adalam"] = decision[pairs[:, 0]]
+    return pairs, have, added
+
+
+def prepare_pair(
+    model_conf: dict, data: dict, options: dict | None = None, matches=None, what: str = "these MGNet weights"
+) -> PreparedPair:
+    """The one path from a pair's features to MGNet's input (MGNetMatcher, and through it
+    filter_matches, eval_pose and match_features).
+
+    data, one pair without the batch axis, on one device: keypoints0/1 (N, 2) in pixels,
+    image_size0/1 (w, h), optional intrinsics0/1 (3, 3) (else the guessed pinhole),
+    descriptors0/1 (D, N), and scales0/1, oris0/1 (N,) where the weights' side inputs or
+    AdaLAM need them. matches None: the nearest neighbours the weights take
+    (putative_matches) after the options' ratio and distance tests, with AdaLAM's decision
+    where options or weights ask for it (MATCH_OPTIONS); matches (M, 2): the caller's
+    putative matches, whose side inputs come from the features or from channels given by
+    hand in data ("ratio", "mutual", ... (M,) or (M, 2), side_information.side_inputs)."""
+    options = {**MATCH_OPTIONS, **(options or {})}
+    K0, K1 = (
+        intrinsics_or_guess(data.get(f"intrinsics{i}"), data.get(f"image_size{i}"), f"intrinsics{i}") for i in (0, 1)
+    )
+    added = None
+    if matches is None:
+        matches, have, added = _nearest_neighbor_input(model_conf, data, options, what)
+    elif options["adalam_threshold"] is not None or options["adalam_non_mutual"]:
+        raise ValueError(
+            "adalam_threshold and adalam_non_mutual need the nearest neighbours computed here (matches=None)."
+        )
+    else:
+        given = (*SIDE_INFORMATION, *(f"{k}{i}" for k in ("descriptors", "image_size") for i in (0, 1)))
+        have = {k: data[k] for k in given if data.get(k) is not None}
+    have.update({f"{k}{i}": data.get(f"{k}{i}") for k in KEYPOINT_FEATURES for i in (0, 1)})
+    corr = mgnet_input(model_conf, data["keypoints0"], data["keypoints1"], matches, K0, K1, have, what)
+    adalam_kept = have["adalam"][:, 0] > 0 if options["adalam_threshold"] is not None else None
+    num_keypoints0 = len(data["keypoints0"])
+    return PreparedPair(matches, corr, num_keypoints0, adalam_kept, *(added or (None, None)))
 
 
 class MGNetMatcher(nn.Module):
@@ -222,7 +317,10 @@ class MGNetMatcher(nn.Module):
     features; `feature_keys` lists the features.h5 datasets it reads) -> matches0 (1, N0)
     long (index into image 1 or -1) and matching_scores0 (1, N0) (MGNet's score of the
     kept matches, 0 elsewhere). Bad input (wrong shapes, NaN / inf, keypoints far outside
-    the image, a singular K) raises mgnet_hloc.validation.BadInputError naming the key."""
+    the image, a singular K) raises mgnet_hloc.validation.BadInputError naming the key.
+    The three steps of forward (correspondences, mgnet_outputs, select) are what every
+    entry point runs: match_features in batches, filter_matches and eval_pose around a
+    model they pass in."""
 
     feature_keys = ("keypoints", "descriptors", "image_size")  # and those the weights' inputs need
     default_conf = {
@@ -243,10 +341,12 @@ class MGNetMatcher(nn.Module):
         "precision": "auto",  # auto | fp32 | bf16 | fp16 (module docstring)
     }
 
-    def __init__(self, conf: dict | None = None):
+    def __init__(self, conf: dict | None = None, model: nn.Module | None = None):
+        """model: an MGNet to use instead of loading conf["weights"] (which then only names it
+        in messages)."""
         super().__init__()
         self.conf = validation.with_defaults(conf, self.default_conf, "MGNetMatcher")
-        self.model = load_model(self.conf["weights"], self.conf["device"])
+        self.model = load_model(self.conf["weights"], self.conf["device"]) if model is None else model
         if self.conf["threshold"] is None:
             self.conf["threshold"] = self.model.conf["keep_threshold"]
         self.conf["threshold"] = validation.finite_number(self.conf["threshold"], "MGNetMatcher threshold")
@@ -259,7 +359,6 @@ class MGNetMatcher(nn.Module):
             )
         device = next(self.model.parameters()).device
         self.autocast_dtype = autocast_dtype(self.conf["precision"], device)
-        needed = list(feature_keys(self.model.conf["side_information"]))
         if self.conf["adalam_threshold"] is not None:
             self.conf["adalam_threshold"] = validation.finite_number(
                 self.conf["adalam_threshold"], "MGNetMatcher adalam_threshold"
@@ -267,75 +366,39 @@ class MGNetMatcher(nn.Module):
         if not isinstance(self.conf["adalam_non_mutual"], bool):
             value = self.conf["adalam_non_mutual"]
             raise ValueError(f"MGNetMatcher adalam_non_mutual must be True or False, not {value!r}.")
-        # AdaLAM's decision on all nearest neighbours: an input of the weights or the keep rule's
-        self.runs_adalam = (
-            self.conf["adalam_threshold"] is not None
-            or self.conf["adalam_non_mutual"]
-            or runs_adalam_for(self.model.conf)
-        )
+        self.options = {k: self.conf[k] for k in MATCH_OPTIONS}
+        self.runs_adalam = runs_adalam_with(self.model.conf, self.options)
+        needed = list(feature_keys(self.model.conf["side_information"]))
         if self.runs_adalam:
             needed += AdalamMatcher.feature_keys
         self.feature_keys = tuple(dict.fromkeys((*self.feature_keys, *needed)))
 
-    def putative_matches(self, desc0: torch.Tensor, desc1: torch.Tensor) -> tuple[torch.Tensor, dict]:
-        """(N0,) NN matches0 of (D, N0) and (D, N1) descriptors as the weights expect them,
-        and their side information (with all nearest neighbours where AdaLAM runs)."""
-        return putative_matches(
-            desc0,
-            desc1,
-            self.model.conf,
-            self.conf["ratio_threshold"],
-            self.conf["distance_threshold"],
-            nearest_neighbors=self.runs_adalam,
-        )
-
     @torch.no_grad()
-    def correspondences(self, data: dict) -> PreparedPair:
-        """One pair's data without the batch axis -> its PreparedPair, on the model's device."""
+    def correspondences(self, data: dict, matches=None) -> PreparedPair:
+        """One pair's data without the batch axis (and optionally its putative matches (M, 2))
+        -> its PreparedPair (prepare_pair), on the model's device."""
         device = next(self.model.parameters()).device
-        kpts0, kpts1 = data["keypoints0"].to(device), data["keypoints1"].to(device)
-        matches0, side = self.putative_matches(data["descriptors0"].to(device), data["descriptors1"].to(device))
-        K0, K1 = (
-            intrinsics_or_guess(data.get(f"intrinsics{i}"), data.get(f"image_size{i}"), f"intrinsics{i}")
-            for i in (0, 1)
-        )
-        nearest = side.pop("nearest_neighbors", None)
+        data = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in data.items()}
+        if matches is not None:
+            matches = torch.as_tensor(matches).to(device)
         what = f"MGNet weights {self.conf['weights']!r}"
-        decision = added0 = added_scores0 = None
-        if self.runs_adalam:  # once per pair, on all nearest neighbours
-            needs = "MGNetMatcher's adalam_threshold / adalam_non_mutual"
-            if "adalam" in self.model.conf["side_information"]:
-                needs = f"{what}, which take the side input 'adalam',"
-            elif self.model.conf["input_matches"] == "mutual+adalam":
-                needs = f"{what}, whose input holds the matches AdaLAM accepts (input_matches 'mutual+adalam'),"
-            decision = adalam_from_features({k: data.get(k) for k in ADALAM_FEATURES}, nearest, needs)
-            if self.model.conf["input_matches"] == "mutual+adalam":
-                matches0 = with_adalam_accepted(matches0, decision, nearest[0])
-            if self.conf["adalam_non_mutual"]:
-                added0, added_scores0 = adalam_additions(decision, matches0, nearest[0])
-        idx0 = torch.nonzero(matches0 > -1)[:, 0]
-        pairs = torch.stack([idx0, matches0[idx0]], -1)
-        have = {k: v[idx0] for k, v in side.items()}
-        have.update({f"{k}{i}": data.get(f"{k}{i}") for k in KEYPOINT_FEATURES for i in (0, 1)})
-        adalam = None
-        if decision is not None:
-            adalam = have["adalam"] = decision[idx0]
-        corr = mgnet_input(self.model.conf, kpts0, kpts1, pairs, K0, K1, have, what)
-        adalam_kept = adalam[:, 0] > 0 if self.conf["adalam_threshold"] is not None else None
-        return PreparedPair(matches0, idx0, corr, adalam_kept, added0, added_scores0)
+        return prepare_pair(self.model.conf, data, self.options, matches, what)
+
+    def keep(self, prepared: PreparedPair, scores: torch.Tensor) -> torch.Tensor:
+        """(M,) bool: which of the pair's putative matches are kept (keep_mask)."""
+        return keep_mask(scores, self.conf["threshold"], prepared.adalam_kept, self.conf["adalam_threshold"])
 
     def select(self, prepared: PreparedPair, scores: torch.Tensor) -> dict[str, torch.Tensor]:
         """matches0 (N0,) and matching_scores0 (N0,) (MGNet's scores) of the kept matches
-        (keep_mask), and the added ones of adalam_non_mutual (AdaLAM's confidence)."""
-        matches0, idx0 = prepared.matches0, prepared.idx0
-        keep = keep_mask(scores, self.conf["threshold"], prepared.adalam_kept, self.conf["adalam_threshold"])
-        out_matches = torch.full_like(matches0, -1)
-        out_matches[idx0[keep]] = matches0[idx0[keep]]
-        out_scores = torch.zeros(matches0.shape, device=matches0.device)
-        out_scores[idx0[keep]] = scores[keep].float()
-        if prepared.added0 is not None:
-            added = prepared.added0 > -1
-            out_matches[added], out_scores[added] = prepared.added0[added], prepared.added_scores0[added].float()
+        (keep), and the added ones of adalam_non_mutual (AdaLAM's confidence)."""
+        pairs, keep, n0 = prepared.pairs, self.keep(prepared, scores), prepared.num_keypoints0
+        out_matches = torch.full((n0,), -1, dtype=torch.long, device=pairs.device)
+        out_scores = torch.zeros(n0, device=pairs.device)
+        out_matches[pairs[keep, 0]] = pairs[keep, 1]
+        out_scores[pairs[keep, 0]] = scores[keep].float()
+        if prepared.added is not None:
+            out_matches[prepared.added[:, 0]] = prepared.added[:, 1]
+            out_scores[prepared.added[:, 0]] = prepared.added_scores.float()
         return {"matches0": out_matches, "matching_scores0": out_scores}
 
     @torch.no_grad()

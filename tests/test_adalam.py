@@ -170,12 +170,12 @@ def test_mgnet_adalam_keeps_mgnets_matches_and_adalams_above_its_threshold(no_wo
     prepared = plain.correspondences({k: v[0] for k, v in data.items()})
     assert prepared.adalam_kept is None
     scores = mgnet_outputs(plain.model, [prepared.corr], plain.autocast_dtype)[0]["scores"]
-    matches0 = prepared.matches0[prepared.idx0]
-    adalam0 = AdalamMatcher()(data)["matches0"][0][prepared.idx0]
+    idx0, matches0 = prepared.pairs.T
+    adalam0 = AdalamMatcher()(data)["matches0"][0][idx0]
     expected = (scores > plain.conf["threshold"]) | ((adalam0 == matches0) & (scores > 0.1))
     out = both(data)
     kept = torch.nonzero(out["matches0"][0] > -1)[:, 0]
-    assert kept.tolist() == prepared.idx0[expected].tolist()
+    assert kept.tolist() == idx0[expected].tolist()
     assert torch.equal(out["matches0"][0][kept], matches0[expected])
     torch.testing.assert_close(out["matching_scores0"][0][kept], scores[expected].float())
     # AdaLAM adds matches MGNet alone would drop, and the batched path of match_features agrees
@@ -408,7 +408,7 @@ def test_mgnet_with_the_adalam_channels_in_the_matcher_and_filter_matches(tmp_pa
     idx = torch.nonzero(mutual)[:, 0]
     matches = torch.stack([idx, nn[idx]], -1).numpy()
     torch.manual_seed(1)
-    keep, scores = filter_matches(feats[0], feats[1], matches, None, None, model=model)
+    keep, scores = filter_matches(feats[0], feats[1], matches, None, None, model=model, precision="fp32")
     kept = np.nonzero(out["matches0"][0].numpy() > -1)[0]
     np.testing.assert_array_equal(kept, matches[keep, 0])
     torch.testing.assert_close(out["matching_scores0"][0][kept].numpy(), scores[keep])

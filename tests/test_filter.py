@@ -73,7 +73,7 @@ def test_matcher_outputs_hloc_format_and_agrees_with_filter(model, tmp_path):
     weights = save_checkpoint(tmp_path / "random.pt", model, metadata={"note": "random init"})
     matcher = MGNetMatcher(
         {"weights": str(weights), "threshold": -1.0, "device": "cpu", "precision": "fp32"}
-    )  # filter_matches scores in fp32
+    )  # filter_matches below at the same precision
     rs = np.random.RandomState(1)
     n0, n1 = 25, 20
     desc1 = rs.randn(16, n1).astype(np.float32)
@@ -99,7 +99,14 @@ def test_matcher_outputs_hloc_format_and_agrees_with_filter(model, tmp_path):
     pairs = np.stack([np.nonzero(valid.numpy())[0], m0[0][valid].numpy()], 1)
     assert (desc0[:, pairs[:, 0]] * desc1[:, pairs[:, 1]]).sum(0).min() > 0.999
     _, scores = filter_matches(
-        kpts0.astype(np.float32), kpts1.astype(np.float32), pairs, K0, K1, model=matcher.model, threshold=-1
+        kpts0.astype(np.float32),
+        kpts1.astype(np.float32),
+        pairs,
+        K0,
+        K1,
+        model=matcher.model,
+        threshold=-1,
+        precision="fp32",
     )
     np.testing.assert_allclose(s0[0][valid].numpy(), scores, atol=1e-5)
     assert (s0[0][~valid] == 0).all()
