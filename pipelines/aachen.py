@@ -1,16 +1,16 @@
 """Aachen Day-Night end to end: SIFT, matching (MGNet and / or NN baselines), triangulation
 from the reference poses, localization of the day and night queries, accuracy report.
 
-`python -m pipelines.aachen --dataset datasets/aachen --outputs outputs/aachen
---matcher mgnet NN-ratio NN-mutual AdaLAM`. The dataset is Aachen v1.0 (3D-models/*.nvm +
+`python -m pipelines.aachen --dataset datasets/aachen --export_dir outputs/aachen
+--matchers mgnet NN-ratio NN-mutual AdaLAM`. The dataset is Aachen v1.0 (3D-models/*.nvm +
 database_intrinsics.txt) or v1.1 (a COLMAP model in 3D-models/aachen_v_1_1/), detected.
-Without --dataset it runs on the built-in demo scene (pipelines.demo); `--scene
+Without --dataset it runs on the built-in demo scene (pipelines.demo); `--strecha
 path/to/strecha/fountain-P11` runs on pipelines.make_aachen_like of that Strecha scene.
-Every stage keeps what exists in --outputs, so a re-run recomputes nothing done. What each
+Every stage keeps what exists in --export_dir, so a re-run recomputes nothing done. What each
 kept artefact was made from (dataset, input files, counts, options, weights) is part of its
 name (the query pairs: `pairs-query-given{num_loc}-{digest of --query_pairs}.txt`) or is
 recorded next to it (`<artefact>.provenance.json`): a re-run with other input refuses to
-reuse it and names it (delete it or use a new --outputs).
+reuse it and names it (delete it or use a new --export_dir).
 """
 
 from __future__ import annotations
@@ -19,17 +19,20 @@ import argparse
 import contextlib
 import hashlib
 import json
+import sys
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Callable, ContextManager
+from typing import Callable, ContextManager, Sequence
 
 import numpy as np
 import pycolmap
 
 from mgnet_hloc import adapt as adaptation, extract_features, load_model, logger, match_features
 from mgnet_hloc.checkpoint import DEFAULT_WEIGHTS
+from mgnet_hloc.cli import entry_point, make_parser
 from mgnet_hloc.io import parse_pairs
 from mgnet_hloc.provenance import record_or_compare, run_record
-from mgnet_hloc.validation import add_option, check_positive_int, positive_int
+from mgnet_hloc.validation import check_positive_int, positive_int
 
 from . import demo, evaluation, localization, make_aachen_like, pairs, triangulation
 from .models import add_posed_image, atomic_write_text, read_model, read_nvm
@@ -55,7 +58,7 @@ def check_provenance(artefact: Path, made_from: dict) -> None:
     if diff:
         raise ValueError(
             f"{artefact} was made from other input ({diff}): delete it (and {record.name}) to "
-            "recompute it, or use a new --outputs."
+            "recompute it, or use a new --export_dir."
         )
 
 
@@ -67,8 +70,8 @@ def weights_digest(weights) -> str:
 
 
 def weights_record(weights) -> dict:
-    """The checkpoint file of MGNet's weights ("random": untrained) and its digest."""
-    path = "random" if weights is None else str(DEFAULT_WEIGHTS if weights == "default" else weights)
+    """The checkpoint file of MGNet's weights ("none": untrained) and its digest."""
+    path = "none" if weights is None else str(DEFAULT_WEIGHTS if weights == "default" else weights)
     return {"path": path, "sha1": weights_digest(weights)}
 
 
@@ -132,11 +135,12 @@ def runs_mgnet(name: str) -> bool:
 
 
 def matcher_conf(name: str, weights: str | None, device: str | None) -> dict:
+    """The match_features conf `name` with MGNet's weights ("none": untrained; None: the conf's) and device."""
     conf = match_features.confs[name]
     if runs_mgnet(name):
         model = dict(conf["model"])
         if weights is not None:
-            model["weights"] = None if weights == "random" else weights
+            model["weights"] = None if weights == "none" else weights
         if device is not None:
             model["device"] = device
         conf = {**conf, "model": model}
@@ -154,80 +158,141 @@ def intrinsics_matrices(reference: pycolmap.Reconstruction, queries: dict) -> di
     return out
 
 
-def run(
-    dataset: Path,
-    outputs: Path,
-    matchers: list[str],
-    query_pairs: Path | None = None,
-    num_covis: int = 20,
-    num_loc: int = 50,
-    gt: Path | None = None,
-    device: str | None = None,
-    weights: str | None = None,
-    feature_conf: dict = extract_features.confs["sift-4096"],
-    triangulation_conf: dict = triangulation.confs["poses"],
-    localization_conf: dict = localization.confs["default"],
-    scheduler=None,
-    stage: Callable[[str], ContextManager] | None = None,
-    adapt: int | None = None,
-    adapt_conf: dict | str = "default",
-    adapt_minutes: float | None = None,
-    localization_runs: int = 1,
-) -> dict | None:
+@dataclass
+class AachenOptions:
+    """What `run` does, as `python -m pipelines.aachen` takes it (see `parser`).
+
+    dataset: the Aachen folder; None: `strecha` made Aachen-like, or else the built-in demo
+    scene (variant `demo`), in export_dir/dataset. matchers: match_features confs (MATCHERS).
+    weights: MGNet's ("default" or None: the package's; "none": untrained; or a checkpoint
+    path). scheduler: extraction and matching on a Dask cluster (mgnet_hloc.distributed.client's
+    argument: an address, "local:N" or a Client). adapt: that many steps (at most
+    adapt_minutes) of mgnet_hloc.adapt on the database images before matching; its weights
+    run as the matcher "mgnet-adapted", for the database and the query pairs.
+    localization_runs: each matcher localizes the queries that many times, with absolute
+    pose RANSAC seeded 0, 1, ... (the first run's results file is the one to submit; the
+    report pools all runs)."""
+
+    dataset: Path | None = None
+    export_dir: Path = Path("outputs/aachen")
+    matchers: Sequence[str] = ("mgnet",)
+    query_pairs: Path | None = None
+    num_covis: int = 20
+    num_loc: int = 50
+    gt: Path | None = None
+    device: str | None = None
+    weights: str | None = None
+    feature_conf: dict = field(default_factory=lambda: extract_features.confs["sift-4096"])
+    triangulation_conf: dict = field(default_factory=lambda: triangulation.confs["poses"])
+    localization_conf: dict = field(default_factory=lambda: localization.confs["default"])
+    scheduler: object = None
+    adapt: int | None = None
+    adapt_conf: dict | str = "default"
+    adapt_minutes: float | None = None
+    localization_runs: int = 1
+    strecha: Path | None = None
+    strecha_max_size: int | None = None
+    demo: str = "default"
+
+
+@dataclass
+class _Inputs:
+    """What every matcher's run shares: the dataset's files, the reference and the pairs."""
+
+    dataset: Path
+    images: Path
+    query_lists: list[Path]
+    queries: dict
+    reference: pycolmap.Reconstruction
+    features: Path
+    db_pairs: Path
+    loc_pairs: Path
+    loc_name: str
+    intrinsics: dict
+
+
+def run(options: AachenOptions, stage: Callable[[str], ContextManager] | None = None) -> dict | None:
     """The whole pipeline; returns the report (accuracy per matcher and condition, retrieval
     recall, triangulation summaries) when ground truth is known, else None.
 
-    scheduler: extraction and matching on a Dask cluster (mgnet_hloc.distributed.client's
-    argument: an address, "local:N" or a Client). stage(name): a context manager entered
-    around each stage ("extraction", "covisibility", "retrieval", "adaptation",
-    "matching-db/MATCHER", "triangulation/MATCHER", "matching-query/MATCHER",
-    "localization/MATCHER", "evaluation"), e.g. pipelines.scale's timer. adapt: that many
-    steps (at most adapt_minutes) of mgnet_hloc.adapt on the database images before
-    matching; its weights run as the matcher "mgnet-adapted", for the database and the
-    query pairs. localization_runs: each matcher localizes the queries that many times,
-    with absolute pose RANSAC seeded 0, 1, ... (the first run's results file is the one to
-    submit; the report pools all runs)."""
-    if isinstance(scheduler, (str, Path)):  # one cluster for every stage
+    stage(name): a context manager entered around each stage ("extraction", "covisibility",
+    "retrieval", "adaptation", "matching-db/MATCHER", "triangulation/MATCHER",
+    "matching-query/MATCHER", "localization/MATCHER", "evaluation"), e.g. pipelines.scale's
+    timer."""
+    if isinstance(options.scheduler, (str, Path)):  # one cluster for every stage
         from mgnet_hloc import distributed
 
-        with distributed.client(scheduler) as client:
-            return run(
-                dataset,
-                outputs,
-                matchers,
-                query_pairs,
-                num_covis,
-                num_loc,
-                gt,
-                device,
-                weights,
-                feature_conf,
-                triangulation_conf,
-                localization_conf,
-                client,
-                stage,
-                adapt,
-                adapt_conf,
-                adapt_minutes,
-                localization_runs,
-            )
+        with distributed.client(options.scheduler) as client:
+            return run(replace(options, scheduler=client), stage)
     stage = stage or (lambda name: contextlib.nullcontext())
-    dataset, outputs = Path(dataset), Path(outputs)
-    if not dataset.is_dir():
-        raise FileNotFoundError(
-            f"Dataset folder {dataset} does not exist (--dataset)"
-            if not dataset.exists()
-            else f"Dataset {dataset} is not a folder (--dataset)"
+    synthetic = options.dataset is None and options.strecha is None  # the built-in demo scene
+    options = _checked(options)
+    inputs = _prepare(options, stage)
+    mgnet_weights = {"mgnet": options.weights}
+    matchers = list(options.matchers)
+    if options.adapt is not None:
+        with stage("adaptation"):
+            mgnet_weights["mgnet-adapted"] = str(
+                adapt_weights(
+                    options.export_dir,
+                    inputs.images,
+                    inputs.features,
+                    options.feature_conf,
+                    options.weights,
+                    options.adapt,
+                    options.adapt_conf,
+                    options.adapt_minutes,
+                    options.device,
+                )
+            )
+        matchers = matchers + ["mgnet-adapted"] if "mgnet-adapted" not in matchers else matchers
+    results, localized_from = {}, {}  # localized_from: (model, query matches) of each matcher
+    for name in matchers:
+        weights = mgnet_weights.get(name, options.weights)
+        conf = matcher_conf("mgnet" if name in mgnet_weights else name, weights, options.device)
+        results[name], localized_from[name] = _localize_with(name, conf, options, inputs, stage)
+    gt = Path(options.gt) if options.gt else inputs.dataset / make_aachen_like.GT_NAME
+    if not gt.exists():
+        logger.info(
+            "No ground truth (%s): submit %s to visuallocalization.net.",
+            gt,
+            ", ".join(str(paths[0]) for paths in results.values()),
         )
-    num_covis = check_positive_int(num_covis, "num_covis (--num_covis)")
-    num_loc = check_positive_int(num_loc, "num_loc (--num_loc)")
-    localization_runs = check_positive_int(localization_runs, "localization_runs (--localization_runs)")
-    if query_pairs is not None and not Path(query_pairs).is_file():
-        raise FileNotFoundError(f"Query pairs file {query_pairs} does not exist (--query_pairs).")
-    if any(runs_mgnet(m) for m in matchers):
+        return None
+    with stage("evaluation"):
+        report = _evaluate(options, inputs, gt, results, localized_from, demo.SYNTHETIC_NOTE if synthetic else None)
+    report["weights"] = {  # which MGNet weights localized what
+        n: weights_record(matcher_conf("mgnet", mgnet_weights.get(n, options.weights), None)["model"]["weights"])
+        for n in matchers
+        if n in mgnet_weights or runs_mgnet(n)
+    }
+    report["provenance"] = run_record(sorted({r["path"] for r in report["weights"].values() if r["path"] != "none"}))
+    atomic_write_text(options.export_dir / "report_full.json", json.dumps(report, indent=2) + "\n")
+    return report
+
+
+def _checked(options: AachenOptions) -> AachenOptions:
+    """`options` with the dataset ready (pipelines.demo or make_aachen_like when not given)
+    and paths as Path; a bad option is an error naming it."""
+    export_dir = Path(options.export_dir)
+    dataset = prepare_dataset(options.dataset, options.strecha, export_dir, options.strecha_max_size, options.demo)
+    for name in ("num_covis", "num_loc", "localization_runs"):
+        check_positive_int(getattr(options, name), f"{name} (--{name})")
+    if options.query_pairs is not None and not Path(options.query_pairs).is_file():
+        raise FileNotFoundError(f"Query pairs file {options.query_pairs} does not exist (--query_pairs).")
+    unknown = [m for m in options.matchers if m not in MATCHERS and m != "mgnet-adapted"]
+    if unknown:
+        raise ValueError(f"Unknown matcher(s) {', '.join(unknown)} (--matchers): choose from {', '.join(MATCHERS)}.")
+    if any(runs_mgnet(m) for m in options.matchers):
         # a missing or broken checkpoint fails now, not after extraction
-        model_conf = matcher_conf("mgnet", weights, device)["model"]
+        model_conf = matcher_conf("mgnet", options.weights, options.device)["model"]
         load_model(model_conf["weights"], model_conf.get("device"))
+    return replace(options, dataset=dataset, export_dir=export_dir)
+
+
+def _prepare(options: AachenOptions, stage) -> _Inputs:
+    """The reference model, the features of every image, the database and query pairs."""
+    dataset, outputs = options.dataset, options.export_dir
     outputs.mkdir(parents=True, exist_ok=True)
     images = dataset / "images_upright"
     query_lists = sorted((dataset / "queries").glob("*_queries_with_intrinsics.txt"))
@@ -236,19 +301,19 @@ def run(
     queries = localization.read_query_lists(query_lists)
     reference = load_reference(dataset, outputs)
     db_names = sorted(im.name for im in reference.images.values())
-
+    feature_conf, num_loc = options.feature_conf, options.num_loc
     with stage("extraction"):
         features = extract_features.main(
             feature_conf,
             images,
             image_list=db_names + list(queries),
             feature_path=outputs / f"{feature_conf['output']}.h5",
-            scheduler=scheduler,
+            scheduler=options.scheduler,
         )
     with stage("covisibility"):
-        db_pairs = pairs.main(outputs / f"pairs-db-covis{num_covis}.txt", num_covis, model=reference)
-    if query_pairs:
-        loc_name = f"pairs-query-given{num_loc}-{digest(Path(query_pairs))}.txt"
+        db_pairs = pairs.main(outputs / f"pairs-db-covis{options.num_covis}.txt", options.num_covis, model=reference)
+    if options.query_pairs:
+        loc_name = f"pairs-query-given{num_loc}-{digest(Path(options.query_pairs))}.txt"
     else:
         loc_name = f"pairs-query-bow{num_loc}.txt"
         check_provenance(outputs / loc_name, {"features": features.name, "retrieval": pairs.confs["bow-rootsift"]})
@@ -259,97 +324,103 @@ def run(
             features=features,
             query_names=list(queries),
             db_names=db_names,
-            pairs_file=query_pairs,
+            pairs_file=options.query_pairs,
         )
     intrinsics = intrinsics_matrices(reference, queries)
+    return _Inputs(
+        dataset, images, query_lists, queries, reference, features, db_pairs, loc_pairs, loc_name, intrinsics
+    )
 
-    mgnet_weights = {"mgnet": weights}
-    if adapt is not None:
-        with stage("adaptation"):
-            mgnet_weights["mgnet-adapted"] = str(
-                adapt_weights(
-                    outputs, images, features, feature_conf, weights, adapt, adapt_conf, adapt_minutes, device
-                )
-            )
-        matchers = [*matchers, "mgnet-adapted"] if "mgnet-adapted" not in matchers else list(matchers)
-    results, localized_from = {}, {}  # localized_from: (model, query matches) of each matcher
-    for name in matchers:
-        conf = matcher_conf("mgnet" if name in mgnet_weights else name, mgnet_weights.get(name, weights), device)
-        run_dir = outputs / name
-        check_provenance(
-            run_dir,
-            {  # the weights by content; the device changes no result
-                "matcher": {k: v for k, v in conf["model"].items() if k not in ("weights", "device")},
-                "weights": weights_digest(conf["model"]["weights"]) if conf["model"]["name"] == "mgnet" else None,
-                "features": features.name,
-            },
-        )
-        check_provenance(run_dir / "sfm", {"pairs": db_pairs.name, "triangulation": triangulation_conf})
-        results_path = run_dir / f"Aachen_mgnet-hloc_{name}_{loc_name}"
-        seeded = {  # results file -> its localization conf (RANSAC seed k)
-            results_path if k == 0 else results_path.with_name(f"{results_path.stem}_seed{k}.txt"): (
-                localization.with_seed(localization_conf, k)
-            )
-            for k in range(localization_runs)
-        }
-        for path, loc_conf in seeded.items():
-            check_provenance(path, {"localization": loc_conf})
-        with stage(f"matching-db/{name}"):
-            sfm_matches = match_features.main(
-                conf, db_pairs, features, matches=run_dir / "matches-db.h5", intrinsics=intrinsics, scheduler=scheduler
-            )
-        with stage(f"triangulation/{name}"):
-            sfm = triangulation.main(
-                run_dir / "sfm", reference, images, db_pairs, features, sfm_matches, triangulation_conf
-            )
-        with stage(f"matching-query/{name}"):
-            loc_matches = match_features.main(
-                conf,
-                loc_pairs,
-                features,
-                matches=run_dir / "matches-query.h5",
-                intrinsics=intrinsics,
-                scheduler=scheduler,
-            )
-        with stage(f"localization/{name}"):
-            results[name] = [
-                localization.main(sfm, query_lists, loc_pairs, features, loc_matches, path, loc_conf)
-                for path, loc_conf in seeded.items()
-            ]
-        localized_from[name] = (sfm, loc_matches)
 
-    gt = Path(gt) if gt else dataset / make_aachen_like.GT_NAME
-    if not gt.exists():
-        logger.info(
-            "No ground truth (%s): submit %s to visuallocalization.net.",
-            gt,
-            ", ".join(str(paths[0]) for paths in results.values()),
+def _localize_with(name: str, conf: dict, options: AachenOptions, inputs: _Inputs, stage) -> tuple[list, tuple]:
+    """One matcher's chain: database matches, triangulation, query matches, localization
+    (localization_runs seeds); returns its results files and (model, query matches)."""
+    run_dir = options.export_dir / name
+    check_provenance(
+        run_dir,
+        {  # the weights by content; the device changes no result
+            "matcher": {k: v for k, v in conf["model"].items() if k not in ("weights", "device")},
+            "weights": weights_digest(conf["model"]["weights"]) if conf["model"]["name"] == "mgnet" else None,
+            "features": inputs.features.name,
+        },
+    )
+    check_provenance(run_dir / "sfm", {"pairs": inputs.db_pairs.name, "triangulation": options.triangulation_conf})
+    results_path = run_dir / f"Aachen_mgnet-hloc_{name}_{inputs.loc_name}"
+    seeded = {  # results file -> its localization conf (RANSAC seed k)
+        results_path if k == 0 else results_path.with_name(f"{results_path.stem}_seed{k}.txt"): (
+            localization.with_seed(options.localization_conf, k)
         )
-        return None
-    with stage("evaluation"):
-        max_error = localization_conf["estimation"]["ransac"]["max_error"]
-        gt_poses = read_poses(gt)
-        correspondences = {
-            n: evaluation.correspondence_accuracy(sfm, queries, loc_pairs, features, m, gt_poses, max_error)
-            for n, (sfm, m) in localized_from.items()
-        }
-        summaries = evaluation.main(
-            results, gt, outputs, query_lists, correspondences=correspondences, max_error_px=max_error
+        for k in range(options.localization_runs)
+    }
+    for path, loc_conf in seeded.items():
+        check_provenance(path, {"localization": loc_conf})
+    features, scheduler = inputs.features, options.scheduler
+    with stage(f"matching-db/{name}"):
+        sfm_matches = match_features.main(
+            conf,
+            inputs.db_pairs,
+            features,
+            matches=run_dir / "matches-db.h5",
+            intrinsics=inputs.intrinsics,
+            scheduler=scheduler,
         )
-        retrieval = evaluation_of_retrieval(reference, queries, gt_poses, loc_pairs)
-    report = {
+    with stage(f"triangulation/{name}"):
+        sfm = triangulation.main(
+            run_dir / "sfm",
+            inputs.reference,
+            inputs.images,
+            inputs.db_pairs,
+            features,
+            sfm_matches,
+            options.triangulation_conf,
+        )
+    with stage(f"matching-query/{name}"):
+        loc_matches = match_features.main(
+            conf,
+            inputs.loc_pairs,
+            features,
+            matches=run_dir / "matches-query.h5",
+            intrinsics=inputs.intrinsics,
+            scheduler=scheduler,
+        )
+    with stage(f"localization/{name}"):
+        results = [
+            localization.main(sfm, inputs.query_lists, inputs.loc_pairs, features, loc_matches, path, loc_conf)
+            for path, loc_conf in seeded.items()
+        ]
+    return results, (sfm, loc_matches)
+
+
+def _evaluate(
+    options: AachenOptions, inputs: _Inputs, gt: Path, results: dict, localized_from: dict, note: str | None
+) -> dict:
+    """The report: accuracy and 2D-3D correspondences per matcher, retrieval, triangulation;
+    `note` opens report.md and titles report.png."""
+    max_error = options.localization_conf["estimation"]["ransac"]["max_error"]
+    gt_poses = read_poses(gt)
+    correspondences = {
+        n: evaluation.correspondence_accuracy(
+            sfm, inputs.queries, inputs.loc_pairs, inputs.features, m, gt_poses, max_error
+        )
+        for n, (sfm, m) in localized_from.items()
+    }
+    summaries = evaluation.main(
+        results,
+        gt,
+        options.export_dir,
+        inputs.query_lists,
+        correspondences=correspondences,
+        max_error_px=max_error,
+        note=note,
+    )
+    retrieval = evaluation_of_retrieval(inputs.reference, inputs.queries, gt_poses, inputs.loc_pairs)
+    return {
         "accuracy": summaries,
         "retrieval": retrieval,
-        "triangulation": {n: json.loads((outputs / n / "sfm" / "summary.json").read_text()) for n in matchers},
-        "weights": {  # which MGNet weights localized what
-            n: weights_record(matcher_conf("mgnet", mgnet_weights.get(n, weights), None)["model"]["weights"])
-            for n in matchers
-            if n in mgnet_weights or runs_mgnet(n)
+        "triangulation": {
+            n: json.loads((options.export_dir / n / "sfm" / "summary.json").read_text()) for n in results
         },
     }
-    report["provenance"] = run_record(sorted({r["path"] for r in report["weights"].values() if r["path"] != "random"}))
-    atomic_write_text(outputs / "report_full.json", json.dumps(report, indent=2) + "\n")
-    return report
 
 
 def adapt_weights(
@@ -369,8 +440,8 @@ def adapt_weights(
     conf = adaptation.confs[conf] if isinstance(conf, str) else conf
     conf = {**conf, "build": {**conf["build"], "features": feature_conf}}
     base = weights or "default"
-    if base == "random":
-        raise ValueError("--adapt needs trained weights to start from, not --weights random.")
+    if base == "none":
+        raise ValueError("--adapt needs trained weights to start from, not --weights none.")
     output = outputs / f"adapt-{steps}"
     check_provenance(
         output,
@@ -406,129 +477,105 @@ def prepare_dataset(
     target = outputs / "dataset"
     if not (target / make_aachen_like.GT_NAME).exists():
         if not Path(scene).is_dir():
-            raise FileNotFoundError(f"Strecha scene folder {scene} does not exist (--scene).")
+            raise FileNotFoundError(f"Strecha scene folder {scene} does not exist (--strecha).")
         make_aachen_like.main(Path(scene), target, max_size=scene_max_size)
     return target
 
 
-def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--dataset", type=Path, help="Aachen v1.0 / v1.1 folder (default: the built-in demo)")
-    parser.add_argument(
-        "--scene",
-        type=Path,
-        help="instead of --dataset: a Strecha scene folder made Aachen-like, e.g. strecha/fountain-P11",
-    )
-    add_option(
-        parser,
-        "--scene_max_size",
-        "--scene-max-size",
-        type=int,
-        help="downscale the scene's images to this longer side",
-    )
-    parser.add_argument("--demo", default="default", choices=list(demo.confs), help="demo scene variant (no --dataset)")
-    parser.add_argument("--outputs", type=Path, default=Path("outputs/aachen"))
-    parser.add_argument("--matcher", nargs="+", default=["mgnet"], choices=MATCHERS)
-    add_option(
-        parser, "--query_pairs", "--query-pairs", type=Path, help="retrieval pairs, e.g. pairs-query-netvlad50.txt"
-    )
-    add_option(
-        parser,
-        "--num_covis",
-        "--num-covis",
-        type=positive_int,
-        default=20,
-        help="covisibility pairs per database image",
-    )
-    add_option(
-        parser, "--num_loc", "--num-loc", type=positive_int, default=50, help="retrieved database images per query"
-    )
-    parser.add_argument("--gt", type=Path, help="ground-truth poses in the results format")
-    parser.add_argument("--device", help="MGNet's device (default: CUDA when available)")
-    parser.add_argument("--weights", help="MGNet checkpoint path ('random': untrained; default: the package's)")
-    parser.add_argument("--features", default="sift-4096", choices=list(extract_features.confs))
-    parser.add_argument(
-        "--verification",
+def parser() -> argparse.ArgumentParser:
+    parser = make_parser("pipelines.aachen", __doc__)
+    add = parser.add_argument
+    add("--dataset", type=Path, help="Aachen v1.0 / v1.1 folder (default: the built-in demo scene)")
+    add("--strecha", type=Path, help="instead of --dataset: a Strecha scene folder made Aachen-like")
+    add("--strecha_max_size", type=int, help="downscale the --strecha scene's images to this longer side")
+    add("--demo", default="default", choices=list(demo.confs), help="demo scene variant (no --dataset)")
+    add("--export_dir", type=Path, default=Path("outputs/aachen"), help="output folder")
+    add("--matchers", nargs="+", default=["mgnet"], choices=MATCHERS, help="match_features confs to compare")
+    add("--query_pairs", type=Path, help="retrieval pairs, e.g. pairs-query-netvlad50.txt (default: bag of words)")
+    add("--num_covis", type=positive_int, default=20, help="covisibility pairs per database image")
+    add("--num_loc", type=positive_int, default=50, help="retrieved database images per query")
+    add("--gt", type=Path, help="ground-truth poses in the results format (default: the dataset's, if any)")
+    add("--device", help="MGNet's device (default: CUDA when available)")
+    add("--weights", default="default", help="MGNet's weights: 'default', a checkpoint path or 'none' (untrained)")
+    add("--feature_conf", default="sift-4096", choices=list(extract_features.confs), help="extraction conf")
+    add(
+        "--triangulation_conf",
         default="poses",
         choices=list(triangulation.confs),
-        help="two-view verification before triangulation (default: epipolar, known poses)",
+        help="two-view verification before triangulation (poses: epipolar, known poses)",
     )
-    add_option(
-        parser,
-        "--ransac_thresh",
-        "--ransac-thresh",
-        type=float,
-        default=12.0,
-        help="absolute pose RANSAC max error (px)",
-    )
-    add_option(
-        parser,
+    add("--ransac_thresh", type=float, default=12.0, help="absolute pose RANSAC max error (px)")
+    add(
         "--covisibility_clustering",
-        "--covisibility-clustering",
         action="store_true",
         help="localize against each cluster of co-visible retrieved images, keep the best",
     )
-    parser.add_argument(
+    add(
         "--scheduler",
         help="extraction and matching on a Dask cluster: the scheduler's address (tcp://host:8786) "
-        "or local:N for N local worker processes",
+        "or local:N for N local worker processes (default: this process)",
     )
-    add_option(
-        parser,
+    steps = adaptation.confs["default"]["train"]["max_steps"]
+    add(
         "--adapt",
         nargs="?",
         type=positive_int,
-        const=adaptation.confs["default"]["train"]["max_steps"],
+        const=steps,
         metavar="STEPS",
-        help="adapt MGNet to the database images first (mgnet_hloc.adapt, STEPS training steps, default "
-        f"{adaptation.confs['default']['train']['max_steps']}) and localize with it too, as mgnet-adapted",
+        help=f"adapt MGNet to the database images first (mgnet_hloc.adapt, STEPS training steps, default {steps}) "
+        "and localize with it too, as mgnet-adapted",
     )
-    add_option(
-        parser,
+    add(
         "--adapt_minutes",
-        "--adapt-minutes",
         type=float,
         help=f"the adaptation's training time budget (default {adaptation.confs['default']['train']['max_minutes']})",
     )
-    add_option(
-        parser,
-        "--localization_runs",
-        "--localization-runs",
-        type=positive_int,
-        default=1,
-        help="localize each query this many times with RANSAC seeds 0, 1, ...; the report pools them",
-    )
-    add_option(
-        parser,
+    add(
         "--adapt_conf",
-        "--adapt-conf",
         default="default",
         choices=list(adaptation.confs),
         help="the adaptation's recipe (mgnet_hloc.adapt.confs; gpu: bigger batches, more steps)",
     )
-    args = parser.parse_args(argv)
-    dataset = prepare_dataset(args.dataset, args.scene, args.outputs, args.scene_max_size, args.demo)
-    loc_conf = localization.conf_from_options(args.ransac_thresh, args.covisibility_clustering)
-    run(
-        dataset,
-        args.outputs,
-        args.matcher,
-        args.query_pairs,
-        args.num_covis,
-        args.num_loc,
-        args.gt,
-        args.device,
-        args.weights,
-        extract_features.confs[args.features],
-        triangulation.confs[args.verification],
-        loc_conf,
+    add(
+        "--localization_runs",
+        type=positive_int,
+        default=1,
+        help="localize each query this many times with RANSAC seeds 0, 1, ...; the report pools them",
+    )
+    return parser
+
+
+def options_from_arguments(args: argparse.Namespace) -> AachenOptions:
+    """The options of `run` from parsed command-line arguments."""
+    return AachenOptions(
+        dataset=args.dataset,
+        export_dir=args.export_dir,
+        matchers=args.matchers,
+        query_pairs=args.query_pairs,
+        num_covis=args.num_covis,
+        num_loc=args.num_loc,
+        gt=args.gt,
+        device=args.device,
+        weights=args.weights,
+        feature_conf=extract_features.confs[args.feature_conf],
+        triangulation_conf=triangulation.confs[args.triangulation_conf],
+        localization_conf=localization.conf_from_options(args.ransac_thresh, args.covisibility_clustering),
         scheduler=args.scheduler,
         adapt=args.adapt,
         adapt_conf=args.adapt_conf,
         adapt_minutes=args.adapt_minutes,
         localization_runs=args.localization_runs,
+        strecha=args.strecha,
+        strecha_max_size=args.strecha_max_size,
+        demo=args.demo,
     )
 
 
+@entry_point
+def cli(argv: list[str] | None = None) -> None:
+    """`python -m pipelines.aachen` with these arguments."""
+    run(options_from_arguments(parser().parse_args(argv)))
+
+
 if __name__ == "__main__":
-    main()
+    sys.exit(cli())

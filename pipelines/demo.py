@@ -1,4 +1,4 @@
-"""A built-in scene in Aachen v1.0's layout with known ground truth, made of real images.
+"""A built-in synthetic scene in Aachen v1.0's layout with known ground truth.
 
 Several textured planes at different depths and orientations (procedural textures: multi-
 scale noise, shapes, text, so SIFT finds and matches features) are rendered by plane-
@@ -23,6 +23,11 @@ from mgnet_hloc.cli import entry_point, make_parser
 
 from .make_aachen_like import View, confs as layout_confs, make_night, write_layout
 
+# what the reports of a run on this scene say about it
+SYNTHETIC_NOTE = (
+    "The scene is synthetic: pipelines.demo's built-in scene (textured planes rendered from "
+    "known cameras, night queries darkened), not Aachen; its numbers check the pipeline, not accuracy on real photos."
+)
 confs = {
     # 10 database images, 3 day and 3 night queries, 512x384 (a few minutes end to end on
     # 2 CPU cores with the three matchers). Textures are tiles repeated 4 x 4 times (like a

@@ -175,13 +175,20 @@ def format_correspondence_table(summaries: dict[str, dict], max_error_px: float)
     return "\n".join(rows) + "\n"
 
 
-def format_table(summaries: dict[str, dict], thresholds=THRESHOLDS) -> str:
-    """Markdown table, one row per run, one column group per condition."""
+def condition_label(condition: str, query_counts: dict[str, int] | None = None) -> str:
+    """A condition as the reports name it: "day (3 queries)" where its query count is known."""
+    n = (query_counts or {}).get(condition)
+    return condition if n is None else f"{condition} ({n} {'query' if n == 1 else 'queries'})"
+
+
+def format_table(summaries: dict[str, dict], thresholds=THRESHOLDS, query_counts: dict[str, int] | None = None) -> str:
+    """Markdown table, one row per run, one column group per condition (with its number of
+    queries where `query_counts` gives it)."""
     conds = sorted({c for s in summaries.values() for c in s}, key=lambda c: (c != "day", c))
     head = "/".join(f"({t[0]:g}m,{t[1]:g}°)" for t in thresholds)
     header = (
         ["run"]
-        + [f"{c} % {head}" for c in conds]
+        + [f"{condition_label(c, query_counts)} % {head}" for c in conds]
         + [f"{c} median (m, °)" for c in conds]
         + [f"{c} failed" for c in conds]
     )
@@ -204,9 +211,16 @@ def format_table(summaries: dict[str, dict], thresholds=THRESHOLDS) -> str:
     return "\n".join(rows) + "\n"
 
 
-def plot_curves(errors: dict[str, list], conditions: dict[str, str], path: Path) -> None:
-    """Cumulative position and rotation error curves, per condition, one line per run
-    (errors: {run: [(query, errors)]}, as `evaluate` returns them)."""
+def plot_curves(
+    errors: dict[str, list],
+    conditions: dict[str, str],
+    path: Path,
+    query_counts: dict[str, int] | None = None,
+    note: str | None = None,
+) -> None:
+    """Cumulative position and rotation error curves, per condition (with its number of
+    queries where `query_counts` gives it), one line per run (errors: {run: [(query,
+    errors)]}, as `evaluate` returns them); `note` as the figure's title."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -230,7 +244,9 @@ def plot_curves(errors: dict[str, list], conditions: dict[str, str], path: Path)
             ax.set(xscale="log", xlim=limits[col], ylim=(0, 100), xlabel=label)
             ax.grid(alpha=0.3)
             ax.legend(loc="lower right")
-        row[0].set_ylabel(f"{cond}: % of queries")
+        row[0].set_ylabel(f"{condition_label(cond, query_counts)}: % of queries")
+    if note:
+        fig.suptitle(note, fontsize=10)
     fig.tight_layout()
     path = Path(path)
     with atomic_path(path, keep_extension=True) as tmp:
@@ -246,21 +262,27 @@ def main(
     name: str = "report",
     correspondences: dict[str, dict] | None = None,
     max_error_px: float | None = None,
+    note: str | None = None,
 ) -> dict[str, dict]:
     """Evaluate one or several results files ({run label: path, or a list of paths: the
     same queries localized with several RANSAC seeds, pooled}) against `gt`; writes
-    NAME.md, NAME.json and NAME.png in `output_dir` and returns the summaries. With
-    `correspondences` ({run label: correspondence_accuracy}, computed at max_error_px),
-    NAME.md also holds their table and each summary their summarize_correspondences."""
+    NAME.md, NAME.json and NAME.png in `output_dir` and returns the summaries. Both name
+    each condition with its number of ground-truth queries; `note` (e.g. that the scene is
+    synthetic) opens NAME.md and titles NAME.png. With `correspondences` ({run label:
+    correspondence_accuracy}, computed at max_error_px), NAME.md also holds their table
+    and each summary their summarize_correspondences."""
     gt_poses = read_poses(gt)
     if not gt_poses:
         raise ValueError(f"{gt}: no ground-truth poses")
     conditions = conditions_from_query_lists(query_lists or [])
+    query_counts: dict[str, int] = {}
+    for query in gt_poses:
+        query_counts[conditions.get(query, "all")] = query_counts.get(conditions.get(query, "all"), 0) + 1
     summaries, errors = {}, {}
     for run, path in results.items():
         summaries[run], errors[run] = evaluate(path, gt_poses, conditions)
     output_dir = Path(output_dir)
-    table = format_table(summaries)
+    table = (f"{note}\n\n" if note else "") + format_table(summaries, query_counts=query_counts)
     if correspondences:
         found = {run: summarize_correspondences(counts, conditions) for run, counts in correspondences.items()}
         for run, summary in found.items():
@@ -269,7 +291,7 @@ def main(
         table += "\n" + format_correspondence_table(found, max_error_px)
     atomic_write_text(output_dir / f"{name}.md", table)
     atomic_write_text(output_dir / f"{name}.json", json.dumps(summaries, indent=2) + "\n")
-    plot_curves(errors, conditions, output_dir / f"{name}.png")
+    plot_curves(errors, conditions, output_dir / f"{name}.png", query_counts, note)
     logger.info("Localization accuracy (%s):\n%s", output_dir / f"{name}.md", table)
     return summaries
 

@@ -340,7 +340,7 @@ def measure_size(root: Path, num_db: int, matchers: list[str], conf: dict, weigh
         shutil.rmtree(outputs)
     feature_conf = street_feature_conf(conf)
     meter = StageMeter(record.with_name("stages.partial.json"))  # kept if the run is stopped
-    aachen.run(
+    options = aachen.AachenOptions(
         dataset,
         outputs,
         matchers,
@@ -350,8 +350,8 @@ def measure_size(root: Path, num_db: int, matchers: list[str], conf: dict, weigh
         device=device,
         feature_conf=feature_conf,
         scheduler=scheduler,
-        stage=meter,
     )
+    aachen.run(options, stage=meter)
     num_queries = sum(len(read_intrinsics(q)) for q in (dataset / "queries").glob("*_with_intrinsics.txt"))
     stages = {}
     for name, m in meter.stages.items():

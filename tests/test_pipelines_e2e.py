@@ -4,6 +4,7 @@ localization, report). Kept small: few images, at most 512 / 1024 keypoints."""
 
 import json
 import os
+import re
 import shutil
 
 import numpy as np
@@ -18,6 +19,11 @@ from shared_data import strecha_scene
 from pipelines import aachen, demo, make_aachen_like
 from pipelines.models import read_intrinsics, read_nvm
 from pipelines.results import read_poses
+
+
+def run(*args, **kwargs):
+    """pipelines.aachen.run with AachenOptions(*args, **kwargs)."""
+    return aachen.run(aachen.AachenOptions(*args, **kwargs))
 
 
 def small_sift(n: int) -> dict:
@@ -37,7 +43,7 @@ def demo_run(tmp_path_factory, checkpoint):
     root = tmp_path_factory.mktemp("demo")
     dataset = demo.main(root / "dataset", "tiny")
     outputs = root / "outputs"
-    report = aachen.run(
+    report = run(
         dataset,
         outputs,
         ["NN-ratio", "mgnet"],
@@ -115,7 +121,7 @@ def test_demo_rerun_recomputes_nothing(demo_run, checkpoint):
             outputs / name / f"Aachen_mgnet-hloc_{name}_pairs-query-bow3_log.json",
         ]
     before = {p: os.stat(p).st_mtime_ns for p in done}
-    again = aachen.run(
+    again = run(
         dataset,
         outputs,
         ["NN-ratio", "mgnet"],
@@ -136,7 +142,7 @@ def test_more_localization_runs_are_seeded_and_pooled(demo_run, checkpoint, tmp_
     first = outputs / "NN-ratio" / "Aachen_mgnet-hloc_NN-ratio_pairs-query-bow3.txt"
     before = first.read_text()
     kwargs = dict(num_covis=4, num_loc=3, weights=str(checkpoint), device="cpu", feature_conf=small_sift(512))
-    pooled = aachen.run(dataset, outputs, ["NN-ratio"], localization_runs=2, **kwargs)
+    pooled = run(dataset, outputs, ["NN-ratio"], localization_runs=2, **kwargs)
     assert first.read_text() == before
     second = first.with_name("Aachen_mgnet-hloc_NN-ratio_pairs-query-bow3_seed1.txt")
     for cond in ("day", "night"):
@@ -155,7 +161,7 @@ def test_more_localization_runs_are_seeded_and_pooled(demo_run, checkpoint, tmp_
     )
     assert again.read_text() == second.read_text()
     with pytest.raises(ValueError, match="localization_runs"):
-        aachen.run(dataset, outputs, ["NN-ratio"], localization_runs=0, **kwargs)
+        run(dataset, outputs, ["NN-ratio"], localization_runs=0, **kwargs)
 
 
 @pytest.mark.slow
@@ -163,7 +169,7 @@ def test_more_localization_runs_are_seeded_and_pooled(demo_run, checkpoint, tmp_
 def test_fountain_p11_end_to_end(tmp_path, checkpoint):
     scene = strecha_scene("fountain-P11")
     dataset = make_aachen_like.main(scene, tmp_path / "dataset", num_queries=2, max_size=640)
-    report = aachen.run(
+    report = run(
         dataset,
         tmp_path / "outputs",
         ["NN-ratio", "mgnet"],
@@ -205,24 +211,27 @@ def test_fountain_p11_default_weights(tmp_path):
     query within (0.5 m, 5 deg), and the matches MGNet keeps at least as precise as
     NN-ratio's (up to 0.02)."""
     out = tmp_path / "outputs"
-    aachen.main(
-        [
-            "--scene",
-            str(strecha_scene("fountain-P11")),
-            "--scene_max_size",
-            "640",
-            "--outputs",
-            str(out),
-            "--matcher",
-            "NN-ratio",
-            "mgnet",
-            "--num_covis",
-            "5",
-            "--num_loc",
-            "4",
-            "--device",
-            "cpu",
-        ]
+    assert (
+        aachen.cli(
+            [
+                "--strecha",
+                str(strecha_scene("fountain-P11")),
+                "--strecha_max_size",
+                "640",
+                "--export_dir",
+                str(out),
+                "--matchers",
+                "NN-ratio",
+                "mgnet",
+                "--num_covis",
+                "5",
+                "--num_loc",
+                "4",
+                "--device",
+                "cpu",
+            ]
+        )
+        == 0
     )
     report = json.loads((out / "report_full.json").read_text())
     assert report["accuracy"]["mgnet"]["day"]["recall"]["0.5m,5deg"] == 100.0
@@ -232,29 +241,35 @@ def test_fountain_p11_default_weights(tmp_path):
 
 def test_cli_on_tiny_demo(tmp_path):
     out = tmp_path / "outputs"
-    aachen.main(
-        [
-            "--demo",
-            "tiny",
-            "--outputs",
-            str(out),
-            "--matcher",
-            "NN-ratio",
-            "NN-mutual",
-            "--num_covis",
-            "2",
-            "--num_loc",
-            "2",
-            "--verification",
-            "estimate",
-            "--ransac-thresh",
-            "8",
-        ]
+    assert (
+        aachen.cli(
+            [
+                "--demo",
+                "tiny",
+                "--export_dir",
+                str(out),
+                "--matchers",
+                "NN-ratio",
+                "NN-mutual",
+                "--num_covis",
+                "2",
+                "--num_loc",
+                "2",
+                "--triangulation_conf",
+                "estimate",
+                "--ransac_thresh",
+                "8",
+            ]
+        )
+        == 0
     )
     report = json.loads((out / "report.json").read_text())
     assert list(report) == ["NN-ratio", "NN-mutual"] and set(report["NN-ratio"]) == {"day", "night"}
     assert len((out / "pairs-query-bow2.txt").read_text().splitlines()) == 2 * 4
     assert (out / "dataset" / make_aachen_like.GT_NAME).exists()
+    md = (out / "report.md").read_text()  # issue 31 item 9: the query counts, the scene synthetic
+    assert md.startswith(demo.SYNTHETIC_NOTE) and "day (2 queries)" in md and "night (2 queries)" in md
+    assert not list(out.rglob("*.lock"))
 
 
 def _copy_outputs(demo_run, tmp_path):
@@ -278,11 +293,11 @@ def test_query_pairs_are_keyed_on_the_given_file(demo_run, tmp_path):
     wrong.write_text("".join(f"{q.split('/')[-1]} {d.split('/')[-1]}\n" for q in queries for d in db[:2]))
     kwargs = dict(num_covis=4, num_loc=2, feature_conf=small_sift(512))
     with pytest.raises(ValueError, match=r"netvlad-wrong.txt has no pair between the .* queries"):
-        aachen.run(dataset, outputs, ["NN-ratio"], query_pairs=wrong, **kwargs)
+        run(dataset, outputs, ["NN-ratio"], query_pairs=wrong, **kwargs)
     assert not list(outputs.glob("pairs-query-given*"))
     right = tmp_path / "netvlad.txt"
     right.write_text("".join(f"{q} {d}\n" for q in queries for d in db[:2]))
-    aachen.run(dataset, outputs, ["NN-ratio"], query_pairs=right, **kwargs)
+    run(dataset, outputs, ["NN-ratio"], query_pairs=right, **kwargs)
     [kept] = outputs.glob("pairs-query-given2-*.txt")
     assert kept.name == f"pairs-query-given2-{aachen.digest(right)}.txt"
     assert kept.read_text() == right.read_text()
@@ -296,16 +311,16 @@ def test_other_weights_or_options_do_not_reuse_outputs(demo_run, tmp_path):
     with pytest.raises(
         ValueError, match=r"outputs/mgnet was made from other input \(weights: '[0-9a-f]{8}', now 'random'"
     ):
-        aachen.run(dataset, outputs, ["mgnet"], weights="random", **kwargs)
+        run(dataset, outputs, ["mgnet"], weights="none", **kwargs)
     loc = {**aachen.localization.confs["default"], "estimation": {"ransac": {"max_error": 3.0}}}
     with pytest.raises(
         ValueError, match=r"Aachen_mgnet-hloc_NN-ratio_pairs-query-bow3.txt was made from other input \(localization"
     ):
-        aachen.run(dataset, outputs, ["NN-ratio"], localization_conf=loc, **kwargs)
+        run(dataset, outputs, ["NN-ratio"], localization_conf=loc, **kwargs)
     other = tmp_path / "other-dataset"
     shutil.copytree(dataset, other)
     with pytest.raises(ValueError, match=r"sfm_reference was made from other input \(dataset"):
-        aachen.run(other, outputs, ["NN-ratio"], **kwargs)
+        run(other, outputs, ["NN-ratio"], **kwargs)
 
 
 def test_adapt_localizes_with_the_adapted_weights_and_records_them(demo_run, checkpoint, tmp_path):
@@ -320,7 +335,7 @@ def test_adapt_localizes_with_the_adapted_weights_and_records_them(demo_run, che
         "train": {**conf["train"], "batch_size": 2, "num_correspondences": 128, "validation_every": 1},
     }
     kwargs = dict(num_covis=4, num_loc=3, device="cpu", feature_conf=small_sift(512), adapt=2, adapt_conf=conf)
-    report = aachen.run(dataset, outputs, ["mgnet"], weights=str(checkpoint), **kwargs)
+    report = run(dataset, outputs, ["mgnet"], weights=str(checkpoint), **kwargs)
     adapted = outputs / "adapt-2" / adaptation.ADAPTED_NAME
     meta = read_checkpoint(adapted)["metadata"]["adaptation"]
     assert meta["base_weights"]["path"] == str(checkpoint) and meta["trained_steps"] == 2
@@ -335,22 +350,22 @@ def test_adapt_localizes_with_the_adapted_weights_and_records_them(demo_run, che
     assert json.loads((outputs / "adapt-2.provenance.json").read_text())["weights"] == aachen.digest(checkpoint)
     assert (outputs / "mgnet-adapted" / "sfm").is_dir() and (outputs / "mgnet-adapted" / "matches-query.h5").exists()
     with pytest.raises(ValueError, match=r"adapt-2 was made from other input \(weights"):
-        aachen.run(dataset, outputs, ["NN-ratio"], **kwargs)
+        run(dataset, outputs, ["NN-ratio"], **kwargs)
 
 
 def test_counts_and_dataset_are_checked_first(tmp_path, capsys):
-    """Issue 10 cases 5 and 7: --num_covis 0, --num-loc -3 (the old spelling), a missing --dataset."""
-    for flag, value in (("--num_covis", "0"), ("--num-loc", "-3")):
+    """Issue 10 cases 5 and 7: --num_covis 0, --num_loc -3, a missing --dataset."""
+    for flag, value in (("--num_covis", "0"), ("--num_loc", "-3")):
         with pytest.raises(SystemExit):
-            aachen.main(["--outputs", str(tmp_path / "o"), flag, value])
+            aachen.cli(["--export_dir", str(tmp_path / "o"), flag, value])
         assert f"argument {flag}: expected an integer >= 1, got {int(value)}" in capsys.readouterr().err
+    assert aachen.cli(["--dataset", str(tmp_path / "absent"), "--export_dir", str(tmp_path / "o")]) == 1
+    assert re.fullmatch(r"error: Dataset folder .*absent does not exist.*\n", capsys.readouterr().err)
     with pytest.raises(FileNotFoundError, match=r"Dataset folder .*absent does not exist"):
-        aachen.main(["--dataset", str(tmp_path / "absent"), "--outputs", str(tmp_path / "o")])
-    with pytest.raises(FileNotFoundError, match=r"Dataset folder .*absent does not exist"):
-        aachen.run(tmp_path / "absent", tmp_path / "o", ["NN-ratio"])
+        run(tmp_path / "absent", tmp_path / "o", ["NN-ratio"])
     (tmp_path / "d").mkdir()
     with pytest.raises(ValueError, match=r"num_loc \(--num_loc\) must be an integer >= 1, got -3"):
-        aachen.run(tmp_path / "d", tmp_path / "o", ["NN-ratio"], num_loc=-3)
+        run(tmp_path / "d", tmp_path / "o", ["NN-ratio"], num_loc=-3)
     assert not (tmp_path / "o").exists()
 
 
