@@ -32,6 +32,7 @@ import hashlib
 import json
 import pprint
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import h5py
@@ -159,6 +160,29 @@ def check_record(path: Path, record: dict) -> None:
         raise ValueError(f"{path.parent} was adapted from other input ({diff}): use a new --output.")
 
 
+@dataclass
+class MapSets:
+    """The training and held-out sets built from a map's covisible database pairs."""
+
+    data: Path  # train.h5 and heldout.h5, and their augmented features
+    summaries: dict  # build.build_scene's summary of each, with its "total" of sets
+    train_pairs: list
+    heldout_pairs: list
+    heldout_images: list[str]
+
+    def record(self, features: Path, build_conf: dict) -> dict:
+        """What the adapted checkpoint's metadata says of its data."""
+        return {
+            "features": str(features),
+            "build": build_conf,
+            "training_sets": self.summaries["train"]["total"],
+            "training_pairs": len(self.train_pairs),
+            "heldout_sets": self.summaries["heldout"]["total"],
+            "heldout_pairs": len(self.heldout_pairs),
+            "heldout_images": self.heldout_images,
+        }
+
+
 def main(
     reference: Path,
     images: Path,
@@ -174,6 +198,53 @@ def main(
     """Adapt `weights` to the map of `reference` (its database images in `images`, their
     features in `features`); returns the path of the adapted checkpoint."""
     conf = confs[conf] if isinstance(conf, str) else conf
+    train_conf = train_options(conf, steps, minutes)
+    reference, images, features, output = Path(reference), Path(images), Path(features), Path(output)
+    base = DEFAULT_WEIGHTS if weights == "default" else Path(weights)
+    base_ckpt = read_checkpoint(base)
+    train_conf["file_input"] = base_ckpt["conf"]["input_matches"]  # train on what the weights take
+    check_inputs(images, features)
+    output.mkdir(parents=True, exist_ok=True)
+    logger.info(f"Adapting {base} to {reference} with configuration:\n{pprint.pformat(train_conf)}")
+
+    views, covisible, the_map = read_map(reference, images, features, output, intrinsics)
+    check_record(output / "adapt.json", input_record(the_map, features, base, conf, train_conf))
+    sets = build_sets(conf, reference, views, covisible, images, features, output / "data")
+
+    device = resolve_device(device)
+    heldout = sets.data / "heldout.h5"
+    base_results = base_validation(base, base_ckpt, heldout, train_conf, device, output / "base_validation.json")
+    base_score = selection_score(base_results)
+    best_path = fine_tune(base, base_ckpt, train_conf, sets.data / "train.h5", heldout, output / "train", device)
+    best, last = read_checkpoint(best_path), read_checkpoint(output / "train" / "last.pt")
+    chosen, chosen_step = choose_weights(base_score, best)
+    model, _ = model_from_checkpoint(best_path if chosen == "adapted" else base)
+    adaptation = {
+        "map": {**the_map, "reference_path": str(reference), "images_path": str(images)},
+        "base_weights": {"path": str(base), "sha1": file_digest([base])},
+        "chosen": chosen,
+        "steps": chosen_step,
+        "trained_steps": last["step"],
+        "train_seconds": last["elapsed_s"],
+        "device": str(device),
+        "data": sets.record(features, conf["build"]),
+        "train": train_conf,
+        "heldout_score": {"base": base_score, "adapted": best["best"]},
+        "heldout": {"base": base_results, "adapted": validation_at(output / "train" / "log.jsonl", best["step"])},
+    }
+    out = save_checkpoint(
+        output / ADAPTED_NAME, model, {"adaptation": adaptation, "base_metadata": base_ckpt.get("metadata", {})}
+    )
+    logger.info(
+        f"Held-out pairs' selection score (RANSAC AUC@5): base {base_score:.3f}, adapted {best['best']:.3f} "
+        f"at step {best['step']} of {last['step']} ({last['elapsed_s'] / 60:.1f} min); wrote the "
+        f"{chosen} weights to {out}."
+    )
+    return out
+
+
+def train_options(conf: dict, steps: int | None, minutes: float | None) -> dict:
+    """conf["train"] with the given step and time budgets over its own."""
     train_conf = dict(conf["train"])
     if steps is not None:
         train_conf["max_steps"] = int(steps)
@@ -181,17 +252,22 @@ def main(
         train_conf["max_minutes"] = float(minutes)
     if train_conf["max_steps"] < 1:
         raise ValueError(f"--steps must be at least 1, got {train_conf['max_steps']}")
-    reference, images, features, output = Path(reference), Path(images), Path(features), Path(output)
-    base = DEFAULT_WEIGHTS if weights == "default" else Path(weights)
-    base_ckpt = read_checkpoint(base)
-    train_conf["file_input"] = base_ckpt["conf"]["input_matches"]  # train on what the weights take
+    return train_conf
+
+
+def check_inputs(images: Path, features: Path) -> None:
+    """The image folder and the features file exist."""
     if not images.is_dir():
         raise FileNotFoundError(f"Image folder {images} does not exist (--images).")
     if not features.is_file():
         raise FileNotFoundError(f"Features file {features} does not exist (--features).")
-    output.mkdir(parents=True, exist_ok=True)
-    logger.info(f"Adapting {base} to {reference} with configuration:\n{pprint.pformat(train_conf)}")
 
+
+def read_map(
+    reference: Path, images: Path, features: Path, output: Path, intrinsics: Path | None
+) -> tuple[list, dict, dict]:
+    """(views, covisibility, the map's digests) of the reference's database images; an
+    error naming those the features file lacks."""
     model_dir, model_files = reference_model(reference, output, intrinsics)
     views, covisible = load_colmap_scene(model_dir, images)
     names = [v.image_path.relative_to(images).as_posix() for v in views]
@@ -202,25 +278,34 @@ def main(
             f"Features file {features} lacks {len(missing)} database images of {reference}: "
             f"{', '.join(missing[:5])}" + (" ..." if len(missing) > 5 else "")
         )
-    build_conf = conf["build"]
     the_map = {
         "reference": file_digest(model_files),
         "images": file_digest([v.image_path for v in views], images),
         "num_images": len(views),
     }
-    check_record(
-        output / "adapt.json",
-        {
-            "map": the_map,
-            "features": features.name,
-            "base_weights": file_digest([base]),
-            "build": build_conf,
-            "heldout_every": conf["heldout_every"],
-            "heldout": conf["heldout"],
-            "train": {k: v for k, v in train_conf.items() if k not in ("max_steps", "max_minutes")},
-        },
-    )
+    return views, covisible, the_map
 
+
+def input_record(the_map: dict, features: Path, base: Path, conf: dict, train_conf: dict) -> dict:
+    """What an output folder is adapted from (the budgets aside: a re-run may extend them)."""
+    return {
+        "map": the_map,
+        "features": features.name,
+        "base_weights": file_digest([base]),
+        "build": conf["build"],
+        "heldout_every": conf["heldout_every"],
+        "heldout": conf["heldout"],
+        "train": {k: v for k, v in train_conf.items() if k not in ("max_steps", "max_minutes")},
+    }
+
+
+def build_sets(
+    conf: dict, reference: Path, views: list, covisible: dict, images: Path, features: Path, data: Path
+) -> MapSets:
+    """Split the covisible database pairs into training and held-out ones and write their
+    sets into `data` (resuming what is there); an error when either is empty."""
+    build_conf = conf["build"]
+    names = [v.image_path.relative_to(images).as_posix() for v in views]
     pairs = select_pairs(
         views, build_conf["max_rotation_deg"], covisible, build_conf["min_covisible"] if covisible else 0
     )
@@ -230,7 +315,6 @@ def main(
             f"Reference model {reference}: {len(pairs)} covisible database pairs, {len(train_pairs)} to train on "
             f"and {len(heldout_pairs)} held out; adaptation needs both (more database images)."
         )
-    data = output / "data"
     heldout_conf = {**build_conf, **conf["heldout"]}
     summaries = {}
     for name, subset, subset_conf in (("train", train_pairs, build_conf), ("heldout", heldout_pairs, heldout_conf)):
@@ -250,69 +334,54 @@ def main(
         f"{summaries['train']['total']} training sets from {len(train_pairs)} pairs, {summaries['heldout']['total']} "
         f"held-out sets from {len(heldout_pairs)} pairs (held-out images: {', '.join(heldout_images)})."
     )
+    return MapSets(data, summaries, train_pairs, heldout_pairs, heldout_images)
 
-    device = resolve_device(device)
-    val_sets = real_validation_sets(
-        [data / "heldout.h5"], train_conf["file_input"], base_ckpt["conf"]["side_information"]
-    )
-    base_path = output / "base_validation.json"
-    if base_path.exists():
-        base_results = json.loads(base_path.read_text())
-    else:
-        model, _ = model_from_checkpoint(base)
-        model = model.to(device)
-        full = {**train_defaults, **train_conf}  # as train.main validates the adapted weights
-        base_results = {
-            n: validate(model, ds, device, 1, *(full[k] for k in ("ransac_threshold_px", "validation_ransac_runs")))
-            for n, ds in val_sets.items()
-        }
-        atomic_write_text(base_path, json.dumps(base_results, indent=1) + "\n")
-    base_score = selection_score(base_results)
 
+def base_validation(base: Path, base_ckpt: dict, heldout: Path, train_conf: dict, device, path: Path) -> dict:
+    """The base weights' results on the held-out sets, validated as train.main validates the
+    adapted ones; computed once and kept in `path`."""
+    if path.exists():
+        return json.loads(path.read_text())
+    val_sets = real_validation_sets([heldout], train_conf["file_input"], base_ckpt["conf"]["side_information"])
+    model, _ = model_from_checkpoint(base)
+    model = model.to(device)
+    full = {**train_defaults, **train_conf}
+    results = {
+        n: validate(model, ds, device, 1, *(full[k] for k in ("ransac_threshold_px", "validation_ransac_runs")))
+        for n, ds in val_sets.items()
+    }
+    atomic_write_text(path, json.dumps(results, indent=1) + "\n")
+    return results
+
+
+def fine_tune(
+    base: Path, base_ckpt: dict, train_conf: dict, train_file: Path, heldout: Path, output: Path, device
+) -> Path:
+    """train.main from the base weights on the training sets, validated on the held-out
+    ones (its best.pt is the best held-out checkpoint); returns best.pt's path."""
     model_conf = {k: v for k, v in base_ckpt["conf"].items() if k != "input_matches"}
-    best_path = train(
+    return train(
         {**train_conf, "model": model_conf, "init_weights": str(base)},
-        [str(data / "train.h5")],
-        output / "train",
-        [data / "heldout.h5"],
+        [str(train_file)],
+        output,
+        [heldout],
         str(device),
     )
-    best = read_checkpoint(best_path)
-    last = read_checkpoint(output / "train" / "last.pt")
-    log = [json.loads(line) for line in (output / "train" / "log.jsonl").read_text().splitlines() if line.strip()]
-    adapted_results = {r["set"]: r for r in log if r["kind"] == "validation" and r["step"] == best["step"]}
-    chosen = "adapted" if best["best"] > base_score else "base"
-    model, _ = model_from_checkpoint(best_path if chosen == "adapted" else base)
-    adaptation = {
-        "map": {**the_map, "reference_path": str(reference), "images_path": str(images)},
-        "base_weights": {"path": str(base), "sha1": file_digest([base])},
-        "chosen": chosen,
-        "steps": best["step"] if chosen == "adapted" else 0,
-        "trained_steps": last["step"],
-        "train_seconds": last["elapsed_s"],
-        "device": str(device),
-        "data": {
-            "features": str(features),
-            "build": build_conf,
-            "training_sets": summaries["train"]["total"],
-            "training_pairs": len(train_pairs),
-            "heldout_sets": summaries["heldout"]["total"],
-            "heldout_pairs": len(heldout_pairs),
-            "heldout_images": heldout_images,
-        },
-        "train": train_conf,
-        "heldout_score": {"base": base_score, "adapted": best["best"]},
-        "heldout": {"base": base_results, "adapted": adapted_results},
-    }
-    out = save_checkpoint(
-        output / ADAPTED_NAME, model, {"adaptation": adaptation, "base_metadata": base_ckpt.get("metadata", {})}
-    )
-    logger.info(
-        f"Held-out pairs' selection score (RANSAC AUC@5): base {base_score:.3f}, adapted {best['best']:.3f} "
-        f"at step {best['step']} of {last['step']} ({last['elapsed_s'] / 60:.1f} min); wrote the "
-        f"{chosen} weights to {out}."
-    )
-    return out
+
+
+def choose_weights(base_score: float, best: dict) -> tuple[str, int]:
+    """Which weights the map gets: ("adapted", its step) when the best checkpoint's held-out
+    selection score (best["best"]) beats the base weights', else ("base", 0): on a tie the
+    base weights stay."""
+    if best["best"] > base_score:
+        return "adapted", best["step"]
+    return "base", 0
+
+
+def validation_at(log_path: Path, step: int) -> dict:
+    """{set: results} of the validation at `step` in a train.main log."""
+    rows = [json.loads(line) for line in log_path.read_text().splitlines() if line.strip()]
+    return {r["set"]: r for r in rows if r["kind"] == "validation" and r["step"] == step}
 
 
 def parser() -> argparse.ArgumentParser:

@@ -74,8 +74,7 @@ def test_tiny_map_adapts_without_its_queries(tiny_map):
     db = sorted(p for p in (images / "db").iterdir())
     assert meta["map"]["images"] == adapt.file_digest(db, images)
     assert meta["base_weights"] == {"path": str(DEFAULT_WEIGHTS), "sha1": adapt.file_digest([DEFAULT_WEIGHTS])}
-    assert meta["trained_steps"] == 2 and meta["steps"] in (0, 1, 2)
-    assert meta["chosen"] == ("adapted" if meta["steps"] else "base")
+    assert meta["trained_steps"] == 2
     held = f"db/{db[1].name}"  # the second database image in name order
     assert meta["data"]["heldout_images"] == [held]
     # training sets never hold a held-out image; every held-out set holds one
@@ -99,9 +98,45 @@ def test_tiny_map_adapts_without_its_queries(tiny_map):
 
     assert among(night["pixels"][:, 2:], original[name1]).all()
     assert not among(night["pixels"][:, :2], original[name0]).all()
-    # the base weights' held-out score is the bar: the chosen weights' score is not below it
-    score = meta["heldout_score"]
-    assert score["adapted"] > score["base"] if meta["chosen"] == "adapted" else score["adapted"] <= score["base"]
+
+
+def test_the_choice_keeps_the_base_weights_unless_beaten():
+    assert adapt.choose_weights(0.30, {"best": 0.41, "step": 2}) == ("adapted", 2)
+    assert adapt.choose_weights(0.41, {"best": 0.41, "step": 2}) == ("base", 0)  # a tie keeps the base
+    assert adapt.choose_weights(0.50, {"best": 0.41, "step": 2}) == ("base", 0)
+
+
+@pytest.mark.parametrize(
+    "base_score, chosen, step",
+    [(0.30, "adapted", 2), (0.41, "base", 0), (0.50, "base", 0)],
+    ids=["beaten", "tie", "not-beaten"],
+)
+def test_the_map_gets_the_best_checkpoint_or_the_base(tiny_map, tmp_path, monkeypatch, base_score, chosen, step):
+    """Held-out selection scores 0.25, 0.41, 0.38 at steps 1, 2, 3: the adapted weights are
+    step 2's when they beat the base weights' score, else the base weights themselves."""
+    import mgnet_hloc.train as train_module
+
+    root, args, intrinsics, _ = tiny_map
+    for name in ("data", "reference", "base_validation.json"):  # the built sets: no rebuilding
+        copy = shutil.copytree if (root / "out" / name).is_dir() else shutil.copy
+        copy(root / "out" / name, tmp_path / "out" / name)
+    scores = iter([base_score, 0.25, 0.41, 0.38])  # the base weights', then steps 1, 2, 3
+    monkeypatch.setattr(adapt, "selection_score", lambda results: next(scores))
+    monkeypatch.setattr(train_module, "selection_score", lambda results: next(scores))
+    conf = {**TINY, "train": {**TINY["train"], "max_steps": 3}}
+    out = adapt.main(*args, tmp_path / "out", conf, intrinsics=intrinsics, device="cpu")
+    assert next(scores, None) is None  # scored once each
+    ckpt = read_checkpoint(out)
+    meta = ckpt["metadata"]["adaptation"]
+    assert (meta["chosen"], meta["steps"], meta["trained_steps"]) == (chosen, step, 3)
+    assert meta["heldout_score"] == {"base": base_score, "adapted": 0.41}
+    train_dir = tmp_path / "out" / "train"
+    assert read_checkpoint(train_dir / "best.pt")["step"] == 2
+    weights = {"adapted": train_dir / "best.pt", "base": DEFAULT_WEIGHTS}[chosen]
+    expected = read_checkpoint(weights)["state_dict"]
+    assert all(torch.equal(v, expected[k]) for k, v in ckpt["state_dict"].items())
+    last = read_checkpoint(train_dir / "last.pt")["state_dict"]
+    assert not all(torch.equal(v, last[k]) for k, v in ckpt["state_dict"].items())  # not the last step's
 
 
 def test_adapted_weights_load_in_the_matcher(tiny_map):
