@@ -1,6 +1,6 @@
 """Cost of every stage of pipelines.aachen against the size of the map, extrapolated to Aachen.
 
-`python -m pipelines.scale --sizes 25 50 100 --outputs outputs/scale` makes, for each size, a
+`python -m pipelines.scale --sizes 25 50 100 --export_dir outputs/scale` makes, for each size, a
 street scene in Aachen v1.0's layout (blocks of the demo's textured planes side by side,
 cameras walking along them at constant density, queries in Aachen's proportion: 922 per
 4,328 database images, half day, half night; rendered by pipelines.demo at low resolution),
@@ -9,14 +9,14 @@ retrieval, matching, triangulation, localization, evaluation) with each matcher 
 per stage: wall time, peak memory, output size and its count of work items (images, pairs,
 queries), the growth exponent b of time ~ items^b fitted across the sizes, and the
 extrapolation to Aachen v1.0 and v1.1. Writes scale.json and scale.png (time per stage
-against size) into --outputs.
+against size) into --export_dir.
 
 Extrapolation: each stage's time at the largest size measured, times (Aachen's items /
 measured items)^max(b, 1), at the benchmark's resolution. Full-resolution columns (Aachen's
 1600 px, 4,096 keypoints) scale extraction by the cost of one 1600 x 1200 image and matching
 by the cost of one pair at 4,096 keypoints, both measured in the same run (calibration), and
 triangulation and localization by the ratio of keypoints per image. On one GPU: matching
-at --gpu-pairs-per-s (what `python -m mgnet_hloc.benchmark --device cuda` prints for
+at --gpu_pairs_per_s (what `python -m mgnet_hloc.benchmark --device cuda` prints for
 match_features end to end), the other stages as on this CPU.
 """
 
@@ -27,6 +27,7 @@ import json
 import multiprocessing
 import os
 import shutil
+import sys
 import threading
 import time
 from collections import OrderedDict
@@ -37,6 +38,7 @@ import numpy as np
 import pycolmap
 
 from mgnet_hloc import extract_features, logger, match_features
+from mgnet_hloc.cli import entry_point, make_parser
 from mgnet_hloc.provenance import run_record
 from mgnet_hloc.validation import positive_int
 from mgnet_hloc.io import H5Appender, list_h5_names, open_h5, parse_pairs, unique_pairs
@@ -587,97 +589,150 @@ def compare_scheduler(root: Path, num_db: int, scheduler: str, matchers: list[st
     return rows
 
 
-def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def parser() -> argparse.ArgumentParser:
+    parser = make_parser("pipelines.scale", __doc__)
+    default = confs["default"]
     parser.add_argument(
         "--sizes", type=positive_int, nargs="+", default=[25, 50, 100], help="database images per scene"
     )
-    parser.add_argument("--outputs", type=Path, default=Path("outputs/scale"))
-    parser.add_argument("--matcher", nargs="+", default=["mgnet", "NN-mutual"], choices=aachen.MATCHERS)
-    parser.add_argument("--width", type=positive_int, default=confs["default"]["width"], help="image width (4:3)")
-    parser.add_argument("--max-keypoints", type=positive_int, default=confs["default"]["max_keypoints"])
-    parser.add_argument("--num-covis", type=positive_int, default=confs["default"]["num_covis"])
-    parser.add_argument("--num-loc", type=positive_int, default=confs["default"]["num_loc"])
-    parser.add_argument("--device", help="MGNet's device (default: CUDA when available)")
-    parser.add_argument("--weights", help="MGNet checkpoint (default: the package's)")
-    parser.add_argument("--scheduler", help="extraction and matching on a Dask cluster (address or local:N)")
+    parser.add_argument("--export_dir", type=Path, default=Path("outputs/scale"), help="output folder")
     parser.add_argument(
-        "--gpu-pairs-per-s",
+        "--matchers", nargs="+", default=["mgnet", "NN-mutual"], choices=aachen.MATCHERS, help="matchers to measure"
+    )
+    parser.add_argument("--width", type=positive_int, default=default["width"], help="image width (4:3)")
+    parser.add_argument(
+        "--max_keypoints", type=positive_int, default=default["max_keypoints"], help="SIFT keypoints per image"
+    )
+    parser.add_argument(
+        "--num_covis", type=positive_int, default=default["num_covis"], help="covisibility pairs per database image"
+    )
+    parser.add_argument(
+        "--num_loc", type=positive_int, default=default["num_loc"], help="retrieved database images per query"
+    )
+    parser.add_argument("--device", help="MGNet's device (default: CUDA when available)")
+    parser.add_argument(
+        "--weights", help="MGNet's weights: a checkpoint path, 'default' or 'none' (default: the package's)"
+    )
+    parser.add_argument(
+        "--scheduler", help="extraction and matching on a Dask cluster (address or local:N; default: none)"
+    )
+    parser.add_argument(
+        "--gpu_pairs_per_s",
         type=float,
         help="match_features pairs/s on one GPU at 4096 keypoints (python -m "
-        "mgnet_hloc.benchmark --device cuda prints it)",
+        "mgnet_hloc.benchmark --device cuda prints it; default: none, no GPU extrapolation)",
     )
-    parser.add_argument("--no-calibration", action="store_true", help="skip the full-resolution calibration")
+    parser.add_argument("--no_calibration", action="store_true", help="skip the full-resolution calibration")
     parser.add_argument(
         "--compare_scheduler",
         metavar="SCHEDULER",
         help="only: extraction and matching of the (first) size's scene in one process and on this Dask "
         "scheduler (local:N or an address), side by side",
     )
-    args = parser.parse_args(argv)
+    return parser
+
+
+def conf_for(width: int, max_keypoints: int, num_covis: int, num_loc: int) -> dict:
+    """The default conf at another image width (4:3, focal scaled), keypoints and pair counts."""
     base = confs["default"]
-    conf = {
+    return {
         **base,
-        "width": args.width,
-        "height": args.width * 3 // 4,
-        "focal": base["focal"] * args.width / base["width"],
-        "max_keypoints": args.max_keypoints,
-        "num_covis": args.num_covis,
-        "num_loc": args.num_loc,
+        "width": width,
+        "height": width * 3 // 4,
+        "focal": base["focal"] * width / base["width"],
+        "max_keypoints": max_keypoints,
+        "num_covis": num_covis,
+        "num_loc": num_loc,
     }
-    args.outputs.mkdir(parents=True, exist_ok=True)
+
+
+@entry_point
+def cli(argv: list[str] | None = None) -> None:
+    """`python -m pipelines.scale` with these arguments."""
+    args = parser().parse_args(argv)
+    conf = conf_for(args.width, args.max_keypoints, args.num_covis, args.num_loc)
+    main(
+        args.export_dir,
+        args.sizes,
+        args.matchers,
+        conf,
+        args.weights,
+        args.device,
+        args.scheduler,
+        args.gpu_pairs_per_s,
+        not args.no_calibration,
+        args.compare_scheduler,
+    )
+
+
+def main(
+    export_dir: Path,
+    sizes: list[int],
+    matchers: list[str],
+    conf: dict,
+    weights: str | None = None,
+    device: str | None = None,
+    scheduler: str | None = None,
+    gpu_pairs_per_s: float | None = None,
+    calibration: bool = True,
+    compare_with: str | None = None,
+):
+    """Measure each size (or, with compare_with, compare one process with that scheduler),
+    extrapolate to Aachen, write scale.json, scale.md and scale.png; returns the summary."""
+    export_dir = Path(export_dir)
+    export_dir.mkdir(parents=True, exist_ok=True)
     tag = f"w{conf['width']}-k{conf['max_keypoints']}-c{conf['num_covis']}-l{conf['num_loc']}"
-    root = args.outputs / tag
-    if args.compare_scheduler:  # only that: no calibration, no other size
-        return compare_scheduler(
-            root, args.sizes[0], args.compare_scheduler, args.matcher, conf, args.weights, args.device
-        )
-    calibration = None
-    if not args.no_calibration:
+    root = export_dir / tag
+    if compare_with:  # only that: no calibration, no other size
+        return compare_scheduler(root, sizes[0], compare_with, matchers, conf, weights, device)
+    calibrated = None
+    if calibration:
         record = root / "calibration.json"
         if not record.exists():
-            atomic_write_text(
-                record, json.dumps(calibrate(root, args.matcher, conf, args.weights, args.device), indent=1)
-            )
-        calibration = json.loads(record.read_text())
-    measured = []
-    for num_db in sorted(set(args.sizes)):
-        logger.info("Scale benchmark: %d database images (%s).", num_db, root)
-        # each size in a fresh process: its memory is not what an earlier size left behind
-        process = multiprocessing.get_context("spawn").Process(
-            target=measure_size, args=(root, num_db, args.matcher, conf, args.weights, args.device, args.scheduler)
-        )
-        process.start()
-        process.join()
-        record = root / f"db{num_db}" / "measurements.json"
-        if process.exitcode != 0 or not record.exists():
-            raise RuntimeError(
-                f"The run on {num_db} database images failed (exit code {process.exitcode}); see its log above."
-            )
-        measured.append(json.loads(record.read_text()))
-    extrapolated = extrapolate(measured, calibration, args.gpu_pairs_per_s, use_wall=args.scheduler is not None)
-    report = format_report(measured, extrapolated, calibration)
+            atomic_write_text(record, json.dumps(calibrate(root, matchers, conf, weights, device), indent=1))
+        calibrated = json.loads(record.read_text())
+    measured = [
+        measure_in_process(root, num_db, matchers, conf, weights, device, scheduler) for num_db in sorted(set(sizes))
+    ]
+    extrapolated = extrapolate(measured, calibrated, gpu_pairs_per_s, use_wall=scheduler is not None)
+    report = format_report(measured, extrapolated, calibrated)
     summary = {
         "conf": conf,
         "measured": measured,
-        "calibration": calibration,
-        "gpu_pairs_per_s": args.gpu_pairs_per_s,
+        "calibration": calibrated,
+        "gpu_pairs_per_s": gpu_pairs_per_s,
         "extrapolated": extrapolated,
         "aachen": AACHEN,
-        "provenance": run_record(args.weights or "default"),
+        "provenance": run_record(weights or "default"),
     }
-    atomic_write_text(args.outputs / "scale.json", json.dumps(summary, indent=1) + "\n")
-    atomic_write_text(args.outputs / "scale.md", report)
-    plot(measured, args.outputs / "scale.png")
+    atomic_write_text(export_dir / "scale.json", json.dumps(summary, indent=1) + "\n")
+    atomic_write_text(export_dir / "scale.md", report)
+    plot(measured, export_dir / "scale.png")
     logger.info(
         "Per stage (seconds / peak MiB / output MiB (items) per size; Aachen: bench = at this "
         "resolution, cpu = at 1600 px and 4096 keypoints on this CPU, gpu = matching at "
-        "--gpu-pairs-per-s%s):\n%s",
-        "" if args.gpu_pairs_per_s else ", not given",
+        "--gpu_pairs_per_s%s):\n%s",
+        "" if gpu_pairs_per_s else ", not given",
         report,
     )
     return summary
 
 
+def measure_in_process(root: Path, num_db: int, matchers, conf: dict, weights, device, scheduler) -> dict:
+    """measure_size in a fresh process (its memory is not what an earlier size left behind)."""
+    logger.info("Scale benchmark: %d database images (%s).", num_db, root)
+    process = multiprocessing.get_context("spawn").Process(
+        target=measure_size, args=(root, num_db, matchers, conf, weights, device, scheduler)
+    )
+    process.start()
+    process.join()
+    record = root / f"db{num_db}" / "measurements.json"
+    if process.exitcode != 0 or not record.exists():
+        raise RuntimeError(
+            f"The run on {num_db} database images failed (exit code {process.exitcode}); see its log above."
+        )
+    return json.loads(record.read_text())
+
+
 if __name__ == "__main__":
-    main()
+    sys.exit(cli())

@@ -56,26 +56,7 @@ def test_stage_meter_times_and_peak_memory():
 
 @pytest.mark.slow
 def test_benchmark_end_to_end_on_two_tiny_sizes(tmp_path, capsys):
-    summary = scale.main(
-        [
-            "--sizes",
-            "6",
-            "8",
-            "--outputs",
-            str(tmp_path),
-            "--matcher",
-            "NN-mutual",
-            "--width",
-            "128",
-            "--max-keypoints",
-            "128",
-            "--num-covis",
-            "3",
-            "--num-loc",
-            "3",
-            "--no-calibration",
-        ]
-    )
+    summary = scale.main(tmp_path, [6, 8], ["NN-mutual"], scale.conf_for(128, 128, 3, 3), calibration=False)
     stages = summary["measured"][-1]["stages"]
     assert set(stages) == {
         "extraction",
