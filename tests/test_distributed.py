@@ -193,12 +193,15 @@ def test_chunks_and_their_size(cluster):
 
 
 def test_aachen_pipeline_passes_the_scheduler(cluster, tmp_path):
-    """pipelines.aachen.run(scheduler=...): the same features and matches as in one process."""
+    """pipelines.aachen.run(AachenOptions(scheduler=...)): the same features and matches as in one process."""
     dataset = demo.main(tmp_path / "dataset", "tiny")
     runs = {}
     for name, scheduler in (("single", None), ("spread", cluster)):
         outputs = tmp_path / name
-        aachen.run(dataset, outputs, ["NN-mutual"], num_covis=3, num_loc=2, feature_conf=FEATURES, scheduler=scheduler)
+        options = aachen.AachenOptions(
+            dataset, outputs, ["NN-mutual"], num_covis=3, num_loc=2, feature_conf=FEATURES, scheduler=scheduler
+        )
+        aachen.run(options)
         runs[name] = outputs
     for file in ("feats-sift-n4096.h5", "NN-mutual/matches-db.h5", "NN-mutual/matches-query.h5"):
         assert contents(runs["spread"] / file) == contents(runs["single"] / file), file
