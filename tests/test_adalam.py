@@ -279,21 +279,24 @@ def test_eval_pose_lo_ransac_recovers_a_known_relative_pose():
 @pytest.mark.slow
 def test_aachen_demo_reports_adalam(tmp_path):
     out = tmp_path / "outputs"
-    aachen.main(
-        [
-            "--demo",
-            "tiny",
-            "--outputs",
-            str(out),
-            "--matcher",
-            "NN-ratio",
-            "AdaLAM",
-            "mgnet+adalam",
-            "--num_covis",
-            "2",
-            "--num_loc",
-            "2",
-        ]
+    assert (
+        aachen.cli(
+            [
+                "--demo",
+                "tiny",
+                "--export_dir",
+                str(out),
+                "--matchers",
+                "NN-ratio",
+                "AdaLAM",
+                "mgnet+adalam",
+                "--num_covis",
+                "2",
+                "--num_loc",
+                "2",
+            ]
+        )
+        == 0
     )
     report = json.loads((out / "report.json").read_text())
     assert list(report) == ["NN-ratio", "AdaLAM", "mgnet+adalam"] and set(report["AdaLAM"]) == {"day", "night"}
