@@ -235,6 +235,9 @@ def main(
         f"torch {torch.__version__}, {torch.get_num_threads()} CPU threads, device {device}"
         + (f" ({torch.cuda.get_device_name(dev)})" if dev.type == "cuda" else "")
     )
+    from .provenance import run_record
+
+    provenance = run_record(["default", *weights])  # the commit as the run starts
     print("Yardstick:")
     results = {"kind": "benchmark", "device": device, "repeats": repeats, "yardstick_ms": yardstick(dev, repeats)}
     print("MGNet, default weights, random correspondences:")
@@ -243,17 +246,19 @@ def main(
     if scene is not None:
         print(f"{Path(scene).name}, pairs i-(i+1..i+3), SIFT 4096:")
         results["end_to_end"] = fountain(dev, Path(scene), Path(outputs), weights)
-    write_results(Path(outputs) / "results.json", results, ["default", *weights])
+    write_results(Path(outputs) / "results.json", results, provenance=provenance)
     return results
 
 
-def write_results(path: Path, results: dict, weights=None) -> None:
-    """The results with the run's provenance (machine, torch, commit, weights, command)."""
+def write_results(path: Path, results: dict, weights=None, provenance: dict | None = None) -> None:
+    """The results with the run's provenance (machine, torch, commit, weights, command):
+    `provenance`, or run_record(weights) now."""
     from .atomic import atomic_write_text
     from .provenance import run_record
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(path, json.dumps({**results, "provenance": run_record(weights)}, indent=1) + "\n")
+    record = provenance or run_record(weights)
+    atomic_write_text(path, json.dumps({**results, "provenance": record}, indent=1) + "\n")
     print(f"Wrote {path}")
 
 
