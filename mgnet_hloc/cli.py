@@ -62,7 +62,7 @@ def _interrupt(signum, frame):
 
 
 def entry_point(cli: Callable[[list[str] | None], object]) -> Callable[[list[str] | None], int]:
-    """Wrap a module's cli(argv): exit status 0 when it returns, 1 with `error_line` on stderr
+    """Wrap a module's cli(argv): exit status 0 when it returns (or the int it returns), 1 with `error_line` on stderr
     for a user error (USER_ERRORS), 130 on Ctrl-C (and on SIGTERM, which is turned into a
     KeyboardInterrupt so that every `finally` runs); the traceback where TRACEBACK_VARIABLE is set."""
 
@@ -72,7 +72,7 @@ def entry_point(cli: Callable[[list[str] | None], object]) -> Callable[[list[str
         if threading.current_thread() is threading.main_thread():
             previous = signal.signal(signal.SIGTERM, _interrupt)
         try:
-            cli(argv)
+            status = cli(argv)
         except KeyboardInterrupt:
             if os.environ.get(TRACEBACK_VARIABLE):
                 raise
@@ -86,6 +86,6 @@ def entry_point(cli: Callable[[list[str] | None], object]) -> Callable[[list[str
         finally:
             if previous is not None:
                 signal.signal(signal.SIGTERM, previous)
-        return 0
+        return status if isinstance(status, int) else 0
 
     return wrapper

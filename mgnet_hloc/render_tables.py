@@ -27,6 +27,8 @@ import re
 import sys
 from pathlib import Path
 
+from .cli import entry_point, make_parser
+
 ROOT = Path(__file__).resolve().parent.parent
 MARKED_FILES = ("README.md", "docs/*.md", "mgnet_hloc/weights/README.md", "training/README.md")
 REGION = re.compile(r"(<!-- table: (?P<spec>[^>]*?) -->\n)(?P<body>.*?)(<!-- end table -->)", re.S)
@@ -58,6 +60,7 @@ def provenance_line(results: dict) -> str:
     threads = p.get("omp_num_threads") or p.get("torch_threads")
     return (
         f"*Measured {p.get('date', '?')[:10]} on {p.get('cpu')} ({p.get('cores')} cores, {threads} threads"
+        + (f", load {p['load_average']:.1f}" if p.get("load_average") is not None else "")
         + (f", {p['cuda_device']}" if p.get("cuda_device") else "")
         + f"), torch {p.get('torch')}, commit {commit}"
         + (f", weights {weights}" if weights else "")
@@ -302,10 +305,14 @@ def differences(root: Path | None = None) -> list[str]:
     return out
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def parser() -> argparse.ArgumentParser:
+    parser = make_parser("mgnet_hloc.render_tables", __doc__)
     parser.add_argument("--check", action="store_true", help="change nothing; exit 1 if a table differs")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
     if args.check:
         stale = differences()
         for line in stale:
@@ -323,5 +330,11 @@ def main(argv=None) -> int:
     return 0
 
 
+@entry_point
+def cli(argv: list[str] | None = None) -> int:
+    """`python -m mgnet_hloc.render_tables` with these arguments (exit status 1: a table differs)."""
+    return main(argv)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli())
