@@ -36,6 +36,7 @@ from .data.oanet import ITEM_GROUPS, OANetDataset, confs as oanet_confs
 from .data.synthetic import SyntheticValidationSet, sample_pair, pair_rng
 from .geometry import mean_focal, pose_auc, pose_map, ransac_pose_errors, recover_pose, relative_pose_error
 from .losses import mgnet_loss
+from .matcher import keep_mask
 from .model import MGNet, model_input
 from .side_information import MATCH_SOURCES, input_channel_names, side_inputs
 
@@ -249,7 +250,7 @@ def validate(
         batches = list(loader)
     for batch in batches:
         out = model(batch_input(model, batch).to(device))
-        keep = (out["scores"] > model.conf["keep_threshold"]).cpu() & batch["mask"]
+        keep = keep_mask(out["scores"], model.conf["keep_threshold"]).cpu() & batch["mask"]
         label = (batch["epipolar_distance"] < INLIER_THRESHOLD) & batch["mask"]
         tp += int((keep & label).sum())
         fp += int((keep & ~label).sum())
