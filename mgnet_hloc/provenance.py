@@ -79,9 +79,9 @@ def command_line() -> list[str]:
 
 def run_record(weights=None) -> dict:
     """What a measurement ran on, for its results file: the machine (CPU model, cores,
-    torch's threads), torch's version, the git commit of this checkout, the SHA-256 of each
-    weights file (`weights`: None, "default", a path or a list of them) and the command line.
-    """
+    torch's threads, the 1-minute load average: other jobs beside it), torch's version, the
+    git commit of this checkout, the SHA-256 of each weights file (`weights`: None,
+    "default", a path or a list of them), the command line and the date."""
     import torch
 
     from .checkpoint import DEFAULT_WEIGHTS
@@ -99,6 +99,7 @@ def run_record(weights=None) -> dict:
         "cores": os.cpu_count(),
         "torch_threads": torch.get_num_threads(),
         "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
+        "load_average": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
         "torch": torch.__version__,
         "cuda_device": torch.cuda.get_device_name() if torch.cuda.is_available() else None,
         "python": platform.python_version(),

@@ -56,6 +56,8 @@ def test_provenance_line():
         "*Measured 2026-12-20 on Some CPU (2 cores, 1 threads), torch 2.13.0+cpu, commit 0123456789ab-dirty, "
         "weights default abababababab: `python -m mgnet_hloc.benchmark --sizes 1000`*"
     )
+    line = rt.provenance_line({"provenance": {**PROVENANCE, "load_average": 3.14}})
+    assert "(2 cores, 1 threads, load 3.1)" in line
 
 
 def test_eval_pose_table():
