@@ -449,6 +449,19 @@ def weighted_eight_point(corr: torch.Tensor, weights: torch.Tensor) -> torch.Ten
     return (e * sign).reshape(-1, 3, 3)
 
 
+def checked_mask(mask: torch.Tensor | None, b: int, n: int, device: torch.device) -> torch.Tensor | None:
+    """A padding mask (B, N) on `device`, None when nothing is padded; an error when it is
+    not bool of that shape or leaves a pair without a valid correspondence."""
+    if mask is None:
+        return None
+    mask = torch.as_tensor(mask, device=device)
+    if mask.shape != (b, n) or mask.dtype != torch.bool:
+        raise ValueError(f"mask must be bool of shape {(b, n)}, got {mask.dtype} {tuple(mask.shape)}.")
+    if not mask.any(1).all():
+        raise ValueError("mask: every pair needs at least one valid correspondence.")
+    return None if mask.all() else mask
+
+
 class MGNet(nn.Module):
     default_conf = default_conf
 
@@ -510,14 +523,7 @@ class MGNet(nn.Module):
                 "logits": [empty] * (2 * len(self.iterations)),
                 "essential": corr.new_zeros(b, 3, 3),
             }
-        if mask is not None:
-            mask = torch.as_tensor(mask, device=corr.device)
-            if mask.shape != (b, n) or mask.dtype != torch.bool:
-                raise ValueError(f"mask must be bool of shape {(b, n)}, got {mask.dtype} {tuple(mask.shape)}.")
-            if not mask.any(1).all():
-                raise ValueError("mask: every pair needs at least one valid correspondence.")
-            if mask.all():
-                mask = None
+        mask = checked_mask(mask, b, n, corr.device)
         dtype = torch.promote_types(corr.dtype, torch.float32)  # of the outputs and the geometry
         x = inputs.transpose(1, 2)  # (B, 4 + s, N)
         logits = []

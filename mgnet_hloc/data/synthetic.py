@@ -17,6 +17,7 @@ outlier that happens to fall on its epipolar line is labelled an inlier, as in r
 
 from __future__ import annotations
 
+from functools import partial
 from typing import Optional
 
 import numpy as np
@@ -191,6 +192,26 @@ def _outlier_targets(rng, kind, X, plane_ids, periods, uv1_true, size1, vis_uv1,
     raise ValueError(f"unknown outlier kind {kind!r}; expected one of {OUTLIER_KINDS}")
 
 
+def _noisy_correspondences(rng, sigma: float, K0, K1, size0, size1, kp0: np.ndarray, kp1: np.ndarray) -> np.ndarray:
+    """(M, 4) normalized correspondences of keypoints moved by Gaussian noise of `sigma`
+    pixels (kept inside the images)."""
+    kp0 = np.clip(kp0 + rng.normal(0, sigma, kp0.shape), 0, np.array(size0) - 1)
+    kp1 = np.clip(kp1 + rng.normal(0, sigma, kp1.shape), 0, np.array(size1) - 1)
+    corr = np.concatenate([normalize_keypoints(kp0, K0), normalize_keypoints(kp1, K1)], 1)
+    return corr.astype(np.float32)
+
+
+def _true_match_count(rng, conf: dict, wrong: np.ndarray, E: np.ndarray, most: int) -> int:
+    """How many true matches (at most `most`) beside the N wrong ones make the labelled
+    inlier ratio hit a draw from conf["inlier_ratio"]: some wrong matches fall on their
+    epipolar line (labelled inliers, as in real data)."""
+    N = len(wrong)
+    target_ratio = _uniform(rng, conf["inlier_ratio"])
+    accidental = float(np.mean(symmetric_epipolar_distance_np(wrong[:, :2], wrong[:, 2:], E) < INLIER_THRESHOLD))
+    n_in = int(round(N * max(target_ratio - accidental, 0.0) / max(1.0 - accidental, 1e-6)))
+    return min(n_in, most)
+
+
 def sample_pair(rng: np.random.Generator, num_correspondences: int = 2000, conf: Optional[dict] = None) -> dict:
     """One random pair with exactly `num_correspondences` correspondences (see
     mgnet_hloc.data for the item layout; extra keys: "K0", "K1", "image_size0/1",
@@ -219,13 +240,9 @@ def sample_pair(rng: np.random.Generator, num_correspondences: int = 2000, conf:
 
     t_unit = t1 / np.linalg.norm(t1)
     E = essential_from_pose(R1, t_unit)
-    sigma = _uniform(rng, conf["keypoint_noise_px"])
-
-    def noisy_correspondences(kp0, kp1):
-        kp0 = np.clip(kp0 + rng.normal(0, sigma, kp0.shape), 0, np.array(size0) - 1)
-        kp1 = np.clip(kp1 + rng.normal(0, sigma, kp1.shape), 0, np.array(size1) - 1)
-        corr = np.concatenate([normalize_keypoints(kp0, K0), normalize_keypoints(kp1, K1)], 1)
-        return corr.astype(np.float32)
+    noisy_correspondences = partial(
+        _noisy_correspondences, rng, _uniform(rng, conf["keypoint_noise_px"]), K0, K1, size0, size1
+    )
 
     # A pool of N wrong matches, mixed over the kinds by a random Dirichlet draw.
     vis_idx = np.flatnonzero(visible)
@@ -248,12 +265,7 @@ def sample_pair(rng: np.random.Generator, num_correspondences: int = 2000, conf:
     out_corr = np.concatenate(out_corr)[out_order]
     out_kind = np.concatenate(out_kind)[out_order]
 
-    # Some wrong matches fall on their epipolar line (labelled inliers, as in real data):
-    # choose the number of true matches so that the labelled inlier ratio hits the draw.
-    target_ratio = _uniform(rng, conf["inlier_ratio"])
-    accidental = float(np.mean(symmetric_epipolar_distance_np(out_corr[:, :2], out_corr[:, 2:], E) < INLIER_THRESHOLD))
-    n_in = int(round(N * max(target_ratio - accidental, 0.0) / max(1.0 - accidental, 1e-6)))
-    n_in = min(n_in, len(vis_idx), N)
+    n_in = _true_match_count(rng, conf, out_corr, E, min(len(vis_idx), N))
     in_idx = rng.choice(vis_idx, n_in, replace=False)
     corr = np.concatenate([noisy_correspondences(uv0[in_idx], uv1[in_idx]), out_corr[: N - n_in]])
     kinds = np.concatenate([np.full(n_in, -1, np.int8), out_kind[: N - n_in]])
