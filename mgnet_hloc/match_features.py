@@ -276,38 +276,44 @@ def match_from_paths(
                 batch_size,
             )
             return
-        from . import distributed
+        _match_distributed(conf, pairs, feature_path_q, feature_path_ref, match_path, intrinsics, scheduler)
 
-        # chunks of whole sort windows (of the largest default batch when the conf has none,
-        # a worker choosing its own), so that a worker batches as a single process would
-        window = (
-            1
-            if conf["model"].get("name") != "mgnet"
-            else SORT_WINDOW * (conf.get("batch_size") or max(BATCH_SIZES.values()))
-        )
-        start = time.time()
-        with distributed.client(scheduler) as client:
-            size = distributed.chunk_size(client, len(pairs), CHUNK_PAIRS, window)
-            tasks = [
-                (
-                    conf,
-                    chunk,
-                    feature_path_q,
-                    feature_path_ref,
-                    match_path,
-                    None if intrinsics is None else {n: intrinsics[n] for p in chunk for n in p if n in intrinsics},
-                )
-                for chunk in distributed.chunks(pairs, size)
-            ]
-            stats = distributed.run_tasks(client, match_chunk, tasks, "pair chunks")
-        done, elapsed = sum(s["done"] for s in stats), time.time() - start
-        skipped = [p for s in stats for p in s["skipped"]]
-        logger.info(
-            f"Matched {done} pairs in {elapsed:.1f} s ({done / max(elapsed, 1e-9):.1f} pairs/s) on "
-            f"{len({s['device'] for s in stats})} kind(s) of device ({', '.join(sorted({s['device'] for s in stats}))})"
-            + (f"; {len(skipped)} pair(s) skipped for bad input, e.g. {skipped[0]}" if skipped else "")
-            + "."
-        )
+
+def _match_distributed(conf, pairs, feature_path_q, feature_path_ref, match_path, intrinsics, scheduler) -> None:
+    """match_from_paths on the workers of a Dask scheduler: chunks of pairs, each matched
+    by match_chunk into a part file of match_path."""
+    from . import distributed
+
+    # chunks of whole sort windows (of the largest default batch when the conf has none,
+    # a worker choosing its own), so that a worker batches as a single process would
+    window = (
+        1
+        if conf["model"].get("name") != "mgnet"
+        else SORT_WINDOW * (conf.get("batch_size") or max(BATCH_SIZES.values()))
+    )
+    start = time.time()
+    with distributed.client(scheduler) as client:
+        size = distributed.chunk_size(client, len(pairs), CHUNK_PAIRS, window)
+        tasks = [
+            (
+                conf,
+                chunk,
+                feature_path_q,
+                feature_path_ref,
+                match_path,
+                None if intrinsics is None else {n: intrinsics[n] for p in chunk for n in p if n in intrinsics},
+            )
+            for chunk in distributed.chunks(pairs, size)
+        ]
+        stats = distributed.run_tasks(client, match_chunk, tasks, "pair chunks")
+    done, elapsed = sum(s["done"] for s in stats), time.time() - start
+    skipped = [p for s in stats for p in s["skipped"]]
+    logger.info(
+        f"Matched {done} pairs in {elapsed:.1f} s ({done / max(elapsed, 1e-9):.1f} pairs/s) on "
+        f"{len({s['device'] for s in stats})} kind(s) of device ({', '.join(sorted({s['device'] for s in stats}))})"
+        + (f"; {len(skipped)} pair(s) skipped for bad input, e.g. {skipped[0]}" if skipped else "")
+        + "."
+    )
 
 
 def _device_and_batch_size(model: torch.nn.Module, conf: dict) -> tuple[torch.device, int]:
@@ -390,25 +396,7 @@ def _run(
     errors: list[BaseException] = []
     empty: set[str] = set()
     skipped: list[tuple[str, str]] = []
-
-    def write():
-        while True:
-            try:
-                item = results.get(timeout=FLUSH_SECONDS / 4)
-            except queue.Empty:  # a slow pair: the results before it are flushed on time
-                item = ()
-            if item is None:
-                break
-            try:
-                if item:
-                    pair, matches0, scores0 = item
-                    out.add(pair, matches_for_writing(matches0.cpu().numpy(), scores0.cpu().numpy(), pair))
-                else:
-                    out.flush_if_due()
-            except BaseException as error:  # reported by the main thread
-                errors.append(error)
-
-    writer = threading.Thread(target=write, daemon=True)
+    writer = threading.Thread(target=_write_results, args=(results, out, errors), daemon=True)
     writer.start()
     start = time.time()
     done = 0
@@ -452,7 +440,32 @@ def _run(
         writer.join()
     if errors:
         raise errors[0]
-    elapsed = time.time() - start
+    _log_run(done, time.time() - start, device, batch_size, empty, skipped)
+    return {"done": done, "skipped": skipped}
+
+
+def _write_results(results: queue.Queue, out: H5Appender, errors: list[BaseException]) -> None:
+    """The writer thread of _run: (pair, matches0, scores0) items from `results` into `out`
+    until None, flushing when due also while no result comes; errors go to `errors`."""
+    while True:
+        try:
+            item = results.get(timeout=FLUSH_SECONDS / 4)
+        except queue.Empty:  # a slow pair: the results before it are flushed on time
+            item = ()
+        if item is None:
+            break
+        try:
+            if item:
+                pair, matches0, scores0 = item
+                out.add(pair, matches_for_writing(matches0.cpu().numpy(), scores0.cpu().numpy(), pair))
+            else:
+                out.flush_if_due()
+        except BaseException as error:  # reported by the main thread
+            errors.append(error)
+
+
+def _log_run(done: int, elapsed: float, device, batch_size: int, empty: set[str], skipped: list) -> None:
+    """One line on a finished _run: pairs, time, device, images without keypoints, skipped pairs."""
     logger.info(
         f"Matched {done} pairs in {elapsed:.1f} s ({done / max(elapsed, 1e-9):.1f} pairs/s) "
         f"on {device}"
@@ -466,7 +479,6 @@ def _run(
         )
         + "."
     )
-    return {"done": done, "skipped": skipped}
 
 
 def parser() -> argparse.ArgumentParser:
