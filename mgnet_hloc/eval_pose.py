@@ -598,6 +598,30 @@ def evaluate_set(
     return evaluation
 
 
+def evaluation_sources(strecha: Sequence[Path], colmap: Sequence[tuple[Path, Path]], manifest, root) -> list[tuple]:
+    """(name, kind, path, images, excluded image names) of each set to evaluate."""
+    sources = [(Path(scene).name, "strecha", Path(scene), None, ()) for scene in strecha]
+    sources += [(Path(m).resolve().parent.name, "colmap", Path(m), Path(i), ()) for m, i in colmap]
+    for source in read_manifest(manifest, root) if manifest is not None else []:
+        path = Path(source["path"])
+        sources.append(
+            (source.get("name", path.name), source["kind"], path, source.get("images"), source.get("exclude", ()))
+        )
+    return sources
+
+
+def print_tables(evaluations: list[dict]) -> dict | None:
+    """Print each set's table and, for several sets, their mean (returned; None for one set)."""
+    for evaluation in evaluations:
+        print(format_table(evaluation["name"], evaluation["num_pairs"], evaluation["table"]))
+    if len(evaluations) < 2:
+        return None
+    first = evaluations[0]["table"]
+    mean = {m: {k: np.mean([e["table"][m][k] for e in evaluations], axis=0).tolist() for k in first[m]} for m in first}
+    print(format_table(f"mean over {len(evaluations)} sets", sum(e["num_pairs"] for e in evaluations), mean))
+    return mean
+
+
 def main(
     output: Path,
     strecha: Sequence[Path] = (),
@@ -621,13 +645,7 @@ def main(
         raise ValueError(f"Unknown methods {unknown}; known: {list(METHODS)}")
     if conf["estimator"] not in POSE_ESTIMATORS:
         raise ValueError(f"Unknown estimator {conf['estimator']!r}; known: {list(POSE_ESTIMATORS)}")
-    sources = [(Path(scene).name, "strecha", Path(scene), None, ()) for scene in strecha]
-    sources += [(Path(m).resolve().parent.name, "colmap", Path(m), Path(i), ()) for m, i in colmap]
-    for source in read_manifest(manifest, root) if manifest is not None else []:
-        path = Path(source["path"])
-        sources.append(
-            (source.get("name", path.name), source["kind"], path, source.get("images"), source.get("exclude", ()))
-        )
+    sources = evaluation_sources(strecha, colmap, manifest, root)
     if not sources and pairs_file is None:
         raise ValueError(
             "Nothing to evaluate: give Strecha scenes, COLMAP models, a manifest or a pairs file with an image folder."
@@ -656,17 +674,7 @@ def main(
     if pairs_file is not None:
         pairs = pairs_from_gt_file(pairs_file)
         evaluations.append(evaluate_set(Path(pairs_file).stem, pairs, Path(image_dir), output, methods, model, conf))
-    for evaluation in evaluations:
-        print(format_table(evaluation["name"], evaluation["num_pairs"], evaluation["table"]))
-    mean = None
-    if len(evaluations) > 1:
-        mean = {
-            m: {
-                k: np.mean([e["table"][m][k] for e in evaluations], axis=0).tolist() for k in evaluations[0]["table"][m]
-            }
-            for m in evaluations[0]["table"]
-        }
-        print(format_table(f"mean over {len(evaluations)} sets", sum(e["num_pairs"] for e in evaluations), mean))
+    mean = print_tables(evaluations)
     sweeps = {e["name"]: e["sweep"] for e in evaluations if "sweep" in e}
     if sweeps:
         for name, sweep in sweeps.items():
