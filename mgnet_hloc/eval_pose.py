@@ -70,7 +70,7 @@ from .io import open_h5, read_features
 from .match_features import build_matcher, confs as match_confs, matcher_feature_keys
 from .matcher import MGNetMatcher, mgnet_outputs
 from .model import KEEP_SCORES, keep_score
-from .nearest_neighbor import match_nearest_neighbor, matches0_to_pairs
+from .nearest_neighbor import is_binary, match_nearest_neighbor, matches0_to_pairs
 from .side_information import KEYPOINT_FEATURES
 from .data import reconstruct
 from .data.build import feature_cache_path, read_manifest, resolve_strecha_scene, scene_features
@@ -258,6 +258,8 @@ def mgnet_pair_data(feats0: dict, feats1: dict, kpts: tuple, pair: PosedPair, mg
     for i, f in enumerate((feats0, feats1)):
         keys = ["descriptors", "image_size", *(k for k in KEYPOINT_FEATURES if k in f)]
         data.update({f"{k}{i}": torch.from_numpy(np.asarray(f[k], np.float32)) for k in keys})
+        if is_binary(np.asarray(f["descriptors"])):  # packed binary (ORB): Hamming nearest neighbours
+            data[f"descriptors{i}"] = torch.from_numpy(np.asarray(f["descriptors"], np.uint8))
         data[f"keypoints{i}"] = torch.from_numpy(np.asarray(f["keypoints"], np.float64))
     if mgnet_intrinsics == "guessed":
         return data, [guess_intrinsics(*np.asarray(f["image_size"], np.float64)) for f in (feats0, feats1)]

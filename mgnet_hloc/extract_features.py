@@ -52,7 +52,21 @@ confs = {
         },
         "preprocessing": {"grayscale": True, "resize_max": 1600},
     },
+    # OpenCV's binary detectors (extract_opencv): packed uint8 descriptors (32 bytes for
+    # ORB, 61 for AKAZE's MLDB), matched by Hamming distance (mgnet_hloc.nearest_neighbor);
+    # at most 4000 keypoints, as the paper's SIFT (Table 3's generalization test).
+    "orb-4000": {
+        "output": "feats-orb-n4000",
+        "model": {"name": "orb", "max_keypoints": 4000, "options": {"scaleFactor": 1.2, "nlevels": 8}},
+        "preprocessing": {"grayscale": True, "resize_max": 1600},
+    },
+    "akaze-4000": {
+        "output": "feats-akaze-n4000",
+        "model": {"name": "akaze", "max_keypoints": 4000, "options": {"threshold": 0.0005}},
+        "preprocessing": {"grayscale": True, "resize_max": 1600},
+    },
 }
+OPENCV_DETECTORS = ("orb", "akaze")
 
 CHUNK_IMAGES = 32  # at most this many images per task on a Dask cluster
 IMAGE_GLOBS = ["*.jpg", "*.png", "*.jpeg", "*.JPG", "*.PNG"]
@@ -147,6 +161,57 @@ def extract_sift(image: np.ndarray, conf: dict) -> dict[str, np.ndarray]:
     }
 
 
+def _opencv_detector(model_conf: dict):
+    """OpenCV's ORB or AKAZE with the conf's options."""
+    options = dict(model_conf.get("options", {}))
+    if model_conf["name"] == "orb":
+        return cv2.ORB_create(nfeatures=int(model_conf.get("max_keypoints", 4000)), **options)
+    if model_conf["name"] == "akaze":
+        if not hasattr(cv2, "AKAZE_create"):  # OpenCV 5 moved AKAZE to opencv-contrib
+            raise ValueError(f"AKAZE needs OpenCV with AKAZE (cv2 {cv2.__version__} lacks it: opencv-contrib).")
+        return cv2.AKAZE_create(**options)
+    raise ValueError(f"Unknown OpenCV detector {model_conf['name']!r}; known: {list(OPENCV_DETECTORS)}.")
+
+
+def extract_opencv(image: np.ndarray, conf: dict) -> dict[str, np.ndarray]:
+    """ORB or AKAZE (conf["model"]["name"]) of one uint8 image, in extract_sift's layout:
+    keypoints (N, 2) in original-image pixels (OpenCV's centers are at integers, HLoc's
+    convention), descriptors (D, N) uint8 packed bits, scores (N,) the detector's response,
+    scales (N,) half OpenCV's keypoint size (its diameter; SIFT's scale is half its size in
+    OpenCV's terms), oris (N,) OpenCV's angle in degrees (from x towards y in image
+    coordinates, as SIFT's oris), image_size (2,) = (w, h). The max_keypoints strongest."""
+    image = np.asarray(image)
+    if image.dtype != np.uint8 or image.ndim not in (2, 3):
+        raise ValueError(f"Expected a uint8 (H, W) or (H, W, 3) image, got {image.dtype} {image.shape}.")
+    model_conf = conf["model"]
+    gray, scales = preprocess(image, conf.get("preprocessing", {}))
+    keypoints, desc = _opencv_detector(model_conf).detectAndCompute((gray * 255).round().astype(np.uint8), None)
+    desc = np.zeros((0, 32 if model_conf["name"] == "orb" else 61), np.uint8) if desc is None else desc
+    order = np.argsort([-k.response for k in keypoints], kind="stable")
+    if model_conf.get("max_keypoints", -1) > 0:
+        order = order[: model_conf["max_keypoints"]]
+    keypoints, desc = [keypoints[i] for i in order], desc[order]
+    xy = np.array([k.pt for k in keypoints], np.float64).reshape(-1, 2)
+    # resized pixel centers at integers -> original ones: (c + 0.5) * scale - 0.5
+    xy = (xy + 0.5) * scales[None] - 0.5
+    return {
+        "keypoints": xy.astype(np.float32),
+        "descriptors": np.ascontiguousarray(desc.T, dtype=np.uint8),
+        "scores": np.array([k.response for k in keypoints], np.float32),
+        "scales": (np.array([k.size for k in keypoints], np.float32) / 2 * scales.mean()).astype(np.float32),
+        "oris": np.array([k.angle for k in keypoints], np.float32),
+        "image_size": np.array(image.shape[:2][::-1]),
+    }
+
+
+def extract(image: np.ndarray, conf: dict) -> dict[str, np.ndarray]:
+    """The features of one image with an extraction conf: SIFT (extract_sift) or OpenCV's
+    binary detectors (extract_opencv)."""
+    if conf["model"]["name"] in OPENCV_DETECTORS:
+        return extract_opencv(image, conf)
+    return extract_sift(image, conf)
+
+
 def read_image(path: Path) -> np.ndarray:
     """Grayscale uint8 image (EXIF orientation ignored, as HLoc); ValueError naming it."""
     image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION)
@@ -205,7 +270,7 @@ class _ImageDataset(torch.utils.data.Dataset):
 def features_for_file(image: np.ndarray, conf: dict, as_half: bool = True) -> tuple[dict, dict]:
     """(datasets, attrs) of an image's features as features.h5 stores them, with HLoc's
     keypoint uncertainty (1 px of detection noise, in original pixels)."""
-    feats = extract_sift(image, conf)
+    feats = extract(image, conf)
     size = feats["image_size"]
     uncertainty = float(np.mean(size / resized_size(size, conf["preprocessing"])))
     return features_for_writing(feats, as_half, uncertainty)

@@ -182,3 +182,88 @@ class NearestNeighborMatcher(torch.nn.Module):
             self.conf["distance_threshold"],
         )
         return {"matches0": matches0, "matching_scores0": scores0}
+
+
+# Binary descriptors (ORB, AKAZE): packed bits, uint8 (D bytes, N), as OpenCV returns them and
+# HLoc would store them. Their nearest neighbours are by Hamming distance; the ratio is that
+# of the Hamming distances to the nearest and the second-nearest; the score 1 - d / bits.
+
+
+def is_binary(desc) -> bool:
+    """Whether descriptors are packed binary ones (uint8), matched by Hamming distance."""
+    return desc.dtype in (torch.uint8, np.uint8)
+
+
+def _unpacked_bits(desc: torch.Tensor) -> torch.Tensor:
+    """(D, N) uint8 packed bits -> (8 D, N) float32 zeros and ones."""
+    shifts = torch.arange(8, dtype=torch.uint8, device=desc.device)
+    bits = (desc[:, None, :] >> shifts[None, :, None]) & 1
+    return bits.reshape(-1, desc.shape[-1]).float()
+
+
+def hamming_distances(desc0: torch.Tensor, desc1: torch.Tensor) -> torch.Tensor:
+    """(N0, N1) float32 Hamming distances (exact integers) of (D, N0) and (D, N1) uint8
+    packed binary descriptors: |a| + |b| - 2 a . b of the unpacked bits."""
+    if desc0.shape[0] != desc1.shape[0]:
+        raise ValueError(f"Binary descriptors of {desc0.shape[0]} and {desc1.shape[0]} bytes cannot be matched.")
+    b0, b1 = _unpacked_bits(desc0), _unpacked_bits(desc1.to(desc0.device))
+    return b0.sum(0)[:, None] + b1.sum(0)[None] - 2 * (b0.T @ b1)
+
+
+def _hamming_best(desc0: torch.Tensor, desc1: torch.Tensor):
+    """Two smallest Hamming distances (N0, 2) of each row (the second inf for a single
+    descriptor in image 1) with the index (N0,) of the first of the smallest, and the
+    index (N1,) of the first of the smallest of each column."""
+    dist = hamming_distances(desc0, desc1)
+    k = min(2, dist.shape[1])
+    values, indices = dist.topk(k, dim=1, largest=False, sorted=True)
+    first = dist.argmin(dim=1)  # the first of equal minima, as the float path
+    if k == 1:
+        values = torch.cat([values, torch.full_like(values, float("inf"))], 1)
+    return values, first, dist.argmin(dim=0)
+
+
+def hamming_matches0(
+    desc0: torch.Tensor,
+    desc1: torch.Tensor,
+    ratio_threshold: float | None = None,
+    mutual_check: bool = True,
+    distance_threshold: float | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """nearest_neighbor_matches0 for (D, N0), (D, N1) uint8 binary descriptors by Hamming
+    distance: ratio test d1 <= ratio d2, distance test d1 <= distance_threshold (bits),
+    mutual check; matches0 (N0,) and scores0 (N0,) 1 - d1 / bits."""
+    n0, n1 = desc0.shape[-1], desc1.shape[-1]
+    if n0 == 0 or n1 == 0:
+        return torch.full((n0,), -1, dtype=torch.long, device=desc0.device), torch.zeros(n0, device=desc0.device)
+    values, nn, back = _hamming_best(desc0, desc1)
+    keep = torch.ones(n0, dtype=torch.bool, device=desc0.device)
+    if ratio_threshold and n1 > 1:
+        keep &= values[:, 0] <= ratio_threshold * values[:, 1]
+    if distance_threshold:
+        keep &= values[:, 0] <= distance_threshold
+    if mutual_check:
+        keep &= back[nn] == torch.arange(n0, device=desc0.device)
+    matches0 = torch.where(keep, nn, nn.new_tensor(-1))
+    scores0 = torch.where(keep, 1 - values[:, 0] / (8 * desc0.shape[0]), values.new_tensor(0))
+    return matches0, scores0
+
+
+def hamming_neighbors_with_side_information(
+    desc0: torch.Tensor, desc1: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """nearest_neighbors_with_side_information for uint8 binary descriptors: the Hamming
+    nearest neighbour (N0,), the ratio (N0,) of the Hamming distances to the nearest and the
+    second-nearest (0 for a single descriptor in image 1; 1 where both are 0) and the mutual
+    flag (N0,) bool."""
+    n0, n1 = desc0.shape[-1], desc1.shape[-1]
+    if n0 == 0 or n1 == 0:
+        empty = torch.zeros(0, device=desc0.device)
+        return empty.long(), empty, empty.bool()
+    values, nn, back = _hamming_best(desc0, desc1)
+    if n1 > 1:
+        ratio = torch.where(values[:, 1] > 0, values[:, 0] / values[:, 1].clamp(min=1), torch.ones_like(values[:, 0]))
+    else:
+        ratio = torch.zeros(n0, device=desc0.device)
+    mutual = back[nn] == torch.arange(n0, device=desc0.device)
+    return nn, ratio, mutual
