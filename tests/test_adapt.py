@@ -108,7 +108,11 @@ def test_the_choice_keeps_the_base_weights_unless_beaten():
 
 @pytest.mark.parametrize(
     "base_score, chosen, step",
-    [(0.30, "adapted", 2), (0.41, "base", 0), (0.50, "base", 0)],
+    [
+        (0.30, "adapted", 2),
+        pytest.param(0.41, "base", 0, marks=pytest.mark.slow),  # ~5 s each: the quick run keeps "beaten"
+        pytest.param(0.50, "base", 0, marks=pytest.mark.slow),
+    ],
     ids=["beaten", "tie", "not-beaten"],
 )
 def test_the_map_gets_the_best_checkpoint_or_the_base(tiny_map, tmp_path, monkeypatch, base_score, chosen, step):
@@ -200,6 +204,7 @@ def test_missing_database_features_are_named(tiny_map, tmp_path):
         adapt.main(reference, images, features, tmp_path / "out", TINY, intrinsics=intrinsics, device="cpu")
 
 
+@pytest.mark.slow  # ~7-10 s
 def test_weights_on_mutual_and_adalam_accepted_matches_adapt_on_their_input(tiny_map, tmp_path):
     """Base weights with input_matches "mutual+adalam" are adapted on that input and keep it."""
     from mgnet_hloc.model import MGNet

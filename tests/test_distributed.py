@@ -82,6 +82,7 @@ def _signal_or_wait(done_file: str, release_file: str, value):
     return value, None
 
 
+@pytest.mark.slow  # ~5-7 s
 def test_finished_tasks_are_forgotten_before_the_run_ends(cluster, tmp_path):
     """A chunk whose result has arrived is no longer held: if its worker died, the scheduler
     would otherwise run it again, possibly after the owner merged the parts (which left a
@@ -139,6 +140,7 @@ def test_distributed_matching_equals_one_process(cluster, scene, tmp_path, monke
         assert names_to_pair(*pairs.read_text().split("\n")[0].split()) in fd
 
 
+@pytest.mark.slow  # ~5 s
 def test_killed_worker_chunk_is_redone_and_files_equal(cluster, scene, tmp_path, monkeypatch):
     _, features, pairs = scene
     conf = {**match_features.confs["mgnet"], "batch_size": 1}

@@ -56,6 +56,7 @@ def demo_run(tmp_path_factory, checkpoint):
     return dataset, outputs, report
 
 
+@pytest.mark.slow  # demo_run: the tiny demo through pipelines.aachen, ~11 s (once a module)
 def test_demo_layout(demo_run):
     dataset, _, _ = demo_run
     db = read_nvm(dataset / "3D-models" / make_aachen_like.NVM_NAME, dataset / "3D-models" / "database_intrinsics.txt")
@@ -73,6 +74,7 @@ def test_demo_layout(demo_run):
     assert sorted(gt) == sorted(n.split("/")[-1] for n in list(day) + list(night))
 
 
+@pytest.mark.slow  # demo_run
 def test_demo_end_to_end(demo_run):
     dataset, outputs, report = demo_run
     tri = report["triangulation"]["NN-ratio"]
@@ -110,6 +112,7 @@ def test_demo_end_to_end(demo_run):
     assert (outputs / "report.png").exists()
 
 
+@pytest.mark.slow  # demo_run
 def test_demo_rerun_recomputes_nothing(demo_run, checkpoint):
     dataset, outputs, report = demo_run
     done = [outputs / "feats-sift-n512.h5", outputs / "pairs-db-covis4.txt", outputs / "pairs-query-bow3.txt"]
@@ -135,6 +138,7 @@ def test_demo_rerun_recomputes_nothing(demo_run, checkpoint):
     assert again["accuracy"] == report["accuracy"]
 
 
+@pytest.mark.slow  # demo_run
 def test_more_localization_runs_are_seeded_and_pooled(demo_run, checkpoint, tmp_path):
     """localization_runs=2: the seed-0 results stay as they were, a second file localized with
     seed 1 joins them in the report, and that file comes out the same when localized again."""
@@ -278,6 +282,7 @@ def _copy_outputs(demo_run, tmp_path):
     return dataset, tmp_path / "outputs"
 
 
+@pytest.mark.slow  # demo_run
 def test_query_pairs_are_keyed_on_the_given_file(demo_run, tmp_path):
     """Issue 10 case 5: a pairs file with other names is refused before anything is kept,
     and the corrected file is then used (not an empty cache)."""
@@ -304,6 +309,7 @@ def test_query_pairs_are_keyed_on_the_given_file(demo_run, tmp_path):
     assert (outputs / "NN-ratio" / f"Aachen_mgnet-hloc_NN-ratio_{kept.name}").exists()
 
 
+@pytest.mark.slow  # demo_run
 def test_other_weights_or_options_do_not_reuse_outputs(demo_run, tmp_path):
     """Issue 10 case 5: matches, model and results are kept only for what made them."""
     dataset, outputs = _copy_outputs(demo_run, tmp_path)
@@ -323,6 +329,7 @@ def test_other_weights_or_options_do_not_reuse_outputs(demo_run, tmp_path):
         run(other, outputs, ["NN-ratio"], **kwargs)
 
 
+@pytest.mark.slow  # ~32 s with one thread
 def test_adapt_localizes_with_the_adapted_weights_and_records_them(demo_run, checkpoint, tmp_path):
     """--adapt: the adapted weights of the database images run as "mgnet-adapted"; the
     report and the provenance name them; another base is refused by the kept adaptation."""
