@@ -244,6 +244,29 @@ def format_training(folder: Path, words: list[str]) -> str:
     return _table(head, rows)
 
 
+def format_eval_homography(results: dict, words: list[str]) -> str:
+    """mgnet_hloc.eval_homography: a row per method (`methods=A,B`; default all), per estimator
+    (`estimators=dlt,ransac`; default all) the share of pairs whose mean corner error is below
+    1/3/5/10 px and the mean error (capped), then P, R and matches per pair; `set=NAME` one
+    sequence (default: all of them together)."""
+    _, opts = _options(words)
+    name = opts.get("set", "all")
+    evaluation = results["all"] if name == "all" else next(e for e in results["evaluations"] if e["name"] == name)
+    table = evaluation["table"]
+    methods = opts["methods"].split(",") if "methods" in opts else list(table)
+    estimators = opts["estimators"].split(",") if "estimators" in opts else results["estimators"]
+    rows = []
+    for m in methods:
+        row = table[m]
+        cells = [m] + [
+            "/".join(f"{v:.2f}" for v in row[e]["below"]) + f" ({row[e]['mean_error']:.1f})" for e in estimators
+        ]
+        rows.append(cells + [_short(row["precision"]), _short(row["recall"]), f"{row['matches_per_pair']:.0f}"])
+    head = [f"{evaluation['name']} ({evaluation['num_pairs']} pairs), {results['conf']['features']}"]
+    head += [f"{e}: <1/3/5/10 px (mean px)" for e in estimators] + ["P", "R", "matches"]
+    return _table(head, rows)
+
+
 def kind_of(results: dict) -> str:
     if "evaluations" in results:
         return "eval_pose"
@@ -264,6 +287,7 @@ FORMATTERS = {
     "scale": format_scale,
     "compare_scheduler": format_compare_scheduler,
     "aachen": format_aachen,
+    "eval_homography": format_eval_homography,
 }
 
 
