@@ -268,7 +268,7 @@ def format_eval_homography(results: dict, words: list[str]) -> str:
 
 
 def kind_of(results: dict) -> str:
-    if "evaluations" in results:
+    if "evaluations" in results and "kind" not in results:  # eval_homography's names its kind
         return "eval_pose"
     if "measured" in results and "extrapolated" in results:
         return "scale"
