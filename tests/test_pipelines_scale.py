@@ -1,5 +1,6 @@
 """pipelines.scale: the street scene, the stage meter, the fit and the extrapolation."""
 
+import mmap
 import time
 
 import numpy as np
@@ -45,9 +46,12 @@ def test_fit_exponent_and_extrapolation():
 def test_stage_meter_times_and_peak_memory():
     meter = scale.StageMeter()
     with meter("big"):
-        block = np.ones(64 * 2**20 // 8)  # 64 MiB
+        # 64 MiB of pages new to the process: an anonymous mapping, not malloc, which late in a
+        # full run may hand out memory already resident (the peak rose by 7 MiB there)
+        block = mmap.mmap(-1, 64 * 2**20)
+        np.frombuffer(block, np.uint8)[:] = 1
         time.sleep(0.1)
-        del block
+        block.close()
     with meter("small"):
         pass
     assert meter.stages["big"]["seconds"] >= 0.1
