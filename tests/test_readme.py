@@ -18,8 +18,8 @@ import textwrap
 from pathlib import Path
 
 import h5py
-import pytest
 
+from mgnet_hloc.io import names_to_pair, parse_pairs, read_matches
 from pipelines import demo
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -52,8 +52,7 @@ def python_blocks(text: str) -> list[str]:
     return re.findall(r"^```python\n(.*?)^```", text, flags=re.S | re.M)
 
 
-@pytest.mark.slow
-def test_readme_python_blocks_run_as_pasted(tmp_path):
+def test_readme_python_blocks_run_as_pasted(tmp_path):  # 4-10 s: not slow
     text = README.read_text(encoding="utf-8")
     blocks = python_blocks(text)
     assert len(blocks) >= 2 and any("from hloc import" in b for b in blocks), "the HLoc and Python API examples"
@@ -81,9 +80,12 @@ def test_readme_python_blocks_run_as_pasted(tmp_path):
         assert (tmp_path / name).is_file(), f"the README says {name} is written; it is not"
     matches_file = tmp_path / "outputs/example/feats-sift_matches-mgnet_pairs-db.h5"
     assert out["matches_file"] is not None and (tmp_path / out["matches_file"]).resolve() == matches_file
-    with h5py.File(matches_file, "r") as fd:  # HLoc's layout: one group per pair, name0/name1
-        assert sorted(fd) == ["db-0000.jpg", "db-0002.jpg"]
-        assert fd["db-0000.jpg/db-0002.jpg/matches0"].dtype == "int16"
+    pairs = parse_pairs(tmp_path / "outputs/example/pairs-db.txt")
+    assert pairs
+    with h5py.File(matches_file, "r") as fd:  # HLoc's layout: one group per pair, as HLoc stores it
+        for name0, name1 in pairs:
+            assert fd[names_to_pair(name0, name1)]["matches0"].dtype == "int16"
+            assert len(read_matches(fd, name0, name1)[0]) > 0, (name0, name1)
 
     # keep is a boolean mask over the rows of matches; scores one per match
     m = out["matches"][0]
