@@ -27,9 +27,7 @@ def knn_indices(x: torch.Tensor, k: int, mask: torch.Tensor | None = None) -> to
     O(B N k) + 4 MiB on the CPU (N = 50,000: 10 MiB of indices) and the result is the
     unchunked one."""
     with torch.autocast(x.device.type, enabled=False):
-        # contiguous: a transposed view (the keypoints of an (M, 4) tensor) keeps its strides
-        # through .float(), and the chunked products of such operands held all (N, N) entries
-        x = x.float().contiguous()
+        x = x.float()
         # -|f_i - f_j|^2 / 2 = f_i . f_j - |f_j|^2 / 2 - |f_i|^2 / 2; the last term is constant
         # along each row, the others are one product of [f; 1] with [f; -|f|^2 / 2].
         half_sq = -0.5 * (x * x).sum(1, keepdim=True)  # (B, 1, N)
