@@ -41,9 +41,10 @@ import time
 from typing import Sequence
 from pathlib import Path
 
+import numpy as np
 import torch
 
-from .checkpoint import load_model, resolve_device
+from .checkpoint import DEFAULT_WEIGHTS, load_model, resolve_device
 from .cli import entry_point, make_parser
 from .model import MGNet
 
@@ -99,6 +100,90 @@ def measure_in_subprocess(n: int, implementation: str, device: str, repeats: int
     cmd = [sys.executable, "-m", "mgnet_hloc.benchmark", "--worker", str(n), implementation, device, str(repeats)]
     result = subprocess.run(cmd, capture_output=True, text=True, check=True)
     return json.loads(result.stdout.splitlines()[-1])
+
+
+MEMORY_ENTRIES = ("filter_matches", "MGNetMatcher")
+
+
+def synthetic_features(n: int, seed: int = 0, dim: int = 128) -> list[dict]:
+    """Two images' features as HLoc's SIFT writes them, n keypoints each (1600 x 1200):
+    image 1 sees image 0's keypoints under a similarity (scale 1.1, 10 degrees) with 1 px
+    noise, its descriptors image 0's permuted with noise, so most nearest neighbours are mutual."""
+    rng = np.random.default_rng(seed)
+    kpts0 = rng.uniform([0, 0], [1600, 1200], (n, 2))
+    angle = np.deg2rad(10.0)
+    rotation = 1.1 * np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    order = rng.permutation(n)
+    kpts1 = ((kpts0 - [800, 600]) @ rotation.T + [800, 600] + rng.normal(0, 1, (n, 2)))[order]
+    desc0 = rng.normal(size=(dim, n))
+    desc1 = desc0[:, order] + 0.2 * rng.normal(size=(dim, n))
+    scales0, oris0 = rng.uniform(1, 8, n), rng.uniform(0, 360, n)
+    feats = []
+    for kpts, desc, scales, oris in (
+        (kpts0, desc0, scales0, oris0),
+        (kpts1, desc1, 1.1 * scales0[order], oris0[order] + 10),
+    ):
+        feats.append(
+            {
+                "keypoints": np.clip(kpts, 0, [1599, 1199]).astype(np.float32),
+                "descriptors": (desc / np.linalg.norm(desc, axis=0)).astype(np.float32),
+                "scales": scales.astype(np.float32),
+                "oris": np.mod(oris, 360).astype(np.float32),
+                "image_size": np.array([1600, 1200]),
+            }
+        )
+    return feats
+
+
+def peak_memory(n: int, entry: str) -> dict:
+    """In this process: a synthetic pair's features (synthetic_features) through `entry` to
+    the kept matches, every side input of the default weights built on the way
+    (filter_matches on the mutual nearest neighbours, or MGNetMatcher's forward) -> N, entry,
+    the kept matches, the peak resident memory in MB before (the model loaded) and after, and
+    the seconds it took."""
+    from .filter import filter_matches
+    from .matcher import MGNetMatcher
+    from .nearest_neighbor import match_nearest_neighbor
+
+    matcher = MGNetMatcher({"device": "cpu"})
+    feats = synthetic_features(n)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    start = time.perf_counter()
+    if entry == "filter_matches":
+        matches = match_nearest_neighbor(feats[0]["descriptors"], feats[1]["descriptors"], mutual_check=True)
+        kept = int(filter_matches(feats[0], feats[1], matches, None, None, model=matcher.model)[0].sum())
+    elif entry == "MGNetMatcher":
+        data = {f"{k}{i}": torch.from_numpy(np.asarray(f[k]))[None] for i, f in enumerate(feats) for k in f}
+        kept = int((matcher(data)["matches0"] > -1).sum())
+    else:
+        raise ValueError(f"Unknown memory entry {entry!r}; known: {MEMORY_ENTRIES}")
+    seconds = time.perf_counter() - start
+    after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return {"N": n, "entry": entry, "kept": kept, "base_mb": before, "peak_mb": after, "seconds": seconds}
+
+
+def peak_memory_in_subprocess(n: int, entry: str) -> dict:
+    """peak_memory in a fresh Python process, whose peak is this pair's alone."""
+    cmd = [sys.executable, "-m", "mgnet_hloc.benchmark", "--memory_worker", str(n), entry]
+    result = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    return json.loads(result.stdout.splitlines()[-1])
+
+
+def memory(sizes: Sequence[int], export_dir: Path | None = None) -> list[dict]:
+    """Peak resident memory of each entry point from features to kept matches, per N (each in
+    a fresh process); printed and written to export_dir/memory.json."""
+    rows = []
+    print(f"{'N':>8} {'entry':>15} {'kept':>8} {'base MB':>8} {'peak MB':>8} {'s':>7}")
+    for n in sizes:
+        for entry in MEMORY_ENTRIES:
+            row = peak_memory_in_subprocess(n, entry)
+            rows.append(row)
+            print(
+                f"{n:8d} {entry:>15} {row['kept']:8d} {row['base_mb']:8.0f} {row['peak_mb']:8.0f} {row['seconds']:7.1f}"
+            )
+    if export_dir is not None:
+        write_results(Path(export_dir) / "memory.json", {"kind": "memory", "memory": rows}, DEFAULT_WEIGHTS)
+    return rows
 
 
 def reduced_dtype(device: torch.device) -> torch.dtype:
@@ -417,23 +502,32 @@ def parser() -> argparse.ArgumentParser:
     parser.add_argument("--compare_plain", action="store_true", help="the fast beside the plain implementation")
     parser.add_argument("--training", type=Path, metavar="CONFIG", help="training steps per second, fp32 and bf16")
     parser.add_argument("--compile", action="store_true", help="torch.compile beside the eager network")
+    parser.add_argument(
+        "--memory", action="store_true", help="peak memory of filter_matches and MGNetMatcher for each of --sizes"
+    )
     return parser
 
 
 @entry_point
 def cli(argv: list[str] | None = None) -> None:
     """`python -m mgnet_hloc.benchmark` with these arguments (`--worker N IMPLEMENTATION DEVICE
-    REPEATS`: one measurement in this process, printed as JSON, for `measure_in_subprocess`)."""
+    REPEATS`: one measurement in this process, printed as JSON, for `measure_in_subprocess`;
+    `--memory_worker N ENTRY`: peak_memory, for `peak_memory_in_subprocess`)."""
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["--worker"]:
         n, implementation, device, repeats = argv[1:5]
         print(json.dumps(measure(int(n), implementation, device, int(repeats))))
+        return
+    if argv[:1] == ["--memory_worker"]:
+        print(json.dumps(peak_memory(int(argv[1]), argv[2])))
         return
     args = parser().parse_args(argv)
     if args.training:
         training_speed(args.training, args.device, args.repeats, args.export_dir)
     elif args.compile:
         compiled_speed(args.device, args.sizes, args.repeats)
+    elif args.memory:
+        memory(args.sizes, args.export_dir)
     elif args.compare_plain:
         compare_plain(args.sizes, args.repeats, [args.device], args.export_dir)
     else:

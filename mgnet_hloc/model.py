@@ -43,8 +43,8 @@ gives each pair's scores as alone, up to float rounding (training-mode batch nor
 count padded entries in their batch statistics).
 
 Memory is linear in N (the kNN similarities are reduced in chunks of rows, at inference the
-edges in chunks of nodes, the global graph is low rank; docs/benchmarks.md gives the measured
-peak); training holds the (B, N, k, C) edges for the backward pass.
+edges in chunks of nodes, the global graph is low rank; on glibc the process's heap gives freed
+activations back, mgnet_hloc.memory); training holds the (B, N, k, C) edges for the backward pass.
 
 Reduced precision: under torch.autocast the matrix products run in bf16 / fp16; the kNN
 similarity, the eight-point solve and the verification are computed in fp32.
@@ -60,7 +60,10 @@ from torch.nn import functional as F
 
 from .geometry import symmetric_epipolar_distance
 from .knn import chunk_entries, knn_indices
+from .memory import fix_mmap_threshold
 from .side_information import SIDE_INFORMATION, num_channels
+
+fix_mmap_threshold()  # peak memory linear in N (mgnet_hloc.memory)
 
 default_conf = {
     "iterations": 2,
