@@ -106,13 +106,10 @@ def test_the_choice_keeps_the_base_weights_unless_beaten():
     assert adapt.choose_weights(0.50, {"best": 0.41, "step": 2}) == ("base", 0)
 
 
+@pytest.mark.slow  # ~5 s each (the quick run has test_the_choice_keeps_the_base_weights_unless_beaten)
 @pytest.mark.parametrize(
     "base_score, chosen, step",
-    [
-        (0.30, "adapted", 2),
-        pytest.param(0.41, "base", 0, marks=pytest.mark.slow),  # ~5 s each: the quick run keeps "beaten"
-        pytest.param(0.50, "base", 0, marks=pytest.mark.slow),
-    ],
+    [(0.30, "adapted", 2), (0.41, "base", 0), (0.50, "base", 0)],
     ids=["beaten", "tie", "not-beaten"],
 )
 def test_the_map_gets_the_best_checkpoint_or_the_base(tiny_map, tmp_path, monkeypatch, base_score, chosen, step):
