@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from mgnet_hloc import eval_homography as eh
-from mgnet_hloc import render_tables
+from pipelines import render_tables
 
 W, H = 320, 240
 HOMOGRAPHIES = [

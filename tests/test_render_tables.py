@@ -3,7 +3,7 @@ what the renderer makes of them, and each formatter makes exactly the table it s
 
 import json
 
-from mgnet_hloc import render_tables as rt
+from pipelines import render_tables as rt
 
 PROVENANCE = {
     "cpu": "Some CPU",
@@ -21,7 +21,7 @@ PROVENANCE = {
 
 def test_committed_tables_equal_their_rendering():
     stale = rt.differences()
-    assert not stale, "Run python -m mgnet_hloc.render_tables; these differ from their results files:\n" + "\n".join(
+    assert not stale, "Run python -m pipelines.render_tables; these differ from their results files:\n" + "\n".join(
         stale
     )
 

@@ -27,7 +27,7 @@ import re
 import sys
 from pathlib import Path
 
-from .cli import entry_point, make_parser
+from mgnet_hloc.cli import entry_point, make_parser
 
 ROOT = Path(__file__).resolve().parent.parent
 MARKED_FILES = ("README.md", "docs/*.md", "mgnet_hloc/weights/README.md", "training/README.md")
@@ -156,7 +156,7 @@ def format_training_speed(results: dict, words: list[str]) -> str:
 
 def format_scale(results: dict, words: list[str]) -> str:
     """pipelines.scale's scale.json: its own report (every size, exponents, Aachen)."""
-    from pipelines.scale import format_report
+    from .scale import format_report
 
     return format_report(results["measured"], results["extrapolated"], results["calibration"]).rstrip("\n")
 
@@ -181,7 +181,7 @@ def format_compare_scheduler(results: dict, words: list[str]) -> str:
 
 def format_aachen(results: dict, words: list[str]) -> str:
     """pipelines.aachen's report_full.json: its accuracy table (pipelines.evaluation)."""
-    from pipelines.evaluation import format_table
+    from .evaluation import format_table
 
     return format_table(results["accuracy"]).rstrip("\n")
 
@@ -189,7 +189,7 @@ def format_aachen(results: dict, words: list[str]) -> str:
 def shipped_run(weights: Path | None = None) -> str | None:
     """The training run whose checkpoint the default weights were exported from (their
     metadata's `exported_from`: .../<run>/best.pt)."""
-    from .checkpoint import DEFAULT_WEIGHTS, read_checkpoint
+    from mgnet_hloc.checkpoint import DEFAULT_WEIGHTS, read_checkpoint
 
     source = read_checkpoint(weights or DEFAULT_WEIGHTS).get("metadata", {}).get("exported_from")
     return Path(source).parent.name if source else None
@@ -330,7 +330,7 @@ def differences(root: Path | None = None) -> list[str]:
 
 
 def parser() -> argparse.ArgumentParser:
-    parser = make_parser("mgnet_hloc.render_tables", __doc__)
+    parser = make_parser("pipelines.render_tables", __doc__)
     parser.add_argument("--check", action="store_true", help="change nothing; exit 1 if a table differs")
     return parser
 
