@@ -6,7 +6,9 @@ descriptors) and keeps the matches that local affine RANSACs around confident, s
 seed matches accept; the local models read the keypoints' scales and orientations (SIFT's,
 degrees, as HLoc's "dog" extractor and mgnet_hloc.extract_features store them in
 features.h5). Only the change of orientation and of scale between the images is read, and
-the image sizes only through their areas.
+the image sizes only through their areas. Packed binary descriptors (uint8: ORB) are matched by
+Hamming distance instead (mgnet_hloc.nearest_neighbor), their nearest neighbours filtered by
+filter_nearest_neighbors, as MGNetMatcher and eval_homography run AdaLAM.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from functools import lru_cache
 import torch
 
 from . import validation
+from .nearest_neighbor import is_binary, nearest_neighbors_with_side_information
 
 FEATURE_KEYS = ("keypoints", "descriptors", "image_size", "scales", "oris")  # the features.h5 datasets it reads
 
@@ -115,6 +118,11 @@ class AdalamMatcher(torch.nn.Module):
         n0 = kpts0.shape[1]
         matches0, scores0 = [], []
         for b in range(kpts0.shape[0]):
+            if is_binary(data["descriptors0"]):
+                m, s = self._binary(data, b)
+                matches0.append(m)
+                scores0.append(s)
+                continue
             idxs, dists = self.adalam.match_and_filter(
                 kpts0[b],
                 data["keypoints1"][b],
@@ -136,3 +144,16 @@ class AdalamMatcher(torch.nn.Module):
             matches0.append(m)
             scores0.append(s)
         return {"matches0": torch.stack(matches0), "matching_scores0": torch.stack(scores0)}
+
+    def _binary(self, data: dict, b: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """matches0 (N0,) and scores (N0,) of pair b of uint8 binary descriptors: AdaLAM on the
+        Hamming nearest neighbours of every keypoint of image 0 (filter_nearest_neighbors)."""
+        nn, ratio, mutual = nearest_neighbors_with_side_information(data["descriptors0"][b], data["descriptors1"][b])
+        device = data["keypoints0"].device
+        features = [data[f"{k}{i}"][b] for k in ("scales", "oris") for i in (0, 1)]
+        sizes = (data["image_size0"][b].tolist(), data["image_size1"][b].tolist())
+        accepted, score = filter_nearest_neighbors(
+            self.adalam, data["keypoints0"][b], data["keypoints1"][b], nn, ratio, mutual, *features, *sizes
+        )
+        accepted, score = accepted.to(device), score.to(device)
+        return torch.where(accepted, nn.to(device), -1), torch.where(accepted, score, 0.0)

@@ -53,8 +53,6 @@ from .cli import entry_point, make_parser
 from .eval_pose import mgnet_matcher, mgnet_pair_data, run_mgnet
 from .model import KEEP_SCORES, keep_score
 from .nearest_neighbor import (
-    hamming_matches0,
-    hamming_neighbors_with_side_information,
     is_binary,
     matches0_to_pairs,
     nearest_neighbor_matches0,
@@ -222,19 +220,14 @@ def corner_error(H: Optional[np.ndarray], H_gt: np.ndarray, size: Sequence[float
 
 def nearest_neighbors(desc0: torch.Tensor, desc1: torch.Tensor):
     """(nn, ratio, mutual) of every keypoint of image 0: L2 for float descriptors, Hamming for
-    packed binary ones."""
-    if is_binary(desc0):
-        return hamming_neighbors_with_side_information(desc0, desc1)
-    return nearest_neighbors_with_side_information(desc0.float(), desc1.float())
+    packed binary ones (mgnet_hloc.nearest_neighbor dispatches on the dtype)."""
+    return nearest_neighbors_with_side_information(desc0, desc1)
 
 
 def nn_matches(desc0: torch.Tensor, desc1: torch.Tensor, ratio_threshold=None) -> np.ndarray:
     """(M, 2) mutual nearest-neighbour matches, with the ratio test in both directions where
     given (match_features' NN-mutual and NN-ratio)."""
-    if is_binary(desc0):
-        matches0, _ = hamming_matches0(desc0, desc1, ratio_threshold, True)
-    else:
-        matches0, _ = nearest_neighbor_matches0(desc0.float(), desc1.float(), ratio_threshold, True)
+    matches0, _ = nearest_neighbor_matches0(desc0, desc1, ratio_threshold, True)
     return matches0_to_pairs(matches0).numpy()
 
 

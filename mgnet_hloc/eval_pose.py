@@ -174,6 +174,13 @@ def pairs_from_gt_file(path: Path) -> list[PosedPair]:
     return pairs
 
 
+def descriptor_tensor(feats: dict) -> torch.Tensor:
+    """An image's descriptors (D, N) as the matchers take them: float32, or uint8 where they
+    are packed binary ones (ORB), which mgnet_hloc.nearest_neighbor matches by Hamming distance."""
+    desc = np.asarray(feats["descriptors"])
+    return torch.from_numpy(np.asarray(desc, np.uint8 if is_binary(desc) else np.float32))
+
+
 def _nn(desc0, desc1, model_conf: dict) -> np.ndarray:
     return match_nearest_neighbor(
         desc0,
@@ -207,6 +214,7 @@ def adalam_matches0(feats0: dict, feats1: dict, pair: PosedPair) -> torch.Tensor
             )
         for key in matcher_feature_keys(matcher):
             data[f"{key}{i}"] = torch.from_numpy(np.asarray(feats[key], np.float32))[None]
+        data[f"descriptors{i}"] = descriptor_tensor(feats)[None]  # uint8 (ORB): Hamming neighbours
     return matcher(data)["matches0"][0]
 
 
@@ -258,8 +266,7 @@ def mgnet_pair_data(feats0: dict, feats1: dict, kpts: tuple, pair: PosedPair, mg
     for i, f in enumerate((feats0, feats1)):
         keys = ["descriptors", "image_size", *(k for k in KEYPOINT_FEATURES if k in f)]
         data.update({f"{k}{i}": torch.from_numpy(np.asarray(f[k], np.float32)) for k in keys})
-        if is_binary(np.asarray(f["descriptors"])):  # packed binary (ORB): Hamming nearest neighbours
-            data[f"descriptors{i}"] = torch.from_numpy(np.asarray(f["descriptors"], np.uint8))
+        data[f"descriptors{i}"] = descriptor_tensor(f)  # uint8 (ORB): Hamming nearest neighbours
         data[f"keypoints{i}"] = torch.from_numpy(np.asarray(f["keypoints"], np.float64))
     if mgnet_intrinsics == "guessed":
         return data, [guess_intrinsics(*np.asarray(f["image_size"], np.float64)) for f in (feats0, feats1)]
@@ -296,8 +303,7 @@ def evaluate_pair(
     K0, K1 = np.asarray(pair.K0, np.float64), np.asarray(pair.K1, np.float64)
     kpts0 = undistorted_pixels(np.asarray(feats0["keypoints"], np.float64), K0, pair.normalize0)
     kpts1 = undistorted_pixels(np.asarray(feats1["keypoints"], np.float64), K1, pair.normalize1)
-    desc0 = torch.from_numpy(np.asarray(feats0["descriptors"], np.float32))
-    desc1 = torch.from_numpy(np.asarray(feats1["descriptors"], np.float32))
+    desc0, desc1 = descriptor_tensor(feats0), descriptor_tensor(feats1)  # uint8 (ORB): by Hamming distance
 
     def is_inlier(matches):
         if not len(matches):

@@ -54,8 +54,6 @@ from .side_information import (
     side_inputs,
 )
 from .nearest_neighbor import (
-    hamming_matches0,
-    hamming_neighbors_with_side_information,
     is_binary,
     matches0_to_pairs,
     nearest_neighbor_matches0,
@@ -135,15 +133,12 @@ def putative_matches(
     nearest_neighbors, also "nearest_neighbors": (nn, ratio, mutual) of every keypoint of
     image 0 (nearest_neighbors_with_side_information, what AdaLAM filters)."""
     mutual_check = mutual_check_of(model_conf)
-    binary = is_binary(desc0)  # uint8: packed binary descriptors (ORB, AKAZE), by Hamming distance
     if not nearest_neighbors and not {"ratio", "mutual"} & set(model_conf["side_information"]):
-        matches = hamming_matches0 if binary else nearest_neighbor_matches0
-        matches0, _ = matches(desc0, desc1, ratio_threshold, mutual_check, distance_threshold)
+        matches0, _ = nearest_neighbor_matches0(desc0, desc1, ratio_threshold, mutual_check, distance_threshold)
         return matches0, {}
-    if binary and distance_threshold:
+    if is_binary(desc0) and distance_threshold:  # uint8 (ORB, AKAZE): Hamming nearest neighbours
         raise ValueError("distance_threshold is for float descriptors; binary ones are matched by Hamming distance.")
-    neighbors = hamming_neighbors_with_side_information if binary else nearest_neighbors_with_side_information
-    nn_index, ratio, mutual = neighbors(desc0, desc1)
+    nn_index, ratio, mutual = nearest_neighbors_with_side_information(desc0, desc1)
     keep = mutual.clone() if mutual_check else torch.ones_like(mutual)
     if ratio_threshold:
         keep &= ratio <= ratio_threshold

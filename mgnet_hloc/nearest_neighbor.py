@@ -88,7 +88,9 @@ def nearest_neighbor_matches0(
     distance_threshold: float | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """HLoc-format NN matches of (..., D, N0) and (..., D, N1) descriptors:
-    matches0 (..., N0) long (index into image 1 or -1) and matching_scores0 (..., N0)."""
+    matches0 (..., N0) long (index into image 1 or -1) and matching_scores0 (..., N0).
+    Packed binary (uint8) descriptors are matched by Hamming distance (hamming_matches0):
+    the one place where the descriptor type picks the distance."""
     n0, n1 = desc0.shape[-1], desc1.shape[-1]
     if n0 == 0 or n1 == 0:
         matches0 = torch.full(desc0.shape[:-2] + (n0,), -1, dtype=torch.long, device=desc0.device)
@@ -99,6 +101,8 @@ def nearest_neighbor_matches0(
         tests = (ratio_threshold, mutual_check, distance_threshold)
         outputs = [nearest_neighbor_matches0(a, b, *tests) for a, b in zip(d0, d1)]
         return tuple(torch.stack(v).reshape(*batch, n0) for v in zip(*outputs))
+    if is_binary(desc0):
+        return hamming_matches0(desc0, desc1, ratio_threshold, mutual_check, distance_threshold)
     if n0 == 1 or n1 == 1:
         ratio_threshold = None
     k = 2 if ratio_threshold else 1
@@ -117,11 +121,14 @@ def nearest_neighbors_with_side_information(
     """For each of the (D, N0) descriptors of image 0, against (D, N1) of image 1: the
     index (N0,) of its nearest neighbour, Lowe's ratio (N0,) of the distances to the nearest
     and the second-nearest (0 when image 1 has a single descriptor) and whether the match
-    is mutual (N0,) bool; on the descriptors' device."""
+    is mutual (N0,) bool; on the descriptors' device. Packed binary (uint8) descriptors: by
+    Hamming distance (hamming_neighbors_with_side_information)."""
     n0, n1 = desc0.shape[-1], desc1.shape[-1]
     if n0 == 0 or n1 == 0:
         empty = torch.zeros(0, device=desc0.device)
         return empty.long(), empty, empty.bool()
+    if is_binary(desc0):
+        return hamming_neighbors_with_side_information(desc0, desc1)
     top_values, top_indices, _, col_indices = _best_similarities(desc0, desc1, min(2, n1), 1)
     nn = top_indices[:, 0]
     if n1 > 1:
@@ -150,8 +157,9 @@ def match_nearest_neighbor(
     mutual_check: bool = True,
     distance_threshold: float | None = None,
 ):
-    """(M, 2) index pairs of the NN matches of desc0 (D, N0) and desc1 (D, N1);
-    numpy in -> numpy out, torch in -> torch out (on the input's device)."""
+    """(M, 2) index pairs of the NN matches of desc0 (D, N0) and desc1 (D, N1) (Hamming for
+    uint8 binary descriptors, nearest_neighbor_matches0); numpy in -> numpy out, torch in ->
+    torch out (on the input's device)."""
     as_numpy = not isinstance(desc0, torch.Tensor)
     d0 = torch.from_numpy(np.asarray(desc0)) if as_numpy else desc0
     d1 = torch.from_numpy(np.asarray(desc1)) if as_numpy else desc1.to(d0.device)

@@ -126,3 +126,59 @@ def test_mgnet_scores_orb_matches_through_its_one_path():
     assert len(prepared.pairs) == int(mutual.sum())
     scores = mgnet_outputs(matcher.model, [prepared.corr])[0]["scores"]
     assert scores.shape == (len(prepared.pairs),) and torch.isfinite(scores).all()
+
+
+def _exact_binary_pair():
+    """Three keypoints in image 0, two in image 1, every byte of a descriptor the same value:
+    0x00 and 0xFF in image 0 are a bit a byte from 0x80 and 0x7F in image 1 (Hamming 32), 7 a
+    byte from the other one (224); 0x01 (image 0) is nearest to 0x80 by Hamming (64), not
+    mutually. The float path on the bytes as numbers (the cast baseline) pairs them otherwise.
+    Image 1 lies along x from image 0 (R = I): a match is a ground-truth inlier where both
+    keypoints are on the same row, which only the Hamming pairs (0, 0) and (1, 1) are."""
+    from mgnet_hloc.eval_pose import PosedPair
+
+    def feats(values, rows, x):
+        kpts = np.array([[x, r] for r in rows], np.float32)
+        desc = np.repeat(np.array(values, np.uint8)[None], 32, 0)
+        return {"keypoints": kpts, "descriptors": desc, "image_size": np.array([640, 480], np.float32)}
+
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    pair = PosedPair("a", "b", K, K, np.eye(3), np.array([1.0, 0, 0]))
+    return pair, feats([0x00, 0xFF, 0x01], [100, 300, 400], 100), feats([0x80, 0x7F], [100, 300], 300)
+
+
+def test_eval_pose_baselines_match_binary_descriptors_by_hamming_distance():
+    from mgnet_hloc.eval_pose import confs, evaluate_pair
+
+    pair, f0, f1 = _exact_binary_pair()
+    d0, d1 = (torch.from_numpy(f["descriptors"]) for f in (f0, f1))
+    assert np.array_equal(_brute_force_hamming(f0["descriptors"], f1["descriptors"]), [[32, 224], [224, 32], [64, 192]])
+    methods = ("NN-ratio", "NN-mutual", "NN-mutual+GT")
+    result = evaluate_pair(pair, f0, f1, methods, None, dict(confs["default"]))
+    assert result["gt_inliers"] == 2  # all nearest neighbours (0, 0), (1, 1), (2, 0): two on their row
+    for method in methods:  # the mutual Hamming pairs (0, 0), (1, 1), ratio 32 / 224, both correct
+        assert (result["methods"][method]["kept"], result["methods"][method]["correct"]) == (2, 2), method
+    # the one dispatch: nearest_neighbor_matches0 (and match_nearest_neighbor) by dtype, float as before
+    from mgnet_hloc.nearest_neighbor import match_nearest_neighbor, nearest_neighbor_matches0
+
+    assert np.array_equal(match_nearest_neighbor(f0["descriptors"], f1["descriptors"], 0.8), [[0, 0], [1, 1]])
+    matches0, scores0 = nearest_neighbor_matches0(d0, d1, None, False)
+    assert matches0.tolist() == [0, 1, 0] and torch.allclose(scores0, 1 - torch.tensor([32.0, 32, 64]) / 256)
+    float_matches0, _ = nearest_neighbor_matches0(d0.float(), d1.float(), None, True)
+    assert float_matches0.tolist() == [-1, 0, -1]  # the bytes' similarities as numbers: one wrong pair
+
+
+def test_eval_pose_adalam_on_orb_is_eval_homographys():
+    from mgnet_hloc import eval_homography
+    from mgnet_hloc.eval_pose import adalam_matches0
+    from mgnet_hloc.nearest_neighbor import matches0_to_pairs
+
+    image = _texture((240, 320))
+    h, w = image.shape
+    copy = cv2.warpAffine(image, cv2.getRotationMatrix2D((w / 2, h / 2), -10, 1.1), (w, h))
+    f0, f1 = (extract_features.extract(x, ORB) for x in (image, copy))
+    pair, _, _ = _exact_binary_pair()
+    kept = matches0_to_pairs(adalam_matches0(f0, f1, pair).numpy())
+    desc = [torch.from_numpy(f["descriptors"]) for f in (f0, f1)]
+    expected = eval_homography.adalam_matches(f0, f1, eval_homography.nearest_neighbors(*desc))
+    assert len(kept) > 50 and np.array_equal(kept, expected)
