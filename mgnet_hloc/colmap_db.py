@@ -1,0 +1,350 @@
+"""Filter the matches of a COLMAP database with MGNet (or any matcher conf) for COLMAP's mapper.
+
+    python -m mgnet_hloc.colmap_db --database DB [--pairs FILE | --exhaustive] [--conf mgnet]
+
+Reads what `colmap feature_extractor` or `pycolmap.extract_features` wrote: each image's SIFT
+keypoints and descriptors and its camera, and matches either the database's own matches (the
+default: the pairs `colmap exhaustive_matcher` & co. matched) or new nearest-neighbour
+matches of the pairs of a pairs file (`--pairs`, image names) or of all pairs (`--exhaustive`).
+The kept matches and their two-view geometries (pycolmap.estimate_two_view_geometry, COLMAP's
+own verification, on the kept matches) go into a new database, `--output` (default
+`<database stem>-<conf>.db` beside it), which `colmap mapper` and
+`pycolmap.incremental_mapping` read as they would the matcher's output. That database is a
+copy of the input with every match and two-view geometry replaced: the input is only read,
+and the copy is built under a temporary name and renamed at the end (mgnet_hloc.atomic), so
+that a killed run leaves no partial output.
+
+Conversions (read_image_features): COLMAP's keypoints (x, y, a11, a12, a21, a22) have pixel
+centers at 0.5, HLoc's (and MGNet's) at 0.0: 0.5 is subtracted. The scale is COLMAP's
+FeatureKeypoint::ComputeScale, the mean norm of the affine shape's columns (sqrt|det A| for
+SIFT's similarity shapes), the orientation atan2(a21, a11) in degrees: exactly pycolmap's
+`keypoints_to_matrix` (tests/test_colmap_db.py). Descriptors are uint8 (COLMAP's float
+descriptor times 512): made float and L2-normalized, which gives RootSIFT for COLMAP's default
+L1_ROOT normalization (HLoc's "sift"; the default weights' input) and plain SIFT for L2
+(`descriptors: "l2"` then applies RootSIFT). Intrinsics: each image's camera's pinhole part
+(COLMAP's prior focal length where EXIF gave none), shifted to HLoc's pixel convention.
+
+MGNet ("mgnet" and "mgnet+adalam" confs) runs through MGNetMatcher (correspondences,
+mgnet_outputs, keep / select): on the database's matches, those that are the nearest neighbour
+of their keypoint of the first image in these descriptors are its putative matches (the
+default weights' ratio is defined on nearest neighbours only; COLMAP's cross-checked matches
+almost all are, the others are dropped and counted); with --pairs or --exhaustive, or a conf
+whose input is its own nearest neighbours (mgnet+adalam), the matcher's own putative matches.
+The baselines (NN-ratio, NN-mutual, AdaLAM) always match the pairs' descriptors themselves.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import torch
+from tqdm import tqdm
+
+from . import logger, match_features
+from .atomic import atomic_path, atomic_write_text
+from .cli import entry_point, make_parser
+from .extract_features import sift_to_rootsift
+from .io import parse_pairs, unique_pairs
+from .matcher import MGNetMatcher, mgnet_outputs
+from .nearest_neighbor import matches0_to_pairs, nearest_neighbors_with_side_information
+
+SHIFT = np.array([[1, 0, -0.5], [0, 1, -0.5], [0, 0, 1.0]])  # COLMAP pixel corner origin -> pixel centers
+DESCRIPTORS = ("l1_root", "l2")  # how the database's SIFT descriptors were normalized (COLMAP's option)
+# COLMAP's two-view verification on the kept matches (its defaults: min_num_inliers 15, ...)
+TWO_VIEW_OPTIONS: dict = {}
+
+
+def keypoint_scales_orientations(keypoints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 6) COLMAP keypoints (x, y, a11, a12, a21, a22) -> scales (N,) in pixels and
+    orientations (N,) in degrees, as COLMAP's FeatureKeypoint::ComputeScale (mean norm of the
+    affine shape's columns) and ComputeOrientation (atan2(a21, a11)); (N, 4) (x, y, scale,
+    orientation in radians, COLMAP's old layout) is read as it is."""
+    keypoints = np.asarray(keypoints, np.float64)
+    if keypoints.shape[1] == 4:
+        return keypoints[:, 2], np.rad2deg(keypoints[:, 3])
+    if keypoints.shape[1] != 6:
+        raise ValueError(f"COLMAP keypoints have 2, 4 or 6 columns, not {keypoints.shape[1]}.")
+    a11, a12, a21, a22 = keypoints[:, 2:].T
+    scales = (np.hypot(a11, a21) + np.hypot(a12, a22)) / 2
+    return scales, np.rad2deg(np.arctan2(a21, a11))
+
+
+def float_descriptors(descriptors: np.ndarray, normalization: str = "l1_root") -> np.ndarray:
+    """(N, 128) uint8 COLMAP SIFT -> (N, 128) float32 RootSIFT, unit L2 norm."""
+    if normalization not in DESCRIPTORS:
+        raise ValueError(f"descriptors must be one of {DESCRIPTORS}, not {normalization!r}.")
+    desc = np.asarray(descriptors, np.float32)
+    if normalization == "l2":
+        return sift_to_rootsift(desc).astype(np.float32)
+    return (desc / np.maximum(np.linalg.norm(desc, axis=-1, keepdims=True), 1e-6)).astype(np.float32)
+
+
+def read_image_features(db: pycolmap.Database, image: pycolmap.Image, camera: pycolmap.Camera, normalization="l1_root"):
+    """One image's features in HLoc's layout (mgnet_hloc.extract_features.extract_sift's keys)
+    plus `intrinsics` (3, 3) and `colmap_keypoints` (N, 2), the database's own coordinates."""
+    raw = np.asarray(db.read_keypoints(image.image_id), np.float64)
+    if raw.size == 0:
+        raw = np.zeros((0, 6))
+    if raw.shape[1] == 2:
+        scales, oris = np.ones(len(raw)), np.zeros(len(raw))
+    else:
+        scales, oris = keypoint_scales_orientations(raw)
+    desc = db.read_descriptors(image.image_id).data
+    if len(desc) != len(raw):
+        raise ValueError(f"image {image.name!r}: {len(raw)} keypoints but {len(desc)} descriptors in the database.")
+    desc = float_descriptors(desc, normalization) if len(desc) else np.zeros((0, 128), np.float32)
+    return {
+        "keypoints": (raw[:, :2] - 0.5).astype(np.float32),
+        "descriptors": np.ascontiguousarray(desc.T),
+        "scores": np.zeros(len(raw), np.float32),
+        "scales": scales.astype(np.float32),
+        "oris": oris.astype(np.float32),
+        "image_size": np.array([camera.width, camera.height]),
+        "intrinsics": SHIFT @ camera.calibration_matrix(),
+        "colmap_keypoints": raw[:, :2].copy(),
+    }
+
+
+def pair_data(feats0: dict, feats1: dict) -> dict[str, torch.Tensor]:
+    """A pair's data dict without the batch axis, as MGNetMatcher.correspondences takes it."""
+    data = {}
+    for i, feats in enumerate((feats0, feats1)):
+        for k in ("keypoints", "descriptors", "scores", "scales", "oris", "image_size"):
+            data[f"{k}{i}"] = torch.from_numpy(np.asarray(feats[k])).float()
+        data[f"intrinsics{i}"] = torch.from_numpy(np.asarray(feats["intrinsics"], np.float64))
+    return data
+
+
+def nearest_neighbor_subset(data: dict, matches: np.ndarray) -> np.ndarray:
+    """The (M, 2) matches whose second keypoint is the nearest neighbour of the first among
+    image 1's descriptors (what the weights' ratio is defined on)."""
+    if not len(matches):
+        return matches.reshape(0, 2)
+    nn, _, _ = nearest_neighbors_with_side_information(data["descriptors0"], data["descriptors1"])
+    return matches[nn.cpu().numpy()[matches[:, 0]] == matches[:, 1]]
+
+
+def filters_given_matches(model: torch.nn.Module) -> bool:
+    """Whether the matcher can score the database's own matches (MGNet without AdaLAM options)."""
+    return (
+        isinstance(model, MGNetMatcher)
+        and model.conf["adalam_threshold"] is None
+        and not model.conf["adalam_non_mutual"]
+        and model.model.conf["input_matches"] != "mutual+adalam"
+    )
+
+
+@torch.no_grad()
+def kept_matches(model: torch.nn.Module, data: dict, given: np.ndarray | None = None) -> np.ndarray:
+    """(K, 2) the matcher's kept matches of one pair: MGNet's on the `given` putative matches
+    (or its own nearest neighbours), a baseline's on the descriptors."""
+    if isinstance(model, MGNetMatcher):
+        prepared = model.correspondences(data, matches=None if given is None else torch.from_numpy(given).long())
+        scores = mgnet_outputs(model.model, [prepared.corr], model.autocast_dtype)[0]["scores"]
+        if given is not None:  # keep() on the given index pairs (they may share a keypoint)
+            return prepared.pairs[model.keep(prepared, scores)].cpu().numpy()
+        return matches0_to_pairs(model.select(prepared, scores)["matches0"]).cpu().numpy()
+    pred = model({k: v[None] for k, v in data.items()})
+    return matches0_to_pairs(pred["matches0"][0]).cpu().numpy()
+
+
+def database_pairs(db: pycolmap.Database) -> dict[tuple[int, int], np.ndarray]:
+    """{(image_id0, image_id1): (M, 2) matches} of every matched pair in the database."""
+    pair_ids, matches = db.read_all_matches()
+    out = {}
+    for pair_id, m in zip(pair_ids, matches):
+        if len(m):
+            out[tuple(int(i) for i in pycolmap.pair_id_to_image_pair(pair_id))] = np.asarray(m, np.int64)
+    return out
+
+
+def _unlink_sqlite(path: Path) -> None:
+    for suffix in ("", "-journal", "-wal", "-shm"):
+        Path(f"{path}{suffix}").unlink(missing_ok=True)
+
+
+@contextmanager
+def database_copy(database: Path, output: Path):
+    """A copy of `database` under a temporary name beside `output` to write into; renamed to
+    `output` when the block succeeds, removed (with SQLite's side files) when it fails."""
+    with atomic_path(output) as tmp:
+        _unlink_sqlite(tmp)
+        try:
+            with open(database, "rb") as src, open(tmp, "wb") as dst:
+                while block := src.read(1 << 20):
+                    dst.write(block)
+            yield tmp
+        except BaseException:
+            _unlink_sqlite(tmp)
+            raise
+        for suffix in ("-journal", "-wal", "-shm"):
+            Path(f"{tmp}{suffix}").unlink(missing_ok=True)
+
+
+def default_output(database: Path, conf_name: str) -> Path:
+    return Path(database).with_name(f"{Path(database).stem}-{conf_name}.db")
+
+
+def two_view_geometry(cam0, kp0, cam1, kp1, matches: np.ndarray, options: dict) -> pycolmap.TwoViewGeometry:
+    """COLMAP's verification (E / F / H, its configuration) of `matches` between COLMAP pixel keypoints."""
+    return pycolmap.estimate_two_view_geometry(
+        cam0, kp0, cam1, kp1, matches.astype(np.uint32), pycolmap.TwoViewGeometryOptions(options)
+    )
+
+
+def main(
+    database: Path,
+    output: Path | None = None,
+    conf: dict | str = "mgnet",
+    pairs: Path | None = None,
+    exhaustive: bool = False,
+    descriptors: str = "l1_root",
+    two_view_options: dict | None = None,
+    overwrite: bool = False,
+    name: str | None = None,
+) -> dict:
+    """Filter `database` into `output`; returns the statistics (also in `<output>.json`):
+    pairs, putative and kept matches, verified pairs and inlier matches, time. conf: a
+    match_features conf or its name; name: what to call it (default: the conf's name, or its
+    output)."""
+    database = Path(database)
+    conf_name = name or (conf if isinstance(conf, str) else conf.get("output", "custom"))
+    conf = match_features.confs[conf] if isinstance(conf, str) else conf
+    output = Path(output) if output is not None else default_output(database, conf_name)
+    if not database.is_file():
+        raise FileNotFoundError(f"COLMAP database {database} does not exist (--database).")
+    if output.exists() and output.resolve() == database.resolve():
+        raise ValueError(f"--output {output} is the input database, which is never written to.")
+    if pairs is not None and exhaustive:
+        raise ValueError("Give --pairs or --exhaustive, not both.")
+    if output.exists() and not overwrite:
+        raise FileExistsError(f"{output} exists: delete it, or pass --overwrite (overwrite=True).")
+    start = time.time()
+    model = match_features.build_matcher(conf["model"])
+    with pycolmap.Database.open(database) as db:
+        images = {im.image_id: im for im in db.read_all_images()}
+        cameras = {cam.camera_id: cam for cam in db.read_all_cameras()}
+        ids = {im.name: i for i, im in images.items()}
+        existing = database_pairs(db) if pairs is None and not exhaustive else {}
+        if pairs is not None:
+            todo = []
+            for a, b in unique_pairs(parse_pairs(Path(pairs))):
+                missing = [n for n in (a, b) if n not in ids]
+                if missing:
+                    raise ValueError(f"pair ({a}, {b}) of {pairs}: {missing[0]!r} is not an image of {database}.")
+                todo.append((ids[a], ids[b]))
+        elif exhaustive:
+            todo = list(itertools.combinations(sorted(images), 2))
+        else:
+            todo = sorted(existing)
+            if not todo:
+                raise ValueError(f"{database} has no matches: match it first, or pass --pairs or --exhaustive.")
+        feats = {}
+        for i in sorted({i for p in todo for i in p}):
+            feats[i] = read_image_features(db, images[i], cameras[images[i].camera_id], descriptors)
+    given_ok = filters_given_matches(model)
+    if existing and not given_ok:
+        logger.info(
+            "Conf %s matches the %d matched pairs' descriptors itself (not the database's matches).",
+            conf_name,
+            len(todo),
+        )
+    stats = {
+        "conf": conf_name,
+        "pairs": len(todo),
+        "input_matches": 0,
+        "not_nearest_neighbors": 0,
+        "kept_matches": 0,
+        "verified_pairs": 0,
+        "inlier_matches": 0,
+    }
+    options = {**TWO_VIEW_OPTIONS, **(two_view_options or {})}
+    with database_copy(database, output) as tmp:
+        with pycolmap.Database.open(tmp) as out, pycolmap.DatabaseTransaction(out):
+            out.clear_matches()
+            out.clear_two_view_geometries()
+            for id0, id1 in tqdm(todo, desc=f"pairs ({conf_name})", disable=len(todo) < 20):
+                f0, f1 = feats[id0], feats[id1]
+                data = pair_data(f0, f1)
+                given = None
+                if existing and given_ok:
+                    stats["input_matches"] += len(existing[(id0, id1)])
+                    given = nearest_neighbor_subset(data, existing[(id0, id1)])
+                    stats["not_nearest_neighbors"] += len(existing[(id0, id1)]) - len(given)
+                kept = kept_matches(model, data, given).astype(np.int64)
+                stats["kept_matches"] += len(kept)
+                if not len(kept):
+                    continue
+                out.write_matches(id0, id1, kept.astype(np.uint32))
+                cam0, cam1 = cameras[images[id0].camera_id], cameras[images[id1].camera_id]
+                geometry = two_view_geometry(cam0, f0["colmap_keypoints"], cam1, f1["colmap_keypoints"], kept, options)
+                out.write_two_view_geometry(id0, id1, geometry)
+                inliers = len(geometry.inlier_matches)
+                stats["verified_pairs"] += inliers > 0
+                stats["inlier_matches"] += inliers
+    stats["seconds"] = time.time() - start
+    atomic_write_text(output.with_name(output.name + ".json"), json.dumps(stats, indent=2) + "\n")
+    logger.info(
+        "%s: %d pairs, %d kept matches, %d verified pairs with %d inlier matches -> %s (%.1f s).",
+        conf_name,
+        stats["pairs"],
+        stats["kept_matches"],
+        stats["verified_pairs"],
+        stats["inlier_matches"],
+        output,
+        stats["seconds"],
+    )
+    return stats
+
+
+def parser() -> argparse.ArgumentParser:
+    parser = make_parser("mgnet_hloc.colmap_db", __doc__)
+    add = parser.add_argument
+    add("--database", type=Path, required=True, help="COLMAP database with SIFT features (read only)")
+    add("--output", type=Path, help="filtered database to write (default: <database stem>-<conf>.db beside it)")
+    which = parser.add_mutually_exclusive_group()
+    which.add_argument("--pairs", type=Path, help="pairs file (image names) to match anew")
+    which.add_argument("--exhaustive", action="store_true", help="match every pair of images anew")
+    add("--conf", default="mgnet", choices=list(match_features.confs), help="matcher conf")
+    add("--weights", help="MGNet's weights: a checkpoint path, 'default' or 'none' (default: the conf's)")
+    add("--device", help="MGNet's device (default: CUDA when available)")
+    add("--descriptors", default="l1_root", choices=DESCRIPTORS, help="the database's SIFT normalization")
+    add("--overwrite", action="store_true", help="replace an existing --output")
+    return parser
+
+
+@entry_point
+def cli(argv: list[str] | None = None) -> None:
+    """`python -m mgnet_hloc.colmap_db` with these arguments."""
+    args = parser().parse_args(argv)
+    conf = match_features.confs[args.conf]
+    if conf["model"]["name"] == "mgnet" and (args.weights is not None or args.device is not None):
+        model = dict(conf["model"])
+        if args.weights is not None:
+            model["weights"] = None if args.weights == "none" else args.weights
+        if args.device is not None:
+            model["device"] = args.device
+        conf = {**conf, "model": model, "output": conf["output"]}
+    output = args.output or default_output(args.database, args.conf)
+    main(
+        args.database,
+        output,
+        conf,
+        args.pairs,
+        args.exhaustive,
+        args.descriptors,
+        overwrite=args.overwrite,
+        name=args.conf,
+    )
+
+
+if __name__ == "__main__":
+    sys.exit(cli())
