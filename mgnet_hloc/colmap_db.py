@@ -200,6 +200,55 @@ def two_view_geometry(cam0, kp0, cam1, kp1, matches: np.ndarray, options: dict) 
     )
 
 
+def filter_pair(model, out: pycolmap.Database, ids, feats, cameras, given, options: dict, stats: dict) -> None:
+    """One pair: the matcher's kept matches (of the `given` database matches that are nearest
+    neighbours, or its own), written into `out` with COLMAP's two-view geometry; `stats` counts."""
+    data = pair_data(*feats)
+    if given is not None:
+        stats["input_matches"] += len(given)
+        nearest = nearest_neighbor_subset(data, given)
+        stats["not_nearest_neighbors"] += len(given) - len(nearest)
+        given = nearest
+    kept = kept_matches(model, data, given).astype(np.int64)
+    stats["kept_matches"] += len(kept)
+    if not len(kept):
+        return
+    out.write_matches(*ids, kept.astype(np.uint32))
+    kp0, kp1 = (f["colmap_keypoints"] for f in feats)
+    geometry = two_view_geometry(cameras[0], kp0, cameras[1], kp1, kept, options)
+    out.write_two_view_geometry(*ids, geometry)
+    inliers = len(geometry.inlier_matches)
+    stats["verified_pairs"] += inliers > 0
+    stats["inlier_matches"] += inliers
+
+
+def read_database(database: Path, pairs: Path | None, exhaustive: bool, descriptors: str):
+    """images, cameras {id: ...}, the pairs to match [(id0, id1)], the database's matches
+    {(id0, id1): (M, 2)} (when neither pairs nor exhaustive) and the features of the pairs' images."""
+    with pycolmap.Database.open(database) as db:
+        images = {im.image_id: im for im in db.read_all_images()}
+        cameras = {cam.camera_id: cam for cam in db.read_all_cameras()}
+        ids = {im.name: i for i, im in images.items()}
+        existing = database_pairs(db) if pairs is None and not exhaustive else {}
+        if pairs is not None:
+            todo = []
+            for a, b in unique_pairs(parse_pairs(Path(pairs))):
+                missing = [n for n in (a, b) if n not in ids]
+                if missing:
+                    raise ValueError(f"pair ({a}, {b}) of {pairs}: {missing[0]!r} is not an image of {database}.")
+                todo.append((ids[a], ids[b]))
+        elif exhaustive:
+            todo = list(itertools.combinations(sorted(images), 2))
+        else:
+            todo = sorted(existing)
+            if not todo:
+                raise ValueError(f"{database} has no matches: match it first, or pass --pairs or --exhaustive.")
+        feats = {}
+        for i in sorted({i for p in todo for i in p}):
+            feats[i] = read_image_features(db, images[i], cameras[images[i].camera_id], descriptors)
+    return images, cameras, todo, existing, feats
+
+
 def main(
     database: Path,
     output: Path | None = None,
@@ -229,27 +278,7 @@ def main(
         raise FileExistsError(f"{output} exists: delete it, or pass --overwrite (overwrite=True).")
     start = time.time()
     model = match_features.build_matcher(conf["model"])
-    with pycolmap.Database.open(database) as db:
-        images = {im.image_id: im for im in db.read_all_images()}
-        cameras = {cam.camera_id: cam for cam in db.read_all_cameras()}
-        ids = {im.name: i for i, im in images.items()}
-        existing = database_pairs(db) if pairs is None and not exhaustive else {}
-        if pairs is not None:
-            todo = []
-            for a, b in unique_pairs(parse_pairs(Path(pairs))):
-                missing = [n for n in (a, b) if n not in ids]
-                if missing:
-                    raise ValueError(f"pair ({a}, {b}) of {pairs}: {missing[0]!r} is not an image of {database}.")
-                todo.append((ids[a], ids[b]))
-        elif exhaustive:
-            todo = list(itertools.combinations(sorted(images), 2))
-        else:
-            todo = sorted(existing)
-            if not todo:
-                raise ValueError(f"{database} has no matches: match it first, or pass --pairs or --exhaustive.")
-        feats = {}
-        for i in sorted({i for p in todo for i in p}):
-            feats[i] = read_image_features(db, images[i], cameras[images[i].camera_id], descriptors)
+    images, cameras, todo, existing, feats = read_database(database, pairs, exhaustive, descriptors)
     given_ok = filters_given_matches(model)
     if existing and not given_ok:
         logger.info(
@@ -272,24 +301,9 @@ def main(
             out.clear_matches()
             out.clear_two_view_geometries()
             for id0, id1 in tqdm(todo, desc=f"pairs ({conf_name})", disable=len(todo) < 20):
-                f0, f1 = feats[id0], feats[id1]
-                data = pair_data(f0, f1)
-                given = None
-                if existing and given_ok:
-                    stats["input_matches"] += len(existing[(id0, id1)])
-                    given = nearest_neighbor_subset(data, existing[(id0, id1)])
-                    stats["not_nearest_neighbors"] += len(existing[(id0, id1)]) - len(given)
-                kept = kept_matches(model, data, given).astype(np.int64)
-                stats["kept_matches"] += len(kept)
-                if not len(kept):
-                    continue
-                out.write_matches(id0, id1, kept.astype(np.uint32))
-                cam0, cam1 = cameras[images[id0].camera_id], cameras[images[id1].camera_id]
-                geometry = two_view_geometry(cam0, f0["colmap_keypoints"], cam1, f1["colmap_keypoints"], kept, options)
-                out.write_two_view_geometry(id0, id1, geometry)
-                inliers = len(geometry.inlier_matches)
-                stats["verified_pairs"] += inliers > 0
-                stats["inlier_matches"] += inliers
+                cams = (cameras[images[id0].camera_id], cameras[images[id1].camera_id])
+                given = existing.get((id0, id1)) if given_ok else None
+                filter_pair(model, out, (id0, id1), (feats[id0], feats[id1]), cams, given, options, stats)
     stats["seconds"] = time.time() - start
     atomic_write_text(output.with_name(output.name + ".json"), json.dumps(stats, indent=2) + "\n")
     logger.info(
