@@ -222,9 +222,11 @@ def filter_pair(model, out: pycolmap.Database, ids, feats, cameras, given, optio
     stats["inlier_matches"] += inliers
 
 
-def read_database(database: Path, pairs: Path | None, exhaustive: bool, descriptors: str):
+def read_database(database: Path, pairs: Path | None, exhaustive: bool, descriptors: str, name: Path | None = None):
     """images, cameras {id: ...}, the pairs to match [(id0, id1)], the database's matches
-    {(id0, id1): (M, 2)} (when neither pairs nor exhaustive) and the features of the pairs' images."""
+    {(id0, id1): (M, 2)} (when neither pairs nor exhaustive) and the features of the pairs'
+    images; `name`: the database's name in messages (default: its path)."""
+    name = name or database
     with pycolmap.Database.open(database) as db:
         images = {im.image_id: im for im in db.read_all_images()}
         cameras = {cam.camera_id: cam for cam in db.read_all_cameras()}
@@ -235,14 +237,14 @@ def read_database(database: Path, pairs: Path | None, exhaustive: bool, descript
             for a, b in unique_pairs(parse_pairs(Path(pairs))):
                 missing = [n for n in (a, b) if n not in ids]
                 if missing:
-                    raise ValueError(f"pair ({a}, {b}) of {pairs}: {missing[0]!r} is not an image of {database}.")
+                    raise ValueError(f"pair ({a}, {b}) of {pairs}: {missing[0]!r} is not an image of {name}.")
                 todo.append((ids[a], ids[b]))
         elif exhaustive:
             todo = list(itertools.combinations(sorted(images), 2))
         else:
             todo = sorted(existing)
             if not todo:
-                raise ValueError(f"{database} has no matches: match it first, or pass --pairs or --exhaustive.")
+                raise ValueError(f"{name} has no matches: match it first, or pass --pairs or --exhaustive.")
         feats = {}
         for i in sorted({i for p in todo for i in p}):
             feats[i] = read_image_features(db, images[i], cameras[images[i].camera_id], descriptors)
@@ -278,25 +280,26 @@ def main(
         raise FileExistsError(f"{output} exists: delete it, or pass --overwrite (overwrite=True).")
     start = time.time()
     model = match_features.build_matcher(conf["model"])
-    images, cameras, todo, existing, feats = read_database(database, pairs, exhaustive, descriptors)
-    given_ok = filters_given_matches(model)
-    if existing and not given_ok:
-        logger.info(
-            "Conf %s matches the %d matched pairs' descriptors itself (not the database's matches).",
-            conf_name,
-            len(todo),
-        )
-    stats = {
-        "conf": conf_name,
-        "pairs": len(todo),
-        "input_matches": 0,
-        "not_nearest_neighbors": 0,
-        "kept_matches": 0,
-        "verified_pairs": 0,
-        "inlier_matches": 0,
-    }
     options = {**TWO_VIEW_OPTIONS, **(two_view_options or {})}
+    # everything is read from the copy: opening a database with COLMAP may write to it
     with database_copy(database, output) as tmp:
+        images, cameras, todo, existing, feats = read_database(tmp, pairs, exhaustive, descriptors, database)
+        given_ok = filters_given_matches(model)
+        if existing and not given_ok:
+            logger.info(
+                "Conf %s matches the %d matched pairs' descriptors itself (not the database's matches).",
+                conf_name,
+                len(todo),
+            )
+        stats = {
+            "conf": conf_name,
+            "pairs": len(todo),
+            "input_matches": 0,
+            "not_nearest_neighbors": 0,
+            "kept_matches": 0,
+            "verified_pairs": 0,
+            "inlier_matches": 0,
+        }
         with pycolmap.Database.open(tmp) as out, pycolmap.DatabaseTransaction(out):
             out.clear_matches()
             out.clear_two_view_geometries()

@@ -1,0 +1,186 @@
+"""mgnet_hloc.colmap_db: a COLMAP database's SIFT read in HLoc's conventions, filtered into a
+copy that COLMAP's mapper reads, the input never written."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+import pytest
+
+from mgnet_hloc import colmap_db
+from pipelines import demo
+
+
+def _extract(database: Path, images: Path, max_features: int = 500, mode=pycolmap.CameraMode.SINGLE) -> None:
+    options = pycolmap.FeatureExtractionOptions()
+    options.num_threads = 1
+    options.sift.max_num_features = max_features
+    level = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = 2
+    try:
+        pycolmap.extract_features(
+            database, images, extraction_options=options, device=pycolmap.Device.cpu, camera_mode=mode
+        )
+    finally:
+        pycolmap.logging.minloglevel = level
+
+
+def _match(database: Path) -> None:
+    options = pycolmap.FeatureMatchingOptions()
+    options.num_threads = 1
+    level = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = 2
+    try:
+        pycolmap.match_exhaustive(database, matching_options=options, device=pycolmap.Device.cpu)
+    finally:
+        pycolmap.logging.minloglevel = level
+
+
+def _digest(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    """4 views of the demo's tiny scene, their SIFT (<= 500) and COLMAP's exhaustive matches."""
+    root = tmp_path_factory.mktemp("colmap_db")
+    images = root / "images"
+    images.mkdir()
+    views, _, _ = demo.make_views(demo.confs["tiny"])
+    for view in views[:4]:
+        cv2.imwrite(str(images / view.name), cv2.cvtColor(view.image, cv2.COLOR_RGB2BGR))
+    database = root / "matched.db"
+    _extract(database, images)
+    _match(database)
+    return root, images, database
+
+
+def test_scales_and_orientations_follow_a_similarity(tmp_path):
+    """An image and its copy under x' = s R(a) x + t: the keypoints read from the database
+    map onto each other with pixel centers at integers (the 0.5 shift), their scale ratio is s
+    and their orientation difference a; and scale and orientation are pycolmap's own."""
+    rng = np.random.default_rng(3)
+    image = cv2.cvtColor(demo.make_texture(240, 240, rng), cv2.COLOR_RGB2GRAY)
+    s, a = 1.5, np.radians(30.0)
+    A = s * np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    t = np.array([200.0, 200.0]) - A @ np.array([119.5, 119.5])  # the image's center to (200, 200)
+    warped = cv2.warpAffine(image, np.hstack([A, t[:, None]]), (400, 400), flags=cv2.INTER_CUBIC)
+    folder = tmp_path / "images"
+    folder.mkdir()
+    cv2.imwrite(str(folder / "a.png"), image)
+    cv2.imwrite(str(folder / "b.png"), warped)
+    _extract(tmp_path / "db.db", folder, 2000, pycolmap.CameraMode.PER_IMAGE)
+    with pycolmap.Database.open(tmp_path / "db.db") as db:
+        images = {im.name: im for im in db.read_all_images()}
+        cameras = {c.camera_id: c for c in db.read_all_cameras()}
+        camera = cameras[images["a.png"].camera_id]
+        f0, f1 = (
+            colmap_db.read_image_features(db, images[n], cameras[images[n].camera_id]) for n in ("a.png", "b.png")
+        )
+        raw = np.asarray(db.read_keypoints(images["a.png"].image_id))
+    for row, scale, ori in zip(raw[:50], f0["scales"][:50], f0["oris"][:50]):
+        keypoint = pycolmap.FeatureKeypoint(**dict(zip(("x", "y", "a11", "a12", "a21", "a22"), map(float, row))))
+        assert scale == pytest.approx(keypoint.compute_scale(), rel=1e-5)
+        assert ori == pytest.approx(np.degrees(keypoint.compute_orientation()), abs=1e-3)
+    np.testing.assert_allclose(f0["keypoints"], raw[:, :2] - 0.5, atol=1e-5)
+    projected = f0["keypoints"] @ A.T + t
+    dist = np.linalg.norm(projected[:, None] - f1["keypoints"][None], axis=-1)
+    j = dist.argmin(1)
+    close = dist[np.arange(len(j)), j] < 1.0
+    assert close.sum() > 100
+    residual = np.median(dist[np.arange(len(j)), j][close])
+    assert residual < 0.25  # a 0.5 px convention error would leave about 0.4 px
+    log_ratio = np.log(f1["scales"][j[close]] / f0["scales"][close])
+    difference = (f1["oris"][j[close]] - f0["oris"][close] + 180) % 360 - 180
+    assert np.median(log_ratio) == pytest.approx(np.log(s), abs=0.03)
+    assert np.median(difference) == pytest.approx(30.0, abs=1.5)
+    assert f0["descriptors"].shape == (128, len(raw))
+    np.testing.assert_allclose(np.linalg.norm(f0["descriptors"], axis=0), 1.0, atol=1e-5)
+    assert f0["intrinsics"][0, 2] == pytest.approx(camera.principal_point_x - 0.5)
+
+
+def test_mgnet_filters_the_database_matches_into_a_copy(scene, tmp_path):
+    root, _, database = scene
+    before = _digest(database)
+    output = tmp_path / "filtered.db"
+    stats = colmap_db.main(database, output, "mgnet")
+    assert _digest(database) == before
+    assert stats["pairs"] == 6 and 0 < stats["kept_matches"] <= stats["input_matches"]
+    assert (tmp_path / "filtered.db.json").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["filtered.db", "filtered.db.json"]
+    with pycolmap.Database.open(database) as db_in, pycolmap.Database.open(output) as db_out:
+        assert db_out.num_images() == db_in.num_images() and db_out.num_keypoints() == db_in.num_keypoints()
+        ids, matches = db_out.read_all_matches()
+        assert sum(len(m) for m in matches) == stats["kept_matches"]
+        for pair_id, kept in zip(ids, matches):
+            id0, id1 = pycolmap.pair_id_to_image_pair(pair_id)
+            given = {tuple(m) for m in db_in.read_matches(id0, id1)}
+            assert {tuple(m) for m in kept} <= given
+            geometry = db_out.read_two_view_geometry(id0, id1)
+            assert geometry.config != pycolmap.TwoViewGeometryConfiguration.UNDEFINED
+            assert {tuple(m) for m in geometry.inlier_matches} <= {tuple(m) for m in kept}
+        assert db_out.num_inlier_matches() == stats["inlier_matches"] > 0
+
+
+def test_an_interrupted_run_leaves_no_output(scene, tmp_path, monkeypatch):
+    _, _, database = scene
+    before = _digest(database)
+    calls = []
+
+    def failing(*args):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt("killed")
+        return original(*args)
+
+    original = colmap_db.two_view_geometry
+    monkeypatch.setattr(colmap_db, "two_view_geometry", failing)
+    with pytest.raises(KeyboardInterrupt):
+        colmap_db.main(database, tmp_path / "out.db", "NN-mutual")
+    assert list(tmp_path.iterdir()) == []
+    assert _digest(database) == before
+
+
+def test_new_matches_of_every_pair_reconstruct(scene, tmp_path):
+    """--exhaustive with a baseline on a database without matches; the mapper registers every image."""
+    root, images, _ = scene
+    bare = tmp_path / "bare.db"
+    _extract(bare, images)
+    with pytest.raises(ValueError, match="no matches"):
+        colmap_db.main(bare, tmp_path / "x.db", "NN-ratio")
+    output = tmp_path / "bare-NN-ratio.db"
+    stats = colmap_db.main(bare, conf="NN-ratio", exhaustive=True)
+    assert stats["pairs"] == 6 and stats["verified_pairs"] >= 3
+    options = pycolmap.IncrementalPipelineOptions()
+    options.num_threads = 1
+    (tmp_path / "sfm").mkdir()
+    level = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = 2
+    try:
+        models = pycolmap.incremental_mapping(output, images, tmp_path / "sfm", options)
+    finally:
+        pycolmap.logging.minloglevel = level
+    assert max(m.num_reg_images() for m in models.values()) == 4
+
+
+def test_cli(scene, tmp_path, capsys):
+    root, images, database = scene
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text("0000.jpg 0001.jpg\n0001.jpg 0000.jpg\n0002.jpg 0003.jpg\n")
+    out = tmp_path / "out.db"
+    args = ["--database", str(database), "--output", str(out), "--conf", "NN-mutual", "--pairs", str(pairs)]
+    assert colmap_db.cli(args) == 0
+    with pycolmap.Database.open(out) as db:
+        assert db.num_matched_image_pairs() == 2
+    assert colmap_db.cli(args) == 1  # exists, no --overwrite
+    assert "exists" in capsys.readouterr().err
+    assert colmap_db.cli(args + ["--overwrite"]) == 0
+    assert colmap_db.cli(["--database", str(database), "--output", str(database), "--overwrite"]) == 1
+    assert "never written" in capsys.readouterr().err
+    pairs.write_text("0000.jpg missing.jpg\n")
+    assert colmap_db.cli(args + ["--overwrite"]) == 1
+    assert "missing.jpg" in capsys.readouterr().err
