@@ -1,0 +1,535 @@
+"""Structure from motion with unknown poses, one model per matcher, compared in one report.
+
+`python -m pipelines.reconstruction --image_dir DIR --export_dir OUT --matchers mgnet NN-ratio
+AdaLAM colmap [--gt GT]`. Stages, each kept in --export_dir and resumed (what each was made
+from is recorded beside it, `<artefact>.provenance.json`, and a re-run with other input
+refuses to reuse it, as in pipelines.aachen):
+  features   COLMAP SIFT (pycolmap.extract_features) of every image into `database.db`, with
+             the --feature_conf's options (keypoint limit, peak threshold, first octave,
+             RootSIFT, resize_max as max_image_size), cameras as --camera_mode;
+  pairs      every pair (`pairs-exhaustive.txt`), or with --num_retrieved the bag-of-words
+             retrieval of pipelines.pairs (`pairs-retrieval{N}.txt`, on `features.h5` read from
+             the database);
+  matching   per matcher a copy `MATCHER/database.db` of the features: for a match_features
+             conf, mgnet_hloc.colmap_db on the pairs (the matcher's matches and COLMAP's
+             two-view geometries); for `colmap`, COLMAP's own matching and verification
+             (pycolmap.match_exhaustive with its defaults: the baseline a COLMAP user starts
+             from; always exhaustive);
+  mapping    pycolmap.incremental_mapping (--mapper global: pycolmap.global_mapping, GLOMAP)
+             into `MATCHER/sfm` (the model with the most registered images) and its summary;
+  report     `report.md`, `report.json`, `report.png` side by side: registered images, 3D
+             points, mean track length, mean reprojection error, matches, time per stage; with
+             --gt (a COLMAP model or a Strecha scene folder) the pose accuracy: AUC@3/5/10 deg
+             of the larger of the relative rotation and translation-direction errors over
+             all image pairs of the ground truth, a pair with an unregistered image counting
+             as a failure (the Image Matching Challenge's multiview protocol and GLOMAP's).
+The translation direction is compared with its sign (a model fixes it, an essential matrix
+does not), so a flipped direction is a 180-degree error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import shutil
+import sys
+import tempfile
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import pycolmap
+
+from mgnet_hloc import colmap_db, extract_features, logger
+from mgnet_hloc.atomic import atomic_path, atomic_write_text
+from mgnet_hloc.cli import entry_point, make_parser
+from mgnet_hloc.data.scenes import load_strecha_scene
+from mgnet_hloc.geometry import pose_auc, rotation_angle_deg
+from mgnet_hloc.io import H5Appender, features_for_writing
+from mgnet_hloc.provenance import run_record
+from mgnet_hloc.validation import positive_int
+
+from . import pairs as pair_selection
+from .aachen import check_provenance, matcher_conf, runs_mgnet, weights_digest, weights_record
+from .models import read_model
+from .triangulation import colmap_logging
+
+MATCHERS = ("mgnet", "mgnet+adalam", "NN-ratio", "NN-mutual", "AdaLAM", "colmap")
+MAPPERS = ("incremental", "global")
+AUC_THRESHOLDS = (3, 5, 10)
+CAMERA_MODES = {"auto": pycolmap.CameraMode.AUTO, "single": pycolmap.CameraMode.SINGLE}
+CAMERA_MODES["per_image"] = pycolmap.CameraMode.PER_IMAGE
+CAMERA_MODES["per_folder"] = pycolmap.CameraMode.PER_FOLDER
+
+
+@dataclass
+class ReconstructionOptions:
+    """What `run` does, as `python -m pipelines.reconstruction` takes it (see `parser`)."""
+
+    image_dir: Path
+    export_dir: Path = Path("outputs/reconstruction")
+    matchers: Sequence[str] = ("mgnet", "NN-ratio", "AdaLAM", "colmap")
+    feature_conf: dict = field(default_factory=lambda: extract_features.confs["sift-4096"])
+    camera_mode: str = "auto"
+    num_retrieved: int | None = None
+    mapper: str = "incremental"
+    gt: Path | None = None
+    weights: str | None = None
+    device: str | None = None
+    num_threads: int = -1
+    seed: int = 0
+    verbose: bool = False
+
+
+def extraction_options(feature_conf: dict, num_threads: int = -1) -> pycolmap.FeatureExtractionOptions:
+    """pycolmap's SIFT options of an mgnet_hloc.extract_features conf (SIFT confs only)."""
+    model = feature_conf["model"]
+    if model["name"] != "dog":
+        raise ValueError(f"COLMAP extracts SIFT only, not {model['name']!r} (--feature_conf).")
+    options = pycolmap.FeatureExtractionOptions()
+    options.num_threads = num_threads
+    for key, value in model.get("options", {}).items():
+        setattr(options.sift, key, value)
+    if model.get("max_keypoints", -1) > 0:
+        options.sift.max_num_features = int(model["max_keypoints"])
+    rootsift = model.get("descriptor", "rootsift") == "rootsift"
+    options.sift.normalization = pycolmap.Normalization.L1_ROOT if rootsift else pycolmap.Normalization.L2
+    if feature_conf.get("preprocessing", {}).get("resize_max"):
+        options.max_image_size = int(feature_conf["preprocessing"]["resize_max"])
+    return options
+
+
+def _timed_json(path: Path) -> dict | None:
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def extract(options: ReconstructionOptions) -> Path:
+    """Stage features: export_dir/database.db (kept when there), its time in database.db.json."""
+    database = options.export_dir / "database.db"
+    check_provenance(
+        database,
+        {
+            "image_dir": str(Path(options.image_dir).resolve()),
+            "features": options.feature_conf,
+            "camera_mode": options.camera_mode,
+        },
+    )
+    if database.exists() and database.with_name("database.db.json").exists():
+        logger.info("Features in %s exist, kept.", database)
+        return database
+    start = time.time()
+    with atomic_path(database) as tmp, colmap_logging(options.verbose):
+        pycolmap.extract_features(
+            tmp,
+            options.image_dir,
+            camera_mode=CAMERA_MODES[options.camera_mode],
+            extraction_options=extraction_options(options.feature_conf, options.num_threads),
+        )
+    with reading(database) as db:
+        stats = {"images": db.num_images(), "keypoints": db.num_keypoints(), "seconds": time.time() - start}
+    atomic_write_text(database.with_name("database.db.json"), json.dumps(stats, indent=2) + "\n")
+    logger.info("Extracted %d keypoints in %d images (%.1f s).", stats["keypoints"], stats["images"], stats["seconds"])
+    return database
+
+
+@contextmanager
+def reading(database: Path):
+    """The database opened from a temporary copy (opening with COLMAP may write to the file)."""
+    with tempfile.TemporaryDirectory() as folder:
+        copy = Path(folder) / "database.db"
+        shutil.copyfile(database, copy)
+        with pycolmap.Database.open(copy) as db:
+            yield db
+
+
+def image_names(database: Path) -> list[str]:
+    """The names of the database's images, sorted."""
+    with reading(database) as db:
+        return sorted(im.name for im in db.read_all_images())
+
+
+def export_features(database: Path, path: Path) -> Path:
+    """The database's keypoints and descriptors as an HLoc features.h5 (for retrieval)."""
+    if path.exists():
+        return path
+    with reading(database) as db, H5Appender(path) as out:
+        cameras = {c.camera_id: c for c in db.read_all_cameras()}
+        for image in db.read_all_images():
+            feats = colmap_db.read_image_features(db, image, cameras[image.camera_id])
+            keep = ("keypoints", "descriptors", "scores", "scales", "oris", "image_size")
+            out.add(image.name, *features_for_writing({k: feats[k] for k in keep}))
+    return path
+
+
+def select_pairs(options: ReconstructionOptions, database: Path) -> Path:
+    """Stage pairs: every pair, or the --num_retrieved most similar images of each."""
+    names = image_names(database)
+    if options.num_retrieved is None:
+        path = options.export_dir / "pairs-exhaustive.txt"
+        if not path.exists():
+            pair_selection.write_pairs(list(itertools.combinations(names, 2)), path)
+        return path
+    path = options.export_dir / f"pairs-retrieval{options.num_retrieved}.txt"
+    if not path.exists():
+        features = export_features(database, options.export_dir / "features.h5")
+        found = pair_selection.retrieval_pairs(features, names, names, options.num_retrieved + 1)
+        chosen = sorted({tuple(sorted(p)) for p in found if p[0] != p[1]})
+        pair_selection.write_pairs(chosen, path)
+    return path
+
+
+def match(options: ReconstructionOptions, name: str, database: Path, pairs: Path) -> Path:
+    """Stage matching of one matcher: MATCHER/database.db and its statistics (.json)."""
+    output = options.export_dir / name / "database.db"
+    conf = None if name == "colmap" else matcher_conf(name, options.weights, options.device)
+    made_from = {"features": "database.db", "pairs": pairs.name}
+    if conf is not None:
+        made_from["matcher"] = {k: v for k, v in conf["model"].items() if k not in ("weights", "device")}
+        made_from["weights"] = weights_digest(conf["model"]["weights"]) if runs_mgnet(name) else None
+    check_provenance(output, made_from)
+    stats_path = output.with_name("database.db.json")
+    if output.exists() and stats_path.exists():
+        logger.info("Matches of %s in %s exist, kept.", name, output)
+        return output
+    if conf is not None:
+        colmap_db.main(database, output, conf, pairs=pairs, overwrite=True, name=name)
+        return output
+    start = time.time()
+    with atomic_path(output) as tmp, colmap_logging(options.verbose):
+        shutil.copyfile(database, tmp)
+        pycolmap.match_exhaustive(tmp)
+    with reading(output) as db:
+        stats = {
+            "conf": "colmap",
+            "pairs": db.num_images() * (db.num_images() - 1) // 2,
+            "kept_matches": db.num_matches(),
+            "verified_pairs": db.num_verified_image_pairs(),
+            "inlier_matches": db.num_inlier_matches(),
+        }
+    stats["seconds"] = time.time() - start
+    atomic_write_text(stats_path, json.dumps(stats, indent=2) + "\n")
+    return output
+
+
+def summarize(rec: pycolmap.Reconstruction | None, num_images: int) -> dict:
+    """Registered images (of num_images), points, observations, track length, reprojection error."""
+    if rec is None:
+        return {
+            "registered_images": 0,
+            "images": num_images,
+            "points3D": 0,
+            "observations": 0,
+            "mean_track_length": None,
+            "mean_reprojection_error": None,
+        }
+    return {
+        "registered_images": rec.num_reg_images(),
+        "images": num_images,
+        "points3D": rec.num_points3D(),
+        "observations": rec.compute_num_observations(),
+        "mean_track_length": rec.compute_mean_track_length() if rec.num_points3D() else None,
+        "mean_reprojection_error": rec.compute_mean_reprojection_error() if rec.num_points3D() else None,
+    }
+
+
+def map_matches(options: ReconstructionOptions, name: str, database: Path, num_images: int) -> Path:
+    """Stage mapping of one matcher: MATCHER/sfm/model (the largest model) and MATCHER/sfm/summary.json."""
+    sfm = options.export_dir / name / "sfm"
+    matches = {k: v for k, v in (_timed_json(database.with_name("database.db.json")) or {}).items() if k != "seconds"}
+    check_provenance(sfm, {"mapper": options.mapper, "seed": options.seed, "matches": matches})
+    summary_path = sfm / "summary.json"
+    if summary_path.exists():
+        logger.info("Model of %s in %s exists, kept.", name, sfm)
+        return sfm
+    start = time.time()
+    work = sfm / "models.tmp"
+    shutil.rmtree(work, ignore_errors=True)
+    work.mkdir(parents=True)
+    with colmap_logging(options.verbose):
+        if options.mapper == "global":
+            mapper_options = pycolmap.GlobalPipelineOptions()
+            mapper_options.random_seed, mapper_options.num_threads = options.seed, options.num_threads
+            models = pycolmap.global_mapping(database, options.image_dir, work, mapper_options)
+        else:
+            mapper_options = pycolmap.IncrementalPipelineOptions()
+            mapper_options.random_seed, mapper_options.num_threads = options.seed, options.num_threads
+            models = pycolmap.incremental_mapping(database, options.image_dir, work, mapper_options)
+    best = max(models.values(), key=lambda m: (m.num_reg_images(), m.num_points3D()), default=None)
+    shutil.rmtree(sfm / "model", ignore_errors=True)
+    if best is not None:
+        tmp = sfm / "model.tmp"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir()
+        best.write(tmp)
+        tmp.rename(sfm / "model")
+    shutil.rmtree(work, ignore_errors=True)
+    summary = {**summarize(best, num_images), "models": len(models), "seconds": time.time() - start}
+    atomic_write_text(summary_path, json.dumps(summary, indent=2) + "\n")
+    logger.info(
+        "%s: %d of %d images registered, %d points (%.1f s).",
+        name,
+        summary["registered_images"],
+        num_images,
+        summary["points3D"],
+        summary["seconds"],
+    )
+    return sfm
+
+
+def load_ground_truth(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """{image name: (R, t) world-to-camera} of a Strecha scene folder or a COLMAP model."""
+    path = Path(path)
+    if (path / "gt_dense_cameras").is_dir():
+        return {v.name: (np.asarray(v.R), np.asarray(v.t)) for v in load_strecha_scene(path)}
+    if not any((path / f"images.{ext}").exists() for ext in ("bin", "txt")):
+        raise FileNotFoundError(f"--gt {path} is neither a Strecha scene (gt_dense_cameras/) nor a COLMAP model.")
+    return model_poses(read_model(path))
+
+
+def model_poses(rec: pycolmap.Reconstruction) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """{image name: (R, t) world-to-camera} of the registered images of a model."""
+    out = {}
+    for image in rec.images.values():
+        if image.has_pose:
+            pose = image.cam_from_world()
+            out[image.name] = (pose.rotation.matrix(), np.asarray(pose.translation))
+    return out
+
+
+def direction_angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    """Angle in degrees between two translation directions, with their signs (180 when one is zero)."""
+    na, nb = np.linalg.norm(a), np.linalg.norm(b)
+    if na == 0 or nb == 0:
+        return 180.0
+    return float(np.degrees(np.arccos(np.clip(np.dot(a, b) / (na * nb), -1.0, 1.0))))
+
+
+def relative_pose_errors(gt: dict, estimated: dict) -> list[float]:
+    """Per pair of ground-truth images, max(rotation, translation-direction) error of the
+    relative pose in degrees; inf where either image is not in `estimated` (unregistered)."""
+    errors = []
+    for a, b in itertools.combinations(sorted(gt), 2):
+        if a not in estimated or b not in estimated:
+            errors.append(float("inf"))
+            continue
+        rel = []
+        for poses in (gt, estimated):
+            (Ra, ta), (Rb, tb) = poses[a], poses[b]
+            R = Rb @ Ra.T
+            rel.append((R, tb - R @ ta))
+        (R_gt, t_gt), (R, t) = rel
+        errors.append(max(rotation_angle_deg(R, R_gt), direction_angle_deg(t, t_gt)))
+    return errors
+
+
+def pose_accuracy(gt: dict, sfm: Path) -> dict:
+    """AUC@3/5/10 of the relative pose errors of the model in `sfm` against `gt`."""
+    model = sfm / "model"
+    estimated = model_poses(read_model(model)) if model.exists() else {}
+    errors = relative_pose_errors(gt, estimated)
+    missing = sorted(set(gt) - set(estimated))
+    return {
+        "auc": dict(zip((f"@{t}" for t in AUC_THRESHOLDS), pose_auc(errors, AUC_THRESHOLDS))),
+        "pairs": len(errors),
+        "unregistered_gt_images": missing,
+    }
+
+
+def report_rows(report: dict) -> list[dict]:
+    """One row per matcher: the numbers the table and the chart show."""
+    rows = []
+    for name, r in report["matchers"].items():
+        m, s = r["matching"], r["mapping"]
+        row = {
+            "matcher": name,
+            "registered": f"{s['registered_images']}/{s['images']}",
+            "points3D": s["points3D"],
+            "track_length": s["mean_track_length"],
+            "reprojection_error": s["mean_reprojection_error"],
+            "verified_pairs": m.get("verified_pairs"),
+            "inlier_matches": m.get("inlier_matches"),
+            "matching_s": m.get("seconds"),
+            "mapping_s": s.get("seconds"),
+        }
+        if "accuracy" in r:
+            row["auc"] = r["accuracy"]["auc"]
+        rows.append(row)
+    return rows
+
+
+def format_table(report: dict) -> str:
+    """The markdown table of a report (pipelines.render_tables renders it from report.json)."""
+
+    def f(value, digits):
+        return "-" if value is None else f"{value:.{digits}f}"
+
+    rows = report_rows(report)
+    with_gt = any("auc" in r for r in rows)
+    head = ["matcher", "registered", "3D points", "track length", "reproj. error px", "verified pairs"]
+    head += ["inlier matches", "matching s", "mapping s"] + (["AUC@3/5/10"] if with_gt else [])
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        cells = [r["matcher"], r["registered"], r["points3D"], f(r["track_length"], 2)]
+        cells += [f(r["reprojection_error"], 3), r["verified_pairs"], r["inlier_matches"]]
+        cells += [f(r["matching_s"], 1), f(r["mapping_s"], 1)]
+        if with_gt:
+            cells.append("/".join(f"{v:.3f}" for v in r["auc"].values()) if "auc" in r else "-")
+        lines.append("| " + " | ".join(str(c) for c in cells) + " |")
+    extraction = report["extraction"]
+    lines.append("")
+    lines.append(
+        f"{report['images']} images, {report['pairs']} pairs ({report['pairs_file']}), {report['mapper']} mapping; "
+        f"features: {extraction['keypoints']} keypoints in {extraction['seconds']:.1f} s."
+    )
+    return "\n".join(lines) + "\n"
+
+
+def plot(report: dict, path: Path) -> None:
+    """report.png: a bar chart per measurement, the matchers side by side."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = report_rows(report)
+    names = [r["matcher"] for r in rows]
+    panels = [
+        ("registered images", [report["matchers"][n]["mapping"]["registered_images"] for n in names]),
+        ("3D points", [r["points3D"] for r in rows]),
+        ("mean track length", [r["track_length"] or 0 for r in rows]),
+        ("mean reprojection error (px)", [r["reprojection_error"] or 0 for r in rows]),
+        ("matching + mapping (s)", [(r["matching_s"] or 0) + (r["mapping_s"] or 0) for r in rows]),
+    ]
+    if any("auc" in r for r in rows):
+        panels.append(("pose AUC@5", [r.get("auc", {}).get("@5", 0) for r in rows]))
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.2 * len(panels), 3.4), squeeze=False)
+    for ax, (title, values) in zip(axes[0], panels):
+        ax.bar(range(len(names)), values, color=[f"C{i}" for i in range(len(names))])
+        ax.set_xticks(range(len(names)), names, rotation=45, ha="right", fontsize=8)
+        ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    with atomic_path(path, keep_extension=True) as tmp:
+        fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+
+
+def run(options: ReconstructionOptions) -> dict:
+    """The whole pipeline; returns the report (also report.json, report.md, report.png)."""
+    options = _checked(options)
+    options.export_dir.mkdir(parents=True, exist_ok=True)
+    database = extract(options)
+    pairs = select_pairs(options, database)
+    num_images = len(image_names(database))
+    report = {
+        "kind": "reconstruction",
+        "image_dir": str(options.image_dir),
+        "images": num_images,
+        "pairs": sum(1 for line in pairs.read_text().splitlines() if line.strip()),
+        "pairs_file": pairs.name,
+        "mapper": options.mapper,
+        "extraction": _timed_json(database.with_name("database.db.json")),
+        "matchers": {},
+    }
+    gt = load_ground_truth(options.gt) if options.gt else None
+    for name in options.matchers:
+        matched = match(options, name, database, pairs)
+        sfm = map_matches(options, name, matched, num_images)
+        entry = {
+            "matching": _timed_json(matched.with_name("database.db.json")),
+            "mapping": _timed_json(sfm / "summary.json"),
+        }
+        if gt is not None:
+            entry["accuracy"] = pose_accuracy(gt, sfm)
+        report["matchers"][name] = entry
+    if gt is not None:
+        report["gt"] = str(options.gt)
+    report["weights"] = {
+        n: weights_record(matcher_conf(n, options.weights, None)["model"]["weights"])
+        for n in options.matchers
+        if runs_mgnet(n)
+    }
+    report["provenance"] = run_record(sorted({r["path"] for r in report["weights"].values() if r["path"] != "none"}))
+    atomic_write_text(options.export_dir / "report.json", json.dumps(report, indent=2) + "\n")
+    atomic_write_text(options.export_dir / "report.md", "# Reconstruction\n\n" + format_table(report))
+    plot(report, options.export_dir / "report.png")
+    logger.info("Report in %s:\n%s", options.export_dir / "report.md", format_table(report))
+    return report
+
+
+def _checked(options: ReconstructionOptions) -> ReconstructionOptions:
+    """Options with paths as Path; a bad option is an error naming it."""
+    image_dir = Path(options.image_dir)
+    if not image_dir.is_dir():
+        raise FileNotFoundError(f"Image folder {image_dir} does not exist (--image_dir).")
+    unknown = [m for m in options.matchers if m not in MATCHERS]
+    if unknown:
+        raise ValueError(f"Unknown matcher(s) {', '.join(unknown)} (--matchers): choose from {', '.join(MATCHERS)}.")
+    if options.mapper not in MAPPERS:
+        raise ValueError(f"--mapper must be one of {MAPPERS}, not {options.mapper!r}.")
+    if options.mapper == "global" and not hasattr(pycolmap, "global_mapping"):
+        raise ValueError(f"pycolmap {pycolmap.__version__} has no global_mapping (--mapper global).")
+    if options.camera_mode not in CAMERA_MODES:
+        raise ValueError(f"--camera_mode must be one of {list(CAMERA_MODES)}, not {options.camera_mode!r}.")
+    if options.gt is not None and not Path(options.gt).exists():
+        raise FileNotFoundError(f"Ground truth {options.gt} does not exist (--gt).")
+    return replace(options, image_dir=image_dir, export_dir=Path(options.export_dir))
+
+
+def parser() -> argparse.ArgumentParser:
+    parser = make_parser("pipelines.reconstruction", __doc__)
+    add = parser.add_argument
+    add("--image_dir", type=Path, required=True, help="folder of the images (names relative to it)")
+    add("--export_dir", type=Path, default=Path("outputs/reconstruction"), help="output folder")
+    add(
+        "--matchers",
+        nargs="+",
+        default=["mgnet", "NN-ratio", "AdaLAM", "colmap"],
+        choices=MATCHERS,
+        help="match_features confs and colmap (COLMAP's own matching) to compare",
+    )
+    add("--feature_conf", default="sift-4096", help="extraction conf (SIFT confs of mgnet_hloc.extract_features)")
+    add("--camera_mode", default="auto", choices=list(CAMERA_MODES), help="COLMAP's cameras of the images")
+    add("--num_retrieved", type=positive_int, help="match each image with its N most similar (default: all pairs)")
+    add("--mapper", default="incremental", choices=MAPPERS, help="pycolmap incremental_mapping or global_mapping")
+    add("--gt", type=Path, help="ground-truth poses: a COLMAP model or a Strecha scene folder (gt_dense_cameras/)")
+    add("--weights", default="default", help="MGNet's weights: 'default', a checkpoint path or 'none' (untrained)")
+    add("--device", help="MGNet's device (default: CUDA when available)")
+    add("--num_threads", type=int, default=-1, help="COLMAP's threads (-1: all cores)")
+    add("--seed", type=int, default=0, help="the mapper's random seed")
+    add("--verbose", action="store_true", help="COLMAP's own log")
+    return parser
+
+
+@entry_point
+def cli(argv: list[str] | None = None) -> None:
+    """`python -m pipelines.reconstruction` with these arguments."""
+    args = parser().parse_args(argv)
+    if args.feature_conf not in extract_features.confs:
+        raise ValueError(
+            f"Unknown --feature_conf {args.feature_conf!r}: choose from {', '.join(extract_features.confs)}."
+        )
+    run(
+        ReconstructionOptions(
+            image_dir=args.image_dir,
+            export_dir=args.export_dir,
+            matchers=args.matchers,
+            feature_conf=extract_features.confs[args.feature_conf],
+            camera_mode=args.camera_mode,
+            num_retrieved=args.num_retrieved,
+            mapper=args.mapper,
+            gt=args.gt,
+            weights=args.weights,
+            device=args.device,
+            num_threads=args.num_threads,
+            seed=args.seed,
+            verbose=args.verbose,
+        )
+    )
+
+
+if __name__ == "__main__":
+    sys.exit(cli())
