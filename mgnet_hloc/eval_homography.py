@@ -15,9 +15,10 @@ as HLoc stores them (float16 where as_half). Per method, the kept matches:
   MGNet                 MGNetMatcher's own steps (mgnet_hloc.eval_pose.run_mgnet: prepare_pair,
                         the weights' putative matches and keep rule), keypoints normalized with
                         the guessed pinhole (no K), as inside HLoc;
-  MGNet-probability     the same network outputs kept by the probability alone
-                        (probability_threshold), without the verification by the network's own
-                        essential matrix, which a plane leaves ill-posed;
+  MGNet-probability     match_features' "mgnet-planar" conf through MGNetMatcher (keep_score
+                        "probability", threshold 0.5, or probability_threshold where given): the
+                        network's matches kept by its probability alone, without the verification
+                        by its own essential matrix, which a plane leaves ill-posed;
   NN-mutual+GT          the mutual matches the true H maps within inlier_threshold_px (the
                         ceiling of any filter of them).
 Estimators on the kept matches: "dlt", the normalized direct linear transform on all of
@@ -61,6 +62,7 @@ from .nearest_neighbor import (
 
 METHODS = ("NN-ratio", "NN-mutual", "AdaLAM", "MGNet", "MGNet-probability", "NN-mutual+GT")
 ESTIMATORS = ("dlt", "ransac", "magsac")
+METHOD_CONFS = {"MGNet": "mgnet", "MGNet-probability": "mgnet-planar"}  # the match_features conf each runs
 CORNER_THRESHOLDS = (1, 3, 5, 10)
 ERROR_CAP = 100.0  # px: a failure or a wild estimate counts as this in the mean corner error
 SWEEP_THRESHOLDS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
@@ -77,7 +79,7 @@ confs = {
         "ransac_max_iters": 10000,
         "mgnet_threshold": None,  # MGNet's keep threshold (None: the weights' keep_threshold)
         "mgnet_precision": "fp32",
-        "probability_threshold": 0.5,  # MGNet-probability: keep probability > this
+        "probability_threshold": None,  # MGNet-probability: keep probability > this (None: mgnet-planar's 0.5)
         "sweep": False,  # also sweep MGNet's keep score and threshold (DLT, < 3 px)
         "seed": 0,  # OpenCV's RANSAC sampling
     },
@@ -262,18 +264,16 @@ def _kept_matches(method, feats0, feats1, desc, neighbors, mgnet, conf, correct_
         return (mutual[correct_of(mutual)] if method == "NN-mutual+GT" else mutual), 0.0
     if method == "AdaLAM":
         return adalam_matches(feats0, feats1, neighbors), 0.0
-    run = mgnet()
-    if method == "MGNet":
-        return run.kept, run.time
-    keep = run.outputs["probabilities"] > conf["probability_threshold"]
-    return run.pairs[keep], run.time
+    run = mgnet(method)  # MGNet, MGNet-probability: their match_features conf (METHOD_CONFS)
+    return run.kept, run.time
 
 
 def evaluate_pair(
     feats0: dict, feats1: dict, H_gt: np.ndarray, methods: Sequence[str], matcher, conf: dict, estimators
 ) -> dict:
     """Per method: the corner error of each estimator, kept / correct counts, time; the
-    number of correct nearest neighbours (recall's denominator); MGNet's outputs."""
+    number of correct nearest neighbours (recall's denominator); MGNet's outputs. matcher:
+    {MGNet method: its MGNetMatcher} (_mgnet), or None without MGNet methods."""
     kpts0, kpts1 = (np.asarray(f["keypoints"], np.float64) for f in (feats0, feats1))
     binary = is_binary(np.asarray(feats0["descriptors"]))
     dtype = np.uint8 if binary else np.float32
@@ -290,11 +290,11 @@ def evaluate_pair(
     result = {"gt_inliers": int(correct_of(all_nn).sum()), "methods": {}}
     runs = {}
 
-    def mgnet():
-        if "run" not in runs:
+    def mgnet(method):
+        if method not in runs:
             data, _ = mgnet_pair_data(feats0, feats1, None, None, "guessed")
-            runs["run"] = run_mgnet(matcher, data)
-        return runs["run"]
+            runs[method] = run_mgnet(matcher[method], data)
+        return runs[method]
 
     for method in methods:
         start = time.perf_counter()
@@ -307,8 +307,8 @@ def evaluate_pair(
             "correct": int(correct_of(kept).sum()),
             "time": time.perf_counter() - start + extra,
         }
-    if runs:
-        run = runs["run"]
+    if runs:  # the network's outputs, the same under either conf
+        run = runs.get("MGNet", next(iter(runs.values())))
         result["mgnet"] = {
             "pairs": run.pairs,
             "correct": correct_of(run.pairs),
@@ -427,13 +427,20 @@ def plot_cumulative(path: Path, evaluations: list[dict], estimators: Sequence[st
 
 
 def _mgnet(methods, weights, conf):
-    """The MGNetMatcher of match_features' "mgnet" conf around the weights (None without
-    MGNet methods)."""
-    if not any(m.startswith("MGNet") for m in methods):
+    """{method: MGNetMatcher of its match_features conf (METHOD_CONFS) around the weights} of
+    the MGNet methods (None without them); MGNet-probability's threshold probability_threshold
+    where given."""
+    if not any(m in METHOD_CONFS for m in methods):
         return None
     from .checkpoint import load_model
 
-    return mgnet_matcher(load_model(weights), conf, "mgnet")
+    model = load_model(weights)
+    planar = {**conf, "mgnet_threshold": conf["probability_threshold"]}
+    return {
+        m: mgnet_matcher(model, planar if m == "MGNet-probability" else conf, METHOD_CONFS[m])
+        for m in methods
+        if m in METHOD_CONFS
+    }
 
 
 def main(
@@ -507,7 +514,9 @@ def parser() -> argparse.ArgumentParser:
         "--max_keypoints", type=int, help="keypoints per image (default 4000, the paper's; -1: the conf's own)"
     )
     parser.add_argument("--mgnet_threshold", type=float, help="MGNet's keep threshold (default: the weights')")
-    parser.add_argument("--probability_threshold", type=float, help="MGNet-probability's threshold (default 0.5)")
+    parser.add_argument(
+        "--probability_threshold", type=float, help="MGNet-probability's threshold (default: mgnet-planar's 0.5)"
+    )
     parser.add_argument("--sweep", action="store_true", help="sweep MGNet's keep score and threshold (DLT, < 3 px)")
     return parser
 

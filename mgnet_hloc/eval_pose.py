@@ -224,10 +224,13 @@ MGNET_METHOD_CONFS = {"MGNet": "mgnet", "MGNet+RANSAC": "mgnet", "MGNet+AdaLAM":
 
 
 def mgnet_matcher(model: torch.nn.Module, conf: dict, conf_name: str) -> MGNetMatcher:
-    """match_features' conf `conf_name` around `model`, with the evaluation's threshold and
-    precision (mgnet_threshold, mgnet_precision: None and "auto" are the matcher's defaults)."""
+    """match_features' conf `conf_name` around `model`, with the evaluation's threshold (where
+    given: mgnet_threshold None keeps the conf's) and precision (mgnet_precision: "auto" is the
+    matcher's default)."""
     options = {k: v for k, v in match_confs[conf_name]["model"].items() if k not in ("name", "weights")}
-    options.update(threshold=conf["mgnet_threshold"], precision=conf["mgnet_precision"], weights="evaluated")
+    options.update(precision=conf["mgnet_precision"], weights="evaluated")
+    if conf["mgnet_threshold"] is not None:
+        options["threshold"] = conf["mgnet_threshold"]
     return MGNetMatcher(options, model=model)
 
 
@@ -249,8 +252,9 @@ def run_mgnet(matcher: MGNetMatcher, data: dict) -> MGNetRun:
     start = time.perf_counter()
     prepared = matcher.correspondences(data)
     out = mgnet_outputs(matcher.model, [prepared.corr], matcher.autocast_dtype)[0]
-    kept = matches0_to_pairs(matcher.select(prepared, out["scores"])["matches0"])
-    keep = matcher.keep(prepared, out["scores"])
+    scores = matcher.scores(out)  # the conf's keep score
+    kept = matches0_to_pairs(matcher.select(prepared, scores)["matches0"])
+    keep = matcher.keep(prepared, scores)
     elapsed = time.perf_counter() - start
     outputs = {k: v.double().cpu().numpy() if k == "essential" else v.float().cpu().numpy() for k, v in out.items()}
     return MGNetRun(prepared.pairs.cpu().numpy(), keep.cpu().numpy(), kept.cpu().numpy(), outputs, elapsed)

@@ -103,7 +103,7 @@ def filter_matches(
     data.update(_channels_by_hand({**by_hand, "orientation_difference": orientation_difference}, len(matches)))
     matcher = MGNetMatcher({"weights": weights, "threshold": threshold, "precision": precision}, model=model)
     prepared = matcher.correspondences(data, torch.from_numpy(matches))
-    scores = mgnet_outputs(model, [prepared.corr], matcher.autocast_dtype)[0]["scores"].float()
+    scores = matcher.scores(mgnet_outputs(model, [prepared.corr], matcher.autocast_dtype)[0]).float()
     return matcher.keep(prepared, scores).cpu().numpy(), scores.cpu().numpy()
 
 

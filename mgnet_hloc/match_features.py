@@ -85,6 +85,15 @@ confs["mgnet+adalam"] = {
     "model": {**confs["mgnet"]["model"], "adalam_threshold": 0.1},
 }
 
+# MGNet on planar scenes (docs/homography.md): kept by the network's inlier probability > 0.5
+# alone, without the verification by its essential matrix, which a plane leaves ill-posed
+# (the rule chosen on the Oxford graf sequence only)
+confs["mgnet-planar"] = {
+    **confs["mgnet"],
+    "output": "matches-mgnet-planar",
+    "model": {**confs["mgnet"]["model"], "keep_score": "probability", "threshold": 0.5},
+}
+
 MATCHERS = {"mgnet": MGNetMatcher, "nearest_neighbor": NearestNeighborMatcher, "adalam": AdalamMatcher}
 FLUSH_ITEMS = 256  # pairs per part file: at most this many are recomputed after a kill,
 FLUSH_SECONDS = 10.0  # or this many seconds of matching (also while a slow pair runs)
@@ -369,7 +378,7 @@ def _score_window(model: MGNetMatcher, prepared: list, batch_size: int):
             names = ", ".join(f"({a}, {b})" for (a, b), _ in batch)
             raise RuntimeError(f"Matching the batch of pairs {names} failed: {error}") from error
         for (pair, p), out in zip(batch, outputs):
-            yield pair, model.select(p, out["scores"])
+            yield pair, model.select(p, model.scores(out))
 
 
 def _run(

@@ -44,7 +44,7 @@ from . import validation
 from .adalam import AdalamMatcher
 from .checkpoint import load_model
 from .geometry import guess_intrinsics
-from .model import model_input
+from .model import KEEP_SCORES, keep_score, model_input
 from .side_information import (
     ADALAM_FEATURES,
     KEYPOINT_FEATURES,
@@ -325,7 +325,7 @@ class MGNetMatcher(nn.Module):
     long (index into image 1 or -1) and matching_scores0 (1, N0) (MGNet's score of the
     kept matches, 0 elsewhere). Bad input (wrong shapes, NaN / inf, keypoints far outside
     the image, a singular K) raises mgnet_hloc.validation.BadInputError naming the key.
-    The three steps of forward (correspondences, mgnet_outputs, select) are what every
+    The three steps of forward (correspondences, mgnet_outputs and scores, select) are what every
     entry point runs: match_features in batches, filter_matches and eval_pose around a
     model they pass in."""
 
@@ -333,6 +333,10 @@ class MGNetMatcher(nn.Module):
     default_conf = {
         "weights": "default",  # "default", a checkpoint path, or None (untrained)
         "threshold": None,  # keep a match when MGNet's score > threshold (None: the weights' keep_threshold)
+        # the score a match is kept by (and output): None the weights' own (their conf's keep_score,
+        # the network's "scores"), else one of model.KEEP_SCORES of its verification and
+        # probabilities ("probability" with threshold 0.5: match_features' "mgnet-planar")
+        "keep_score": None,
         # nearest-neighbour options, HLoc's names; do_mutual_check None: as the weights
         # expect (their conf's "input_matches"); a value that contradicts them is an error
         "do_mutual_check": None,
@@ -357,6 +361,10 @@ class MGNetMatcher(nn.Module):
         if self.conf["threshold"] is None:
             self.conf["threshold"] = self.model.conf["keep_threshold"]
         self.conf["threshold"] = validation.finite_number(self.conf["threshold"], "MGNetMatcher threshold")
+        if self.conf["keep_score"] is not None and self.conf["keep_score"] not in KEEP_SCORES:
+            raise ValueError(
+                f"MGNetMatcher keep_score must be None or one of {KEEP_SCORES}, not {self.conf['keep_score']!r}."
+            )
         expected = mutual_check_of(self.model.conf)
         if self.conf["do_mutual_check"] is not None and bool(self.conf["do_mutual_check"]) != expected:
             raise ValueError(
@@ -391,6 +399,14 @@ class MGNetMatcher(nn.Module):
         what = f"MGNet weights {self.conf['weights']!r}"
         return prepare_pair(self.model.conf, data, self.options, matches, what)
 
+    def scores(self, output: dict) -> torch.Tensor:
+        """(M,) the scores a pair's matches are kept by (keep, select), from its mgnet_outputs
+        output: the network's "scores" (the weights' keep_score), or the conf's keep_score of
+        its verification and probabilities (model.keep_score, as the network derives "scores")."""
+        if self.conf["keep_score"] is None:
+            return output["scores"]
+        return keep_score(self.conf["keep_score"], output["verification"], output["probabilities"])
+
     def keep(self, prepared: PreparedPair, scores: torch.Tensor) -> torch.Tensor:
         """(M,) bool: which of the pair's putative matches are kept (keep_mask)."""
         return keep_mask(scores, self.conf["threshold"], prepared.adalam_kept, self.conf["adalam_threshold"])
@@ -414,5 +430,5 @@ class MGNetMatcher(nn.Module):
             raise ValueError("MGNetMatcher matches one pair at a time (batch size 1).")
         validation.pair_features(data)
         prepared = self.correspondences({k: v[0] for k, v in data.items()})
-        scores = mgnet_outputs(self.model, [prepared.corr], self.autocast_dtype)[0]["scores"]
+        scores = self.scores(mgnet_outputs(self.model, [prepared.corr], self.autocast_dtype)[0])
         return {k: v[None] for k, v in self.select(prepared, scores).items()}
