@@ -329,7 +329,11 @@ def relative_pose_errors(gt: dict, estimated: dict) -> list[float]:
 def pose_accuracy(gt: dict, sfm: Path) -> dict:
     """AUC@3/5/10 of the relative pose errors of the model in `sfm` against `gt`."""
     model = sfm / "model"
-    estimated = model_poses(read_model(model)) if model.exists() else {}
+    return pose_accuracy_of(gt, model_poses(read_model(model)) if model.exists() else {})
+
+
+def pose_accuracy_of(gt: dict, estimated: dict) -> dict:
+    """AUC@3/5/10 of the relative pose errors of `estimated` {name: (R, t)} against `gt`."""
     errors = relative_pose_errors(gt, estimated)
     missing = sorted(set(gt) - set(estimated))
     return {

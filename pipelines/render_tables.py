@@ -12,7 +12,8 @@ A markdown file marks a table with
 The path (relative to the repository root) is a results file that a measuring command wrote:
 `mgnet_hloc.eval_pose` (results.json), `mgnet_hloc.benchmark` (results.json,
 compare_plain.json, training_speed.json), `pipelines.scale` (scale.json; its
-`--compare_scheduler` run's report.json) or `pipelines.aachen` (report_full.json), or the
+`--compare_scheduler` run's report.json), `pipelines.aachen` (report_full.json) or
+`pipelines.reconstruction` (report.json), or the
 folder `training`, whose runs' log.jsonl and config.json make the table of training runs.
 The words after the path select what the table shows (per kind, below). Each table ends with
 a line naming the machine, torch, commit, weights and command of its results file. A region
@@ -186,6 +187,13 @@ def format_aachen(results: dict, words: list[str]) -> str:
     return format_table(results["accuracy"]).rstrip("\n")
 
 
+def format_reconstruction(results: dict, words: list[str]) -> str:
+    """pipelines.reconstruction's report.json: its table (registered images, points, ..., pose AUC)."""
+    from .reconstruction import format_table
+
+    return format_table(results).rstrip("\n")
+
+
 def shipped_run(weights: Path | None = None) -> str | None:
     """The training run whose checkpoint the default weights were exported from (their
     metadata's `exported_from`: .../<run>/best.pt)."""
@@ -288,6 +296,7 @@ FORMATTERS = {
     "compare_scheduler": format_compare_scheduler,
     "aachen": format_aachen,
     "eval_homography": format_eval_homography,
+    "reconstruction": format_reconstruction,
 }
 
 

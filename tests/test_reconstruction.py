@@ -1,0 +1,91 @@
+"""pipelines.reconstruction: pose accuracy of a model against ground truth, and the pipeline
+end to end on a synthetic scene (slow)."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pycolmap
+import pytest
+
+from mgnet_hloc import extract_features
+from pipelines import demo, reconstruction, render_tables
+
+
+def _random_poses(n: int, rng) -> dict:
+    poses = {}
+    for i in range(n):
+        R = pycolmap.Rotation3d(rng.normal(size=3) * 0.3).matrix()
+        poses[f"{i:04d}.jpg"] = (R, rng.normal(size=3))
+    return poses
+
+
+def test_relative_pose_errors_are_invariant_to_a_similarity_and_count_unregistered_images():
+    rng = np.random.default_rng(0)
+    gt = _random_poses(4, rng)
+    # the same cameras in another world frame: X' = s Q X + c, so R' = R Q^T, t' = s t - R' c
+    Q, s, c = pycolmap.Rotation3d(np.array([0.3, -0.2, 1.0])).matrix(), 2.5, np.array([1.0, 2.0, -3.0])
+    moved = {n: (R @ Q.T, s * t - R @ Q.T @ c) for n, (R, t) in gt.items()}
+    errors = reconstruction.relative_pose_errors(gt, moved)
+    assert len(errors) == 6 and max(errors) < 1e-5
+    assert reconstruction.pose_accuracy_of(gt, moved)["auc"] == pytest.approx({"@3": 1, "@5": 1, "@10": 1})
+    del moved["0002.jpg"]
+    errors = reconstruction.relative_pose_errors(gt, moved)
+    assert sum(np.isinf(errors)) == 3
+    assert reconstruction.pose_accuracy_of(gt, moved)["auc"]["@10"] == pytest.approx(0.5, abs=1e-5)
+    flipped = {n: (R, -t) for n, (R, t) in gt.items()}  # mirrored translations: 180 degrees off
+    assert min(reconstruction.relative_pose_errors(gt, flipped)) == pytest.approx(180.0)
+
+
+def test_extraction_options_follow_the_feature_conf():
+    options = reconstruction.extraction_options(extract_features.confs["sift-4096"])
+    assert options.sift.max_num_features == 4096 and options.max_image_size == 1600
+    assert options.sift.peak_threshold == pytest.approx(0.02 / 3)
+    assert options.sift.normalization == pycolmap.Normalization.L1_ROOT
+    with pytest.raises(ValueError, match="SIFT only"):
+        reconstruction.extraction_options(extract_features.confs["orb-4000"])
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory):
+    """5 views of the demo's tiny scene and their ground-truth COLMAP model."""
+    root = tmp_path_factory.mktemp("reconstruction")
+    (root / "images").mkdir()
+    (root / "gt").mkdir()
+    views, _, _ = demo.make_views(demo.confs["tiny"])
+    rec = pycolmap.Reconstruction()
+    camera = views[0].camera
+    camera.camera_id = 1
+    rec.add_camera_with_trivial_rig(camera)
+    for i, view in enumerate(views[:5]):
+        cv2.imwrite(str(root / "images" / view.name), cv2.cvtColor(view.image, cv2.COLOR_RGB2BGR))
+        image = pycolmap.Image(name=view.name, camera_id=1, image_id=i + 1)
+        rec.add_image_with_trivial_frame(image, view.cam_from_world)
+    rec.write(root / "gt")
+    return root
+
+
+@pytest.mark.slow
+def test_pipeline_end_to_end_and_resume(synthetic, tmp_path):
+    out = tmp_path / "out"
+    args = ["--image_dir", str(synthetic / "images"), "--export_dir", str(out), "--gt", str(synthetic / "gt")]
+    args += ["--matchers", "mgnet", "NN-ratio", "colmap", "--num_threads", "1", "--camera_mode", "single"]
+    assert reconstruction.cli(args) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["kind"] == "reconstruction" and report["pairs"] == 10
+    for name in ("mgnet", "NN-ratio", "colmap"):
+        entry = report["matchers"][name]
+        assert entry["mapping"]["registered_images"] == 5
+        assert entry["accuracy"]["auc"]["@10"] > 0.8 and entry["accuracy"]["pairs"] == 10
+        assert entry["matching"]["inlier_matches"] > 0 and entry["mapping"]["seconds"] > 0
+    assert (out / "report.png").stat().st_size > 0 and "| mgnet | 5/5 |" in (out / "report.md").read_text()
+    kept = {p: p.stat().st_mtime_ns for p in out.rglob("database.db")}
+    assert reconstruction.cli(args) == 0  # resumed: nothing recomputed, the same numbers
+    assert {p: p.stat().st_mtime_ns for p in out.rglob("database.db")} == kept
+    again = json.loads((out / "report.json").read_text())
+    assert again["matchers"] == report["matchers"]
+    table = render_tables.FORMATTERS[render_tables.kind_of(report)](report, [])
+    assert table.startswith("| matcher | registered") and "AUC@3/5/10" in table
+    assert reconstruction.cli(args[:-4] + ["--feature_conf", "sift", "--camera_mode", "single"]) == 1
