@@ -55,7 +55,7 @@ from .io import (
     unique_pairs,
 )
 from .matcher import MGNetMatcher, mgnet_outputs
-from .nearest_neighbor import NearestNeighborMatcher
+from .nearest_neighbor import NearestNeighborMatcher, is_binary
 
 confs = {
     "mgnet": {
@@ -143,7 +143,13 @@ class FeaturePairsDataset(torch.utils.data.Dataset):
             if path not in self.files:
                 self.files[path] = open_h5(path)
             feats = read_features(self.files[path], name, self.keys)
-            self.cache[(path, name)] = {k: torch.from_numpy(feats[k]).float() for k in self.keys}
+            # float32, but packed binary descriptors (uint8: ORB) as stored: matched by Hamming distance
+            self.cache[(path, name)] = {
+                k: torch.from_numpy(feats[k])
+                if k == "descriptors" and is_binary(feats[k])
+                else torch.from_numpy(feats[k]).float()
+                for k in self.keys
+            }
             if len(self.cache) > CACHE_IMAGES:
                 self.cache.popitem(last=False)
         return self.cache[(path, name)]

@@ -182,3 +182,23 @@ def test_eval_pose_adalam_on_orb_is_eval_homographys():
     desc = [torch.from_numpy(f["descriptors"]) for f in (f0, f1)]
     expected = eval_homography.adalam_matches(f0, f1, eval_homography.nearest_neighbors(*desc))
     assert len(kept) > 50 and np.array_equal(kept, expected)
+
+
+def test_match_features_matches_stored_orb_by_hamming_distance(tmp_path, monkeypatch):
+    from mgnet_hloc import io
+    from mgnet_hloc import match_features as mf
+    from mgnet_hloc.nearest_neighbor import matches0_to_pairs
+
+    monkeypatch.setattr(mf, "NUM_WORKERS", 0)
+    image = _texture((240, 320))
+    h, w = image.shape
+    copy = cv2.warpAffine(image, cv2.getRotationMatrix2D((w / 2, h / 2), -10, 1.1), (w, h))
+    feats = {"a.png": extract_features.extract(image, ORB), "b.png": extract_features.extract(copy, ORB)}
+    io.write_features(tmp_path / "feats.h5", feats)
+    (tmp_path / "pairs.txt").write_text("a.png b.png\n")
+    dataset = mf.FeaturePairsDataset([("a.png", "b.png")], tmp_path / "feats.h5", tmp_path / "feats.h5")
+    assert dataset[0]["descriptors0"].dtype == torch.uint8 and dataset[0]["keypoints0"].dtype == torch.float32
+    path = mf.main(mf.confs["NN-ratio"], tmp_path / "pairs.txt", tmp_path / "feats.h5", matches=tmp_path / "m.h5")
+    stored, _ = io.read_matches(path, "a.png", "b.png")
+    expected, _ = hamming_matches0(*(torch.from_numpy(feats[n]["descriptors"]) for n in ("a.png", "b.png")), 0.8)
+    assert len(stored) > 50 and np.array_equal(stored, matches0_to_pairs(expected).numpy())
