@@ -201,7 +201,9 @@ def match(options: ReconstructionOptions, name: str, database: Path, pairs: Path
     start = time.time()
     with atomic_path(output) as tmp, colmap_logging(options.verbose):
         shutil.copyfile(database, tmp)
-        pycolmap.match_exhaustive(tmp)
+        matching = pycolmap.FeatureMatchingOptions()
+        matching.num_threads = options.num_threads  # COLMAP's defaults otherwise
+        pycolmap.match_exhaustive(tmp, matching_options=matching)
     with reading(output) as db:
         stats = {
             "conf": "colmap",
