@@ -148,7 +148,7 @@ def kept_matches(model: torch.nn.Module, data: dict, given: np.ndarray | None = 
     (or its own nearest neighbours), a baseline's on the descriptors."""
     if isinstance(model, MGNetMatcher):
         prepared = model.correspondences(data, matches=None if given is None else torch.from_numpy(given).long())
-        scores = mgnet_outputs(model.model, [prepared.corr], model.autocast_dtype)[0]["scores"]
+        scores = model.scores(mgnet_outputs(model.model, [prepared.corr], model.autocast_dtype)[0])
         if given is not None:  # keep() on the given index pairs (they may share a keypoint)
             return prepared.pairs[model.keep(prepared, scores)].cpu().numpy()
         return matches0_to_pairs(model.select(prepared, scores)["matches0"]).cpu().numpy()

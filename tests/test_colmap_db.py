@@ -184,3 +184,19 @@ def test_cli(scene, tmp_path, capsys):
     pairs.write_text("0000.jpg missing.jpg\n")
     assert colmap_db.cli(args + ["--overwrite"]) == 1
     assert "missing.jpg" in capsys.readouterr().err
+
+
+def test_kept_matches_are_mgnet_matchers_own(scene):
+    """The one path: kept_matches on a pair's data is MGNetMatcher's forward on it."""
+    import torch
+
+    from mgnet_hloc import match_features
+    from mgnet_hloc.nearest_neighbor import matches0_to_pairs
+
+    _, _, database = scene
+    _, _, _, _, feats = colmap_db.read_database(database, None, True, "l1_root")
+    model = match_features.build_matcher(match_features.confs["mgnet"]["model"])
+    data = colmap_db.pair_data(feats[1], feats[2])
+    expected = matches0_to_pairs(model({k: v[None] for k, v in data.items()})["matches0"][0]).numpy()
+    np.testing.assert_array_equal(colmap_db.kept_matches(model, data), expected)
+    assert len(expected) > 50 and isinstance(data["keypoints0"], torch.Tensor)
