@@ -101,7 +101,8 @@ def test_main_two_runs_side_by_side(tmp_path):
     assert table[3].startswith("| B | 50.0/50.0/50.0/50.0 | 0.0/0.0/0.0/0.0 | 0.200, 0.00 | 13.856, 0.00 | 1/2 | 0/1")
     assert json.loads((tmp_path / "out" / "report.json").read_text()) == summaries
     assert (tmp_path / "out" / "report.png").stat().st_size > 1000
-    assert format_table(summaries) == "\n".join(table) + "\n"
+    assert "day (2 queries)" in table[0] and "night (1 query)" in table[0]
+    assert format_table(summaries, query_counts={"day": 2, "night": 1}) == "\n".join(table) + "\n"
 
 
 def test_correspondence_accuracy_counts_what_the_gt_pose_reprojects(tmp_path):
