@@ -198,6 +198,8 @@ def match(options: ReconstructionOptions, name: str, database: Path, pairs: Path
     if conf is not None:
         colmap_db.main(database, output, conf, pairs=pairs, overwrite=True, name=name)
         return output
+    if options.num_retrieved is not None:
+        logger.warning("colmap matches every pair (pycolmap.match_exhaustive), not the %s.", pairs.name)
     start = time.time()
     with atomic_path(output) as tmp, colmap_logging(options.verbose):
         shutil.copyfile(database, tmp)
