@@ -1,7 +1,7 @@
 """Markdown tables rendered from committed results files, never typed.
 
-    python -m mgnet_hloc.render_tables           # rewrite every marked table
-    python -m mgnet_hloc.render_tables --check   # exit 1, naming each table that differs
+    python -m pipelines.render_tables           # rewrite every marked table
+    python -m pipelines.render_tables --check   # exit 1, naming each table that differs
 
 A markdown file marks a table with
 
@@ -351,7 +351,7 @@ def main(argv=None) -> int:
         for line in stale:
             print(f"differs from its results file: {line}")
         if stale:
-            print("Run python -m mgnet_hloc.render_tables to render them.")
+            print("Run python -m pipelines.render_tables to render them.")
         return 1 if stale else 0
     for path in marked_files():
         text = path.read_text()
@@ -359,13 +359,13 @@ def main(argv=None) -> int:
         if new != text:
             path.write_text(new)
             print(f"rendered {path.relative_to(ROOT)}")
-    print("Tables rendered; python -m mgnet_hloc.render_tables --check compares them.")
+    print("Tables rendered; python -m pipelines.render_tables --check compares them.")
     return 0
 
 
 @entry_point
 def cli(argv: list[str] | None = None) -> int:
-    """`python -m mgnet_hloc.render_tables` with these arguments (exit status 1: a table differs)."""
+    """`python -m pipelines.render_tables` with these arguments (exit status 1: a table differs)."""
     return main(argv)
 
 
