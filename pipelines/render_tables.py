@@ -155,6 +155,16 @@ def format_training_speed(results: dict, words: list[str]) -> str:
     return _table([f"training, {Path(results['config']).name}", "steps/s", "loss"], rows)
 
 
+def format_memory(results: dict, words: list[str]) -> str:
+    """mgnet_hloc.benchmark --memory: per N and entry point, the kept matches, the peak resident
+    memory with the model loaded and after the pair, and the seconds."""
+    rows = [
+        [r["N"], r["entry"], r["kept"], f"{r['base_mb']:.0f}", f"{r['peak_mb']:.0f}", f"{r['seconds']:.1f}"]
+        for r in results["memory"]
+    ]
+    return _table(["N", "features to kept matches", "kept", "MB, model loaded", "peak MB", "s"], rows)
+
+
 def format_scale(results: dict, words: list[str]) -> str:
     """pipelines.scale's scale.json: its own report (every size, exponents, Aachen)."""
     from .scale import format_report
@@ -292,6 +302,7 @@ FORMATTERS = {
     "benchmark": format_benchmark,
     "compare_plain": format_compare_plain,
     "training_speed": format_training_speed,
+    "memory": format_memory,
     "scale": format_scale,
     "compare_scheduler": format_compare_scheduler,
     "aachen": format_aachen,

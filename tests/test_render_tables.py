@@ -173,3 +173,17 @@ def test_training_table_from_logs(tmp_path):
 
 def test_shipped_run_is_read_from_the_default_weights():
     assert rt.shipped_run() == "consistency"
+
+
+def test_memory_table():
+    results = {
+        "kind": "memory",
+        "memory": [
+            {"N": 1000, "entry": "MGNetMatcher", "kept": 900, "base_mb": 250.4, "peak_mb": 260.6, "seconds": 1.25}
+        ],
+    }
+    assert rt.FORMATTERS[rt.kind_of(results)](results, []).splitlines() == [
+        "| N | features to kept matches | kept | MB, model loaded | peak MB | s |",
+        "|---|---|---|---|---|---|",
+        "| 1000 | MGNetMatcher | 900 | 250 | 261 | 1.2 |",
+    ]
