@@ -30,33 +30,32 @@ def _best_similarities(desc0: torch.Tensor, desc1: torch.Tensor, k0: int, k1: in
     n0, n1 = desc0.shape[-1], desc1.shape[-1]
     rows = n0 if desc0.device.type != "cpu" else max(1, BLOCK_BYTES // (4 * n1))
     d0, d1 = desc0.float().T.contiguous(), desc1.float().to(desc0.device)
-    row_best, col_best = [], None
+    # the outputs are filled in place: a list of each block's small results, kept while the
+    # blocks' large temporaries come and go, fragmented the heap (GBs at 100,000 keypoints)
+    row_values = torch.empty(n0, k0, device=d0.device)
+    row_indices = torch.empty(n0, 1, dtype=torch.long, device=d0.device)
+    col_values = torch.full((k1, n1), float("-inf"), device=d0.device)
+    col_indices = torch.zeros(1, n1, dtype=torch.long, device=d0.device)
     for start in range(0, n0, rows):
         sim = d0[start : start + rows] @ d1  # (b, N1)
+        stop = start + len(sim)
         values, indices = sim.max(dim=1, keepdim=True)
+        row_values[start:stop, :1], row_indices[start:stop] = values, indices
         if k0 == 2:
-            second = sim.scatter_(1, indices, float("-inf")).amax(dim=1, keepdim=True)
+            row_values[start:stop, 1:] = sim.scatter_(1, indices, float("-inf")).amax(dim=1, keepdim=True)
             sim.scatter_(1, indices, values)  # the block as it was, for the columns
-            values = torch.cat([values, second], 1)
-        row_best.append((values, indices))
         if k1 == 0:
             continue
-        values, indices = sim.max(dim=0, keepdim=True)  # (1, N1)
-        indices += start
-        if k1 == 2:
-            second = sim.scatter_(0, indices - start, float("-inf")).amax(dim=0, keepdim=True)
-        if col_best is not None:  # merged with the earlier blocks' best
-            larger = values > col_best[0][:1]  # strictly: the first of equal maxima stays
-            if k1 == 2:  # second of two sorted pairs: max(min(a1, b1), max(a2, b2))
-                second = torch.maximum(torch.minimum(values, col_best[0][:1]), torch.maximum(second, col_best[0][1:]))
-            values = torch.where(larger, values, col_best[0][:1])
-            indices = torch.where(larger, indices, col_best[1])
-        col_best = (torch.cat([values, second]) if k1 == 2 else values, indices)
-    row_values = torch.cat([v for v, _ in row_best])
-    row_indices = torch.cat([i for _, i in row_best])
+        values, indices = sim.max(dim=0, keepdim=True)  # (1, N1), merged with the earlier blocks' best
+        if k1 == 2:  # second of two sorted pairs: max(min(a1, b1), max(a2, b2))
+            second = sim.scatter_(0, indices, float("-inf")).amax(dim=0, keepdim=True)
+            col_values[1:] = torch.maximum(torch.minimum(values, col_values[:1]), torch.maximum(second, col_values[1:]))
+        larger = values > col_values[:1]  # strictly: the first of equal maxima stays
+        col_values[:1] = torch.where(larger, values, col_values[:1])
+        col_indices[larger] = indices[larger] + start
     if k1 == 0:
         return row_values, row_indices, None, None
-    return row_values, row_indices, col_best[0].T, col_best[1].T
+    return row_values, row_indices, col_values.T, col_indices.T
 
 
 def _nn_tests(sim_nn: torch.Tensor, ind_nn: torch.Tensor, ratio_threshold, distance_threshold):
