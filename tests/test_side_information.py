@@ -365,7 +365,7 @@ def test_matcher_builds_the_cues_from_hlocs_data_as_filter_matches(rotated_scale
     out = matcher(data)
     idx0 = torch.nonzero(out["matches0"][0] > -1)[:, 0]
     matches = np.stack([idx0.numpy(), out["matches0"][0, idx0].numpy()], 1)
-    scores = filter_matches(f0, f1, matches, None, None, model=matcher.model)[1]
+    scores = filter_matches(f0, f1, matches, None, None, model=matcher.model, precision="fp32")[1]  # as the matcher
     np.testing.assert_allclose(out["matching_scores0"][0, idx0].numpy(), scores, atol=1e-5)
     without = {k: v for k, v in data.items() if not k.startswith("oris")}
     with pytest.raises(BadInputError, match=r"cues.pt' take the side input 'orientation_difference'"):
