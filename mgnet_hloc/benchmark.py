@@ -172,7 +172,9 @@ def peak_memory_in_subprocess(n: int, entry: str) -> dict:
 def memory(sizes: Sequence[int], export_dir: Path | None = None) -> list[dict]:
     """Peak resident memory of each entry point from features to kept matches, per N (each in
     a fresh process); printed and written to export_dir/memory.json."""
-    rows = []
+    from .provenance import run_record
+
+    rows, provenance = [], run_record(DEFAULT_WEIGHTS)  # the commit as the run starts
     print(f"{'N':>8} {'entry':>15} {'kept':>8} {'base MB':>8} {'peak MB':>8} {'s':>7}")
     for n in sizes:
         for entry in MEMORY_ENTRIES:
@@ -182,7 +184,7 @@ def memory(sizes: Sequence[int], export_dir: Path | None = None) -> list[dict]:
                 f"{n:8d} {entry:>15} {row['kept']:8d} {row['base_mb']:8.0f} {row['peak_mb']:8.0f} {row['seconds']:7.1f}"
             )
     if export_dir is not None:
-        write_results(Path(export_dir) / "memory.json", {"kind": "memory", "memory": rows}, DEFAULT_WEIGHTS)
+        write_results(Path(export_dir) / "memory.json", {"kind": "memory", "memory": rows}, provenance=provenance)
     return rows
 
 
