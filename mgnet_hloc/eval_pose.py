@@ -320,6 +320,7 @@ def evaluate_pair(
     all_nn = _nn(desc0, desc1, {"do_mutual_check": False}).numpy()
     result = {"pair": f"{pair.name0} {pair.name1}", "gt_inliers": int(is_inlier(all_nn).sum()), "methods": {}}
     runs: dict[str, MGNetRun] = {}  # per MGNet conf, run once
+    mgnet_input = None
     for method in methods:
         start, extra_time, E_cam = time.perf_counter(), 0.0, None
         if method in ("NN-ratio", "NN-mutual"):
@@ -332,7 +333,9 @@ def evaluate_pair(
         else:
             if model is None:
                 raise ValueError(f"Method {method} needs an MGNet model.")
-            data, net_K = mgnet_pair_data(feats0, feats1, (kpts0, kpts1), pair, conf["mgnet_intrinsics"])
+            if mgnet_input is None:  # the pair's features as MGNetMatcher takes them, once for all MGNet methods
+                mgnet_input = mgnet_pair_data(feats0, feats1, (kpts0, kpts1), pair, conf["mgnet_intrinsics"])
+            data, net_K = mgnet_input
             name = MGNET_METHOD_CONFS[method]
             if name not in runs:
                 runs[name] = run_mgnet(mgnet_matcher(model, conf, name), data)
