@@ -51,12 +51,7 @@ from .train import default_conf as train_defaults, main as train, real_validatio
 
 ADAPTED_NAME = "mgnet_adapted.pt"
 
-NIGHTS = {
-    "night_probability": 0.5,
-    "night_gain": (0.15, 0.6),
-    "night_gamma": (1.0, 1.5),
-    "night_noise_sigma": (0.005, 0.03),
-}
+NIGHTS = {"night_probability": 0.5}  # phone nights drawn by mgnet_hloc.night.training_conf
 confs = {
     # For the CPU: short bf16 fine-tuning of the whole network on each pair's full set of
     # mutual matches (zero padding masked, batch norms frozen).
@@ -64,7 +59,6 @@ confs = {
         "build": {
             **build.confs["sift-nn"],
             "augmentations": 3,
-            # nights from dusk to dark (data.augment's default nights leave SIFT few inliers)
             "augmentation": NIGHTS,
             "min_inliers": 15,
         },

@@ -19,7 +19,12 @@ settings of each baseline), then per method:
   NN-mutual+GT          RANSAC on the mutual NN matches that are ground-truth inliers
                         (a perfect classifier of the default weights' input: the
                         ceiling of any filter of those matches under this protocol;
-                        not in the default methods).
+                        not in the default methods);
+  NN+GT                 the same of all nearest neighbours (one per keypoint of image 0):
+                        the ceiling of any filter of them (not in the default methods).
+Day-night pairs (conf "night", --night): the second image of each pair is replaced by its
+night rendering (mgnet_hloc.night, seeded by night_seed and the image's name), written
+under the output folder; the first image stays as it is.
 RANSAC (estimator): "opencv", OpenCV's five-point on normalized coordinates (SuperGlue's
 evaluation), or "lo-ransac", pycolmap's LO-RANSAC on the relative pose refined on its
 inliers (geometry.estimate_pose_lo_ransac); threshold ransac_threshold_px divided by the
@@ -50,7 +55,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from . import extract_features, logger
+from . import extract_features, logger, night
 from .atomic import atomic_write_text
 from .cli import entry_point, make_parser
 from .geometry import (
@@ -76,7 +81,7 @@ from .data import reconstruct
 from .data.build import feature_cache_path, read_manifest, resolve_strecha_scene, scene_features
 from .data.scenes import load_colmap_scene, load_strecha_scene, select_pairs, without_views
 
-METHODS = ("NN-ratio", "NN-mutual", "AdaLAM", "MGNet", "MGNet+RANSAC", "MGNet+AdaLAM", "NN-mutual+GT")
+METHODS = ("NN-ratio", "NN-mutual", "AdaLAM", "MGNet", "MGNet+RANSAC", "MGNet+AdaLAM", "NN-mutual+GT", "NN+GT")
 DEFAULT_METHODS = METHODS[:5]
 SWEEP_THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95)
 THRESHOLDS = (5, 10, 20)
@@ -101,6 +106,8 @@ confs = {
         "num_plots": 3,
         "sweep": False,  # also sweep the keep score and threshold (sweep_keep_rules)
         "seed": 0,  # of the RANSAC runs' orders
+        "night": None,  # a conf of mgnet_hloc.night: day-night pairs, the second image rendered so
+        "night_seed": 0,
     },
 }
 
@@ -330,6 +337,8 @@ def evaluate_pair(
         elif method == "NN-mutual+GT":
             mutual = _nn(desc0, desc1, match_confs["NN-mutual"]["model"]).numpy()
             kept = mutual[is_inlier(mutual)] if len(mutual) else mutual
+        elif method == "NN+GT":
+            kept = all_nn[is_inlier(all_nn)] if len(all_nn) else all_nn
         else:
             if model is None:
                 raise ValueError(f"Method {method} needs an MGNet model.")
@@ -563,18 +572,28 @@ def evaluate_set(
     model: Optional[torch.nn.Module],
     conf: dict,
 ) -> dict:
-    """Features (cached in output), every pair, the summary table and the pictures."""
+    """Features (cached in output), every pair, the summary table and the pictures. With
+    conf["night"], the second images are night renderings and the set is named
+    "NAME-night-CONF"."""
     image_dir = Path(image_dir)
     names = sorted({p.name0 for p in pairs} | {p.name1 for p in pairs})
     for n in names:
         if not (image_dir / n).exists():
             raise FileNotFoundError(f"Image {n} of {name} not found in {image_dir}")
     feature_path = scene_features(image_dir, names, feature_cache_path(output, name, conf), conf)
-    results = []
     with open_h5(feature_path) as features:
         cache = {n: read_features(features, n) for n in names}
+    cache1, image_dir1 = cache, image_dir
+    if conf["night"]:
+        names1 = sorted({p.name1 for p in pairs})
+        image_dir1 = night.render_images(image_dir, names1, output, conf["night"], conf["night_seed"])
+        name = f"{name}-night-{conf['night']}"
+        night_path = feature_cache_path(output, f"{name}-{image_dir1.name}", conf)
+        with open_h5(scene_features(image_dir1, names1, night_path, conf)) as features:
+            cache1 = {n: read_features(features, n) for n in names1}
+    results = []
     for pair in tqdm(pairs, desc=name):
-        results.append(evaluate_pair(pair, cache[pair.name0], cache[pair.name1], methods, model, conf))
+        results.append(evaluate_pair(pair, cache[pair.name0], cache1[pair.name1], methods, model, conf))
     table = summarize(results, methods)
     sweep = (
         sweep_keep_rules(results, pairs, conf)
@@ -584,7 +603,7 @@ def evaluate_set(
     if any(m.startswith("MGNet") for m in methods):
         for pair, result in list(zip(pairs, results))[: conf["num_plots"]]:
             matches, keep = result["mgnet_matches"]
-            k0, k1 = cache[pair.name0]["keypoints"], cache[pair.name1]["keypoints"]
+            k0, k1 = cache[pair.name0]["keypoints"], cache1[pair.name1]["keypoints"]
             correct = result["mgnet_scores"]["correct"]
             title = (
                 f"{name}: {pair.name0} - {pair.name1} ({min(len(matches), PLOT_LINES)} lines shown)\n"
@@ -596,7 +615,7 @@ def evaluate_set(
             plot_matches(
                 output / "plots" / f"{name}-{stem}.png",
                 extract_features.read_image(image_dir / pair.name0),
-                extract_features.read_image(image_dir / pair.name1),
+                extract_features.read_image(image_dir1 / pair.name1),
                 k0,
                 k1,
                 matches,
@@ -745,6 +764,12 @@ def parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--num_plots", type=int, help="pictures of kept and rejected matches (default: the conf's)")
     parser.add_argument(
+        "--night",
+        choices=list(night.confs),
+        help="day-night pairs: the second image of each pair rendered as night by this model (mgnet_hloc.night)",
+    )
+    parser.add_argument("--night_seed", type=int, help="seed of the night renderings (default 0)")
+    parser.add_argument(
         "--mgnet_threshold",
         type=float,
         help="keep matches with MGNet score above this (default: the weights' keep_threshold)",
@@ -777,6 +802,8 @@ def cli(argv: list[str] | None = None) -> None:
             ("estimator", args.estimator),
             ("mgnet_intrinsics", args.mgnet_intrinsics),
             ("mgnet_precision", args.mgnet_precision),
+            ("night", args.night),
+            ("night_seed", args.night_seed),
         )
         if v is not None
     }

@@ -18,10 +18,10 @@ import cv2
 import numpy as np
 import pycolmap
 
-from mgnet_hloc import logger
+from mgnet_hloc import logger, night
 from mgnet_hloc.cli import entry_point, make_parser
 
-from .make_aachen_like import View, confs as layout_confs, make_night, write_layout
+from .make_aachen_like import View, confs as layout_confs, write_layout
 
 # what the reports of a run on this scene say about it
 SYNTHETIC_NOTE = (
@@ -178,7 +178,7 @@ def make_views(conf: dict) -> tuple[list[View], list[int], list[View]]:
     n = conf["num_db"] + conf["num_queries"]
     xs = np.linspace(-3.0, 3.0, n)
     query_idx = sorted({int(round(i)) for i in np.linspace(1, n - 2, conf["num_queries"])})
-    views, night = [], []
+    views, night_views = [], []
     for i, x in enumerate(xs):
         center = np.array([x, rng.uniform(-0.4, 0.2), rng.uniform(-0.5, 0.5)])
         target = np.array([0.3 * x + rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), 10.0])
@@ -187,9 +187,9 @@ def make_views(conf: dict) -> tuple[list[View], list[int], list[View]]:
         if i in query_idx:  # a night photo from a nearby viewpoint
             center = center + rng.uniform(-1, 1, 3) * conf["night_offset"]
             pose = look_at(center, target + rng.uniform(-1, 1, 3), rng.uniform(-8, 8))
-            image = make_night(render(planes, camera, pose), conf["night"], rng)
-            night.append(View(f"{i:04d}_night.jpg", image, camera, pose))
-    return views, query_idx, night
+            image = night.render(render(planes, camera, pose), conf["night"], rng)
+            night_views.append(View(f"{i:04d}_night.jpg", image, camera, pose))
+    return views, query_idx, night_views
 
 
 def main(output_dir: Path, conf: dict | str = "default") -> Path:
@@ -199,9 +199,15 @@ def main(output_dir: Path, conf: dict | str = "default") -> Path:
         logger.info("Demo scene already in %s.", output_dir)
         return output_dir
     conf = confs[conf] if isinstance(conf, str) else conf
-    views, query_idx, night = make_views(conf)
+    views, query_idx, night_views = make_views(conf)
     return write_layout(
-        views, query_idx, output_dir, camera_name="demo", night_conf=conf["night"], night_views=night, seed=conf["seed"]
+        views,
+        query_idx,
+        output_dir,
+        camera_name="demo",
+        night_conf=conf["night"],
+        night_views=night_views,
+        seed=conf["seed"],
     )
 
 

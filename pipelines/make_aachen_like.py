@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 import pycolmap
 
-from mgnet_hloc import logger
+from mgnet_hloc import logger, night
 from mgnet_hloc.atomic import atomic_path
 from mgnet_hloc.cli import entry_point, make_parser
 
@@ -42,17 +42,10 @@ QUERY_LISTS = {
 }
 
 confs = {
-    # Night: contrast x0.75, gamma 1.25 and exposure x0.65 (dark), sodium-light cast,
-    # Gaussian sensor noise of 4 grey levels, JPEG quality 80. SIFT keeps about a third
-    # of its day keypoints on the demo scene and on fountain-P11.
-    "night": {
-        "gain": 0.65,
-        "gamma": 1.25,
-        "contrast": 0.75,
-        "cast": (1.25, 0.95, 0.6),
-        "noise": 4.0,
-        "jpeg_quality": 80,
-    },
+    # Night: mgnet_hloc.night's "aachen-like" (dark, sodium-light cast, sensor noise), JPEG
+    # quality 80. SIFT keeps about a third of its day keypoints on the demo scene and on
+    # fountain-P11. Also any other conf of mgnet_hloc.night (--night_conf).
+    "night": night.confs["aachen-like"],
 }
 
 
@@ -64,20 +57,6 @@ class View:
     image: np.ndarray  # (H, W, 3) uint8 RGB
     camera: pycolmap.Camera
     cam_from_world: pycolmap.Rigid3d
-
-
-NIGHT_VERSION_SPREAD = 0.015  # several night versions of a query: gains this far either side of the conf's
-
-
-def make_night(image: np.ndarray, conf: dict, rng: np.random.Generator) -> np.ndarray:
-    """A night version of an RGB uint8 image: dark, low contrast, colour cast, noisy."""
-    x = image.astype(np.float32) / 255.0
-    mean = x.mean()
-    x = mean + conf["contrast"] * (x - mean)
-    x = conf["gain"] * np.clip(x, 0, 1) ** conf["gamma"]
-    x = x * np.asarray(conf["cast"], np.float32)[None, None]
-    x = x * 255.0 + rng.normal(0.0, conf["noise"], x.shape)
-    return np.clip(np.round(x), 0, 255).astype(np.uint8)
 
 
 def write_jpeg(path: Path, image: np.ndarray, quality: int = 92) -> None:
@@ -193,9 +172,9 @@ def write_layout(
 ) -> Path:
     """Write the Aachen-like layout of `views`, the ones at `query_indices` as queries.
 
-    Night queries are night versions of the day queries (`night_versions` of each, their
-    gains spread evenly over the conf's +- NIGHT_VERSION_SPREAD, named NAME_night{k}.jpg;
-    one: NAME_night.jpg at the conf's gain), or `night_views` when given (images already in
+    Night queries are night renderings (mgnet_hloc.night) of the day queries
+    (`night_versions` of each at the levels of night.versions, named NAME_night{k}.jpg; one:
+    NAME_night.jpg at the conf's level), or `night_views` when given (images already in
     night condition, e.g. rendered from other viewpoints).
     """
     output_dir = Path(output_dir)
@@ -212,29 +191,19 @@ def write_layout(
     if db.num_images() < 2:
         raise ValueError("need at least two database images")
     if night_views is None:
-        if night_versions < 1:
-            raise ValueError(f"night_versions must be at least 1, got {night_versions}")
-        gain = night_conf["gain"]
-        versions = {"_night": gain}  # name suffix -> exposure gain
-        if night_versions > 1:
-            spread = np.linspace(gain - NIGHT_VERSION_SPREAD, gain + NIGHT_VERSION_SPREAD, night_versions)
-            versions = {f"_night{k}": float(g) for k, g in enumerate(spread)}
+        levels = night.versions(night_conf, night_versions)
+        suffixes = ["_night"] if night_versions == 1 else [f"_night{k}" for k in range(night_versions)]
         night_views = [
-            View(
-                Path(q.name).stem + suffix + ".jpg",
-                make_night(q.image, {**night_conf, "gain": g}, rng),
-                q.camera,
-                q.cam_from_world,
-            )
+            View(Path(q.name).stem + suffix + ".jpg", night.render(q.image, conf, rng), q.camera, q.cam_from_world)
             for q in queries
-            for suffix, g in versions.items()
+            for suffix, conf in zip(suffixes, levels)
         ]
     gt = {}
     for condition, cond_views in (("day", queries), ("night", night_views)):
         cameras = {}
         for view in cond_views:
             name = f"query/{condition}/{camera_name}/{view.name}"
-            quality = night_conf["jpeg_quality"] if condition == "night" else 92
+            quality = night_conf.get("jpeg_quality", 95) if condition == "night" else 92
             write_jpeg(images / name, view.image, quality)
             cameras[name] = view.camera
             gt[name] = view.cam_from_world
@@ -261,12 +230,14 @@ def main(
     model: Path | None = None,
     image_dir: Path | None = None,
     metres_per_unit: float = 1.0,
-    night_gain: float | None = None,
+    night_conf: str = "aachen-like",
+    night_level: float | None = None,
     night_versions: int = 1,
 ) -> Path:
     """A Strecha scene (`scene_dir`) or a COLMAP model (`model` + `image_dir`) -> Aachen-like
     layout with `num_queries` day queries and `night_versions` night versions of each, at the
-    night conf's exposure gain or `night_gain` (smaller: darker)."""
+    mgnet_hloc.night's conf `night_conf`, its level of light (night.LEVEL_KEYS: the exposure
+    gain, the phone's photons) set to `night_level` where given (smaller: darker)."""
     if (scene_dir is None) == (model is None):
         raise ValueError("give either scene_dir (Strecha) or model (COLMAP, with image_dir)")
     if model is not None:
@@ -276,13 +247,17 @@ def main(
         views = read_colmap(model, image_dir, max_size, metres_per_unit)
     else:
         views, camera_name = read_strecha(scene_dir, max_size), Path(scene_dir).name
-    night = confs["night"] if night_gain is None else {**confs["night"], "gain": night_gain}
+    if night_conf not in night.confs:
+        raise ValueError(f"unknown night_conf {night_conf!r}; known: {sorted(night.confs)}")
+    conf = dict(night.confs[night_conf])
+    if night_level is not None:
+        conf[night.LEVEL_KEYS[conf["model"]]] = night_level
     return write_layout(
         views,
         spread_queries(len(views), num_queries),
         output_dir,
         camera_name=camera_name,
-        night_conf=night,
+        night_conf=conf,
         seed=seed,
         night_versions=night_versions,
     )
@@ -300,7 +275,12 @@ def parser() -> argparse.ArgumentParser:
     parser.add_argument("--export_dir", type=Path, required=True, help="the dataset folder to write (Aachen layout)")
     parser.add_argument("--num_queries", type=int, default=3, help="day queries taken from the posed images")
     parser.add_argument("--max_size", type=int, help="downscale images to this longer side (default: as they are)")
-    parser.add_argument("--night_gain", type=float, help=f"night exposure gain (default {confs['night']['gain']})")
+    parser.add_argument(
+        "--night_conf", default="aachen-like", choices=list(night.confs), help="the night model (mgnet_hloc.night)"
+    )
+    parser.add_argument(
+        "--night_level", type=float, help="the night's level of light: exposure gain or photons (default: the conf's)"
+    )
     parser.add_argument("--night_versions", type=int, default=1, help="night versions of each day query")
     parser.add_argument("--seed", type=int, default=0, help="seed of the query choice and the night noise")
     return parser

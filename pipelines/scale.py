@@ -37,14 +37,14 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from mgnet_hloc import extract_features, logger, match_features
+from mgnet_hloc import extract_features, logger, match_features, night
 from mgnet_hloc.cli import entry_point, make_parser
 from mgnet_hloc.provenance import run_record
 from mgnet_hloc.validation import positive_int
 from mgnet_hloc.io import H5Appender, list_h5_names, open_h5, parse_pairs, unique_pairs
 
 from . import aachen, demo
-from .make_aachen_like import View, make_night, spread_queries, write_jpeg, write_layout
+from .make_aachen_like import View, spread_queries, write_jpeg, write_layout
 from .models import atomic_write_text, read_intrinsics
 
 # Aachen's sizes: database images, queries (day + night), pairs (covisibility 20 per database
@@ -107,7 +107,7 @@ def make_street(num_db: int, conf: dict) -> tuple[list[View], list[int], list[Vi
             out += blocks[k]
         return out
 
-    views, night = [], []
+    views, night_views = [], []
     for i, x in enumerate(xs):
         planes = planes_near(x)
         center = np.array([x, rng.uniform(-0.4, 0.2), rng.uniform(-0.5, 0.5)])
@@ -117,23 +117,23 @@ def make_street(num_db: int, conf: dict) -> tuple[list[View], list[int], list[Vi
         if i in query_idx:
             center = center + rng.uniform(-1, 1, 3) * conf["night_offset"]
             pose = demo.look_at(center, target + rng.uniform(-1, 1, 3), rng.uniform(-8, 8))
-            image = make_night(demo.render(planes, camera, pose), demo.confs["default"]["night"], rng)
-            night.append(View(f"{i:05d}_night.jpg", image, camera, pose))
-    return views, query_idx, night
+            image = night.render(demo.render(planes, camera, pose), demo.confs["default"]["night"], rng)
+            night_views.append(View(f"{i:05d}_night.jpg", image, camera, pose))
+    return views, query_idx, night_views
 
 
 def make_dataset(output_dir: Path, num_db: int, conf: dict) -> Path:
     """The street scene of `num_db` database images in the Aachen layout (kept if complete)."""
     if (output_dir / "ground_truth.txt").exists():
         return output_dir
-    views, query_idx, night = make_street(num_db, conf)
+    views, query_idx, night_views = make_street(num_db, conf)
     return write_layout(
         views,
         query_idx,
         output_dir,
         camera_name="street",
         night_conf=demo.confs["default"]["night"],
-        night_views=night,
+        night_views=night_views,
         seed=conf["seed"],
     )
 

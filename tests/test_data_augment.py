@@ -53,12 +53,12 @@ def test_augmented_image_content_follows_the_map():
     np.testing.assert_allclose(map_points(A, [[50, 20]])[0], [x, y], atol=0.75)
 
 
-def test_photometric_stays_in_range_and_night_darkens():
+def test_photometric_stays_in_range_and_night_is_a_noisy_auto_exposed_shot():
     rng = np.random.default_rng(0)
-    gray = rng.uniform(0.3, 0.9, (32, 32)).astype(np.float32)
+    gray = np.full((32, 32), 0.6, np.float32)
     night = photometric(gray, rng, {**_defaults(), "night_probability": 1.0, "blur_probability": 0.0})
     assert night.min() >= 0 and night.max() <= 1
-    assert night.mean() < 0.5 * gray.mean()
+    assert abs(night.mean() - 0.6) < 0.1 and night.std() > 0.03  # mgnet_hloc.night's phone
 
 
 def _defaults():

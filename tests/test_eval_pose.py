@@ -306,3 +306,36 @@ def test_matches_that_do_not_move_give_no_pose_and_no_error():
     for estimator in ("opencv", "lo-ransac"):
         errors = ransac_pose_errors(x, x, np.eye(3), np.array([1.0, 0, 0]), 1.0 / 420, runs=2, estimator=estimator)
         assert len(errors) == 2
+
+
+def test_all_neighbours_ceiling_keeps_the_correct_matches_that_are_not_mutual():
+    from mgnet_hloc.eval_pose import PosedPair, confs, evaluate_pair
+
+    # keypoint 0 of image 0 twice (the copy half a pixel away, the same descriptor): both
+    # have image 1's keypoint 0 as nearest neighbour, which is mutual with the first only
+    R, t, feats = _posed_features()
+    f0 = dict(feats[0])
+    f0["keypoints"] = np.concatenate([f0["keypoints"], f0["keypoints"][:1] + 0.5])
+    f0["descriptors"] = np.concatenate([f0["descriptors"], f0["descriptors"][:, :1]], 1)
+    pair = PosedPair("a", "b", K, K, R, t)
+    result = evaluate_pair(pair, f0, feats[1], ["NN-mutual+GT", "NN+GT"], None, confs["default"])
+    assert result["methods"]["NN-mutual+GT"]["kept"] == 80
+    assert result["methods"]["NN+GT"]["kept"] == result["methods"]["NN+GT"]["correct"] == 81
+    assert result["gt_inliers"] == 81
+
+
+def test_day_night_pairs_render_the_second_image(scene, tmp_path):
+    methods = ["NN-mutual", "NN-mutual+GT", "NN+GT"]
+    day = main(tmp_path / "out", strecha=[scene], methods=methods, conf={"num_plots": 0})[0]
+    evaluation = main(tmp_path / "out", strecha=[scene], methods=methods, conf={"num_plots": 0, "night": "phone"})[0]
+    assert evaluation["name"] == f"{scene.name}-night-phone" and evaluation["num_pairs"] == 3
+    rendered = list((tmp_path / "out").glob("night-phone-seed0-*"))
+    assert len(rendered) == 1
+    # the second images only (0001, 0002), at the size of the day images
+    assert sorted(p.name for p in rendered[0].iterdir()) == ["0001.jpg", "0002.jpg"]
+    assert cv2.imread(str(rendered[0] / "0001.jpg")).shape[:2] == (H, W)
+    table = evaluation["table"]
+    assert table["NN+GT"]["precision"] == 1.0 and table["NN+GT"]["recall"] == 1.0
+    assert table["NN+GT"]["matches_per_pair"] >= table["NN-mutual+GT"]["matches_per_pair"]
+    # the noise costs correct matches: fewer ground-truth inliers among the nearest neighbours
+    assert sum(p["gt_inliers"] for p in evaluation["pairs"]) < sum(p["gt_inliers"] for p in day["pairs"])

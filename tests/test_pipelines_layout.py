@@ -102,12 +102,12 @@ def test_make_aachen_like_refuses_images_that_do_not_fit_the_model(tmp_path):
 
 def test_make_aachen_like_night_versions(tmp_path):
     write_strecha_scene(tmp_path / "scene")
-    out = make_aachen_like.main(tmp_path / "scene", tmp_path / "out", num_queries=1, night_gain=0.3, night_versions=3)
+    out = make_aachen_like.main(tmp_path / "scene", tmp_path / "out", num_queries=1, night_level=0.3, night_versions=3)
     night = read_intrinsics(out / make_aachen_like.QUERY_LISTS["night"])
     assert list(night) == [f"query/night/scene/0001_night{k}.jpg" for k in range(3)]
     assert set(read_poses(out / make_aachen_like.GT_NAME)) == {"0001.jpg", *(f"0001_night{k}.jpg" for k in range(3))}
     means = [cv2.imread(str(out / "images_upright" / name)).mean() for name in night]
-    assert means[0] < means[1] < means[2]  # gains 0.285, 0.3, 0.315
+    assert means[0] < means[1] < means[2]  # gains 0.3 x (0.977, 1, 1.023)
     with pytest.raises(ValueError, match="night_versions must be at least 1"):
         make_aachen_like.main(tmp_path / "scene", tmp_path / "out2", night_versions=0)
 

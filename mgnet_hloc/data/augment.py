@@ -3,7 +3,8 @@ different SIFT sets, each labelled from the same ground truth.
 
 An augmented image is the original under a random similarity (in-plane rotation, scale
 0.5 to 1) and random photometric changes (blur, brightness, contrast, gamma, noise; with
-probability `night_probability` a night-like darkening). SIFT detected in it is mapped
+probability `night_probability` a night rendering instead, mgnet_hloc.night: `night` or, where
+None, a phone drawn by night.training_conf). SIFT detected in it is mapped
 back to the original image's pixels by the inverse similarity, so the camera of the
 original image still normalizes it.
 
@@ -16,6 +17,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from .. import night
+
 default_conf = {
     "max_rotation_deg": 30.0,  # uniform in [-max, max]
     "scale": (0.5, 1.0),  # uniform
@@ -26,9 +29,7 @@ default_conf = {
     "gamma": (0.7, 1.5),
     "noise_sigma": (0.0, 0.02),
     "night_probability": 0.25,
-    "night_gain": (0.08, 0.3),  # the image times this, then gamma
-    "night_gamma": (1.2, 2.2),
-    "night_noise_sigma": (0.005, 0.02),
+    "night": None,  # a night conf (mgnet_hloc.night) or its name; None: night.training_conf
 }
 
 
@@ -82,19 +83,19 @@ def map_scales_and_orientations(A: np.ndarray, scales: np.ndarray, oris: np.ndar
 
 
 def photometric(gray: np.ndarray, rng: np.random.Generator, conf: dict) -> np.ndarray:
-    """Random blur, brightness, contrast, gamma, noise (or a night) of a [0, 1] float image."""
+    """Random blur, brightness, contrast, gamma, noise (or a night rendering) of a [0, 1]
+    float image."""
     x = gray.astype(np.float32)
     if rng.random() < conf["blur_probability"]:
         x = cv2.GaussianBlur(x, (0, 0), rng.uniform(*conf["blur_sigma"]))
     if rng.random() < conf["night_probability"]:
-        x = np.clip(x * rng.uniform(*conf["night_gain"]), 0, 1) ** rng.uniform(*conf["night_gamma"])
-        sigma = rng.uniform(*conf["night_noise_sigma"])
-    else:
-        mean = float(x.mean())
-        x = (x - mean) * rng.uniform(*conf["contrast"]) + mean + rng.uniform(*conf["brightness"])
-        x = np.clip(x, 0, 1) ** rng.uniform(*conf["gamma"])
-        sigma = rng.uniform(*conf["noise_sigma"])
-    x = x + rng.normal(0, sigma, x.shape).astype(np.float32)
+        night_conf = conf["night"] or night.training_conf(rng)
+        dark = night.render(np.round(np.clip(x, 0, 1) * 255).astype(np.uint8), night_conf, rng)
+        return dark.astype(np.float32) / 255.0
+    mean = float(x.mean())
+    x = (x - mean) * rng.uniform(*conf["contrast"]) + mean + rng.uniform(*conf["brightness"])
+    x = np.clip(x, 0, 1) ** rng.uniform(*conf["gamma"])
+    x = x + rng.normal(0, rng.uniform(*conf["noise_sigma"]), x.shape).astype(np.float32)
     return np.clip(x, 0, 1)
 
 

@@ -57,14 +57,31 @@ confs = {
         "augmentations": 0,
         "augmentation": {},
         "augmented_views": "both",  # "first": only image 0 of a set (a query against a database image)
+        "originals": True,  # also the sets of the original images (False: only the augmented ones)
         "min_inliers": 0,  # skip sets with fewer GT inliers among the mutual NN matches
         "seed": 0,
     },
 }
-# Content of the augmented feature caches: 2 = keypoints, scales and orientations mapped back
-# (1, before: keypoints only, the unmarked "-augmented.h5" files).
-AUGMENTED_FEATURES = 2
+# Content of the augmented feature caches: 3 = nights rendered by mgnet_hloc.night (2: the
+# darkening before it; 1: keypoints only, the unmarked "-augmented.h5" files).
+AUGMENTED_FEATURES = 3
 confs["sift-nn-aug"] = {**confs["sift-nn"], "augmentations": 3, "min_inliers": 15}
+# Day-night sets: image 0 of each pair rendered as a night phone shot (mgnet_hloc.night
+# "phone"), unmoved, against image 1 as it is; no day sets.
+confs["sift-nn-night"] = {
+    **confs["sift-nn"],
+    "augmentations": 1,
+    "augmented_views": "first",
+    "originals": False,
+    "augmentation": {
+        "max_rotation_deg": 0.0,
+        "scale": (1.0, 1.0),
+        "blur_probability": 0.0,
+        "night_probability": 1.0,
+        "night": "phone",
+    },
+    "seed": 1,
+}
 
 
 def extraction_conf(conf: dict) -> dict:
@@ -206,7 +223,8 @@ def build_scene(
     pairs = list(pairs)
     if conf["both_directions"]:
         pairs = pairs + [(j, i) for i, j in pairs]
-    sets = [(a, i, j) for a in range(conf["augmentations"] + 1) for i, j in pairs]
+    first = 0 if conf["originals"] else 1
+    sets = [(a, i, j) for a in range(first, conf["augmentations"] + 1) for i, j in pairs]
     todo = [(a, i, j) for a, i, j in sets if pair_name(scene_name, views[i], views[j], a) not in writer.names]
     summary = {
         "scene": scene_name,
