@@ -44,7 +44,7 @@ from . import validation
 from .adalam import AdalamMatcher
 from .checkpoint import load_model
 from .geometry import guess_intrinsics
-from .model import KEEP_SCORES, keep_score, model_input
+from .model import KEEP_SCORES, SUPERSET_RATIO, keep_score, model_input
 from .side_information import (
     ADALAM_FEATURES,
     KEYPOINT_FEATURES,
@@ -113,8 +113,9 @@ def mgnet_input(
 
 def mutual_check_of(model_conf: dict) -> bool:
     """Whether the putative matches of weights of this conf are mutual nearest neighbours
-    (before the ones AdaLAM accepts are added, for input_matches "mutual+adalam")."""
-    return model_conf["input_matches"] in ("mutual", "mutual+adalam")
+    (before the ones AdaLAM accepts or the ratio passes are added, for input_matches
+    "mutual+adalam" and "mutual+ratio")."""
+    return model_conf["input_matches"] in ("mutual", "mutual+adalam", "mutual+ratio")
 
 
 def putative_matches(
@@ -127,19 +128,23 @@ def putative_matches(
 ) -> tuple[torch.Tensor, dict]:
     """Nearest-neighbour matches0 (N0,) of (D, N0) and (D, N1) descriptors as the weights
     expect them before AdaLAM (model_conf["input_matches"]: "mutual" or "all" nearest
-    neighbours; "mutual+adalam" gives the mutual ones, see with_adalam_accepted), after
+    neighbours, "mutual+ratio" the mutual ones and those whose ratio is at most
+    model.SUPERSET_RATIO; "mutual+adalam" gives the mutual ones, see with_adalam_accepted), after
     HLoc's optional ratio and distance tests, and their descriptor side information
     {"ratio", "mutual": (N0,)} when the weights take either (else {}); with
     nearest_neighbors, also "nearest_neighbors": (nn, ratio, mutual) of every keypoint of
     image 0 (nearest_neighbors_with_side_information, what AdaLAM filters)."""
     mutual_check = mutual_check_of(model_conf)
-    if not nearest_neighbors and not {"ratio", "mutual"} & set(model_conf["side_information"]):
+    superset = model_conf["input_matches"] == "mutual+ratio"
+    if not nearest_neighbors and not superset and not {"ratio", "mutual"} & set(model_conf["side_information"]):
         matches0, _ = nearest_neighbor_matches0(desc0, desc1, ratio_threshold, mutual_check, distance_threshold)
         return matches0, {}
     if is_binary(desc0) and distance_threshold:  # uint8 (ORB, AKAZE): Hamming nearest neighbours
         raise ValueError("distance_threshold is for float descriptors; binary ones are matched by Hamming distance.")
     nn_index, ratio, mutual = nearest_neighbors_with_side_information(desc0, desc1)
     keep = mutual.clone() if mutual_check else torch.ones_like(mutual)
+    if superset:
+        keep |= ratio <= SUPERSET_RATIO
     if ratio_threshold:
         keep &= ratio <= ratio_threshold
     if distance_threshold and desc1.shape[-1]:

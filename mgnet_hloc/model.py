@@ -92,7 +92,8 @@ default_conf = {
     "side_information": (),
     # The putative matches the weights were trained on, which the matcher builds for them:
     # "mutual" or "all" nearest neighbours, or "mutual+adalam": the mutual ones and the other
-    # nearest neighbours that AdaLAM accepts (no effect on the network itself).
+    # nearest neighbours that AdaLAM accepts, or "mutual+ratio": the mutual ones and the other
+    # nearest neighbours whose ratio is at most SUPERSET_RATIO (no effect on the network itself).
     "input_matches": "mutual",
     # What "scores" is, the number a match is kept by (score > keep_threshold):
     # "verification" the soft epipolar check against the estimated E, "probability" the
@@ -102,7 +103,10 @@ default_conf = {
     "keep_threshold": 0.5,
 }
 KEEP_SCORES = ("verification", "probability", "combined", "adaptive")
-INPUT_MATCHES = ("mutual", "all", "mutual+adalam")
+INPUT_MATCHES = ("mutual", "all", "mutual+adalam", "mutual+ratio")
+# input_matches "mutual+ratio": a nearest neighbour that is not mutual joins the input when its
+# ratio (nearest / second-nearest descriptor distance) is at most this.
+SUPERSET_RATIO = 0.9
 
 GLOBAL_GRAPHS = ("gcn", "gaa", "gaia", "gsda")
 LOCAL_GRAPHS = ("implicit", "explicit")

@@ -64,9 +64,10 @@ default_conf = {
     "geometric_loss_start": 20_000,  # OANet / CLNet start L_e once the classifier is sane
     "data_weights": None,  # sampling weight per --data source (default: equal)
     # Which matches of an OANet-layout file to train on: "mutual" nearest neighbours (what
-    # mgnet_hloc's matcher feeds MGNet), "all" nearest neighbours (OANet's input) or
-    # "mutual+adalam" (the mutual ones and the other ones AdaLAM accepts); the weights'
-    # input_matches.
+    # mgnet_hloc's matcher feeds MGNet), "all" nearest neighbours (OANet's input),
+    # "mutual+adalam" (the mutual ones and the other ones AdaLAM accepts) or "mutual+ratio"
+    # (the mutual ones and the others whose ratio is at most model.SUPERSET_RATIO); the
+    # weights' input_matches.
     "file_input": "mutual",
     # share of file items normalized with the guessed pinhole (HLoc passes no intrinsics)
     "guessed_intrinsics_probability": 0.0,

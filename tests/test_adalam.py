@@ -517,3 +517,30 @@ def test_adalam_non_mutual_adds_the_nearest_neighbours_adalam_accepts_that_mgnet
     torch.testing.assert_close(out["matching_scores0"][0], torch.where(added, score, base["matching_scores0"][0]))
     with pytest.raises(ValueError, match="adalam_non_mutual must be True or False"):
         MGNetMatcher({**conf, "adalam_non_mutual": "yes"})
+
+
+def test_mutual_ratio_input_in_the_matcher_and_the_training_items(tmp_path):
+    """Weights with input_matches "mutual+ratio" score the mutual nearest neighbours and the
+    other ones whose ratio is at most model.SUPERSET_RATIO (here the 20 copies, whose nearest
+    neighbour is their twin's), in MGNetMatcher and in the training items of a file holding
+    all of the pair's nearest neighbours; no AdaLAM runs for them."""
+    from mgnet_hloc import save_checkpoint
+    from mgnet_hloc.data.oanet import OANetDataset
+    from mgnet_hloc.model import SUPERSET_RATIO, MGNet
+    from mgnet_hloc.train import file_conf
+
+    feats = _with_copies(_similar_pair())
+    nn, ratio, mutual = _nearest_neighbors(feats)
+    expected = mutual | (ratio <= SUPERSET_RATIO)
+    assert (expected & ~mutual)[INLIERS + OUTLIERS :].sum() == 20 and (~expected).any()
+    torch.manual_seed(0)
+    cues = ["ratio", "mutual"]
+    weights = save_checkpoint(tmp_path / "w.pt", MGNet({"side_information": cues, "input_matches": "mutual+ratio"}))
+    matcher = MGNetMatcher({"weights": str(weights), "threshold": -1.0, "device": "cpu", "precision": "fp32"})
+    assert not matcher.runs_adalam
+    out = matcher(_batch(feats))
+    assert torch.equal(out["matches0"][0], torch.where(expected, nn, -1))
+    pixels = _write_nearest_neighbors(tmp_path / "set.h5", feats, nn, ratio, mutual)
+    item = OANetDataset(tmp_path / "set.h5", file_conf("mutual+ratio", cues))[0]
+    np.testing.assert_array_equal(item["correspondences"], pixels[expected.numpy()] / 500)
+    np.testing.assert_array_equal(item["mutual"], mutual[expected].float().numpy())

@@ -33,6 +33,7 @@ import torch
 
 from ..atomic import atomic_path
 from ..geometry import essential_from_pose
+from ..model import SUPERSET_RATIO
 from ..io import open_h5
 from ..side_information import adalam_decision, neighbor_consistency
 from . import with_guessed_intrinsics
@@ -59,6 +60,7 @@ confs = {
     "all": {
         "mutual_only": False,
         "adalam_accepted": False,
+        "ratio_superset": None,
         "ratio_threshold": None,
         "guessed_intrinsics_probability": 0.0,
         "neighbor_consistency": False,
@@ -68,6 +70,7 @@ confs = {
     "mutual": {
         "mutual_only": True,
         "adalam_accepted": False,
+        "ratio_superset": None,
         "ratio_threshold": None,
         "guessed_intrinsics_probability": 0.0,
         "neighbor_consistency": False,
@@ -78,6 +81,18 @@ confs = {
     "mutual+adalam": {
         "mutual_only": True,
         "adalam_accepted": True,
+        "ratio_superset": None,
+        "ratio_threshold": None,
+        "guessed_intrinsics_probability": 0.0,
+        "neighbor_consistency": False,
+        "adalam": False,
+    },
+    # Mutual nearest neighbours and the other nearest neighbours whose ratio is at most
+    # model.SUPERSET_RATIO (the matcher's input for weights with input_matches "mutual+ratio").
+    "mutual+ratio": {
+        "mutual_only": True,
+        "adalam_accepted": False,
+        "ratio_superset": SUPERSET_RATIO,
         "ratio_threshold": None,
         "guessed_intrinsics_probability": 0.0,
         "neighbor_consistency": False,
@@ -93,6 +108,7 @@ confs = {
 # adalam: items also hold side_information.adalam_decision, run on all the file's nearest
 # neighbours before any is dropped, as the matcher runs it on all keypoints of image 0 (it
 # costs AdaLAM's filter per item, about 0.3 s on one core for 4,096 matches).
+# ratio_superset: mutual_only also keeps the nearest neighbours whose ratio is at most this.
 # adalam_accepted: mutual_only also keeps the nearest neighbours that AdaLAM accepts (its
 # decision computed as for adalam, whether or not the items hold it).
 
@@ -125,8 +141,9 @@ class OANetDataset(torch.utils.data.Dataset):
                 raise ValueError(
                     f"{self.path} has no group(s) {missing}, needed for AdaLAM's decision (adalam_accepted)"
                 )
-            if self.conf["ratio_threshold"] is not None and "ratios" not in f:
-                raise ValueError(f"{self.path} has no 'ratios' group, needed by ratio_threshold")
+            for option in ("ratio_threshold", "ratio_superset"):
+                if self.conf[option] is not None and "ratios" not in f:
+                    raise ValueError(f"{self.path} has no 'ratios' group, needed by {option}")
             if not 0.0 <= self.conf["guessed_intrinsics_probability"] <= 1.0:
                 raise ValueError(
                     "guessed_intrinsics_probability must be in [0, 1], got "
@@ -171,6 +188,8 @@ class OANetDataset(torch.utils.data.Dataset):
                 keep &= full["mutuals"].astype(bool)
                 if self.conf["adalam_accepted"]:
                     keep |= adalam[:, 0] > 0
+                if self.conf["ratio_superset"] is not None:
+                    keep |= full["ratios"] <= self.conf["ratio_superset"]
             if self.conf["ratio_threshold"] is not None:
                 keep &= full["ratios"] < self.conf["ratio_threshold"]
             item = {
