@@ -171,7 +171,8 @@ class AachenOptions:
     run as the matcher "mgnet-adapted", for the database and the query pairs.
     localization_runs: each matcher localizes the queries that many times, with absolute
     pose RANSAC seeded 0, 1, ... (the first run's results file is the one to submit; the
-    report pools all runs)."""
+    report pools all runs). other_weights: {NAME: checkpoint}, each run as the matcher
+    "mgnet-NAME" (the mgnet conf with those weights) beside the others."""
 
     dataset: Path | None = None
     export_dir: Path = Path("outputs/aachen")
@@ -193,6 +194,7 @@ class AachenOptions:
     strecha: Path | None = None
     strecha_max_size: int | None = None
     demo: str = "default"
+    other_weights: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -228,8 +230,8 @@ def run(options: AachenOptions, stage: Callable[[str], ContextManager] | None = 
     synthetic = options.dataset is None and options.strecha is None  # the built-in demo scene
     options = _checked(options)
     inputs = _prepare(options, stage)
-    mgnet_weights = {"mgnet": options.weights}
-    matchers = list(options.matchers)
+    mgnet_weights = {"mgnet": options.weights, **{f"mgnet-{k}": str(v) for k, v in options.other_weights.items()}}
+    matchers = list(options.matchers) + [f"mgnet-{k}" for k in options.other_weights]
     if options.adapt is not None:
         with stage("adaptation"):
             mgnet_weights["mgnet-adapted"] = str(
@@ -287,6 +289,12 @@ def _checked(options: AachenOptions) -> AachenOptions:
         # a missing or broken checkpoint fails now, not after extraction
         model_conf = matcher_conf("mgnet", options.weights, options.device)["model"]
         load_model(model_conf["weights"], model_conf.get("device"))
+    for name, weights in options.other_weights.items():
+        if not name or "/" in name or f"mgnet-{name}" in (*MATCHERS, "mgnet-adapted"):
+            raise ValueError(f"--other_weights {name}={weights}: NAME must be a new matcher name without '/'.")
+        if not Path(weights).is_file():
+            raise FileNotFoundError(f"MGNet weights {weights} (--other_weights {name}) do not exist.")
+        load_model(str(weights), options.device or "cpu")
     return replace(options, dataset=dataset, export_dir=export_dir)
 
 
@@ -537,12 +545,27 @@ def parser() -> argparse.ArgumentParser:
         help="the adaptation's recipe (mgnet_hloc.adapt.confs; gpu: bigger batches, more steps)",
     )
     add(
+        "--other_weights",
+        nargs="+",
+        default=[],
+        metavar="NAME=PATH",
+        help="other MGNet checkpoints, each localizing as the matcher mgnet-NAME beside --matchers",
+    )
+    add(
         "--localization_runs",
         type=positive_int,
         default=1,
         help="localize each query this many times with RANSAC seeds 0, 1, ...; the report pools them",
     )
     return parser
+
+
+def other_weights(item: str) -> tuple[str, Path]:
+    """NAME=PATH of --other_weights -> (NAME, PATH)."""
+    name, sep, path = item.partition("=")
+    if not sep or not name or not path:
+        raise ValueError(f"--other_weights takes NAME=PATH, not {item!r}.")
+    return name, Path(path)
 
 
 def options_from_arguments(args: argparse.Namespace) -> AachenOptions:
@@ -565,6 +588,7 @@ def options_from_arguments(args: argparse.Namespace) -> AachenOptions:
         adapt_conf=args.adapt_conf,
         adapt_minutes=args.adapt_minutes,
         localization_runs=args.localization_runs,
+        other_weights=dict(other_weights(item) for item in args.other_weights),
         strecha=args.strecha,
         strecha_max_size=args.strecha_max_size,
         demo=args.demo,

@@ -389,3 +389,30 @@ def test_old_option_spellings_are_hidden_aliases():
     assert parser.parse_args(["--covisibility-clustering"]).covisibility_clustering
     assert parser.parse_args(["--num_loc", "4"]).num_loc == 4
     assert "--num_loc" in parser.format_help() and "--num-loc" not in parser.format_help()
+
+
+@pytest.mark.slow  # demo_run
+def test_other_weights_localize_beside_the_matchers(demo_run, checkpoint):
+    """other_weights {"copy": the same checkpoint}: a matcher mgnet-copy in the report, whose
+    query matches are mgnet's (the same weights and conf)."""
+    dataset, outputs, report = demo_run
+    kwargs = dict(num_covis=4, num_loc=3, weights=str(checkpoint), device="cpu", feature_conf=small_sift(512))
+    both = run(dataset, outputs, ["mgnet"], other_weights={"copy": checkpoint}, **kwargs)
+    assert set(both["accuracy"]) == {"mgnet", "mgnet-copy"}
+    assert both["accuracy"]["mgnet-copy"] == report["accuracy"]["mgnet"]
+    mine, theirs = (outputs / m / "matches-query.h5" for m in ("mgnet", "mgnet-copy"))
+    pairs = parse_pairs(outputs / "pairs-query-bow3.txt")
+    for a, b in pairs[:5]:
+        np.testing.assert_array_equal(read_matches(mine, a, b)[0], read_matches(theirs, a, b)[0])
+
+
+def test_other_weights_are_checked_first(tmp_path, capsys):
+    assert aachen.other_weights("new=a/b.pt") == ("new", aachen.Path("a/b.pt"))
+    for bad in ("new", "=a.pt", "new="):
+        with pytest.raises(ValueError, match="--other_weights takes NAME=PATH"):
+            aachen.other_weights(bad)
+    dataset = demo.main(tmp_path / "dataset", "tiny")
+    with pytest.raises(FileNotFoundError, match=r"absent.pt \(--other_weights new\) do not exist"):
+        run(dataset, tmp_path / "o", ["NN-ratio"], other_weights={"new": tmp_path / "absent.pt"})
+    with pytest.raises(ValueError, match="NAME must be a new matcher name"):
+        run(dataset, tmp_path / "o", ["NN-ratio"], other_weights={"adapted": tmp_path / "absent.pt"})
