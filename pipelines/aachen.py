@@ -424,6 +424,7 @@ def _evaluate(
     retrieval = evaluation_of_retrieval(inputs.reference, inputs.queries, gt_poses, inputs.loc_pairs)
     return {
         "accuracy": summaries,
+        "max_error_px": max_error,
         "retrieval": retrieval,
         "triangulation": {
             n: json.loads((options.export_dir / n / "sfm" / "summary.json").read_text()) for n in results

@@ -191,10 +191,20 @@ def format_compare_scheduler(results: dict, words: list[str]) -> str:
 
 
 def format_aachen(results: dict, words: list[str]) -> str:
-    """pipelines.aachen's report_full.json: its accuracy table (pipelines.evaluation)."""
-    from .evaluation import format_table
+    """pipelines.aachen's report_full.json: its accuracy table (pipelines.evaluation), then the
+    share of correct 2D-3D correspondences per matcher where the report has them."""
+    from .evaluation import format_correspondence_table, format_table
 
-    return format_table(results["accuracy"]).rstrip("\n")
+    accuracy = results["accuracy"]
+    text = format_table(accuracy).rstrip("\n")
+    found = {
+        run: {cond: s["correspondences"] for cond, s in summary.items() if "correspondences" in s}
+        for run, summary in accuracy.items()
+    }
+    if any(found.values()):
+        max_error = results.get("max_error_px")
+        text += "\n\n" + format_correspondence_table(found, max_error if max_error is not None else float("nan"))
+    return text.rstrip("\n")
 
 
 def format_reconstruction(results: dict, words: list[str]) -> str:

@@ -152,6 +152,11 @@ def test_scale_and_aachen_tables_are_their_commands_own_reports():
     assert rt.format_aachen({"accuracy": {"mgnet": summary}}, []) == evaluation.format_table({"mgnet": summary}).rstrip(
         "\n"
     )
+    # with the 2D-3D correspondences (pipelines.evaluation.main puts them in each summary)
+    counts = evaluation.summarize_correspondences({"q1.jpg": (10, 8), "q2.jpg": (4, 1)}, {})
+    with_counts = {"mgnet": {"all": {**evaluation.summarize([(0.1, 1.0)]), "correspondences": counts["all"]}}}
+    table = rt.format_aachen({"accuracy": with_counts, "max_error_px": 12.0}, [])
+    assert "within 12 px" in table and "| mgnet | 9 / 14 (0.64), 4.5 |" in table
 
 
 def test_training_table_from_logs(tmp_path):
