@@ -339,6 +339,30 @@ def test_build_with_augmentations_labels_every_set(tmp_path):
         assert abs(log_ratio - medians[0][0]) < 0.05 and abs(angle - medians[0][1]) < 2.0
 
 
+@pytest.mark.slow
+@pytest.mark.shared_data
+def test_day_night_sets_render_image_0_only(tmp_path):
+    """conf sift-nn-night: one set per pair and direction, image 0 a phone night (unmoved:
+    its keypoints in place, same size), image 1 the day image's own features."""
+    from mgnet_hloc.data.build import confs as build_confs, feature_cache_path
+    from mgnet_hloc.io import open_h5, read_features
+
+    scene = strecha_scene("entry-P10")
+    tiny = _two_image_scene(scene, tmp_path)
+    conf = {**build_confs["sift-nn-night"], "both_directions": False}
+    out = build_main(tmp_path / "night.h5", [tiny], cache_dir=tmp_path / "cache", conf=conf)
+    ds = OANetDataset(out, oanet_confs["all"])
+    assert len(ds) == 1 and ds[0]["name"] == "entry-P10:0003.jpg 0004.jpg aug1"
+    item = ds[0]
+    with open_h5(feature_cache_path(tmp_path / "cache", "entry-P10", conf)) as f:
+        day0, day1 = read_features(f, "0003.jpg"), read_features(f, "0004.jpg")
+    # every keypoint of image 1 is a day keypoint; image 0's are new (night) ones
+    assert {tuple(p) for p in item["pixels"][:, 2:].round(3)} <= {tuple(p) for p in day1["keypoints"].round(3)}
+    assert not np.array_equal(item["pixels"][:, :2], day0["keypoints"][: len(item["pixels"])])
+    inlier = item["epipolar_distance"] < INLIER_THRESHOLD
+    assert 0.05 < inlier.mean()  # the night keeps correct matches under the same labels
+
+
 def test_without_views_reindexes_covisibility():
     from mgnet_hloc.data.scenes import without_views
 
