@@ -32,13 +32,17 @@ from mgnet_hloc.checkpoint import DEFAULT_WEIGHTS
 from mgnet_hloc.cli import entry_point, make_parser
 from mgnet_hloc.io import parse_pairs
 from mgnet_hloc.provenance import record_or_compare, run_record
-from mgnet_hloc.validation import check_positive_int, positive_int
+from mgnet_hloc.validation import check_positive_int, finite_number, positive_int
 
 from . import demo, evaluation, localization, make_aachen_like, pairs, triangulation
 from .models import add_posed_image, atomic_write_text, read_model, read_nvm
 from .results import read_poses
 
 MATCHERS = ("mgnet", "mgnet+adalam", "NN-ratio", "NN-mutual", "AdaLAM")  # confs of mgnet_hloc.match_features
+# MGNet's keep threshold for the query matches by default: None, the weights' own (as for the
+# database matches). On the validation scenes made Aachen-like a stricter one raised the
+# share of correct 2D-3D correspondences at night and lost night queries on kitchen.
+QUERY_THRESHOLD = None
 
 
 def digest(value) -> str:
@@ -172,7 +176,9 @@ class AachenOptions:
     localization_runs: each matcher localizes the queries that many times, with absolute
     pose RANSAC seeded 0, 1, ... (the first run's results file is the one to submit; the
     report pools all runs). other_weights: {NAME: checkpoint}, each run as the matcher
-    "mgnet-NAME" (the mgnet conf with those weights) beside the others."""
+    "mgnet-NAME" (the mgnet conf with those weights) beside the others. query_threshold:
+    MGNet's keep threshold for the query pairs (None: the weights' keep_threshold, as for the
+    database pairs)."""
 
     dataset: Path | None = None
     export_dir: Path = Path("outputs/aachen")
@@ -195,6 +201,7 @@ class AachenOptions:
     strecha_max_size: int | None = None
     demo: str = "default"
     other_weights: dict = field(default_factory=dict)
+    query_threshold: float | None = QUERY_THRESHOLD
 
 
 @dataclass
@@ -289,6 +296,8 @@ def _checked(options: AachenOptions) -> AachenOptions:
         # a missing or broken checkpoint fails now, not after extraction
         model_conf = matcher_conf("mgnet", options.weights, options.device)["model"]
         load_model(model_conf["weights"], model_conf.get("device"))
+    if options.query_threshold is not None:
+        finite_number(options.query_threshold, "query_threshold (--query_threshold)")
     for name, weights in options.other_weights.items():
         if not name or "/" in name or f"mgnet-{name}" in (*MATCHERS, "mgnet-adapted"):
             raise ValueError(f"--other_weights {name}={weights}: NAME must be a new matcher name without '/'.")
@@ -344,14 +353,17 @@ def _localize_with(name: str, conf: dict, options: AachenOptions, inputs: _Input
     """One matcher's chain: database matches, triangulation, query matches, localization
     (localization_runs seeds); returns its results files and (model, query matches)."""
     run_dir = options.export_dir / name
-    check_provenance(
-        run_dir,
-        {  # the weights by content; the device changes no result
-            "matcher": {k: v for k, v in conf["model"].items() if k not in ("weights", "device")},
-            "weights": weights_digest(conf["model"]["weights"]) if conf["model"]["name"] == "mgnet" else None,
-            "features": inputs.features.name,
-        },
-    )
+    made_from = {  # the weights by content; the device changes no result
+        "matcher": {k: v for k, v in conf["model"].items() if k not in ("weights", "device")},
+        "weights": weights_digest(conf["model"]["weights"]) if conf["model"]["name"] == "mgnet" else None,
+        "features": inputs.features.name,
+    }
+    query_conf = conf
+    if conf["model"]["name"] == "mgnet":  # the query pairs' keep threshold (None: the weights')
+        made_from["query_threshold"] = options.query_threshold
+        if options.query_threshold is not None:
+            query_conf = {**conf, "model": {**conf["model"], "threshold": options.query_threshold}}
+    check_provenance(run_dir, made_from)
     check_provenance(run_dir / "sfm", {"pairs": inputs.db_pairs.name, "triangulation": options.triangulation_conf})
     results_path = run_dir / f"Aachen_mgnet-hloc_{name}_{inputs.loc_name}"
     seeded = {  # results file -> its localization conf (RANSAC seed k)
@@ -384,7 +396,7 @@ def _localize_with(name: str, conf: dict, options: AachenOptions, inputs: _Input
         )
     with stage(f"matching-query/{name}"):
         loc_matches = match_features.main(
-            conf,
+            query_conf,
             inputs.loc_pairs,
             features,
             matches=run_dir / "matches-query.h5",
@@ -546,6 +558,12 @@ def parser() -> argparse.ArgumentParser:
         help="the adaptation's recipe (mgnet_hloc.adapt.confs; gpu: bigger batches, more steps)",
     )
     add(
+        "--query_threshold",
+        type=query_threshold,
+        default=QUERY_THRESHOLD,
+        help="MGNet's keep threshold for the query matches (default, 'none': the weights' own, as for the database)",
+    )
+    add(
         "--other_weights",
         nargs="+",
         default=[],
@@ -559,6 +577,16 @@ def parser() -> argparse.ArgumentParser:
         help="localize each query this many times with RANSAC seeds 0, 1, ...; the report pools them",
     )
     return parser
+
+
+def query_threshold(value: str) -> float | None:
+    """--query_threshold: a number, or 'none'."""
+    if value.lower() == "none":
+        return None
+    try:
+        return float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or 'none', got {value!r}") from None
 
 
 def other_weights(item: str) -> tuple[str, Path]:
@@ -590,6 +618,7 @@ def options_from_arguments(args: argparse.Namespace) -> AachenOptions:
         adapt_minutes=args.adapt_minutes,
         localization_runs=args.localization_runs,
         other_weights=dict(other_weights(item) for item in args.other_weights),
+        query_threshold=args.query_threshold,
         strecha=args.strecha,
         strecha_max_size=args.strecha_max_size,
         demo=args.demo,

@@ -416,3 +416,32 @@ def test_other_weights_are_checked_first(tmp_path, capsys):
         run(dataset, tmp_path / "o", ["NN-ratio"], other_weights={"new": tmp_path / "absent.pt"})
     with pytest.raises(ValueError, match="NAME must be a new matcher name"):
         run(dataset, tmp_path / "o", ["NN-ratio"], other_weights={"adapted": tmp_path / "absent.pt"})
+
+
+@pytest.mark.slow  # demo_run, and the tiny demo once more (~10 s)
+def test_query_threshold_applies_to_the_query_matches_only(demo_run, checkpoint, tmp_path):
+    """query_threshold -1 keeps every putative query match (the mutual nearest neighbours),
+    while the database matches keep the weights' rule; an export dir made with another query
+    threshold is refused, naming it."""
+    import torch
+
+    from mgnet_hloc.nearest_neighbor import match_nearest_neighbor
+
+    dataset, outputs, report = demo_run
+    kwargs = dict(num_covis=4, num_loc=3, weights=str(checkpoint), device="cpu", feature_conf=small_sift(512))
+    other = tmp_path / "o"
+    run(dataset, other, ["mgnet"], query_threshold=-1.0, **kwargs)
+    features = other / "feats-sift-n512.h5"
+    for a, b in parse_pairs(other / "pairs-query-bow3.txt")[:4]:
+        kept, _ = read_matches(other / "mgnet" / "matches-query.h5", a, b)
+        desc0, desc1 = (torch.from_numpy(read_features(features, n)["descriptors"]) for n in (a, b))
+        assert len(kept) == len(match_nearest_neighbor(desc0, desc1, None, True))
+    db_pair = parse_pairs(outputs / "pairs-db-covis4.txt")[0]
+    np.testing.assert_array_equal(
+        read_matches(outputs / "mgnet" / "matches-db.h5", *db_pair)[0],
+        read_matches(other / "mgnet" / "matches-db.h5", *db_pair)[0],
+    )
+    with pytest.raises(ValueError, match="query_threshold: None, now 0.9"):
+        run(dataset, outputs, ["mgnet"], query_threshold=0.9, **kwargs)
+    with pytest.raises(ValueError, match="query_threshold"):
+        run(dataset, tmp_path / "p", ["mgnet"], query_threshold=float("nan"), **kwargs)
