@@ -587,8 +587,8 @@ def evaluate_set(
     if conf["night"]:
         names1 = sorted({p.name1 for p in pairs})
         image_dir1 = night.render_images(image_dir, names1, output, conf["night"], conf["night_seed"])
-        name = f"{name}-night-{conf['night']}"
         night_path = feature_cache_path(output, f"{name}-{image_dir1.name}", conf)
+        name = f"{name}-night-{conf['night']}"
         with open_h5(scene_features(image_dir1, names1, night_path, conf)) as features:
             cache1 = {n: read_features(features, n) for n in names1}
     results = []

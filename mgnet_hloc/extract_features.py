@@ -22,6 +22,7 @@ import torch
 from tqdm import tqdm
 
 from . import logger
+from .atomic import atomic_path
 from .cli import entry_point, make_parser
 from .io import H5Appender, features_for_writing
 
@@ -218,6 +219,15 @@ def read_image(path: Path) -> np.ndarray:
     if image is None:
         raise ValueError(f"Cannot read image {path}.")
     return image
+
+
+def write_image(path: Path, image: np.ndarray, jpeg_quality: int = 92) -> None:
+    """An RGB uint8 image written atomically in the format of the path's extension (JPEG at
+    jpeg_quality); OSError naming the path where it cannot be written."""
+    with atomic_path(path, keep_extension=True) as tmp:
+        params = [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality]
+        if not cv2.imwrite(str(tmp), cv2.cvtColor(image, cv2.COLOR_RGB2BGR), params):
+            raise OSError(f"cannot write {path}")
 
 
 def check_image_dir(image_dir: Path) -> Path:

@@ -33,7 +33,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from .atomic import atomic_path
+from .extract_features import write_image
 
 confs = {
     # A low-light phone shot (the benchmark's default level).
@@ -82,6 +82,14 @@ LEVEL_KEYS = {"phone": "photons", "aachen-like": "gain"}
 VERSION_LEVELS = {"phone": (0.5, 2.0), "aachen-like": (1 - 0.015 / 0.65, 1 + 0.015 / 0.65)}
 
 SRGB_GAMMA = 2.2
+JPEG_QUALITY = 95  # of a written rendering whose conf sets no "jpeg_quality"
+
+
+def named_conf(name: str) -> dict:
+    """confs[name]; ValueError naming the known confs for another name."""
+    if name not in confs:
+        raise ValueError(f"unknown night conf {name!r}; known: {sorted(confs)}")
+    return confs[name]
 
 
 def training_conf(rng: np.random.Generator) -> dict:
@@ -151,7 +159,7 @@ RENDERERS = {"phone": render_phone, "aachen-like": render_aachen_like}
 def render(image: np.ndarray, conf: dict | str, rng: np.random.Generator | int) -> np.ndarray:
     """The night rendering of a uint8 image, RGB (H, W, 3) or grey (H, W), by conf (a dict
     or a name in `confs`) with rng (a Generator or a seed): uint8 of the same shape."""
-    conf = confs[conf] if isinstance(conf, str) else conf
+    conf = named_conf(conf) if isinstance(conf, str) else conf
     if conf.get("model") not in RENDERERS:
         raise ValueError(f"night model must be one of {sorted(RENDERERS)}, not {conf.get('model')!r}")
     if image.dtype != np.uint8 or image.ndim not in (2, 3):
@@ -164,9 +172,7 @@ def render_images(image_dir: Path, names: Sequence[str], export_root: Path, conf
     """Night renderings (confs[conf_name]) of the images `names` of image_dir, each seeded by
     (seed, its name), written under export_root in a folder named by the conf, its content
     and the seed (returned); images already there are kept."""
-    if conf_name not in confs:
-        raise ValueError(f"unknown night conf {conf_name!r}; known: {sorted(confs)}")
-    conf = confs[conf_name]
+    conf = named_conf(conf_name)
     digest = hashlib.sha256(json.dumps([conf, seed], sort_keys=True).encode()).hexdigest()[:8]
     out_dir = Path(export_root) / f"night-{conf_name}-seed{seed}-{digest}"
     for name in tqdm([n for n in names if not (out_dir / n).exists()], desc=f"night ({conf_name})"):
@@ -176,10 +182,5 @@ def render_images(image_dir: Path, names: Sequence[str], export_root: Path, conf
             raise FileNotFoundError(f"cannot read image {path}")
         rgb = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
         dark = render(rgb, conf, np.random.default_rng([seed, zlib.crc32(name.encode())]))
-        target = out_dir / name
-        target.parent.mkdir(parents=True, exist_ok=True)
-        with atomic_path(target, keep_extension=True) as tmp:
-            quality = [cv2.IMWRITE_JPEG_QUALITY, conf.get("jpeg_quality", 95)]
-            if not cv2.imwrite(str(tmp), cv2.cvtColor(dark, cv2.COLOR_RGB2BGR), quality):
-                raise OSError(f"cannot write {target}")
+        write_image(out_dir / name, dark, conf.get("jpeg_quality", JPEG_QUALITY))
     return out_dir

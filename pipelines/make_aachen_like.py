@@ -28,8 +28,8 @@ import numpy as np
 import pycolmap
 
 from mgnet_hloc import logger, night
-from mgnet_hloc.atomic import atomic_path
 from mgnet_hloc.cli import entry_point, make_parser
+from mgnet_hloc.extract_features import write_image
 
 from .models import add_posed_image, atomic_write_text, format_intrinsics, read_model, write_intrinsics, write_nvm
 from .results import write_poses
@@ -57,13 +57,6 @@ class View:
     image: np.ndarray  # (H, W, 3) uint8 RGB
     camera: pycolmap.Camera
     cam_from_world: pycolmap.Rigid3d
-
-
-def write_jpeg(path: Path, image: np.ndarray, quality: int = 92) -> None:
-    """RGB uint8 -> JPEG, atomically."""
-    with atomic_path(path, keep_extension=True) as tmp:
-        if not cv2.imwrite(str(tmp), cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality]):
-            raise OSError(f"cannot write {path}")
 
 
 def read_strecha(scene_dir: Path, max_size: int | None = None) -> list[View]:
@@ -186,7 +179,7 @@ def write_layout(
     for i, view in enumerate(views):
         if i in query_indices:
             continue
-        write_jpeg(images / "db" / view.name, view.image)
+        write_image(images / "db" / view.name, view.image)
         add_posed_image(db, f"db/{view.name}", view.camera, view.cam_from_world)
     if db.num_images() < 2:
         raise ValueError("need at least two database images")
@@ -203,8 +196,8 @@ def write_layout(
         cameras = {}
         for view in cond_views:
             name = f"query/{condition}/{camera_name}/{view.name}"
-            quality = night_conf.get("jpeg_quality", 95) if condition == "night" else 92
-            write_jpeg(images / name, view.image, quality)
+            quality = night_conf.get("jpeg_quality", night.JPEG_QUALITY) if condition == "night" else 92
+            write_image(images / name, view.image, quality)
             cameras[name] = view.camera
             gt[name] = view.cam_from_world
         atomic_write_text(output_dir / QUERY_LISTS[condition], format_intrinsics(cameras))
@@ -247,9 +240,7 @@ def main(
         views = read_colmap(model, image_dir, max_size, metres_per_unit)
     else:
         views, camera_name = read_strecha(scene_dir, max_size), Path(scene_dir).name
-    if night_conf not in night.confs:
-        raise ValueError(f"unknown night_conf {night_conf!r}; known: {sorted(night.confs)}")
-    conf = dict(night.confs[night_conf])
+    conf = dict(night.named_conf(night_conf))
     if night_level is not None:
         conf[night.LEVEL_KEYS[conf["model"]]] = night_level
     return write_layout(

@@ -38,13 +38,14 @@ import numpy as np
 import pycolmap
 
 from mgnet_hloc import extract_features, logger, match_features, night
+from mgnet_hloc.extract_features import write_image
 from mgnet_hloc.cli import entry_point, make_parser
 from mgnet_hloc.provenance import run_record
 from mgnet_hloc.validation import positive_int
 from mgnet_hloc.io import H5Appender, list_h5_names, open_h5, parse_pairs, unique_pairs
 
 from . import aachen, demo
-from .make_aachen_like import View, spread_queries, write_jpeg, write_layout
+from .make_aachen_like import View, spread_queries, write_layout
 from .models import atomic_write_text, read_intrinsics
 
 # Aachen's sizes: database images, queries (day + night), pairs (covisibility 20 per database
@@ -284,7 +285,7 @@ def calibrate(outputs: Path, matchers: list[str], conf: dict, weights, device, n
     images = root / "images"
     views, _, _ = make_street(num_views, full)
     for v in views:
-        write_jpeg(images / v.name, v.image)
+        write_image(images / v.name, v.image)
     feature_conf = extract_features.confs["sift-4096"]
     feats = root / "features.h5"
     feats.unlink(missing_ok=True)
