@@ -5,6 +5,7 @@
     python -m mgnet_hloc.benchmark --compare_plain   # the fast beside the plain implementation
     python -m mgnet_hloc.benchmark --training configs/train-cpu-real-ratio.json  # steps per second
     python -m mgnet_hloc.benchmark --compile   # torch.compile beside the eager network
+    python -m mgnet_hloc.benchmark --colmap_images DIR   # colmap_db beside COLMAP's verification
 
 One run prints: a 10-GFLOP matrix product in fp32 and in the reduced precision (bf16 on the
 CPU and on CUDA cards that have it, else fp16) as yardsticks of the machine; then, for each N,
@@ -25,7 +26,10 @@ config's network, batch size and N in fp32 and under bf16 autocast, on the same 
 synthetic pairs, with the loss of each. --compile prints, per N, the network compiled with
 torch.compile (dynamic shapes) beside the eager one, both in reduced precision: milliseconds
 per pair, the seconds the first call of each N took (compilation), and the share of keep /
-reject decisions equal to fp32 eager.
+reject decisions equal to fp32 eager. --colmap_images DIR prints, for a COLMAP user's
+database of DIR (COLMAP's default SIFT, every pair matched), the seconds of COLMAP's
+matching and of its geometric verification beside those of colmap_db's filter of the same
+matches (--colmap_confs) and of the verification of the kept ones.
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ from __future__ import annotations
 import argparse
 import json
 import resource
+import shutil
 import statistics
 import subprocess
 import sys
@@ -349,6 +354,76 @@ def write_results(path: Path, results: dict, weights=None, provenance: dict | No
     print(f"Wrote {path}")
 
 
+def colmap_database_speed(images: Path, outputs: Path, confs: Sequence[str] = ("mgnet",)) -> dict:
+    """COLMAP's exhaustive matching and its geometric verification of `images` beside
+    colmap_db's filter of the same matches with each conf, on torch's number of threads: the
+    seconds of COLMAP's matching (verification skipped), of its verification of those
+    matches (pycolmap.geometric_verification) and, per conf, of the filter and of COLMAP's
+    verification of the kept matches. COLMAP's default SIFT goes into outputs/database.db
+    (kept there); every other database is made anew."""
+    import pycolmap
+
+    from . import colmap_db
+    from .atomic import atomic_path
+
+    threads = torch.get_num_threads()
+    outputs.mkdir(parents=True, exist_ok=True)
+    database, matched, verified = (outputs / f"{n}.db" for n in ("database", "matched", "verified"))
+    level, pycolmap.logging.minloglevel = pycolmap.logging.minloglevel, 2
+    try:
+        if not database.exists():
+            extraction = pycolmap.FeatureExtractionOptions()
+            extraction.num_threads = threads
+            with atomic_path(database) as tmp:
+                pycolmap.extract_features(tmp, images, extraction_options=extraction, device=pycolmap.Device.cpu)
+        shutil.copyfile(database, matched)
+        matching = pycolmap.FeatureMatchingOptions()
+        matching.num_threads = threads
+        matching.skip_geometric_verification = True
+        start = time.perf_counter()
+        pycolmap.match_exhaustive(matched, matching_options=matching, device=pycolmap.Device.cpu)
+        matching_s = time.perf_counter() - start
+        shutil.copyfile(matched, verified)
+        verifier = pycolmap.GeometricVerifierOptions()
+        verifier.num_threads = threads
+        start = time.perf_counter()
+        pycolmap.geometric_verification(verified, verifier_options=verifier)
+        verification_s = time.perf_counter() - start
+    finally:
+        pycolmap.logging.minloglevel = level
+    with pycolmap.Database.open(verified) as db:
+        n = db.num_images()
+        colmap = {
+            "matching_s": matching_s,
+            "verification_s": verification_s,
+            "matched_pairs": db.num_matched_image_pairs(),
+            "matches": db.num_matches(),
+            "verified_pairs": db.num_verified_image_pairs(),
+            "inlier_matches": db.num_inlier_matches(),
+        }
+        keypoints = db.num_keypoints()
+    print(f"  {n} images, {keypoints} keypoints, {n * (n - 1) // 2} pairs, {threads} threads")
+    print(f"  COLMAP matching {matching_s:.1f} s, its verification {verification_s:.1f} s")
+    filters = {}
+    for name in confs:
+        stats = colmap_db.main(matched, outputs / f"matched-{name}.db", name, overwrite=True)
+        filters[name] = stats
+        print(
+            f"  {name}: filter {stats['filter_seconds']:.1f} s "
+            f"({stats['filter_seconds'] / verification_s:.2f}x COLMAP's verification), "
+            f"verification of the kept {stats['verification_seconds']:.1f} s"
+        )
+    return {
+        "kind": "colmap_db_benchmark",
+        "images": n,
+        "keypoints": keypoints,
+        "pairs": n * (n - 1) // 2,
+        "threads": threads,
+        "colmap": colmap,
+        "filters": filters,
+    }
+
+
 def training_speed(config: Path, device: str = "cpu", steps: int = 10, outputs: Path | None = None) -> dict:
     """Training steps per second in fp32 and bf16 on one fixed batch, side by side; written to
     outputs/training_speed.json when `outputs` is given."""
@@ -505,6 +580,12 @@ def parser() -> argparse.ArgumentParser:
     parser.add_argument("--training", type=Path, metavar="CONFIG", help="training steps per second, fp32 and bf16")
     parser.add_argument("--compile", action="store_true", help="torch.compile beside the eager network")
     parser.add_argument(
+        "--colmap_images", type=Path, help="COLMAP's matching and verification beside colmap_db on these images"
+    )
+    parser.add_argument(
+        "--colmap_confs", nargs="+", default=["mgnet"], help="with --colmap_images: the colmap_db confs"
+    )
+    parser.add_argument(
         "--memory", action="store_true", help="peak memory of filter_matches and MGNetMatcher for each of --sizes"
     )
     return parser
@@ -526,6 +607,10 @@ def cli(argv: list[str] | None = None) -> None:
     args = parser().parse_args(argv)
     if args.training:
         training_speed(args.training, args.device, args.repeats, args.export_dir)
+    elif args.colmap_images:
+        results = colmap_database_speed(args.colmap_images, args.export_dir, args.colmap_confs)
+        weights = ["default"] if any("mgnet" in c for c in args.colmap_confs) else None
+        write_results(args.export_dir / "results.json", results, weights)
     elif args.compile:
         compiled_speed(args.device, args.sizes, args.repeats)
     elif args.memory:

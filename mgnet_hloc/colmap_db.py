@@ -202,7 +202,9 @@ def two_view_geometry(cam0, kp0, cam1, kp1, matches: np.ndarray, options: dict) 
 
 def filter_pair(model, out: pycolmap.Database, ids, feats, cameras, given, options: dict, stats: dict) -> None:
     """One pair: the matcher's kept matches (of the `given` database matches that are nearest
-    neighbours, or its own), written into `out` with COLMAP's two-view geometry; `stats` counts."""
+    neighbours, or its own), written into `out` with COLMAP's two-view geometry; `stats` counts,
+    and times the filter (matching included where the matcher matches) and the verification."""
+    start = time.perf_counter()
     data = pair_data(*feats)
     if given is not None:
         stats["input_matches"] += len(given)
@@ -211,11 +213,14 @@ def filter_pair(model, out: pycolmap.Database, ids, feats, cameras, given, optio
         given = nearest
     kept = kept_matches(model, data, given).astype(np.int64)
     stats["kept_matches"] += len(kept)
+    stats["filter_seconds"] += time.perf_counter() - start
     if not len(kept):
         return
     out.write_matches(*ids, kept.astype(np.uint32))
     kp0, kp1 = (f["colmap_keypoints"] for f in feats)
+    start = time.perf_counter()
     geometry = two_view_geometry(cameras[0], kp0, cameras[1], kp1, kept, options)
+    stats["verification_seconds"] += time.perf_counter() - start
     out.write_two_view_geometry(*ids, geometry)
     inliers = len(geometry.inlier_matches)
     stats["verified_pairs"] += inliers > 0
@@ -263,7 +268,8 @@ def main(
     name: str | None = None,
 ) -> dict:
     """Filter `database` into `output`; returns the statistics (also in `<output>.json`):
-    pairs, putative and kept matches, verified pairs and inlier matches, time. conf: a
+    pairs, putative and kept matches, verified pairs and inlier matches, the seconds of the
+    filter, of the verification and in all. conf: a
     match_features conf or its name; name: what to call it (default: the conf's name, or its
     output)."""
     database = Path(database)
@@ -299,6 +305,8 @@ def main(
             "kept_matches": 0,
             "verified_pairs": 0,
             "inlier_matches": 0,
+            "filter_seconds": 0.0,
+            "verification_seconds": 0.0,
         }
         with pycolmap.Database.open(tmp) as out, pycolmap.DatabaseTransaction(out):
             out.clear_matches()

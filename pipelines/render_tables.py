@@ -11,7 +11,7 @@ A markdown file marks a table with
 
 The path (relative to the repository root) is a results file that a measuring command wrote:
 `mgnet_hloc.eval_pose` (results.json), `mgnet_hloc.benchmark` (results.json,
-compare_plain.json, training_speed.json), `pipelines.scale` (scale.json; its
+compare_plain.json, training_speed.json; with --colmap_images), `pipelines.scale` (scale.json; its
 `--compare_scheduler` run's report.json), `pipelines.aachen` (report_full.json) or
 `pipelines.reconstruction` (report.json), or the
 folder `training`, whose runs' log.jsonl and config.json make the table of training runs.
@@ -146,6 +146,34 @@ def format_compare_plain(results: dict, words: list[str]) -> str:
         for r in results["rows"]
     ]
     head = ["device", "N", "fast ms", "plain ms", "speed-up", "fast MiB", "plain MiB", "max diff logit / score"]
+    return _table(head, rows)
+
+
+def format_colmap_db_benchmark(results: dict, words: list[str]) -> str:
+    """mgnet_hloc.benchmark --colmap_images: COLMAP's matching and verification beside each
+    colmap_db conf's filter of the same matches and the verification of what it kept."""
+    c, pairs = results["colmap"], results["pairs"]
+    head = [
+        f"{results['images']} images, {pairs} pairs, {results['threads']} threads",
+        "s",
+        "ms/pair",
+        "x COLMAP's verification",
+        "verified pairs",
+        "inlier matches",
+    ]
+
+    def row(what, seconds, verified="", inliers=""):
+        share = f"{seconds / c['verification_s']:.2f}"
+        return [what, f"{seconds:.1f}", f"{1000 * seconds / pairs:.1f}", share, verified, inliers]
+
+    rows = [
+        row(f"COLMAP matching ({c['matches']} matches)", c["matching_s"]),
+        row("COLMAP verification of its matches", c["verification_s"], c["verified_pairs"], c["inlier_matches"]),
+    ]
+    for name, f in results["filters"].items():
+        rows.append(row(f"{name}: filter ({f['kept_matches']} kept)", f["filter_seconds"]))
+        verified = (f["verified_pairs"], f["inlier_matches"])
+        rows.append(row(f"{name}: COLMAP verification of the kept", f["verification_seconds"], *verified))
     return _table(head, rows)
 
 
@@ -312,6 +340,7 @@ FORMATTERS = {
     "benchmark": format_benchmark,
     "compare_plain": format_compare_plain,
     "training_speed": format_training_speed,
+    "colmap_db_benchmark": format_colmap_db_benchmark,
     "memory": format_memory,
     "scale": format_scale,
     "compare_scheduler": format_compare_scheduler,

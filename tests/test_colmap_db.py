@@ -200,3 +200,24 @@ def test_kept_matches_are_mgnet_matchers_own(scene):
     expected = matches0_to_pairs(model({k: v[None] for k, v in data.items()})["matches0"][0]).numpy()
     np.testing.assert_array_equal(colmap_db.kept_matches(model, data), expected)
     assert len(expected) > 50 and isinstance(data["keypoints0"], torch.Tensor)
+
+
+def test_benchmark_filters_colmaps_own_matches(scene, tmp_path):
+    """benchmark --colmap_images: colmap_db filters exactly the matches COLMAP's matching made,
+    the verification of the kept ones is timed apart from the filter, and the table renders."""
+    from mgnet_hloc import benchmark
+    from pipelines import render_tables
+
+    _, images, _ = scene
+    results = benchmark.colmap_database_speed(images, tmp_path, ["mgnet", "NN-mutual"])
+    colmap, mgnet = results["colmap"], results["filters"]["mgnet"]
+    assert results["images"] == 4 and results["pairs"] == 6
+    assert colmap["matched_pairs"] == 6 and colmap["verified_pairs"] >= 3
+    assert mgnet["input_matches"] == colmap["matches"] and 0 < mgnet["kept_matches"] <= colmap["matches"]
+    assert results["filters"]["NN-mutual"]["pairs"] == 6
+    for stats in results["filters"].values():
+        assert 0 < stats["filter_seconds"] and 0 < stats["verification_seconds"]
+        assert stats["filter_seconds"] + stats["verification_seconds"] <= stats["seconds"]
+    table = render_tables.FORMATTERS[render_tables.kind_of(results)](results, [])
+    assert table.splitlines()[0].startswith("| 4 images, 6 pairs, ")
+    assert len(table.splitlines()) == 2 + 2 + 2 * 2
