@@ -243,7 +243,8 @@ def summarize(rec: pycolmap.Reconstruction | None, num_images: int) -> dict:
 def map_matches(options: ReconstructionOptions, name: str, database: Path, num_images: int) -> Path:
     """Stage mapping of one matcher: MATCHER/sfm/model (the largest model) and MATCHER/sfm/summary.json."""
     sfm = options.export_dir / name / "sfm"
-    matches = {k: v for k, v in (_timed_json(database.with_name("database.db.json")) or {}).items() if not k.endswith("seconds")}
+    counts = _timed_json(database.with_name("database.db.json")) or {}
+    matches = {k: v for k, v in counts.items() if not k.endswith("seconds")}  # times differ between runs
     check_provenance(sfm, {"mapper": options.mapper, "seed": options.seed, "matches": matches})
     summary_path = sfm / "summary.json"
     if summary_path.exists():
