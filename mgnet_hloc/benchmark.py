@@ -359,8 +359,8 @@ def colmap_database_speed(images: Path, outputs: Path, confs: Sequence[str] = ("
     colmap_db's filter of the same matches with each conf, on torch's number of threads: the
     seconds of COLMAP's matching (verification skipped), of its verification of those
     matches (pycolmap.geometric_verification) and, per conf, of the filter and of COLMAP's
-    verification of the kept matches. COLMAP's default SIFT goes into outputs/database.db
-    (kept there); every other database is made anew."""
+    verification of the kept matches. COLMAP's default SIFT goes into outputs/database.db;
+    every database there is made anew."""
     import pycolmap
 
     from . import colmap_db
@@ -371,11 +371,10 @@ def colmap_database_speed(images: Path, outputs: Path, confs: Sequence[str] = ("
     database, matched, verified = (outputs / f"{n}.db" for n in ("database", "matched", "verified"))
     level, pycolmap.logging.minloglevel = pycolmap.logging.minloglevel, 2
     try:
-        if not database.exists():
-            extraction = pycolmap.FeatureExtractionOptions()
-            extraction.num_threads = threads
-            with atomic_path(database) as tmp:
-                pycolmap.extract_features(tmp, images, extraction_options=extraction, device=pycolmap.Device.cpu)
+        extraction = pycolmap.FeatureExtractionOptions()
+        extraction.num_threads = threads
+        with atomic_path(database) as tmp:
+            pycolmap.extract_features(tmp, images, extraction_options=extraction, device=pycolmap.Device.cpu)
         shutil.copyfile(database, matched)
         matching = pycolmap.FeatureMatchingOptions()
         matching.num_threads = threads

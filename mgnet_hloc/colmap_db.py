@@ -123,13 +123,17 @@ def pair_data(feats0: dict, feats1: dict) -> dict[str, torch.Tensor]:
     return data
 
 
-def nearest_neighbor_subset(data: dict, matches: np.ndarray) -> np.ndarray:
+def nearest_neighbor_subset(data: dict, matches: np.ndarray) -> tuple[np.ndarray, dict[str, torch.Tensor]]:
     """The (M, 2) matches whose second keypoint is the nearest neighbour of the first among
-    image 1's descriptors (what the weights' ratio is defined on)."""
+    image 1's descriptors (what the weights' ratio is defined on), and their "ratio" and
+    "mutual" (M,): MGNet's descriptor side inputs, given by hand so that the nearest
+    neighbours are searched once."""
     if not len(matches):
-        return matches.reshape(0, 2)
-    nn, _, _ = nearest_neighbors_with_side_information(data["descriptors0"], data["descriptors1"])
-    return matches[nn.cpu().numpy()[matches[:, 0]] == matches[:, 1]]
+        return matches.reshape(0, 2), {}
+    nn, ratio, mutual = nearest_neighbors_with_side_information(data["descriptors0"], data["descriptors1"])
+    nearest = matches[nn.cpu().numpy()[matches[:, 0]] == matches[:, 1]]
+    first = torch.from_numpy(nearest[:, 0]).long().to(ratio.device)
+    return nearest, {"ratio": ratio[first], "mutual": mutual[first].float()}
 
 
 def filters_given_matches(model: torch.nn.Module) -> bool:
@@ -208,9 +212,10 @@ def filter_pair(model, out: pycolmap.Database, ids, feats, cameras, given, optio
     data = pair_data(*feats)
     if given is not None:
         stats["input_matches"] += len(given)
-        nearest = nearest_neighbor_subset(data, given)
+        nearest, side_inputs = nearest_neighbor_subset(data, given)
         stats["not_nearest_neighbors"] += len(given) - len(nearest)
         given = nearest
+        data.update(side_inputs)
     kept = kept_matches(model, data, given).astype(np.int64)
     stats["kept_matches"] += len(kept)
     stats["filter_seconds"] += time.perf_counter() - start

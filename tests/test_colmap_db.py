@@ -202,6 +202,26 @@ def test_kept_matches_are_mgnet_matchers_own(scene):
     assert len(expected) > 50 and isinstance(data["keypoints0"], torch.Tensor)
 
 
+def test_side_inputs_of_the_database_matches_are_those_mgnet_computes(scene):
+    """nearest_neighbor_subset drops the matches that are not nearest neighbours and gives
+    their ratio and mutual flag by hand: the kept matches are those computed without them."""
+    from mgnet_hloc import match_features
+
+    _, _, database = scene
+    _, _, _, existing, feats = colmap_db.read_database(database, None, False, "l1_root")
+    model = match_features.build_matcher(match_features.confs["mgnet"]["model"])
+    data = colmap_db.pair_data(feats[1], feats[2])
+    matches = existing[(1, 2)]
+    swapped = matches[:3, ::-1].copy()  # (j, i): not the nearest neighbour of keypoint j of image 0
+    nearest, side = colmap_db.nearest_neighbor_subset(data, np.concatenate([matches, swapped]))
+    assert {tuple(m) for m in nearest} <= {tuple(m) for m in matches} and len(nearest) >= len(matches) - 3
+    assert set(side) == {"ratio", "mutual"} and all(len(v) == len(nearest) for v in side.values())
+    assert bool(side["mutual"].all())  # COLMAP's cross-checked matches
+    expected = colmap_db.kept_matches(model, data, nearest)
+    np.testing.assert_array_equal(colmap_db.kept_matches(model, {**data, **side}, nearest), expected)
+    assert len(expected) > 50
+
+
 def test_benchmark_filters_colmaps_own_matches(scene, tmp_path):
     """benchmark --colmap_images: colmap_db filters exactly the matches COLMAP's matching made,
     the verification of the kept ones is timed apart from the filter, and the table renders."""
