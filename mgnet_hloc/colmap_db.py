@@ -126,14 +126,17 @@ def pair_data(feats0: dict, feats1: dict) -> dict[str, torch.Tensor]:
 def nearest_neighbor_subset(data: dict, matches: np.ndarray) -> tuple[np.ndarray, dict[str, torch.Tensor]]:
     """The (M, 2) matches whose second keypoint is the nearest neighbour of the first among
     image 1's descriptors (what the weights' ratio is defined on), and their "ratio" and
-    "mutual" (M,): MGNet's descriptor side inputs, given by hand so that the nearest
-    neighbours are searched once."""
+    "mutual" (M,): MGNet's descriptor side inputs, given by hand. Only the matched keypoints
+    are searched (each first keypoint against image 1, each second against image 0), not
+    every keypoint of image 0."""
     if not len(matches):
         return matches.reshape(0, 2), {}
-    nn, ratio, mutual = nearest_neighbors_with_side_information(data["descriptors0"], data["descriptors1"])
-    nearest = matches[nn.cpu().numpy()[matches[:, 0]] == matches[:, 1]]
-    first = torch.from_numpy(nearest[:, 0]).long().to(ratio.device)
-    return nearest, {"ratio": ratio[first], "mutual": mutual[first].float()}
+    first, second = (torch.from_numpy(matches[:, i]).long() for i in (0, 1))
+    nn, ratio, _ = nearest_neighbors_with_side_information(data["descriptors0"][:, first], data["descriptors1"])
+    back, _, _ = nearest_neighbors_with_side_information(data["descriptors1"][:, second], data["descriptors0"])
+    nearest = nn.cpu() == second
+    mutual = back.cpu() == first
+    return matches[nearest.numpy()], {"ratio": ratio[nearest.to(ratio.device)], "mutual": mutual[nearest].float()}
 
 
 def filters_given_matches(model: torch.nn.Module) -> bool:

@@ -203,23 +203,27 @@ def test_kept_matches_are_mgnet_matchers_own(scene):
 
 
 def test_side_inputs_of_the_database_matches_are_those_mgnet_computes(scene):
-    """nearest_neighbor_subset drops the matches that are not nearest neighbours and gives
-    their ratio and mutual flag by hand: the kept matches are those computed without them."""
-    from mgnet_hloc import match_features
+    """nearest_neighbor_subset, searching the matched keypoints only, keeps the matches that
+    are nearest neighbours with the ratio and mutual flag of the search over every keypoint."""
+    import torch
+
+    from mgnet_hloc.nearest_neighbor import nearest_neighbors_with_side_information
 
     _, _, database = scene
     _, _, _, existing, feats = colmap_db.read_database(database, None, False, "l1_root")
-    model = match_features.build_matcher(match_features.confs["mgnet"]["model"])
     data = colmap_db.pair_data(feats[1], feats[2])
     matches = existing[(1, 2)]
     swapped = matches[:3, ::-1].copy()  # (j, i): not the nearest neighbour of keypoint j of image 0
-    nearest, side = colmap_db.nearest_neighbor_subset(data, np.concatenate([matches, swapped]))
-    assert {tuple(m) for m in nearest} <= {tuple(m) for m in matches} and len(nearest) >= len(matches) - 3
-    assert set(side) == {"ratio", "mutual"} and all(len(v) == len(nearest) for v in side.values())
+    given = np.concatenate([matches, swapped])
+    nearest, side = colmap_db.nearest_neighbor_subset(data, given)
+    nn, ratio, mutual = nearest_neighbors_with_side_information(data["descriptors0"], data["descriptors1"])
+    expected = given[nn.numpy()[given[:, 0]] == given[:, 1]]
+    np.testing.assert_array_equal(nearest, expected)
+    assert len(expected) >= len(matches) - 3 > 50
+    first = torch.from_numpy(expected[:, 0]).long()
+    torch.testing.assert_close(side["ratio"], ratio[first], atol=1e-5, rtol=0)
+    torch.testing.assert_close(side["mutual"], mutual[first].float())
     assert bool(side["mutual"].all())  # COLMAP's cross-checked matches
-    expected = colmap_db.kept_matches(model, data, nearest)
-    np.testing.assert_array_equal(colmap_db.kept_matches(model, {**data, **side}, nearest), expected)
-    assert len(expected) > 50
 
 
 def test_benchmark_filters_colmaps_own_matches(scene, tmp_path):
