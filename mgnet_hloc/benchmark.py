@@ -607,9 +607,12 @@ def cli(argv: list[str] | None = None) -> None:
     if args.training:
         training_speed(args.training, args.device, args.repeats, args.export_dir)
     elif args.colmap_images:
-        results = colmap_database_speed(args.colmap_images, args.export_dir, args.colmap_confs)
+        from .provenance import run_record
+
         weights = ["default"] if any("mgnet" in c for c in args.colmap_confs) else None
-        write_results(args.export_dir / "results.json", results, weights)
+        provenance = run_record(weights)  # the commit as the run starts
+        results = colmap_database_speed(args.colmap_images, args.export_dir, args.colmap_confs)
+        write_results(args.export_dir / "results.json", results, provenance=provenance)
     elif args.compile:
         compiled_speed(args.device, args.sizes, args.repeats)
     elif args.memory:

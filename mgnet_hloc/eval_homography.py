@@ -467,15 +467,16 @@ def main(
     export_dir = Path(export_dir)
     export_dir.mkdir(parents=True, exist_ok=True)
     matcher = _mgnet(methods, weights, conf)
+    from .provenance import run_record
+
+    provenance = run_record(weights if matcher else None)  # the commit as the run starts
     evaluations = [evaluate_sequence(n, p, methods, matcher, conf, estimators) for n, p in found.items()]
     all_results = [p for e in evaluations for p in e["pairs"]]
     overall = {"name": "all", "num_pairs": len(all_results), "table": summarize(all_results, methods, estimators)}
     tables = [format_table(e["name"], e["num_pairs"], e["table"], estimators) for e in [*evaluations, overall]]
     print("\n\n".join(tables))
-    from .provenance import run_record
-
     report = {"kind": "eval_homography", "conf": conf, "weights": str(weights), "estimators": list(estimators)}
-    report.update(evaluations=evaluations, all=overall, provenance=run_record(weights if matcher else None))
+    report.update(evaluations=evaluations, all=overall, provenance=provenance)
     text = json.dumps(report, indent=1, default=_json_default)
     atomic_write_text(export_dir / "results.json", text)
     atomic_write_text(export_dir / "results.md", "\n\n".join(tables) + "\n")

@@ -693,6 +693,9 @@ def main(
         from .checkpoint import load_model
 
         model = load_model(weights)
+    from .provenance import run_record
+
+    provenance = run_record(weights if model is not None else None)  # the commit as the run starts
     evaluations = []
     for name, kind, path, images, exclude in sources:
         if kind == "strecha":
@@ -714,10 +717,8 @@ def main(
         for name, sweep in sweeps.items():
             print(format_sweep(name, sweep))
         plot_sweep(output / "keep_rule_sweep.png", sweeps)
-    from .provenance import run_record
-
     report = {"conf": conf, "weights": str(weights), "evaluations": evaluations, "mean": mean}
-    report["provenance"] = run_record(weights if model is not None else None)
+    report["provenance"] = provenance
     atomic_write_text(output / "results.json", json.dumps(report, indent=1, default=float))
     logger.info(f"Wrote {output / 'results.json'} and pictures in {output / 'plots'}.")
     return evaluations

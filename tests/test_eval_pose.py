@@ -339,3 +339,17 @@ def test_day_night_pairs_render_the_second_image(scene, tmp_path):
     assert table["NN+GT"]["matches_per_pair"] >= table["NN-mutual+GT"]["matches_per_pair"]
     # the noise costs correct matches: fewer ground-truth inliers among the nearest neighbours
     assert sum(p["gt_inliers"] for p in evaluation["pairs"]) < sum(p["gt_inliers"] for p in day["pairs"])
+
+
+def test_results_name_the_commit_as_the_run_starts(scene, tmp_path, monkeypatch):
+    """The provenance is recorded before the first pair: a commit made while a run goes on
+    is not the one that it ran."""
+    from mgnet_hloc import eval_pose, provenance
+
+    calls = []
+    original = eval_pose.evaluate_set
+    monkeypatch.setattr(provenance, "run_record", lambda weights=None: calls.append("record") or {"commit": "start"})
+    monkeypatch.setattr(eval_pose, "evaluate_set", lambda *args: calls.append("evaluate") or original(*args))
+    main(tmp_path / "out", strecha=[scene], methods=["NN-mutual"], conf={"num_plots": 0})
+    assert calls == ["record", "evaluate"]
+    assert json.loads((tmp_path / "out" / "results.json").read_text())["provenance"] == {"commit": "start"}
