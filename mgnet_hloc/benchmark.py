@@ -366,6 +366,8 @@ def colmap_database_speed(images: Path, outputs: Path, confs: Sequence[str] = ("
     from . import colmap_db
     from .atomic import atomic_path
 
+    if not Path(images).is_dir():
+        raise FileNotFoundError(f"Image folder {images} does not exist (--colmap_images).")
     threads = torch.get_num_threads()
     outputs.mkdir(parents=True, exist_ok=True)
     database, matched, verified = (outputs / f"{n}.db" for n in ("database", "matched", "verified"))

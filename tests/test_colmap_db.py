@@ -245,3 +245,5 @@ def test_benchmark_filters_colmaps_own_matches(scene, tmp_path):
     table = render_tables.FORMATTERS[render_tables.kind_of(results)](results, [])
     assert table.splitlines()[0].startswith("| 4 images, 6 pairs, ")
     assert len(table.splitlines()) == 2 + 2 + 2 * 2
+    with pytest.raises(FileNotFoundError, match="--colmap_images"):
+        benchmark.colmap_database_speed(tmp_path / "missing", tmp_path)
