@@ -377,6 +377,11 @@ def colmap_database_speed(images: Path, outputs: Path, confs: Sequence[str] = ("
         extraction.num_threads = threads
         with atomic_path(database) as tmp:
             pycolmap.extract_features(tmp, images, extraction_options=extraction, device=pycolmap.Device.cpu)
+        with pycolmap.Database.open(database) as db:
+            if db.num_images() < 2:
+                raise ValueError(
+                    f"{images} holds {db.num_images()} images COLMAP can read (--colmap_images): two at least."
+                )
         shutil.copyfile(database, matched)
         matching = pycolmap.FeatureMatchingOptions()
         matching.num_threads = threads

@@ -247,3 +247,6 @@ def test_benchmark_filters_colmaps_own_matches(scene, tmp_path):
     assert len(table.splitlines()) == 2 + 2 + 2 * 2
     with pytest.raises(FileNotFoundError, match="--colmap_images"):
         benchmark.colmap_database_speed(tmp_path / "missing", tmp_path)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match="holds 0 images"):
+        benchmark.colmap_database_speed(tmp_path / "empty", tmp_path / "out")
