@@ -371,8 +371,7 @@ def colmap_database_speed(images: Path, outputs: Path, confs: Sequence[str] = ("
     threads = torch.get_num_threads()
     outputs.mkdir(parents=True, exist_ok=True)
     database, matched, verified = (outputs / f"{n}.db" for n in ("database", "matched", "verified"))
-    level, pycolmap.logging.minloglevel = pycolmap.logging.minloglevel, 2
-    try:
+    with colmap_db.colmap_logging(verbose=False):
         extraction = pycolmap.FeatureExtractionOptions()
         extraction.num_threads = threads
         with atomic_path(database) as tmp:
@@ -395,8 +394,6 @@ def colmap_database_speed(images: Path, outputs: Path, confs: Sequence[str] = ("
         start = time.perf_counter()
         pycolmap.geometric_verification(verified, verifier_options=verifier)
         verification_s = time.perf_counter() - start
-    finally:
-        pycolmap.logging.minloglevel = level
     with pycolmap.Database.open(verified) as db:
         n = db.num_images()
         colmap = {
@@ -408,7 +405,8 @@ def colmap_database_speed(images: Path, outputs: Path, confs: Sequence[str] = ("
             "inlier_matches": db.num_inlier_matches(),
         }
         keypoints = db.num_keypoints()
-    print(f"  {n} images, {keypoints} keypoints, {n * (n - 1) // 2} pairs, {threads} threads")
+    pairs = n * (n - 1) // 2
+    print(f"  {n} images, {keypoints} keypoints, {pairs} pairs, {threads} threads")
     print(f"  COLMAP matching {matching_s:.1f} s, its verification {verification_s:.1f} s")
     filters = {}
     for name in confs:
@@ -423,7 +421,7 @@ def colmap_database_speed(images: Path, outputs: Path, confs: Sequence[str] = ("
         "kind": "colmap_db_benchmark",
         "images": n,
         "keypoints": keypoints,
-        "pairs": n * (n - 1) // 2,
+        "pairs": pairs,
         "threads": threads,
         "colmap": colmap,
         "filters": filters,

@@ -200,6 +200,18 @@ def default_output(database: Path, conf_name: str) -> Path:
     return Path(database).with_name(f"{Path(database).stem}-{conf_name}.db")
 
 
+@contextmanager
+def colmap_logging(verbose: bool):
+    """COLMAP's own INFO logging only when verbose (warnings and errors always)."""
+    level = pycolmap.logging.minloglevel
+    if not verbose:
+        pycolmap.logging.minloglevel = 1
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = level
+
+
 def two_view_geometry(cam0, kp0, cam1, kp1, matches: np.ndarray, options: dict) -> pycolmap.TwoViewGeometry:
     """COLMAP's verification (E / F / H, its configuration) of `matches` between COLMAP pixel keypoints."""
     return pycolmap.estimate_two_view_geometry(

@@ -45,6 +45,7 @@ import numpy as np
 import pycolmap
 
 from mgnet_hloc import colmap_db, extract_features, logger
+from mgnet_hloc.colmap_db import colmap_logging
 from mgnet_hloc.atomic import atomic_path, atomic_write_text
 from mgnet_hloc.cli import entry_point, make_parser
 from mgnet_hloc.data.scenes import load_strecha_scene
@@ -56,7 +57,6 @@ from mgnet_hloc.validation import positive_int
 from . import pairs as pair_selection
 from .aachen import check_provenance, matcher_conf, runs_mgnet, weights_digest, weights_record
 from .models import read_model
-from .triangulation import colmap_logging
 
 MATCHERS = ("mgnet", "mgnet+adalam", "NN-ratio", "NN-mutual", "AdaLAM", "colmap")
 MAPPERS = ("incremental", "global")

@@ -15,7 +15,6 @@ import argparse
 import json
 import shutil
 import sys
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +22,7 @@ import pycolmap
 from tqdm import tqdm
 
 from mgnet_hloc import logger
+from mgnet_hloc.colmap_db import colmap_logging
 from mgnet_hloc.cli import entry_point, make_parser
 from mgnet_hloc.geometry import epipolar_line_distances, essential_from_pose
 from mgnet_hloc.io import MissingItemError, open_h5, parse_pairs, read_features, read_matches, unique_pairs
@@ -37,18 +37,6 @@ confs = {
         "options": {"ransac": {"max_num_trials": 20000, "min_inlier_ratio": 0.1}},
     },
 }
-
-
-@contextmanager
-def colmap_logging(verbose: bool):
-    """COLMAP's own INFO logging only when verbose (warnings and errors always)."""
-    level = pycolmap.logging.minloglevel
-    if not verbose:
-        pycolmap.logging.minloglevel = 1
-    try:
-        yield
-    finally:
-        pycolmap.logging.minloglevel = level
 
 
 def posed_copy(reference: pycolmap.Reconstruction) -> pycolmap.Reconstruction:
