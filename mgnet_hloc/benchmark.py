@@ -389,11 +389,7 @@ def colmap_database_speed(images: Path, outputs: Path, confs: Sequence[str] = ("
         pycolmap.match_exhaustive(matched, matching_options=matching, device=pycolmap.Device.cpu)
         matching_s = time.perf_counter() - start
         shutil.copyfile(matched, verified)
-        verifier = pycolmap.GeometricVerifierOptions()
-        verifier.num_threads = threads
-        start = time.perf_counter()
-        pycolmap.geometric_verification(verified, verifier_options=verifier)
-        verification_s = time.perf_counter() - start
+        verification_s = colmap_db.verify_matches(verified, num_threads=threads)["verification_seconds"]
     with pycolmap.Database.open(verified) as db:
         n = db.num_images()
         colmap = {
@@ -410,7 +406,7 @@ def colmap_database_speed(images: Path, outputs: Path, confs: Sequence[str] = ("
     print(f"  COLMAP matching {matching_s:.1f} s, its verification {verification_s:.1f} s")
     filters = {}
     for name in confs:
-        stats = colmap_db.main(matched, outputs / f"matched-{name}.db", name, overwrite=True)
+        stats = colmap_db.main(matched, outputs / f"matched-{name}.db", name, num_threads=threads, overwrite=True)
         filters[name] = stats
         print(
             f"  {name}: filter {stats['filter_seconds']:.1f} s "

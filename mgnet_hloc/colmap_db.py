@@ -54,7 +54,7 @@ from .cli import entry_point, make_parser
 from .extract_features import sift_to_rootsift
 from .io import parse_pairs, unique_pairs
 from .matcher import MGNetMatcher, mgnet_outputs
-from .nearest_neighbor import matches0_to_pairs, nearest_neighbors_with_side_information
+from .nearest_neighbor import matches0_to_pairs, nearest_neighbors_and_ratio
 
 SHIFT = np.array([[1, 0, -0.5], [0, 1, -0.5], [0, 0, 1.0]])  # COLMAP pixel corner origin -> pixel centers
 DESCRIPTORS = ("l1_root", "l2")  # how the database's SIFT descriptors were normalized (COLMAP's option)
@@ -132,8 +132,8 @@ def nearest_neighbor_subset(data: dict, matches: np.ndarray) -> tuple[np.ndarray
     if not len(matches):
         return matches.reshape(0, 2), {}
     first, second = (torch.from_numpy(matches[:, i]).long() for i in (0, 1))
-    nn, ratio, _ = nearest_neighbors_with_side_information(data["descriptors0"][:, first], data["descriptors1"])
-    back, _, _ = nearest_neighbors_with_side_information(data["descriptors1"][:, second], data["descriptors0"])
+    nn, ratio = nearest_neighbors_and_ratio(data["descriptors0"][:, first], data["descriptors1"])
+    back, _ = nearest_neighbors_and_ratio(data["descriptors1"][:, second], data["descriptors0"])
     nearest = nn.cpu() == second
     mutual = back.cpu() == first
     return matches[nearest.numpy()], {"ratio": ratio[nearest.to(ratio.device)], "mutual": mutual[nearest].float()}
@@ -212,17 +212,10 @@ def colmap_logging(verbose: bool):
         pycolmap.logging.minloglevel = level
 
 
-def two_view_geometry(cam0, kp0, cam1, kp1, matches: np.ndarray, options: dict) -> pycolmap.TwoViewGeometry:
-    """COLMAP's verification (E / F / H, its configuration) of `matches` between COLMAP pixel keypoints."""
-    return pycolmap.estimate_two_view_geometry(
-        cam0, kp0, cam1, kp1, matches.astype(np.uint32), pycolmap.TwoViewGeometryOptions(options)
-    )
-
-
-def filter_pair(model, out: pycolmap.Database, ids, feats, cameras, given, options: dict, stats: dict) -> None:
+def filter_pair(model, out: pycolmap.Database, ids, feats, given, stats: dict) -> None:
     """One pair: the matcher's kept matches (of the `given` database matches that are nearest
-    neighbours, or its own), written into `out` with COLMAP's two-view geometry; `stats` counts,
-    and times the filter (matching included where the matcher matches) and the verification."""
+    neighbours, or its own), written into `out`; `stats` counts them and times the filter
+    (matching included where the matcher matches)."""
     start = time.perf_counter()
     data = pair_data(*feats)
     if given is not None:
@@ -231,26 +224,35 @@ def filter_pair(model, out: pycolmap.Database, ids, feats, cameras, given, optio
         stats["not_nearest_neighbors"] += len(given) - len(nearest)
         given = nearest
         data.update(side_inputs)
-    kept = kept_matches(model, data, given).astype(np.int64)
+    kept = kept_matches(model, data, given)
     stats["kept_matches"] += len(kept)
     stats["filter_seconds"] += time.perf_counter() - start
-    if not len(kept):
-        return
-    out.write_matches(*ids, kept.astype(np.uint32))
-    kp0, kp1 = (f["colmap_keypoints"] for f in feats)
+    if len(kept):
+        out.write_matches(*ids, kept.astype(np.uint32))
+
+
+def verify_matches(database: Path, seed: int = 0, num_threads: int = -1, two_view_options: dict | None = None) -> dict:
+    """COLMAP's geometric verification of every matched pair of `database`, written into it:
+    pycolmap.geometric_verification (E / F / H, its configuration and inlier matches, what the
+    mapper reads) with its RANSAC seeded by `seed`, so that the same matches always get the same
+    geometries (COLMAP's own default draws a new seed per run). Returns the seed, the verified
+    pairs, the inlier matches and the seconds."""
+    options = pycolmap.TwoViewGeometryOptions({**TWO_VIEW_OPTIONS, **(two_view_options or {})})
+    options.ransac.random_seed = seed
+    verifier = pycolmap.GeometricVerifierOptions()
+    verifier.num_threads = num_threads
     start = time.perf_counter()
-    geometry = two_view_geometry(cameras[0], kp0, cameras[1], kp1, kept, options)
-    stats["verification_seconds"] += time.perf_counter() - start
-    out.write_two_view_geometry(*ids, geometry)
-    inliers = len(geometry.inlier_matches)
-    stats["verified_pairs"] += inliers > 0
-    stats["inlier_matches"] += inliers
+    pycolmap.geometric_verification(database, verifier_options=verifier, two_view_geometry_options=options)
+    seconds = time.perf_counter() - start
+    with pycolmap.Database.open(database) as db:
+        verified = {"verified_pairs": db.num_verified_image_pairs(), "inlier_matches": db.num_inlier_matches()}
+    return {"seed": seed, **verified, "verification_seconds": seconds}
 
 
 def read_database(database: Path, pairs: Path | None, exhaustive: bool, descriptors: str, name: Path | None = None):
-    """images, cameras {id: ...}, the pairs to match [(id0, id1)], the database's matches
-    {(id0, id1): (M, 2)} (when neither pairs nor exhaustive) and the features of the pairs'
-    images; `name`: the database's name in messages (default: its path)."""
+    """The pairs to match [(id0, id1)], the database's matches {(id0, id1): (M, 2)} (when
+    neither pairs nor exhaustive) and the features {id: ...} of the pairs' images; `name`: the
+    database's name in messages (default: its path)."""
     name = name or database
     with pycolmap.Database.open(database) as db:
         images = {im.image_id: im for im in db.read_all_images()}
@@ -273,7 +275,7 @@ def read_database(database: Path, pairs: Path | None, exhaustive: bool, descript
         feats = {}
         for i in sorted({i for p in todo for i in p}):
             feats[i] = read_image_features(db, images[i], cameras[images[i].camera_id], descriptors)
-    return images, cameras, todo, existing, feats
+    return todo, existing, feats
 
 
 def main(
@@ -283,15 +285,20 @@ def main(
     pairs: Path | None = None,
     exhaustive: bool = False,
     descriptors: str = "l1_root",
+    verify: bool = True,
+    seed: int = 0,
+    num_threads: int = -1,
     two_view_options: dict | None = None,
     overwrite: bool = False,
     name: str | None = None,
 ) -> dict:
     """Filter `database` into `output`; returns the statistics (also in `<output>.json`):
-    pairs, putative and kept matches, verified pairs and inlier matches, the seconds of the
-    filter, of the verification and in all. conf: a
-    match_features conf or its name; name: what to call it (default: the conf's name, or its
-    output)."""
+    pairs, putative and kept matches, the filter's seconds, and the seconds in all; with
+    `verify`, also COLMAP's verification of the kept matches (verify_matches: `seed`, verified
+    pairs, inlier matches, its seconds; `num_threads` COLMAP's threads, -1 all cores; without,
+    the output has matches and no two-view geometries, as COLMAP's matching with verification
+    skipped leaves them). conf: a match_features conf or its name; name: what to call it
+    (default: the conf's name, or its output)."""
     database = Path(database)
     conf_name = name or (conf if isinstance(conf, str) else conf.get("output", "custom"))
     conf = match_features.confs[conf] if isinstance(conf, str) else conf
@@ -306,10 +313,9 @@ def main(
         raise FileExistsError(f"{output} exists: delete it, or pass --overwrite (overwrite=True).")
     start = time.time()
     model = match_features.build_matcher(conf["model"])
-    options = {**TWO_VIEW_OPTIONS, **(two_view_options or {})}
     # everything is read from the copy: opening a database with COLMAP may write to it
     with database_copy(database, output) as tmp:
-        images, cameras, todo, existing, feats = read_database(tmp, pairs, exhaustive, descriptors, database)
+        todo, existing, feats = read_database(tmp, pairs, exhaustive, descriptors, database)
         given_ok = filters_given_matches(model)
         if existing and not given_ok:
             logger.info(
@@ -323,27 +329,28 @@ def main(
             "input_matches": 0,
             "not_nearest_neighbors": 0,
             "kept_matches": 0,
-            "verified_pairs": 0,
-            "inlier_matches": 0,
             "filter_seconds": 0.0,
-            "verification_seconds": 0.0,
         }
         with pycolmap.Database.open(tmp) as out, pycolmap.DatabaseTransaction(out):
             out.clear_matches()
             out.clear_two_view_geometries()
             for id0, id1 in tqdm(todo, desc=f"pairs ({conf_name})", disable=len(todo) < 20):
-                cams = (cameras[images[id0].camera_id], cameras[images[id1].camera_id])
                 given = existing.get((id0, id1)) if given_ok else None
-                filter_pair(model, out, (id0, id1), (feats[id0], feats[id1]), cams, given, options, stats)
+                filter_pair(model, out, (id0, id1), (feats[id0], feats[id1]), given, stats)
+        if verify:
+            with colmap_logging(False):
+                stats.update(verify_matches(tmp, seed, num_threads, two_view_options))
     stats["seconds"] = time.time() - start
     atomic_write_text(output.with_name(output.name + ".json"), json.dumps(stats, indent=2) + "\n")
+    verified = (
+        f", {stats['verified_pairs']} verified pairs with {stats['inlier_matches']} inlier matches" if verify else ""
+    )
     logger.info(
-        "%s: %d pairs, %d kept matches, %d verified pairs with %d inlier matches -> %s (%.1f s).",
+        "%s: %d pairs, %d kept matches%s -> %s (%.1f s).",
         conf_name,
         stats["pairs"],
         stats["kept_matches"],
-        stats["verified_pairs"],
-        stats["inlier_matches"],
+        verified,
         output,
         stats["seconds"],
     )
@@ -362,6 +369,8 @@ def parser() -> argparse.ArgumentParser:
     add("--weights", help="MGNet's weights: a checkpoint path, 'default' or 'none' (default: the conf's)")
     add("--device", help="MGNet's device (default: CUDA when available)")
     add("--descriptors", default="l1_root", choices=DESCRIPTORS, help="the database's SIFT normalization")
+    add("--seed", type=int, default=0, help="the RANSAC seed of COLMAP's verification of the kept matches")
+    add("--num_threads", type=int, default=-1, help="COLMAP's threads for the verification (-1: all cores)")
     add("--overwrite", action="store_true", help="replace an existing --output")
     return parser
 
@@ -386,6 +395,8 @@ def cli(argv: list[str] | None = None) -> None:
         args.pairs,
         args.exhaustive,
         args.descriptors,
+        seed=args.seed,
+        num_threads=args.num_threads,
         overwrite=args.overwrite,
         name=args.conf,
     )

@@ -130,13 +130,27 @@ def nearest_neighbors_with_side_information(
         return hamming_neighbors_with_side_information(desc0, desc1)
     top_values, top_indices, _, col_indices = _best_similarities(desc0, desc1, min(2, n1), 1)
     nn = top_indices[:, 0]
-    if n1 > 1:
-        dist = (2 * (1 - top_values)).clamp(min=0).sqrt()
-        ratio = dist[:, 0] / dist[:, 1].clamp(min=1e-10)
-    else:
-        ratio = torch.zeros(n0, device=desc0.device)
     mutual = col_indices[nn, 0] == torch.arange(n0, device=desc0.device)
-    return nn, ratio, mutual
+    return nn, _ratio(top_values), mutual
+
+
+def nearest_neighbors_and_ratio(desc0: torch.Tensor, desc1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The nearest neighbour (N0,) and ratio (N0,) of nearest_neighbors_with_side_information
+    for (D, N0), (D, N1) float descriptors, without the search of image 1's rows for the
+    mutual flag: the cost of N0 rows when N0 is much smaller than N1."""
+    if desc0.shape[-1] == 0 or desc1.shape[-1] == 0:
+        empty = torch.zeros(0, device=desc0.device)
+        return empty.long(), empty
+    top_values, top_indices, _, _ = _best_similarities(desc0, desc1, min(2, desc1.shape[-1]), 0)
+    return top_indices[:, 0], _ratio(top_values)
+
+
+def _ratio(top_values: torch.Tensor) -> torch.Tensor:
+    """Lowe's ratio (N,) of the distances from the (N, 2) best similarities (0 for (N, 1))."""
+    if top_values.shape[-1] < 2:
+        return torch.zeros(len(top_values), device=top_values.device)
+    dist = (2 * (1 - top_values)).clamp(min=0).sqrt()
+    return dist[:, 0] / dist[:, 1].clamp(min=1e-10)
 
 
 def matches0_to_pairs(matches0) -> np.ndarray | torch.Tensor:

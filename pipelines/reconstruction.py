@@ -10,19 +10,25 @@ refuses to reuse it, as in pipelines.aachen):
   pairs      every pair (`pairs-exhaustive.txt`), or with --num_retrieved the bag-of-words
              retrieval of pipelines.pairs (`pairs-retrieval{N}.txt`, on `features.h5` read from
              the database);
-  matching   per matcher a copy `MATCHER/database.db` of the features: for a match_features
-             conf, mgnet_hloc.colmap_db on the pairs (the matcher's matches and COLMAP's
-             two-view geometries); for `colmap`, COLMAP's own matching and verification
-             (pycolmap.match_exhaustive with its defaults: the baseline a COLMAP user starts
-             from; always exhaustive);
-  mapping    pycolmap.incremental_mapping (--mapper global: pycolmap.global_mapping, GLOMAP)
-             into `MATCHER/sfm` (the model with the most registered images) and its summary;
+  matching   per matcher a copy `MATCHER/matches.db` of the features with the matcher's
+             matches: for a match_features conf, mgnet_hloc.colmap_db on the pairs; for
+             `colmap`, COLMAP's own matching (pycolmap.match_exhaustive with its defaults: the
+             baseline a COLMAP user starts from; always exhaustive), its verification skipped;
+  verification  per matcher and seed S of --seeds, `MATCHER/seed-S/database.db`: COLMAP's
+             geometric verification of those matches (colmap_db.verify_matches, the same for
+             every matcher), its RANSAC seeded by S;
+  mapping    pycolmap.incremental_mapping (--mapper global: pycolmap.global_mapping, GLOMAP),
+             seeded by S, into `MATCHER/seed-S/sfm` (the model with the most registered images)
+             and its summary;
   report     `report.md`, `report.json`, `report.png` side by side: registered images, 3D
              points, mean track length, mean reprojection error, matches, time per stage; with
              --gt (a COLMAP model or a Strecha scene folder) the pose accuracy: AUC@3/5/10 deg
              of the larger of the relative rotation and translation-direction errors over
              all image pairs of the ground truth, a pair with an unregistered image counting
              as a failure (the Image Matching Challenge's multiview protocol and GLOMAP's).
+             Each number is the mean over the seeds; the table also lists AUC@5 per seed.
+The verification's and the mapper's random draws move these numbers on small scenes as much
+as a change of matcher does: compare matchers over several seeds.
 The translation direction is compared with its sign (a model fixes it, an essential matrix
 does not), so a flipped direction is a 180-degree error.
 """
@@ -81,7 +87,7 @@ class ReconstructionOptions:
     weights: str | None = None
     device: str | None = None
     num_threads: int = -1
-    seed: int = 0
+    seeds: Sequence[int] = (0,)
     verbose: bool = False
 
 
@@ -183,38 +189,59 @@ def select_pairs(options: ReconstructionOptions, database: Path) -> Path:
 
 
 def match(options: ReconstructionOptions, name: str, database: Path, pairs: Path) -> Path:
-    """Stage matching of one matcher: MATCHER/database.db and its statistics (.json)."""
-    output = options.export_dir / name / "database.db"
+    """Stage matching of one matcher: MATCHER/matches.db (the features and the matcher's
+    matches, no two-view geometries) and its statistics (.json)."""
+    output = options.export_dir / name / "matches.db"
     conf = None if name == "colmap" else matcher_conf(name, options.weights, options.device)
     made_from = {"features": "database.db", "pairs": pairs.name}
     if conf is not None:
         made_from["matcher"] = {k: v for k, v in conf["model"].items() if k not in ("weights", "device")}
         made_from["weights"] = weights_digest(conf["model"]["weights"]) if runs_mgnet(name) else None
     check_provenance(output, made_from)
-    stats_path = output.with_name("database.db.json")
+    stats_path = output.with_name("matches.db.json")
     if output.exists() and stats_path.exists():
         logger.info("Matches of %s in %s exist, kept.", name, output)
         return output
     if conf is not None:
-        colmap_db.main(database, output, conf, pairs=pairs, overwrite=True, name=name)
+        colmap_db.main(database, output, conf, pairs=pairs, verify=False, overwrite=True, name=name)
         return output
     if options.num_retrieved is not None:
         logger.warning("colmap matches every pair (pycolmap.match_exhaustive), not the %s.", pairs.name)
     start = time.time()
-    with atomic_path(output) as tmp, colmap_logging(options.verbose):
-        shutil.copyfile(database, tmp)
+    with colmap_db.database_copy(database, output) as tmp, colmap_logging(options.verbose):
         matching = pycolmap.FeatureMatchingOptions()
         matching.num_threads = options.num_threads  # COLMAP's defaults otherwise
+        matching.skip_geometric_verification = True
         pycolmap.match_exhaustive(tmp, matching_options=matching)
     with reading(output) as db:
         stats = {
             "conf": "colmap",
             "pairs": db.num_images() * (db.num_images() - 1) // 2,
             "kept_matches": db.num_matches(),
-            "verified_pairs": db.num_verified_image_pairs(),
-            "inlier_matches": db.num_inlier_matches(),
         }
     stats["seconds"] = time.time() - start
+    atomic_write_text(stats_path, json.dumps(stats, indent=2) + "\n")
+    return output
+
+
+def _counts(stats_path: Path) -> dict:
+    """A stage's statistics without its times (they differ between runs of the same input)."""
+    return {k: v for k, v in (_timed_json(stats_path) or {}).items() if not k.endswith("seconds")}
+
+
+def verify(options: ReconstructionOptions, name: str, matches: Path, seed: int) -> Path:
+    """Stage verification of one matcher and seed: MATCHER/seed-S/database.db, the matches with
+    COLMAP's two-view geometries (colmap_db.verify_matches, RANSAC seeded by S), and its
+    statistics (.json)."""
+    output = options.export_dir / name / f"seed-{seed}" / "database.db"
+    output.parent.mkdir(parents=True, exist_ok=True)
+    check_provenance(output, {"matches": _counts(matches.with_name("matches.db.json")), "seed": seed})
+    stats_path = output.with_name("database.db.json")
+    if output.exists() and stats_path.exists():
+        logger.info("Verified matches of %s in %s exist, kept.", name, output)
+        return output
+    with colmap_db.database_copy(matches, output) as tmp, colmap_logging(options.verbose):
+        stats = colmap_db.verify_matches(tmp, seed, options.num_threads)
     atomic_write_text(stats_path, json.dumps(stats, indent=2) + "\n")
     return output
 
@@ -240,12 +267,13 @@ def summarize(rec: pycolmap.Reconstruction | None, num_images: int) -> dict:
     }
 
 
-def map_matches(options: ReconstructionOptions, name: str, database: Path, num_images: int) -> Path:
-    """Stage mapping of one matcher: MATCHER/sfm/model (the largest model) and MATCHER/sfm/summary.json."""
-    sfm = options.export_dir / name / "sfm"
-    counts = _timed_json(database.with_name("database.db.json")) or {}
-    matches = {k: v for k, v in counts.items() if not k.endswith("seconds")}  # times differ between runs
-    check_provenance(sfm, {"mapper": options.mapper, "seed": options.seed, "matches": matches})
+def map_matches(options: ReconstructionOptions, name: str, database: Path, num_images: int, seed: int) -> Path:
+    """Stage mapping of one matcher and seed: MATCHER/seed-S/sfm/model (the largest model) and
+    its summary.json, from the verified matches in `database`."""
+    sfm = database.parent / "sfm"
+    check_provenance(
+        sfm, {"mapper": options.mapper, "seed": seed, "matches": _counts(database.with_name("database.db.json"))}
+    )
     summary_path = sfm / "summary.json"
     if summary_path.exists():
         logger.info("Model of %s in %s exists, kept.", name, sfm)
@@ -257,11 +285,11 @@ def map_matches(options: ReconstructionOptions, name: str, database: Path, num_i
     with colmap_logging(options.verbose):
         if options.mapper == "global":
             mapper_options = pycolmap.GlobalPipelineOptions()
-            mapper_options.random_seed, mapper_options.num_threads = options.seed, options.num_threads
+            mapper_options.random_seed, mapper_options.num_threads = seed, options.num_threads
             models = pycolmap.global_mapping(database, options.image_dir, work, mapper_options)
         else:
             mapper_options = pycolmap.IncrementalPipelineOptions()
-            mapper_options.random_seed, mapper_options.num_threads = options.seed, options.num_threads
+            mapper_options.random_seed, mapper_options.num_threads = seed, options.num_threads
             models = pycolmap.incremental_mapping(database, options.image_dir, work, mapper_options)
     best = max(models.values(), key=lambda m: (m.num_reg_images(), m.num_points3D()), default=None)
     shutil.rmtree(sfm / "model", ignore_errors=True)
@@ -275,8 +303,9 @@ def map_matches(options: ReconstructionOptions, name: str, database: Path, num_i
     summary = {**summarize(best, num_images), "models": len(models), "seconds": time.time() - start}
     atomic_write_text(summary_path, json.dumps(summary, indent=2) + "\n")
     logger.info(
-        "%s: %d of %d images registered, %d points (%.1f s).",
+        "%s, seed %d: %d of %d images registered, %d points (%.1f s).",
         name,
+        seed,
         summary["registered_images"],
         num_images,
         summary["points3D"],
@@ -348,24 +377,36 @@ def pose_accuracy_of(gt: dict, estimated: dict) -> dict:
     }
 
 
+def _mean(values: list) -> float | None:
+    values = [v for v in values if v is not None]
+    return float(np.mean(values)) if values else None
+
+
 def report_rows(report: dict) -> list[dict]:
-    """One row per matcher: the numbers the table and the chart show."""
+    """One row per matcher: the numbers the table and the chart show, each the mean over the
+    seeds' runs, and AUC@5 of each run."""
     rows = []
     for name, r in report["matchers"].items():
-        m, s = r["matching"], r["mapping"]
+        runs = r["runs"]
+        mapping = [run["mapping"] for run in runs]
+        registered = sorted({m["registered_images"] for m in mapping})
         row = {
             "matcher": name,
-            "registered": f"{s['registered_images']}/{s['images']}",
-            "points3D": s["points3D"],
-            "track_length": s["mean_track_length"],
-            "reprojection_error": s["mean_reprojection_error"],
-            "verified_pairs": m.get("verified_pairs"),
-            "inlier_matches": m.get("inlier_matches"),
-            "matching_s": m.get("seconds"),
-            "mapping_s": s.get("seconds"),
+            "registered": _mean([m["registered_images"] for m in mapping]),
+            "registered_range": (registered[0], registered[-1]),
+            "images": mapping[0]["images"],
+            "points3D": _mean([m["points3D"] for m in mapping]),
+            "track_length": _mean([m["mean_track_length"] for m in mapping]),
+            "reprojection_error": _mean([m["mean_reprojection_error"] for m in mapping]),
+            "verified_pairs": _mean([run["verification"]["verified_pairs"] for run in runs]),
+            "inlier_matches": _mean([run["verification"]["inlier_matches"] for run in runs]),
+            "matching_s": r["matching"].get("seconds"),
+            "verification_s": _mean([run["verification"]["verification_seconds"] for run in runs]),
+            "mapping_s": _mean([m["seconds"] for m in mapping]),
         }
-        if "accuracy" in r:
-            row["auc"] = r["accuracy"]["auc"]
+        if all("accuracy" in run for run in runs):
+            row["auc"] = {k: _mean([run["accuracy"]["auc"][k] for run in runs]) for k in runs[0]["accuracy"]["auc"]}
+            row["auc5_runs"] = [run["accuracy"]["auc"]["@5"] for run in runs]
         rows.append(row)
     return rows
 
@@ -378,27 +419,36 @@ def format_table(report: dict) -> str:
 
     rows = report_rows(report)
     with_gt = any("auc" in r for r in rows)
+    several = len(report["seeds"]) > 1
     head = ["matcher", "registered", "3D points", "track length", "reproj. error px", "verified pairs"]
-    head += ["inlier matches", "matching s", "mapping s"] + (["AUC@3/5/10"] if with_gt else [])
+    head += ["inlier matches", "matching s", "verification s", "mapping s"]
+    head += (["AUC@3/5/10"] + (["AUC@5 per seed"] if several else [])) if with_gt else []
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
-        cells = [r["matcher"], r["registered"], r["points3D"], f(r["track_length"], 2)]
-        cells += [f(r["reprojection_error"], 3), r["verified_pairs"], r["inlier_matches"]]
-        cells += [f(r["matching_s"], 1), f(r["mapping_s"], 1)]
+        low, high = r["registered_range"]
+        registered = f"{low}/{r['images']}" if low == high else f"{r['registered']:.1f}/{r['images']} ({low}-{high})"
+        cells = [r["matcher"], registered, f(r["points3D"], 0), f(r["track_length"], 2)]
+        cells += [f(r["reprojection_error"], 3), f(r["verified_pairs"], 0), f(r["inlier_matches"], 0)]
+        cells += [f(r["matching_s"], 1), f(r["verification_s"], 1), f(r["mapping_s"], 1)]
         if with_gt:
             cells.append("/".join(f"{v:.3f}" for v in r["auc"].values()) if "auc" in r else "-")
+            if several:
+                cells.append(" ".join(f"{v:.3f}" for v in r.get("auc5_runs", [])) or "-")
         lines.append("| " + " | ".join(str(c) for c in cells) + " |")
-    extraction = report["extraction"]
+    extraction, seeds = report["extraction"], report["seeds"]
+    runs = f"the mean of {len(seeds)} runs (seeds {', '.join(map(str, seeds))} of COLMAP's verification and mapper)"
     lines.append("")
     lines.append(
         f"{report['images']} images, {report['pairs']} pairs ({report['pairs_file']}), {report['mapper']} mapping; "
-        f"features: {extraction['keypoints']} keypoints in {extraction['seconds']:.1f} s."
+        f"features: {extraction['keypoints']} keypoints in {extraction['seconds']:.1f} s; "
+        f"{runs if several else f'seed {seeds[0]}'}."
     )
     return "\n".join(lines) + "\n"
 
 
 def plot(report: dict, path: Path) -> None:
-    """report.png: a bar chart per measurement, the matchers side by side."""
+    """report.png: a bar chart per measurement, the matchers side by side (means over the
+    seeds; the pose AUC@5 of each seed's run as dots)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -407,17 +457,25 @@ def plot(report: dict, path: Path) -> None:
     rows = report_rows(report)
     names = [r["matcher"] for r in rows]
     panels = [
-        ("registered images", [report["matchers"][n]["mapping"]["registered_images"] for n in names]),
-        ("3D points", [r["points3D"] for r in rows]),
-        ("mean track length", [r["track_length"] or 0 for r in rows]),
-        ("mean reprojection error (px)", [r["reprojection_error"] or 0 for r in rows]),
-        ("matching + mapping (s)", [(r["matching_s"] or 0) + (r["mapping_s"] or 0) for r in rows]),
+        ("registered images", [r["registered"] for r in rows], None),
+        ("3D points", [r["points3D"] for r in rows], None),
+        ("mean track length", [r["track_length"] or 0 for r in rows], None),
+        ("mean reprojection error (px)", [r["reprojection_error"] or 0 for r in rows], None),
+        (
+            "matching + verification + mapping (s)",
+            [(r["matching_s"] or 0) + r["verification_s"] + r["mapping_s"] for r in rows],
+            None,
+        ),
     ]
     if any("auc" in r for r in rows):
-        panels.append(("pose AUC@5", [r.get("auc", {}).get("@5", 0) for r in rows]))
+        panels.append(
+            ("pose AUC@5", [r.get("auc", {}).get("@5", 0) for r in rows], [r.get("auc5_runs", []) for r in rows])
+        )
     fig, axes = plt.subplots(1, len(panels), figsize=(3.2 * len(panels), 3.4), squeeze=False)
-    for ax, (title, values) in zip(axes[0], panels):
+    for ax, (title, values, runs) in zip(axes[0], panels):
         ax.bar(range(len(names)), values, color=[f"C{i}" for i in range(len(names))])
+        for i, dots in enumerate(runs or []):
+            ax.plot([i] * len(dots), dots, "k.", markersize=4)
         ax.set_xticks(range(len(names)), names, rotation=45, ha="right", fontsize=8)
         ax.set_title(title, fontsize=9)
     fig.tight_layout()
@@ -440,19 +498,25 @@ def run(options: ReconstructionOptions) -> dict:
         "pairs": sum(1 for line in pairs.read_text().splitlines() if line.strip()),
         "pairs_file": pairs.name,
         "mapper": options.mapper,
+        "seeds": list(options.seeds),
         "extraction": _timed_json(database.with_name("database.db.json")),
         "matchers": {},
     }
     gt = load_ground_truth(options.gt) if options.gt else None
     for name in options.matchers:
-        matched = match(options, name, database, pairs)
-        sfm = map_matches(options, name, matched, num_images)
-        entry = {
-            "matching": _timed_json(matched.with_name("database.db.json")),
-            "mapping": _timed_json(sfm / "summary.json"),
-        }
-        if gt is not None:
-            entry["accuracy"] = pose_accuracy(gt, sfm)
+        matches = match(options, name, database, pairs)
+        entry = {"matching": _timed_json(matches.with_name("matches.db.json")), "runs": []}
+        for seed in options.seeds:
+            verified = verify(options, name, matches, seed)
+            sfm = map_matches(options, name, verified, num_images, seed)
+            result = {
+                "seed": seed,
+                "verification": _timed_json(verified.with_name("database.db.json")),
+                "mapping": _timed_json(sfm / "summary.json"),
+            }
+            if gt is not None:
+                result["accuracy"] = pose_accuracy(gt, sfm)
+            entry["runs"].append(result)
         report["matchers"][name] = entry
     if gt is not None:
         report["gt"] = str(options.gt)
@@ -485,7 +549,10 @@ def _checked(options: ReconstructionOptions) -> ReconstructionOptions:
         raise ValueError(f"--camera_mode must be one of {list(CAMERA_MODES)}, not {options.camera_mode!r}.")
     if options.gt is not None and not Path(options.gt).exists():
         raise FileNotFoundError(f"Ground truth {options.gt} does not exist (--gt).")
-    return replace(options, image_dir=image_dir, export_dir=Path(options.export_dir))
+    seeds = list(options.seeds)
+    if not seeds or len(set(seeds)) < len(seeds) or any(s < 0 for s in seeds):
+        raise ValueError(f"--seeds must be distinct non-negative integers, not {seeds}.")
+    return replace(options, image_dir=image_dir, export_dir=Path(options.export_dir), seeds=seeds)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -508,7 +575,13 @@ def parser() -> argparse.ArgumentParser:
     add("--weights", default="default", help="MGNet's weights: 'default', a checkpoint path or 'none' (untrained)")
     add("--device", help="MGNet's device (default: CUDA when available)")
     add("--num_threads", type=int, default=-1, help="COLMAP's threads (-1: all cores)")
-    add("--seed", type=int, default=0, help="the mapper's random seed")
+    add(
+        "--seeds",
+        type=int,
+        nargs="+",
+        default=[0],
+        help="random seeds of COLMAP's verification and mapper: one run each",
+    )
     add("--verbose", action="store_true", help="COLMAP's own log")
     return parser
 
@@ -534,7 +607,7 @@ def cli(argv: list[str] | None = None) -> None:
             weights=args.weights,
             device=args.device,
             num_threads=args.num_threads,
-            seed=args.seed,
+            seeds=args.seeds,
             verbose=args.verbose,
         )
     )

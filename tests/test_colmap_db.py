@@ -137,12 +137,38 @@ def test_an_interrupted_run_leaves_no_output(scene, tmp_path, monkeypatch):
             raise KeyboardInterrupt("killed")
         return original(*args)
 
-    original = colmap_db.two_view_geometry
-    monkeypatch.setattr(colmap_db, "two_view_geometry", failing)
+    original = colmap_db.kept_matches
+    monkeypatch.setattr(colmap_db, "kept_matches", failing)
     with pytest.raises(KeyboardInterrupt):
         colmap_db.main(database, tmp_path / "out.db", "NN-mutual")
     assert list(tmp_path.iterdir()) == []
     assert _digest(database) == before
+
+
+def _geometries(database: Path) -> dict:
+    with pycolmap.Database.open(database) as db:
+        ids, _ = db.read_all_matches()
+        pairs = [pycolmap.pair_id_to_image_pair(i) for i in ids]
+        return {p: np.asarray(db.read_two_view_geometry(*p).inlier_matches).tolist() for p in pairs}
+
+
+def test_the_verification_is_seeded_and_can_be_left_out(scene, tmp_path):
+    """The same matches and seed give the same two-view geometries, whatever COLMAP verified
+    before; verify=False leaves the kept matches without geometries, and verify_matches adds
+    those that the filter with verification writes."""
+    _, _, database = scene
+    first = colmap_db.main(database, tmp_path / "a.db", "NN-mutual", seed=3, num_threads=1)
+    colmap_db.main(database, tmp_path / "other.db", "NN-mutual", seed=4, num_threads=2)
+    again = colmap_db.main(database, tmp_path / "b.db", "NN-mutual", seed=3, num_threads=2)
+    assert first["seed"] == 3 and first["verified_pairs"] == again["verified_pairs"] > 0
+    assert _geometries(tmp_path / "a.db") == _geometries(tmp_path / "b.db")
+    bare = colmap_db.main(database, tmp_path / "c.db", "NN-mutual", verify=False)
+    assert "verified_pairs" not in bare and bare["kept_matches"] == first["kept_matches"]
+    with pycolmap.Database.open(tmp_path / "c.db") as db:
+        assert db.num_matches() == bare["kept_matches"] and db.num_verified_image_pairs() == 0
+    verified = colmap_db.verify_matches(tmp_path / "c.db", seed=3, num_threads=1)
+    assert verified["inlier_matches"] == first["inlier_matches"]
+    assert _geometries(tmp_path / "c.db") == _geometries(tmp_path / "a.db")
 
 
 def test_new_matches_of_every_pair_reconstruct(scene, tmp_path):
@@ -194,7 +220,7 @@ def test_kept_matches_are_mgnet_matchers_own(scene):
     from mgnet_hloc.nearest_neighbor import matches0_to_pairs
 
     _, _, database = scene
-    _, _, _, _, feats = colmap_db.read_database(database, None, True, "l1_root")
+    _, _, feats = colmap_db.read_database(database, None, True, "l1_root")
     model = match_features.build_matcher(match_features.confs["mgnet"]["model"])
     data = colmap_db.pair_data(feats[1], feats[2])
     expected = matches0_to_pairs(model({k: v[None] for k, v in data.items()})["matches0"][0]).numpy()
@@ -210,7 +236,7 @@ def test_side_inputs_of_the_database_matches_are_those_mgnet_computes(scene):
     from mgnet_hloc.nearest_neighbor import nearest_neighbors_with_side_information
 
     _, _, database = scene
-    _, _, _, existing, feats = colmap_db.read_database(database, None, False, "l1_root")
+    _, existing, feats = colmap_db.read_database(database, None, False, "l1_root")
     data = colmap_db.pair_data(feats[1], feats[2])
     matches = existing[(1, 2)]
     swapped = matches[:3, ::-1].copy()  # (j, i): not the nearest neighbour of keypoint j of image 0

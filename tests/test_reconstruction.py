@@ -4,6 +4,7 @@ end to end on a synthetic scene (slow)."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -72,20 +73,45 @@ def test_pipeline_end_to_end_and_resume(synthetic, tmp_path):
     out = tmp_path / "out"
     args = ["--image_dir", str(synthetic / "images"), "--export_dir", str(out), "--gt", str(synthetic / "gt")]
     args += ["--matchers", "mgnet", "NN-ratio", "colmap", "--num_threads", "1", "--camera_mode", "single"]
-    assert reconstruction.cli(args) == 0
+    assert reconstruction.cli(args + ["--seeds", "0", "1"]) == 0
     report = json.loads((out / "report.json").read_text())
-    assert report["kind"] == "reconstruction" and report["pairs"] == 10
+    assert report["kind"] == "reconstruction" and report["pairs"] == 10 and report["seeds"] == [0, 1]
     for name in ("mgnet", "NN-ratio", "colmap"):
         entry = report["matchers"][name]
-        assert entry["mapping"]["registered_images"] == 5
-        assert entry["accuracy"]["auc"]["@10"] > 0.8 and entry["accuracy"]["pairs"] == 10
-        assert entry["matching"]["inlier_matches"] > 0 and entry["mapping"]["seconds"] > 0
-    assert (out / "report.png").stat().st_size > 0 and "| mgnet | 5/5 |" in (out / "report.md").read_text()
-    kept = {p: p.stat().st_mtime_ns for p in out.rglob("database.db")}
-    assert reconstruction.cli(args) == 0  # resumed: nothing recomputed, the same numbers
-    assert {p: p.stat().st_mtime_ns for p in out.rglob("database.db")} == kept
+        assert entry["matching"]["kept_matches"] > 0 and [r["seed"] for r in entry["runs"]] == [0, 1]
+        for run in entry["runs"]:
+            assert run["mapping"]["registered_images"] == 5 and run["mapping"]["seconds"] > 0
+            assert run["accuracy"]["auc"]["@10"] > 0.8 and run["accuracy"]["pairs"] == 10
+            assert 0 < run["verification"]["inlier_matches"] <= entry["matching"]["kept_matches"]
+            assert (out / name / f"seed-{run['seed']}" / "sfm" / "model").is_dir()
+    table = (out / "report.md").read_text()
+    assert (out / "report.png").stat().st_size > 0 and "| mgnet | 5/5 |" in table and "AUC@5 per seed" in table
+    kept = {p: p.stat().st_mtime_ns for p in out.rglob("*.db")}
+    assert reconstruction.cli(args + ["--seeds", "0", "1"]) == 0  # resumed: nothing recomputed
+    assert {p: p.stat().st_mtime_ns for p in out.rglob("*.db")} == kept
     again = json.loads((out / "report.json").read_text())
     assert again["matchers"] == report["matchers"]
+    assert reconstruction.cli(args + ["--seeds", "1"]) == 0  # one seed of those: its runs reused
+    one = json.loads((out / "report.json").read_text())
+    assert one["matchers"]["mgnet"]["runs"] == report["matchers"]["mgnet"]["runs"][1:]
+    assert "AUC@5 per seed" not in (out / "report.md").read_text()
     table = render_tables.FORMATTERS[render_tables.kind_of(report)](report, [])
     assert table.startswith("| matcher | registered") and "AUC@3/5/10" in table
     assert reconstruction.cli(args[:-4] + ["--feature_conf", "sift", "--camera_mode", "single"]) == 1
+    assert reconstruction.cli(args + ["--seeds", "1", "1"]) == 1
+
+
+def test_the_same_seed_verifies_and_maps_the_same(synthetic, tmp_path):
+    """Two export folders, the same matches and seed: the same geometries and the same model,
+    whatever ran before in the process."""
+    options = reconstruction.ReconstructionOptions(
+        image_dir=synthetic / "images", matchers=["NN-ratio"], num_threads=1, camera_mode="single", seeds=[3]
+    )
+    reports = []
+    for name in ("a", "b"):
+        report = reconstruction.run(replace(options, export_dir=tmp_path / name, seeds=[4, 3]))
+        reports.append(report["matchers"]["NN-ratio"]["runs"][1])
+    for key in ("verification", "mapping"):
+        for r in reports:
+            r[key] = {k: v for k, v in r[key].items() if not k.endswith("seconds")}
+    assert reports[0] == reports[1] and reports[0]["seed"] == 3
