@@ -397,8 +397,7 @@ def colmap_database_speed(images: Path, outputs: Path, confs: Sequence[str] = ("
             "verification_s": verification_s,
             "matched_pairs": db.num_matched_image_pairs(),
             "matches": db.num_matches(),
-            "verified_pairs": db.num_verified_image_pairs(),
-            "inlier_matches": db.num_inlier_matches(),
+            **colmap_db.verified_counts(db),
         }
         keypoints = db.num_keypoints()
     pairs = n * (n - 1) // 2

@@ -6,10 +6,11 @@ Reads what `colmap feature_extractor` or `pycolmap.extract_features` wrote: each
 keypoints and descriptors and its camera, and matches either the database's own matches (the
 default: the pairs `colmap exhaustive_matcher` & co. matched) or new nearest-neighbour
 matches of the pairs of a pairs file (`--pairs`, image names) or of all pairs (`--exhaustive`).
-The kept matches and their two-view geometries (pycolmap.estimate_two_view_geometry, COLMAP's
-own verification, on the kept matches) go into a new database, `--output` (default
-`<database stem>-<conf>.db` beside it), which `colmap mapper` and
-`pycolmap.incremental_mapping` read as they would the matcher's output. That database is a
+The kept matches and their two-view geometries (COLMAP's own verification of the kept
+matches, pycolmap.geometric_verification, its RANSAC seeded by `--seed`: the same matches always
+get the same geometries) go into a new database, `--output` (default `<database stem>-<conf>.db`
+beside it), which `colmap mapper` and `pycolmap.incremental_mapping` read as they would the
+matcher's output. That database is a
 copy of the input with every match and two-view geometry replaced: the input is only read,
 and the copy is built under a temporary name and renamed at the end (mgnet_hloc.atomic), so
 that a killed run leaves no partial output.
@@ -245,8 +246,15 @@ def verify_matches(database: Path, seed: int = 0, num_threads: int = -1, two_vie
     pycolmap.geometric_verification(database, verifier_options=verifier, two_view_geometry_options=options)
     seconds = time.perf_counter() - start
     with pycolmap.Database.open(database) as db:
-        verified = {"verified_pairs": db.num_verified_image_pairs(), "inlier_matches": db.num_inlier_matches()}
+        verified = verified_counts(db)
     return {"seed": seed, **verified, "verification_seconds": seconds}
+
+
+def verified_counts(db: pycolmap.Database) -> dict:
+    """The pairs whose two-view geometry has inlier matches, and those matches (COLMAP's
+    num_verified_image_pairs also counts the pairs that failed their verification)."""
+    _, inliers = db.read_two_view_geometry_num_inliers()
+    return {"verified_pairs": sum(n > 0 for n in inliers), "inlier_matches": int(sum(inliers))}
 
 
 def read_database(database: Path, pairs: Path | None, exhaustive: bool, descriptors: str, name: Path | None = None):

@@ -5,7 +5,8 @@ their keypoints (HLoc's convention + 0.5 = COLMAP's) and the matches of the pair
 Geometric verification ("poses", the default) keeps the matches within `max_error` px of
 the epipolar lines given by the known poses and writes them as CALIBRATED two-view
 geometries (pycolmap 4.2.1 skips geometries of UNDEFINED configuration and would
-triangulate nothing); "estimate" runs pycolmap.verify_matches instead (RANSAC on E / F / H).
+triangulate nothing); "estimate" runs pycolmap.verify_matches instead (RANSAC on E / F / H, seeded: the same
+matches always get the same geometries).
 Then pycolmap.triangulate_points, and a summary.
 """
 
@@ -22,7 +23,7 @@ import pycolmap
 from tqdm import tqdm
 
 from mgnet_hloc import logger
-from mgnet_hloc.colmap_db import colmap_logging
+from mgnet_hloc.colmap_db import colmap_logging, verified_counts
 from mgnet_hloc.cli import entry_point, make_parser
 from mgnet_hloc.geometry import epipolar_line_distances, essential_from_pose
 from mgnet_hloc.io import MissingItemError, open_h5, parse_pairs, read_features, read_matches, unique_pairs
@@ -34,7 +35,7 @@ confs = {
     "estimate": {
         "verification": "estimate",
         "min_match_score": None,
-        "options": {"ransac": {"max_num_trials": 20000, "min_inlier_ratio": 0.1}},
+        "options": {"ransac": {"max_num_trials": 20000, "min_inlier_ratio": 0.1, "random_seed": 0}},
     },
 }
 
@@ -186,8 +187,8 @@ def main(
     elif conf["verification"] != "poses":
         raise ValueError(f"unknown verification {conf['verification']!r}")
     with pycolmap.Database.open(database) as db:
-        stats["verified_pairs"] = db.num_verified_image_pairs()
-        stats["verified_matches"] = db.num_inlier_matches()
+        verified = verified_counts(db)
+    stats["verified_pairs"], stats["verified_matches"] = verified["verified_pairs"], verified["inlier_matches"]
     tmp = sfm_dir / "model.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()

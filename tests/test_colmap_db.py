@@ -161,7 +161,10 @@ def test_the_verification_is_seeded_and_can_be_left_out(scene, tmp_path):
     colmap_db.main(database, tmp_path / "other.db", "NN-mutual", seed=4, num_threads=2)
     again = colmap_db.main(database, tmp_path / "b.db", "NN-mutual", seed=3, num_threads=2)
     assert first["seed"] == 3 and first["verified_pairs"] == again["verified_pairs"] > 0
-    assert _geometries(tmp_path / "a.db") == _geometries(tmp_path / "b.db")
+    geometries = _geometries(tmp_path / "a.db")
+    assert geometries == _geometries(tmp_path / "b.db")
+    assert first["verified_pairs"] == sum(len(inliers) > 0 for inliers in geometries.values())
+    assert first["inlier_matches"] == sum(len(inliers) for inliers in geometries.values())
     bare = colmap_db.main(database, tmp_path / "c.db", "NN-mutual", verify=False)
     assert "verified_pairs" not in bare and bare["kept_matches"] == first["kept_matches"]
     with pycolmap.Database.open(tmp_path / "c.db") as db:
