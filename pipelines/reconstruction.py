@@ -25,7 +25,9 @@ refuses to reuse it, as in pipelines.aachen):
              --gt (a COLMAP model or a Strecha scene folder) the pose accuracy: AUC@3/5/10 deg
              of the larger of the relative rotation and translation-direction errors over
              all image pairs of the ground truth, a pair with an unregistered image counting
-             as a failure (the Image Matching Challenge's multiview protocol and GLOMAP's).
+             as a failure (the Image Matching Challenge's multiview protocol and GLOMAP's),
+             and, for a COLMAP model with points, how many verified pairs share fewer than 15
+             of its points (a two-view geometry that the ground truth does not support).
              Each number is the mean over the seeds; the table also lists AUC@5 per seed.
 The verification's and the mapper's random draws move these numbers on small scenes as much
 as a change of matcher does: compare matchers over several seeds.
@@ -36,6 +38,7 @@ does not), so a flipped direction is a 180-degree error.
 from __future__ import annotations
 
 import argparse
+import collections
 import itertools
 import json
 import shutil
@@ -67,6 +70,7 @@ from .models import read_model
 MATCHERS = ("mgnet", "mgnet+adalam", "NN-ratio", "NN-mutual", "AdaLAM", "colmap")
 MAPPERS = ("incremental", "global")
 AUC_THRESHOLDS = (3, 5, 10)
+MIN_COVISIBLE_POINTS = 15  # COLMAP's min_num_inliers: fewer shared points cannot give a correct two-view geometry
 CAMERA_MODES = {"auto": pycolmap.CameraMode.AUTO, "single": pycolmap.CameraMode.SINGLE}
 CAMERA_MODES["per_image"] = pycolmap.CameraMode.PER_IMAGE
 CAMERA_MODES["per_folder"] = pycolmap.CameraMode.PER_FOLDER
@@ -324,6 +328,29 @@ def load_ground_truth(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     return model_poses(read_model(path))
 
 
+def covisible_pairs(path: Path) -> set[tuple[str, str]] | None:
+    """The pairs of image names (sorted) that share at least MIN_COVISIBLE_POINTS points of the
+    ground-truth COLMAP model; None for a ground truth without points (Strecha cameras)."""
+    path = Path(path)
+    if (path / "gt_dense_cameras").is_dir():
+        return None
+    rec = read_model(path)
+    shared = collections.Counter()
+    for point in rec.points3D.values():
+        names = sorted({rec.images[element.image_id].name for element in point.track.elements})
+        shared.update(itertools.combinations(names, 2))
+    return {pair for pair, n in shared.items() if n >= MIN_COVISIBLE_POINTS} if shared else None
+
+
+def verified_pair_names(database: Path) -> set[tuple[str, str]]:
+    """The pairs of image names (sorted) whose two-view geometry in `database` has inliers."""
+    with reading(database) as db:
+        names = {image.image_id: image.name for image in db.read_all_images()}
+        pair_ids, inliers = db.read_two_view_geometry_num_inliers()
+    pairs = (pycolmap.pair_id_to_image_pair(pair_id) for pair_id, n in zip(pair_ids, inliers) if n > 0)
+    return {tuple(sorted((names[a], names[b]))) for a, b in pairs}
+
+
 def model_poses(rec: pycolmap.Reconstruction) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """{image name: (R, t) world-to-camera} of the registered images of a model."""
     out = {}
@@ -399,6 +426,7 @@ def report_rows(report: dict) -> list[dict]:
             "track_length": _mean([m["mean_track_length"] for m in mapping]),
             "reprojection_error": _mean([m["mean_reprojection_error"] for m in mapping]),
             "verified_pairs": _mean([run["verification"]["verified_pairs"] for run in runs]),
+            "verified_not_covisible": _mean([run.get("verified_not_covisible") for run in runs]),
             "inlier_matches": _mean([run["verification"]["inlier_matches"] for run in runs]),
             "matching_s": r["matching"].get("seconds"),
             "verification_s": _mean([run["verification"]["verification_seconds"] for run in runs]),
@@ -420,7 +448,9 @@ def format_table(report: dict) -> str:
     rows = report_rows(report)
     with_gt = any("auc" in r for r in rows)
     several = len(report["seeds"]) > 1
+    covisible = "covisible_pairs" in report
     head = ["matcher", "registered", "3D points", "track length", "reproj. error px", "verified pairs"]
+    head += ["of them not co-visible in GT"] if covisible else []
     head += ["inlier matches", "matching s", "verification s", "mapping s"]
     head += (["AUC@3/5/10"] + (["AUC@5 per seed"] if several else [])) if with_gt else []
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -428,7 +458,9 @@ def format_table(report: dict) -> str:
         low, high = r["registered_range"]
         registered = f"{low}/{r['images']}" if low == high else f"{r['registered']:.1f}/{r['images']} ({low}-{high})"
         cells = [r["matcher"], registered, f(r["points3D"], 0), f(r["track_length"], 2)]
-        cells += [f(r["reprojection_error"], 3), f(r["verified_pairs"], 0), f(r["inlier_matches"], 0)]
+        cells += [f(r["reprojection_error"], 3), f(r["verified_pairs"], 0)]
+        cells += [f(r["verified_not_covisible"], 0)] if covisible else []
+        cells += [f(r["inlier_matches"], 0)]
         cells += [f(r["matching_s"], 1), f(r["verification_s"], 1), f(r["mapping_s"], 1)]
         if with_gt:
             cells.append("/".join(f"{v:.3f}" for v in r["auc"].values()) if "auc" in r else "-")
@@ -436,12 +468,17 @@ def format_table(report: dict) -> str:
                 cells.append(" ".join(f"{v:.3f}" for v in r.get("auc5_runs", [])) or "-")
         lines.append("| " + " | ".join(str(c) for c in cells) + " |")
     extraction, seeds = report["extraction"], report["seeds"]
+    gt_pairs = (
+        f"; the ground truth has {report['covisible_pairs']} co-visible pairs (>= {MIN_COVISIBLE_POINTS} shared points)"
+        if covisible
+        else ""
+    )
     runs = f"the mean of {len(seeds)} runs (seeds {', '.join(map(str, seeds))} of COLMAP's verification and mapper)"
     lines.append("")
     lines.append(
         f"{report['images']} images, {report['pairs']} pairs ({report['pairs_file']}), {report['mapper']} mapping; "
         f"features: {extraction['keypoints']} keypoints in {extraction['seconds']:.1f} s; "
-        f"{runs if several else f'seed {seeds[0]}'}."
+        f"{runs if several else f'seed {seeds[0]}'}{gt_pairs}."
     )
     return "\n".join(lines) + "\n"
 
@@ -503,6 +540,9 @@ def run(options: ReconstructionOptions) -> dict:
         "matchers": {},
     }
     gt = load_ground_truth(options.gt) if options.gt else None
+    covisible = covisible_pairs(options.gt) if options.gt else None
+    if covisible is not None:
+        report["covisible_pairs"] = len(covisible)
     for name in options.matchers:
         matches = match(options, name, database, pairs)
         entry = {"matching": _timed_json(matches.with_name("matches.db.json")), "runs": []}
@@ -516,6 +556,9 @@ def run(options: ReconstructionOptions) -> dict:
             }
             if gt is not None:
                 result["accuracy"] = pose_accuracy(gt, sfm)
+            if covisible is not None:  # verified pairs of ground-truth images that share too few points
+                judged = {p for p in verified_pair_names(verified) if p[0] in gt and p[1] in gt}
+                result["verified_not_covisible"] = len(judged - covisible)
             entry["runs"].append(result)
         report["matchers"][name] = entry
     if gt is not None:

@@ -40,6 +40,26 @@ def test_relative_pose_errors_are_invariant_to_a_similarity_and_count_unregister
     assert min(reconstruction.relative_pose_errors(gt, flipped)) == pytest.approx(180.0)
 
 
+def test_covisible_pairs_share_enough_points_of_the_ground_truth(tmp_path):
+    """Images 0 and 1 share 20 points, image 2 sees 5 of them: only (0, 1) is co-visible; a
+    Strecha ground truth (cameras, no points) has no such pairs."""
+    rec = pycolmap.Reconstruction()
+    rec.add_camera_with_trivial_rig(pycolmap.Camera.create_from_model_name(1, "SIMPLE_PINHOLE", 100.0, 100, 100))
+    for i in range(3):
+        image = pycolmap.Image(name=f"{i}.jpg", camera_id=1, image_id=i + 1)
+        image.points2D = pycolmap.Point2DList([pycolmap.Point2D(np.array([1.0, 2.0])) for _ in range(20)])
+        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d())
+    for j in range(20):
+        track = pycolmap.Track()
+        for image_id in (1, 2, 3) if j < 5 else (1, 2):
+            track.add_element(image_id, j)
+        rec.add_point3D(np.zeros(3), track)
+    rec.write(tmp_path)
+    assert reconstruction.covisible_pairs(tmp_path) == {("0.jpg", "1.jpg")}
+    (tmp_path / "strecha" / "gt_dense_cameras").mkdir(parents=True)
+    assert reconstruction.covisible_pairs(tmp_path / "strecha") is None
+
+
 def test_extraction_options_follow_the_feature_conf():
     options = reconstruction.extraction_options(extract_features.confs["sift-4096"])
     assert options.sift.max_num_features == 4096 and options.max_image_size == 1600
@@ -97,6 +117,11 @@ def test_pipeline_end_to_end_and_resume(synthetic, tmp_path):
     assert "AUC@5 per seed" not in (out / "report.md").read_text()
     table = render_tables.FORMATTERS[render_tables.kind_of(report)](report, [])
     assert table.startswith("| matcher | registered") and "AUC@3/5/10" in table
+    model = out / "colmap" / "seed-1" / "sfm" / "model"  # a ground truth with points: co-visibility judged
+    assert reconstruction.cli(args[:5] + [str(model)] + args[6:] + ["--seeds", "1"]) == 0
+    judged = json.loads((out / "report.json").read_text())
+    assert judged["covisible_pairs"] > 0 and judged["matchers"]["mgnet"]["runs"][0]["verified_not_covisible"] >= 0
+    assert "not co-visible in GT" in (out / "report.md").read_text()
     assert reconstruction.cli(args[:-4] + ["--feature_conf", "sift", "--camera_mode", "single"]) == 1
     assert reconstruction.cli(args + ["--seeds", "1", "1"]) == 1
 
