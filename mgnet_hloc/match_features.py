@@ -94,6 +94,13 @@ confs["mgnet-planar"] = {
     "model": {**confs["mgnet"]["model"], "keep_score": "probability", "threshold": 0.5},
 }
 
+# COLMAP's min_num_inliers: a pair is kept when at least 15 of MGNet's kept matches agree with its E
+confs["mgnet-gated"] = {
+    **confs["mgnet"],
+    "output": "matches-mgnet-gated",
+    "model": {**confs["mgnet"]["model"], "min_verified_matches": 15},
+}
+
 MATCHERS = {"mgnet": MGNetMatcher, "nearest_neighbor": NearestNeighborMatcher, "adalam": AdalamMatcher}
 FLUSH_ITEMS = 256  # pairs per part file: at most this many are recomputed after a kill,
 FLUSH_SECONDS = 10.0  # or this many seconds of matching (also while a slow pair runs)

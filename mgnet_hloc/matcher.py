@@ -342,6 +342,10 @@ class MGNetMatcher(nn.Module):
         # the network's "scores"), else one of model.KEEP_SCORES of its verification and
         # probabilities ("probability" with threshold 0.5: match_features' "mgnet-planar")
         "keep_score": None,
+        # a pair keeps nothing when fewer of its kept matches than this agree with the network's
+        # own essential matrix (verification > 0.5): MGNet always finds some inliers, also
+        # between images that do not overlap (None: no such check; match_features' "mgnet-gated")
+        "min_verified_matches": None,
         # nearest-neighbour options, HLoc's names; do_mutual_check None: as the weights
         # expect (their conf's "input_matches"); a value that contradicts them is an error
         "do_mutual_check": None,
@@ -383,6 +387,9 @@ class MGNetMatcher(nn.Module):
             self.conf["adalam_threshold"] = validation.finite_number(
                 self.conf["adalam_threshold"], "MGNetMatcher adalam_threshold"
             )
+        minimum = self.conf["min_verified_matches"]
+        if minimum is not None and (isinstance(minimum, bool) or not isinstance(minimum, int) or minimum < 1):
+            raise ValueError(f"MGNetMatcher min_verified_matches must be None or an integer >= 1, not {minimum!r}.")
         if not isinstance(self.conf["adalam_non_mutual"], bool):
             value = self.conf["adalam_non_mutual"]
             raise ValueError(f"MGNetMatcher adalam_non_mutual must be True or False, not {value!r}.")
@@ -407,10 +414,19 @@ class MGNetMatcher(nn.Module):
     def scores(self, output: dict) -> torch.Tensor:
         """(M,) the scores a pair's matches are kept by (keep, select), from its mgnet_outputs
         output: the network's "scores" (the weights' keep_score), or the conf's keep_score of
-        its verification and probabilities (model.keep_score, as the network derives "scores")."""
+        its verification and probabilities (model.keep_score, as the network derives "scores");
+        all 0 for a pair with fewer verified kept matches than the conf's min_verified_matches."""
         if self.conf["keep_score"] is None:
-            return output["scores"]
-        return keep_score(self.conf["keep_score"], output["verification"], output["probabilities"])
+            scores = output["scores"]
+        else:
+            scores = keep_score(self.conf["keep_score"], output["verification"], output["probabilities"])
+        minimum = self.conf["min_verified_matches"]
+        if (
+            minimum is not None
+            and int(((scores > self.conf["threshold"]) & (output["verification"] > 0.5)).sum()) < minimum
+        ):
+            return torch.zeros_like(scores)
+        return scores
 
     def keep(self, prepared: PreparedPair, scores: torch.Tensor) -> torch.Tensor:
         """(M,) bool: which of the pair's putative matches are kept (keep_mask)."""

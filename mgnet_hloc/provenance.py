@@ -17,19 +17,27 @@ from .atomic import atomic_write_text
 def record_or_compare(path: Path, made_from: dict) -> str | None:
     """Write `made_from` as the JSON file `path` where there is none; where there is one,
     return what differs from it ("key: old, now new; ...") and write nothing, or None when
-    it is the same."""
+    it is the same (_same: an option added since and left at None changes nothing)."""
     made_from = json.loads(json.dumps(made_from, sort_keys=True, default=str))
     if not path.exists():
         atomic_write_text(path, json.dumps(made_from, indent=1, sort_keys=True) + "\n")
         return None
     old = json.loads(path.read_text())
-    if old == made_from:
+    if _same(old, made_from):
         return None
     return "; ".join(
         f"{k}: {old.get(k)!r}, now {made_from.get(k)!r}"
         for k in sorted(set(old) | set(made_from))
-        if old.get(k) != made_from.get(k)
+        if k not in made_from or not _same(old.get(k), made_from[k])
     )
+
+
+def _same(old, new) -> bool:
+    """Whether a recorded value is the new one; a key of a dict that the record lacks counts
+    as the same where its new value is None (an option added since, at its default: off)."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        return set(old) <= set(new) and all(_same(old[k], v) if k in old else v is None for k, v in new.items())
+    return old == new
 
 
 def cpu_model() -> str:

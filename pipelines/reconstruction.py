@@ -67,7 +67,7 @@ from . import pairs as pair_selection
 from .aachen import check_provenance, matcher_conf, runs_mgnet, weights_digest, weights_record
 from .models import read_model
 
-MATCHERS = ("mgnet", "mgnet+adalam", "NN-ratio", "NN-mutual", "AdaLAM", "colmap")
+MATCHERS = ("mgnet", "mgnet-gated", "mgnet+adalam", "NN-ratio", "NN-mutual", "AdaLAM", "colmap")
 MAPPERS = ("incremental", "global")
 AUC_THRESHOLDS = (3, 5, 10)
 MIN_COVISIBLE_POINTS = 15  # COLMAP's min_num_inliers: fewer shared points cannot give a correct two-view geometry

@@ -63,3 +63,27 @@ def test_keep_score_is_checked_and_the_planar_conf_is_listed():
     assert mf.confs["mgnet"]["model"]["keep_score"] is None
     matcher = MGNetMatcher({k: v for k, v in planar.items() if k != "name"}, model=FixedOutputs())
     assert (matcher.conf["keep_score"], matcher.conf["threshold"]) == ("probability", 0.5)
+
+
+@pytest.mark.parametrize(("minimum", "kept"), [(None, [0, 1]), (1, [0, 1]), (2, []), (5, [])])
+def test_a_pair_with_too_few_verified_kept_matches_keeps_nothing(minimum, kept):
+    """keep_score "probability" keeps 0 and 1; only 1 of them is verified (> 0.5): with
+    min_verified_matches 2 or more the pair keeps nothing, and its scores are 0."""
+    data, size = _pair()
+    data.update(image_size0=size, image_size1=size)
+    conf = {"keep_score": "probability", "threshold": 0.5, "precision": "fp32", "min_verified_matches": minimum}
+    out = MGNetMatcher(conf, model=FixedOutputs())(data)
+    assert torch.nonzero(out["matches0"][0] > -1)[:, 0].tolist() == kept
+    if not kept:
+        assert not out["matching_scores0"].any()
+
+
+def test_min_verified_matches_is_checked_and_the_gated_conf_is_listed():
+    for bad in (0, 2.5, True, "15"):
+        with pytest.raises(ValueError, match="min_verified_matches"):
+            MGNetMatcher({"min_verified_matches": bad}, model=FixedOutputs())
+    gated = mf.confs["mgnet-gated"]["model"]
+    assert gated["min_verified_matches"] == 15 and mf.confs["mgnet"]["model"]["min_verified_matches"] is None
+    assert {k: v for k, v in gated.items() if k != "min_verified_matches"} == {
+        k: v for k, v in mf.confs["mgnet"]["model"].items() if k != "min_verified_matches"
+    }

@@ -15,6 +15,15 @@ def test_record_written_once_then_compared(tmp_path):
     assert json.loads(path.read_text()) == {"a": 1, "b": "p"}  # a difference writes nothing
 
 
+def test_an_option_added_since_at_none_changes_nothing(tmp_path):
+    path = tmp_path / "x.provenance.json"
+    assert record_or_compare(path, {"matcher": {"name": "mgnet", "threshold": None}}) is None
+    assert record_or_compare(path, {"matcher": {"name": "mgnet", "threshold": None, "new": None}}) is None
+    assert record_or_compare(path, {"matcher": {"name": "mgnet", "threshold": None, "new": 15}}) is not None
+    assert record_or_compare(path, {"matcher": {"name": "mgnet"}}) is not None  # an option gone is a change
+    assert record_or_compare(path, {"matcher": {"name": "mgnet", "threshold": None}, "other": None}) is None
+
+
 def test_run_record_names_machine_commit_weights_and_command(tmp_path):
     from mgnet_hloc.provenance import file_digest, run_record
 
