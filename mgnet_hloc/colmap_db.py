@@ -90,7 +90,7 @@ def float_descriptors(descriptors: np.ndarray, normalization: str = "l1_root") -
 
 def read_image_features(db: pycolmap.Database, image: pycolmap.Image, camera: pycolmap.Camera, normalization="l1_root"):
     """One image's features in HLoc's layout (mgnet_hloc.extract_features.extract_sift's keys)
-    plus `intrinsics` (3, 3) and `colmap_keypoints` (N, 2), the database's own coordinates."""
+    plus `intrinsics` (3, 3)."""
     raw = np.asarray(db.read_keypoints(image.image_id), np.float64)
     if raw.size == 0:
         raw = np.zeros((0, 6))
@@ -110,7 +110,6 @@ def read_image_features(db: pycolmap.Database, image: pycolmap.Image, camera: py
         "oris": oris.astype(np.float32),
         "image_size": np.array([camera.width, camera.height]),
         "intrinsics": SHIFT @ camera.calibration_matrix(),
-        "colmap_keypoints": raw[:, :2].copy(),
     }
 
 
