@@ -236,6 +236,30 @@ def test_build_strecha_two_images(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.shared_data
+def test_negative_sets_pair_two_sources_and_are_all_outliers(tmp_path):
+    """--negatives: image 0 of one source, image 1 of the other, every correspondence an
+    outlier (and the labels stay so with the guessed pinhole); the same draws on a rerun."""
+    scenes = [_two_image_scene(strecha_scene(n), tmp_path) for n in ("entry-P10", "Herz-Jesus-P8")]
+    conf = {**build.confs["sift-nn"], "negatives": 3}
+    out = build_main(tmp_path / "negatives.h5", scenes, cache_dir=tmp_path / "cache", conf=conf)
+    ds = OANetDataset(out, oanet_confs["mutual"])
+    assert len(ds) == 3
+    for k in range(3):
+        item = ds[k]
+        first, second = item["name"].split(":", 1)[1].split(" ")
+        assert first.split("/")[0] != second.split("/")[0]  # two sources
+        assert len(item["correspondences"]) > 50 and (item["epipolar_distance"] >= INLIER_THRESHOLD).all()
+    guessed = OANetDataset(out, {**oanet_confs["mutual"], "guessed_intrinsics_probability": 1.0})[0]
+    assert (guessed["epipolar_distance"] >= INLIER_THRESHOLD).all()
+    mtime = out.stat().st_mtime_ns
+    build_main(out, scenes, cache_dir=tmp_path / "cache", conf=conf)  # resumes: the same three sets
+    assert len(OANetDataset(out)) == 3 and out.stat().st_mtime_ns == mtime
+    with pytest.raises(ValueError, match="two sources"):
+        build_main(tmp_path / "one.h5", scenes[:1], cache_dir=tmp_path / "cache", conf=conf)
+
+
+@pytest.mark.slow
 def test_build_colmap_model_matches_strecha_build(tmp_path):
     """The same rendered scene as a COLMAP model and in Strecha format: both builds give
     the same correspondences and labels (poses, intrinsics and conventions agree)."""

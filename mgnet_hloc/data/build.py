@@ -13,6 +13,10 @@ mutual nearest neighbours that mgnet_hloc's matcher feeds MGNet).
       --strecha_dir data/strecha --output train.h5
   python -m mgnet_hloc.data.build --colmap MODEL_DIR IMAGE_DIR --output mine.h5
 
+With --negatives N the output holds instead N sets of two images of two different sources,
+drawn with the conf's seed: pairs without overlap, whose correspondences are all outliers
+(what retrieval and exhaustive matching also hand a matcher).
+
 Features are cached in --cache_dir (default: next to the output) and pairs already in
 the output are skipped, so an interrupted build resumes.
 """
@@ -25,7 +29,7 @@ import json
 import pprint
 import sys
 import zlib
-from contextlib import nullcontext
+from contextlib import ExitStack, nullcontext
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -40,7 +44,7 @@ from ..geometry import essential_from_pose, relative_pose, symmetric_epipolar_di
 from ..io import H5Appender, features_for_writing, open_h5, read_features
 from ..nearest_neighbor import nearest_neighbors_with_side_information
 from ..side_information import KEYPOINT_FEATURES
-from . import INLIER_THRESHOLD
+from . import INLIER_THRESHOLD, PAD_EPIPOLAR_DISTANCE
 from . import reconstruct
 from .augment import augment_image, invert_affine, map_points, map_scales_and_orientations
 from .oanet import OANetDataset, OANetWriter
@@ -59,6 +63,8 @@ confs = {
         "augmented_views": "both",  # "first": only image 0 of a set (a query against a database image)
         "originals": True,  # also the sets of the original images (False: only the augmented ones)
         "min_inliers": 0,  # skip sets with fewer GT inliers among the mutual NN matches
+        # > 0: build only this many sets of two images of two different sources (build_negatives)
+        "negatives": 0,
         "seed": 0,
     },
 }
@@ -266,6 +272,39 @@ def build_scene(
     return summary
 
 
+def build_negatives(writer: OANetWriter, scenes: Sequence[tuple[str, list[View], Path, Path]], conf: dict) -> dict:
+    """conf["negatives"] sets of image 0 from one of `scenes` (name, views, image folder,
+    feature cache) and image 1 from another, drawn with conf["seed"] (the same draws on a
+    rerun, which adds only the missing sets). The images show different things: every
+    correspondence is an outlier (epipolar distance PAD_EPIPOLAR_DISTANCE, far above
+    INLIER_THRESHOLD), so the classification loss sees only outliers and the geometric loss,
+    which averages over inliers, nothing; the sets' R, t relate two unrelated world frames."""
+    if len(scenes) < 2:
+        raise ValueError(f"Negative sets need two sources at least, not {len(scenes)}.")
+    rng = np.random.default_rng(conf["seed"])
+    count = conf["negatives"]
+    summary = {"scene": "negatives", "images": sum(len(s[1]) for s in scenes), "pairs": count, "sets": count}
+    summary.update(new=0, skipped=0, inlier_ratio=[], mutual_inlier_ratio=[])
+    with ExitStack() as stack:
+        features = [stack.enter_context(open_h5(s[3])) for s in scenes]
+        for k in tqdm(range(count), desc="negatives"):
+            a, b = rng.choice(len(scenes), 2, replace=False)
+            (name_a, views_a, dir_a, _), (name_b, views_b, dir_b, _) = scenes[a], scenes[b]
+            view_a, view_b = views_a[rng.integers(len(views_a))], views_b[rng.integers(len(views_b))]
+            name = f"negative-{k}:{name_a}/{view_a.name} {name_b}/{view_b.name}"
+            if name in writer.names:
+                continue
+            feats = [
+                read_features(f, v.image_path.relative_to(d).as_posix())
+                for f, v, d in ((features[a], view_a, dir_a), (features[b], view_b, dir_b))
+            ]
+            item = pair_correspondences(view_a, view_b, *feats)
+            item["epipolar_distance"] = np.full_like(item["epipolar_distance"], PAD_EPIPOLAR_DISTANCE)
+            writer.write(name, **item)
+            summary["new"] += 1
+    return summary
+
+
 def resolve_strecha_scene(scene: str | Path, strecha_dir: Optional[Path] = None) -> Path:
     """A scene directory, or a scene name under strecha_dir (the folder of Strecha scenes)."""
     path = Path(scene)
@@ -333,7 +372,7 @@ def main(
         sources += read_manifest(manifest, root)
     if not sources:
         raise ValueError("Nothing to build: give Strecha scenes, COLMAP models, photo folders or a manifest.")
-    summaries, refused = [], []
+    summaries, refused, scenes = [], [], []
     with OANetWriter(output, flush_items=256, flush_seconds=300) as writer:
         if writer.length and not {"scales", "oris"} <= OANetDataset(output).side_keys:
             logger.warning(
@@ -370,7 +409,15 @@ def main(
             if source.get("exclude"):
                 views, covisible = without_views(views, covisible, source["exclude"], f"source {name}")
             feature_path = feature_cache_path(cache_dir, name, conf)
-            summaries.append(build_scene(writer, name, views, image_dir, feature_path, conf, covisible))
+            if conf["negatives"]:
+                scene_features(
+                    image_dir, [v.image_path.relative_to(image_dir).as_posix() for v in views], feature_path, conf
+                )
+                scenes.append((name, views, image_dir, feature_path))
+            else:
+                summaries.append(build_scene(writer, name, views, image_dir, feature_path, conf, covisible))
+        if conf["negatives"]:
+            summaries.append(build_negatives(writer, scenes, conf))
         total = writer.length + len(writer.buffer)
     for s in summaries:
         ratios = s["inlier_ratio"]
@@ -424,6 +471,9 @@ def parser() -> argparse.ArgumentParser:
         help="SIFT settings (extraction conf; default: the conf's, sift-4096; sift: HLoc's)",
     )
     parser.add_argument("--one_direction", action="store_true", help="only (i, j) with i < j")
+    parser.add_argument(
+        "--negatives", type=int, help="build only this many sets of two images of two different sources"
+    )
     return parser
 
 
@@ -440,6 +490,8 @@ def cli(argv: list[str] | None = None) -> None:
         overrides["features"] = args.feature_conf
     if args.one_direction:
         overrides["both_directions"] = False
+    if args.negatives is not None:
+        overrides["negatives"] = args.negatives
     main(
         args.output,
         args.strecha,
