@@ -347,6 +347,36 @@ def read_manifest(path: Path, root: Optional[Path] = None) -> list[dict]:
     return out
 
 
+def source_scene(source: dict, cache_dir: Path, strecha_dir: Optional[Path] = None):
+    """A source's name, views, image folder and covisibility (None for Strecha scenes); views
+    None for a folder of photos whose reconstruction is too weak (a warning names it)."""
+    kind, covisible = source["kind"], None
+    if kind == "strecha":
+        scene_dir = resolve_strecha_scene(source["path"], strecha_dir)
+        if scene_dir.name in STRECHA_SPLIT["validation"]:
+            logger.warning(f"{scene_dir.name} is the Strecha validation scene: never train or tune on it.")
+        name, image_dir = source.get("name", scene_dir.name), scene_dir / "images"
+        views = load_strecha_scene(scene_dir)
+    else:
+        if kind == "photos":
+            image_dir = Path(source["path"])
+            name = source.get("name", image_dir.resolve().as_posix().strip("/").replace("/", "-"))
+            try:
+                model_dir = reconstruct.main(
+                    image_dir, cache_dir / f"{name}-reconstruction", {"matching": source.get("matching", "exhaustive")}
+                )
+            except reconstruct.WeakReconstructionError as error:  # the other sources go on
+                logger.warning(f"Source {name} left out: {error}")
+                return name, None, image_dir, None
+        else:
+            model_dir, image_dir = Path(source["path"]), Path(source["images"])
+            name = source.get("name", model_dir.resolve().as_posix().strip("/").replace("/", "-"))
+        views, covisible = load_colmap_scene(model_dir, image_dir)
+    if source.get("exclude"):
+        views, covisible = without_views(views, covisible, source["exclude"], f"source {name}")
+    return name, views, image_dir, covisible
+
+
 def main(
     output: Path,
     strecha: Sequence[str | Path] = (),
@@ -380,34 +410,10 @@ def main(
                 "the pairs added now have them, but training on their side inputs needs a file built anew."
             )
         for source in sources:
-            kind = source["kind"]
-            covisible = None
-            if kind == "strecha":
-                scene_dir = resolve_strecha_scene(source["path"], strecha_dir)
-                if scene_dir.name in STRECHA_SPLIT["validation"]:
-                    logger.warning(f"{scene_dir.name} is the Strecha validation scene: never train or tune on it.")
-                name, image_dir = source.get("name", scene_dir.name), scene_dir / "images"
-                views = load_strecha_scene(scene_dir)
-            else:
-                if kind == "photos":
-                    image_dir = Path(source["path"])
-                    name = source.get("name", image_dir.resolve().as_posix().strip("/").replace("/", "-"))
-                    try:
-                        model_dir = reconstruct.main(
-                            image_dir,
-                            cache_dir / f"{name}-reconstruction",
-                            {"matching": source.get("matching", "exhaustive")},
-                        )
-                    except reconstruct.WeakReconstructionError as error:  # the other sources go on
-                        logger.warning(f"Source {name} left out: {error}")
-                        refused.append(name)
-                        continue
-                else:
-                    model_dir, image_dir = Path(source["path"]), Path(source["images"])
-                    name = source.get("name", model_dir.resolve().as_posix().strip("/").replace("/", "-"))
-                views, covisible = load_colmap_scene(model_dir, image_dir)
-            if source.get("exclude"):
-                views, covisible = without_views(views, covisible, source["exclude"], f"source {name}")
+            name, views, image_dir, covisible = source_scene(source, cache_dir, strecha_dir)
+            if views is None:  # a weak reconstruction
+                refused.append(name)
+                continue
             feature_path = feature_cache_path(cache_dir, name, conf)
             if conf["negatives"]:
                 scene_features(
