@@ -412,3 +412,19 @@ def test_building_into_a_file_of_an_older_build_warns(tmp_path, monkeypatch, cap
     with caplog.at_level("WARNING", logger="mgnet_hloc"):
         build_main(old, ["scene"], cache_dir=tmp_path / "cache")
     assert "old.h5 holds 1 pairs written without the keypoints' scales and orientations" in caplog.text
+
+
+def test_a_weak_reconstruction_leaves_its_source_out(tmp_path, monkeypatch, caplog):
+    """A folder of photos whose reconstruction is refused is named and left out; with only it,
+    negative sets have too few sources."""
+    from mgnet_hloc.data import reconstruct
+
+    def weak(*args, **kwargs):
+        raise reconstruct.WeakReconstructionError("2 of 10 images registered")
+
+    monkeypatch.setattr(build.reconstruct, "main", weak)
+    (tmp_path / "photos").mkdir()
+    conf = {**build.confs["sift-nn"], "negatives": 2}
+    with pytest.raises(ValueError, match="two sources"):
+        build_main(tmp_path / "out.h5", photos=[tmp_path / "photos"], cache_dir=tmp_path / "cache", conf=conf)
+    assert "left out: 2 of 10 images registered" in caplog.text
