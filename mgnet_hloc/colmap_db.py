@@ -249,11 +249,18 @@ def verify_matches(database: Path, seed: int = 0, num_threads: int = -1, two_vie
     return {"seed": seed, **verified, "verification_seconds": seconds}
 
 
+def verified_pairs(db: pycolmap.Database) -> dict[tuple[int, int], int]:
+    """{(image_id0, image_id1): inlier matches} of the pairs whose two-view geometry has inlier
+    matches (COLMAP's num_verified_image_pairs also counts the pairs that failed their
+    verification)."""
+    pair_ids, inliers = db.read_two_view_geometry_num_inliers()
+    return {pycolmap.pair_id_to_image_pair(pair_id): n for pair_id, n in zip(pair_ids, inliers) if n > 0}
+
+
 def verified_counts(db: pycolmap.Database) -> dict:
-    """The pairs whose two-view geometry has inlier matches, and those matches (COLMAP's
-    num_verified_image_pairs also counts the pairs that failed their verification)."""
-    _, inliers = db.read_two_view_geometry_num_inliers()
-    return {"verified_pairs": sum(n > 0 for n in inliers), "inlier_matches": int(sum(inliers))}
+    """The number of verified pairs (verified_pairs) and of their inlier matches."""
+    verified = verified_pairs(db)
+    return {"verified_pairs": len(verified), "inlier_matches": int(sum(verified.values()))}
 
 
 def read_database(database: Path, pairs: Path | None, exhaustive: bool, descriptors: str, name: Path | None = None):

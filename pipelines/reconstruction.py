@@ -346,8 +346,7 @@ def verified_pair_names(database: Path) -> set[tuple[str, str]]:
     """The pairs of image names (sorted) whose two-view geometry in `database` has inliers."""
     with reading(database) as db:
         names = {image.image_id: image.name for image in db.read_all_images()}
-        pair_ids, inliers = db.read_two_view_geometry_num_inliers()
-    pairs = (pycolmap.pair_id_to_image_pair(pair_id) for pair_id, n in zip(pair_ids, inliers) if n > 0)
+        pairs = colmap_db.verified_pairs(db)
     return {tuple(sorted((names[a], names[b]))) for a, b in pairs}
 
 

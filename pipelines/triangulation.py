@@ -5,9 +5,9 @@ their keypoints (HLoc's convention + 0.5 = COLMAP's) and the matches of the pair
 Geometric verification ("poses", the default) keeps the matches within `max_error` px of
 the epipolar lines given by the known poses and writes them as CALIBRATED two-view
 geometries (pycolmap 4.2.1 skips geometries of UNDEFINED configuration and would
-triangulate nothing); "estimate" runs pycolmap.verify_matches instead (RANSAC on E / F / H, seeded: the same
-matches always get the same geometries).
-Then pycolmap.triangulate_points, and a summary.
+triangulate nothing); "estimate" runs pycolmap.verify_matches instead (RANSAC on E / F / H,
+seeded: the same matches always get the same geometries). Then pycolmap.triangulate_points,
+and a summary.
 """
 
 from __future__ import annotations
