@@ -303,7 +303,8 @@ def test_default_weights_are_shipped_and_trained():
     from mgnet_hloc.eval_pose import confs, evaluate_pair, pairs_from_strecha
 
     ckpt = read_checkpoint(DEFAULT_WEIGHTS)
-    assert "training/consistency/config.json" in ckpt["metadata"]["made_by"]
+    made_by = ckpt["metadata"]["made_by"]
+    assert "training/consistency/config.json" in made_by and "training/negatives/config.json" in made_by
     cues = ["ratio", "log_scale_ratio", "orientation_difference", "neighbor_consistency"]
     assert ckpt["conf"]["side_information"] == cues and ckpt["conf"]["input_matches"] == "mutual"
     scene = strecha_scene("fountain-P11")
