@@ -38,14 +38,7 @@ from . import demo, evaluation, localization, make_aachen_like, pairs, triangula
 from .models import add_posed_image, atomic_write_text, read_model, read_nvm
 from .results import read_poses
 
-MATCHERS = (
-    "mgnet",
-    "mgnet-gated",
-    "mgnet+adalam",
-    "NN-ratio",
-    "NN-mutual",
-    "AdaLAM",
-)  # confs of mgnet_hloc.match_features
+MATCHERS = tuple(match_features.confs)  # the matchers a run compares: match_features' confs
 # MGNet's keep threshold for the query matches by default: None, the weights' own (as for the
 # database matches). On the validation scenes made Aachen-like a stricter one raised the
 # share of correct 2D-3D correspondences at night and lost night queries on kitchen.

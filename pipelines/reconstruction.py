@@ -64,10 +64,17 @@ from mgnet_hloc.provenance import run_record
 from mgnet_hloc.validation import positive_int
 
 from . import pairs as pair_selection
-from .aachen import check_provenance, matcher_conf, runs_mgnet, weights_digest, weights_record
+from .aachen import (
+    MATCHERS as HLOC_MATCHERS,
+    check_provenance,
+    matcher_conf,
+    runs_mgnet,
+    weights_digest,
+    weights_record,
+)
 from .models import read_model
 
-MATCHERS = ("mgnet", "mgnet-gated", "mgnet+adalam", "NN-ratio", "NN-mutual", "AdaLAM", "colmap")
+MATCHERS = (*HLOC_MATCHERS, "colmap")  # and COLMAP's own matching
 MAPPERS = ("incremental", "global")
 AUC_THRESHOLDS = (3, 5, 10)
 MIN_COVISIBLE_POINTS = 15  # COLMAP's min_num_inliers: fewer shared points cannot give a correct two-view geometry
