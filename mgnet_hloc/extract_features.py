@@ -167,10 +167,11 @@ def _opencv_detector(model_conf: dict):
     options = dict(model_conf.get("options", {}))
     if model_conf["name"] == "orb":
         return cv2.ORB_create(nfeatures=int(model_conf.get("max_keypoints", 4000)), **options)
-    if model_conf["name"] == "akaze":
-        if not hasattr(cv2, "AKAZE_create"):  # OpenCV 5 moved AKAZE to opencv-contrib
-            raise ValueError(f"AKAZE needs OpenCV with AKAZE (cv2 {cv2.__version__} lacks it: opencv-contrib).")
-        return cv2.AKAZE_create(**options)
+    if model_conf["name"] == "akaze":  # OpenCV 5 moved AKAZE to opencv_contrib's xfeatures2d
+        create = getattr(cv2, "AKAZE_create", None) or getattr(getattr(cv2, "xfeatures2d", None), "AKAZE_create", None)
+        if create is None:
+            raise ValueError(f"AKAZE needs OpenCV's contrib modules (cv2 {cv2.__version__} lacks them).")
+        return create(**options)
     raise ValueError(f"Unknown OpenCV detector {model_conf['name']!r}; known: {list(OPENCV_DETECTORS)}.")
 
 

@@ -1,4 +1,4 @@
-"""Binary features (issue 33): OpenCV's ORB in HLoc's layout (uint8 descriptors, scales from
+"""Binary features (issue 33): OpenCV's ORB and AKAZE in HLoc's layout (uint8 descriptors, scales from
 the keypoint size, oris from its angle, in SIFT's convention), Hamming nearest neighbours,
 and MGNetMatcher's putative matches selecting them by the descriptors' dtype."""
 
@@ -34,14 +34,16 @@ def _brute_force_hamming(d0, d1):
     return (bits0[:, None] != bits1[None]).sum(-1)
 
 
-def test_orb_scales_and_orientations_on_a_rotated_scaled_copy():
+@pytest.mark.parametrize("conf_name, num_bytes", [("orb-4000", 32), ("akaze-4000", 61)])
+def test_scales_and_orientations_on_a_rotated_scaled_copy(conf_name, num_bytes):
+    conf = extract_features.confs[conf_name]
     image = _texture()
     h, w = image.shape
     angle, scale = 30.0, 1.25  # p1 = s R(angle) p0 in image coordinates (x towards y), as SIFT's oris
     M = cv2.getRotationMatrix2D((w / 2, h / 2), -angle, scale)
     copy = cv2.warpAffine(image, M, (w, h))
-    f0, f1 = extract_features.extract(image, ORB), extract_features.extract(copy, ORB)
-    assert f0["descriptors"].dtype == np.uint8 and f0["descriptors"].shape == (32, len(f0["keypoints"]))
+    f0, f1 = extract_features.extract(image, conf), extract_features.extract(copy, conf)
+    assert f0["descriptors"].dtype == np.uint8 and f0["descriptors"].shape == (num_bytes, len(f0["keypoints"]))
     assert len(f0["keypoints"]) > 300 and np.all(f0["scales"] > 0)
     matches0, _ = hamming_matches0(*(torch.from_numpy(f["descriptors"]) for f in (f0, f1)), 0.8)
     i = np.nonzero(matches0.numpy() > -1)[0]
@@ -66,14 +68,11 @@ def test_orb_features_are_stored_as_hloc_would():
     assert datasets["keypoints"].dtype == np.float32 and datasets["scales"].dtype == np.float16
 
 
-def test_akaze_is_extracted_or_named_as_missing():
-    conf = extract_features.confs["akaze-4000"]
-    if not hasattr(cv2, "AKAZE_create"):
-        with pytest.raises(ValueError, match="AKAZE"):
-            extract_features.extract(_texture((120, 160)), conf)
-        return
-    feats = extract_features.extract(_texture(), conf)
-    assert feats["descriptors"].dtype == np.uint8 and feats["descriptors"].shape[0] == 61
+def test_akaze_without_opencv_contrib_is_named(monkeypatch):
+    monkeypatch.delattr(cv2, "AKAZE_create", raising=False)
+    monkeypatch.delattr(cv2, "xfeatures2d", raising=False)
+    with pytest.raises(ValueError, match="AKAZE needs OpenCV's contrib modules"):
+        extract_features.extract(_texture((120, 160)), extract_features.confs["akaze-4000"])
 
 
 def test_hamming_nearest_neighbors_equal_brute_force():
