@@ -177,7 +177,7 @@ def test_training_table_from_logs(tmp_path):
 
 
 def test_shipped_run_is_read_from_the_default_weights():
-    assert rt.shipped_run() == "consistency"
+    assert rt.shipped_run() == "negatives"
 
 
 def test_memory_table():
