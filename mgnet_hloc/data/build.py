@@ -347,6 +347,11 @@ def read_manifest(path: Path, root: Optional[Path] = None) -> list[dict]:
     return out
 
 
+def path_name(path: Path) -> str:
+    """The default name of a source: its absolute path with '-' for '/'."""
+    return path.resolve().as_posix().strip("/").replace("/", "-")
+
+
 def source_scene(source: dict, cache_dir: Path, strecha_dir: Optional[Path] = None):
     """A source's name, views, image folder and covisibility (None for Strecha scenes); views
     None for a folder of photos whose reconstruction is too weak (a warning names it)."""
@@ -360,7 +365,7 @@ def source_scene(source: dict, cache_dir: Path, strecha_dir: Optional[Path] = No
     else:
         if kind == "photos":
             image_dir = Path(source["path"])
-            name = source.get("name", image_dir.resolve().as_posix().strip("/").replace("/", "-"))
+            name = source.get("name", path_name(image_dir))
             try:
                 model_dir = reconstruct.main(
                     image_dir, cache_dir / f"{name}-reconstruction", {"matching": source.get("matching", "exhaustive")}
@@ -370,7 +375,7 @@ def source_scene(source: dict, cache_dir: Path, strecha_dir: Optional[Path] = No
                 return name, None, image_dir, None
         else:
             model_dir, image_dir = Path(source["path"]), Path(source["images"])
-            name = source.get("name", model_dir.resolve().as_posix().strip("/").replace("/", "-"))
+            name = source.get("name", path_name(model_dir))
         views, covisible = load_colmap_scene(model_dir, image_dir)
     if source.get("exclude"):
         views, covisible = without_views(views, covisible, source["exclude"], f"source {name}")
