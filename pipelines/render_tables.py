@@ -81,16 +81,20 @@ def _short(value: float) -> str:
 def format_eval_pose(results: dict, words: list[str]) -> str:
     """mgnet_hloc.eval_pose: a row per scene (pairs), a column per method (`methods=A,B`, in
     that order; default all), cells AUC@5/10/20 and (P, R) of the kept matches (`pr=none`: no
-    P, R; `pr=A,B`: only these methods)."""
-    _, opts = _options(words)
+    P, R; `pr=A,B`: only these methods); `mean`: a last row, the mean over the scenes."""
+    plain, opts = _options(words)
     evaluations = results["evaluations"]
     methods = opts["methods"].split(",") if "methods" in opts else list(evaluations[0]["table"])
     with_pr = methods if "pr" not in opts else [] if opts["pr"] == "none" else opts["pr"].split(",")
+    labelled = [(f"{e['name']} ({e['num_pairs']})", e["table"]) for e in evaluations]
+    if "mean" in plain:
+        pairs = sum(e["num_pairs"] for e in evaluations)
+        labelled.append((f"mean over {len(evaluations)} scenes ({pairs})", results["mean"]))
     rows = []
-    for e in evaluations:
-        cells = [f"{e['name']} ({e['num_pairs']})"]
+    for label, table in labelled:
+        cells = [label]
         for m in methods:
-            row = e["table"].get(m)
+            row = table.get(m)
             if row is None:
                 cells.append("-")
                 continue

@@ -76,6 +76,12 @@ def test_eval_pose_table():
     assert rt.format_eval_pose(results, []).splitlines()[2] == (
         "| fountain-P11 (40) | 0.908/0.950/0.975 (.99, .72) | 0.918/0.959/0.980 (.97, .90) |"
     )
+    results["evaluations"].append({"name": "kitchen", "num_pairs": 8, "table": {"NN-ratio": table["NN-ratio"]}})
+    results["mean"] = {"NN-ratio": {"auc": [0.5, 0.6, 0.7], "precision": 0.9, "recall": 0.5}}
+    assert rt.format_eval_pose(results, ["mean", "methods=NN-ratio,MGNet+RANSAC", "pr=none"]).splitlines()[3:] == [
+        "| kitchen (8) | 0.908/0.950/0.975 | - |",
+        "| mean over 2 scenes (48) | 0.500/0.600/0.700 | - |",
+    ]
 
 
 def test_benchmark_tables():
