@@ -55,7 +55,7 @@ def test_manifest_paths_and_errors(tmp_path):
         read_manifest(manifest)
 
 
-def test_project_manifests_keep_validation_and_held_out_scenes_out_of_training():
+def test_project_manifests_keep_validation_fresh_and_held_out_scenes_out_of_training():
     configs = Path(__file__).parents[1] / "configs"
 
     def scene(source):  # the scene folder: SOURCES/strecha/fountain-P11, SOURCES/fox, ...
@@ -63,12 +63,14 @@ def test_project_manifests_keep_validation_and_held_out_scenes_out_of_training()
         return path.parent if path.name in ("images", "sparse") else path
 
     val = read_manifest(configs / "data-val.json", Path("SOURCES"))
+    fresh = read_manifest(configs / "data-fresh.json", Path("SOURCES"))
     manifests = ("data-train.json", "data-train-more.json")
     train = [s for m in manifests for s in read_manifest(configs / m, Path("SOURCES"))]
     assert {scene(s).name for s in val} == {"fountain-P11", "vggsfm_british_museum", "vggsfm_kitchen"}
     assert not {scene(s) for s in val} & {scene(s) for s in train}
-    assert len({s.get("name", s["path"].name) for s in train}) == len(train)  # one cache entry per scene
+    names = [s.get("name", s["path"].name) for s in train + val + fresh]
+    assert not {scene(s) for s in fresh} & {scene(s) for s in train + val} and len(set(names)) == len(names)
     held_out = ("castle-P19", "castle-P30", "lund_door", "imb_reichstag")
-    assert not [s for s in val + train if any(h in s["path"].as_posix() for h in held_out)]
+    assert not [s for s in val + train + fresh if any(h in s["path"].as_posix() for h in held_out)]
     fox = [s for s in train if scene(s) == Path("SOURCES/fox")]
     assert len(fox) == 1 and "exclude" not in fox[0]  # fox trains in full, never split with validation
