@@ -108,6 +108,26 @@ def format_eval_pose(results: dict, words: list[str]) -> str:
     return _table(head, rows)
 
 
+def setting_of(conf: dict) -> str:
+    """eval_pose's settings in words: estimator, the K MGNet normalizes with, day or night."""
+    k = "inside HLoc" if conf.get("mgnet_intrinsics") == "guessed" else "true K"
+    pairs = f"day-night ({conf['night']})" if conf.get("night") else "day"
+    return f"{conf.get('estimator', 'opencv')}, {k}, {pairs}"
+
+
+def format_eval_pose_means(results: list[dict], words: list[str]) -> str:
+    """Several mgnet_hloc.eval_pose results files: a row per file (its settings), a column per
+    method (`methods=A,B`; default the first file's), cells the mean AUC@5 over its scenes."""
+    _, opts = _options(words)
+    methods = opts["methods"].split(",") if "methods" in opts else list(results[0]["mean"])
+    rows = []
+    for r in results:
+        means = r["mean"]
+        cells = [f"{setting_of(r.get('conf', {}))} ({sum(e['num_pairs'] for e in r['evaluations'])})"]
+        rows.append(cells + [f"{means[m]['auc'][0]:.3f}" if m in means else "-" for m in methods])
+    return _table(["setting (pairs): mean AUC@5 over the scenes"] + methods, rows)
+
+
 def format_benchmark(results: dict, words: list[str]) -> str:
     """mgnet_hloc.benchmark: `mgnet` (default): ms per pair (pairs/s) per N and case;
     `end_to_end`: match_features per matcher on the scene; `yardstick`: the matrix products;
@@ -361,8 +381,14 @@ def render(spec: str, root: Path | None = None) -> str:
     source = root / path
     if path.rstrip("/") == "training" and source.is_dir():
         return format_training(source, words) + "\n\n*Rendered from `training/*/log.jsonl` and `training/runs.json`.*\n"
-    if not source.exists():
-        return f"*Not measured yet: `{path}` is not committed; the command named above writes it.*\n"
+    missing = [p for p in path.split("+") if not (root / p).exists()]
+    if missing:
+        return f"*Not measured yet: `{missing[0]}` is not committed; the command named above writes it.*\n"
+    if "+" in path:  # several eval_pose results files: a row each
+        results = [json.loads((root / p).read_text()) for p in path.split("+")]
+        digests = sorted({d[:12] for r in results for d in r.get("provenance", {}).get("weights_sha256", {}).values()})
+        footer = f"*The means of {len(results)} results files, weights {', '.join(digests)}: each file's table below.*"
+        return format_eval_pose_means(results, words) + "\n\n" + footer + "\n"
     results = json.loads(source.read_text())
     kind = kind_of(results)
     if kind not in FORMATTERS:

@@ -198,3 +198,24 @@ def test_memory_table():
         "|---|---|---|---|---|---|",
         "| 1000 | MGNetMatcher | 900 | 250 | 261 | 1.2 |",
     ]
+
+
+def test_eval_pose_means_table_has_a_row_per_results_file(tmp_path):
+    def results(conf, auc):
+        mean = {"NN-ratio": {"auc": [auc, 0.6, 0.7]}, "AdaLAM": {"auc": [auc + 0.01, 0.6, 0.7]}}
+        evaluations = [{"name": "a", "num_pairs": 3}, {"name": "b", "num_pairs": 4}]
+        provenance = {"weights_sha256": {"default": "2a255780069d" + "0" * 52}}
+        return {"conf": conf, "evaluations": evaluations, "mean": mean, "provenance": provenance}
+
+    (tmp_path / "day.json").write_text(json.dumps(results({"estimator": "opencv"}, 0.5)))
+    night = {"estimator": "lo-ransac", "mgnet_intrinsics": "guessed", "night": "phone"}
+    (tmp_path / "night.json").write_text(json.dumps(results(night, 0.25)))
+    assert rt.render("day.json+night.json methods=AdaLAM,NN-ratio,MGNet", tmp_path).splitlines() == [
+        "| setting (pairs): mean AUC@5 over the scenes | AdaLAM | NN-ratio | MGNet |",
+        "|---|---|---|---|",
+        "| opencv, true K, day (7) | 0.510 | 0.500 | - |",
+        "| lo-ransac, inside HLoc, day-night (phone) (7) | 0.260 | 0.250 | - |",
+        "",
+        "*The means of 2 results files, weights 2a255780069d: each file's table below.*",
+    ]
+    assert "`missing.json` is not committed" in rt.render("day.json+missing.json", tmp_path)
