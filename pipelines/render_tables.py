@@ -15,6 +15,7 @@ compare_plain.json, training_speed.json; with --colmap_images), `pipelines.scale
 `--compare_scheduler` run's report.json), `pipelines.aachen` (report_full.json) or
 `pipelines.reconstruction` (report.json), or the
 folder `training`, whose runs' log.jsonl and config.json make the table of training runs.
+Several eval_pose results files joined by `+` make one table of their means, a row per file.
 The words after the path select what the table shows (per kind, below). Each table ends with
 a line naming the machine, torch, commit, weights and command of its results file. A region
 whose results file is not committed yet renders one line saying so, and is not an error.
