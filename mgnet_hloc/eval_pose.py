@@ -33,8 +33,11 @@ Reported: AUC@5/10/20 of the pose error max(rotation error, translation angle) (
 count as infinite), OANet's mAP@5/10/20, precision and recall of the kept matches against
 ground-truth inliers (symmetric epipolar distance in pixels below inlier_threshold_px;
 recall over the GT inliers among all nearest-neighbour matches, one per keypoint of
-image 0), and the time per pair (matching + filtering + pose). Also a picture of the
-matches kept and rejected for a few pairs.
+image 0), and the time per pair (matching + filtering + pose); for each MGNet method, its
+AUC@5 minus NN-ratio's and AdaLAM's (where they ran) per set and over the sets, with a 95 %
+paired bootstrap interval over the pairs (geometry.paired_auc_difference): how far apart
+two methods must be before these pairs tell them apart. Also a picture of the matches kept
+and rejected for a few pairs.
 
 SuperGlue's rot0/rot1 (EXIF rotations) are read and not applied: SIFT is rotation
 invariant and K0, K1, T_0to1 describe the images as stored.
@@ -63,6 +66,7 @@ from .geometry import (
     guess_intrinsics,
     mean_focal,
     normalize_keypoints,
+    paired_auc_difference,
     pixel_epipolar_distance,
     pose_auc,
     pose_map,
@@ -656,6 +660,42 @@ def print_tables(evaluations: list[dict]) -> dict | None:
     return mean
 
 
+BASELINES = ("NN-ratio", "AdaLAM")  # what each MGNet method's difference is measured against
+
+
+def auc_differences(evaluations: list[dict], methods: Sequence[str]) -> list[dict]:
+    """AUC@5 of each MGNet method minus each baseline run beside it, per set and (for several
+    sets) their mean, with the 95 % interval of geometry.paired_auc_difference."""
+    out = []
+    for method in (m for m in methods if m.startswith("MGNet")):
+        for baseline in (b for b in BASELINES if b in methods):
+            per_set = [
+                [(r["methods"][method]["errors"], r["methods"][baseline]["errors"]) for r in e["pairs"]]
+                for e in evaluations
+            ]
+            entry = {"method": method, "baseline": baseline}
+            entry["sets"] = {e["name"]: paired_auc_difference([s]) for e, s in zip(evaluations, per_set) if s}
+            entry["mean"] = paired_auc_difference(per_set) if len(per_set) > 1 and all(per_set) else None
+            out.append(entry)
+    return out
+
+
+def difference_text(value: dict) -> str:
+    """One paired_auc_difference result: "+0.012 [-0.020, +0.045]"."""
+    low, high = value["ci95"]
+    return f"{value['difference']:+.3f} [{low:+.3f}, {high:+.3f}]"
+
+
+def format_differences(differences: list[dict]) -> str:
+    """The AUC@5 differences as printed lines: difference [95 % interval] per set and mean."""
+    lines = ["AUC@5 difference to the baselines, [95 % paired bootstrap interval over pairs]"]
+    for d in differences:
+        cells = [*d["sets"].items()] + ([("mean", d["mean"])] if d["mean"] else [])
+        text = ", ".join(f"{name} {difference_text(v)}" for name, v in cells)
+        lines.append(f"{d['method']} - {d['baseline']}: {text}")
+    return "\n".join(lines)
+
+
 def main(
     output: Path,
     strecha: Sequence[Path] = (),
@@ -717,7 +757,11 @@ def main(
         for name, sweep in sweeps.items():
             print(format_sweep(name, sweep))
         plot_sweep(output / "keep_rule_sweep.png", sweeps)
+    differences = auc_differences(evaluations, methods)
+    if differences:
+        print(format_differences(differences))
     report = {"conf": conf, "weights": str(weights), "evaluations": evaluations, "mean": mean}
+    report["differences"] = differences
     report["provenance"] = provenance
     atomic_write_text(output / "results.json", json.dumps(report, indent=1, default=float))
     logger.info(f"Wrote {output / 'results.json'} and pictures in {output / 'plots'}.")

@@ -140,6 +140,40 @@ def pose_map(errors, thresholds=(5, 10, 20)) -> list[float]:
     return [float(np.mean(cum[:thr])) for thr in thresholds]
 
 
+BOOTSTRAP_RESAMPLES = 1000
+
+
+def paired_auc_difference(
+    scenes, threshold: float = 5, num_resamples: int = BOOTSTRAP_RESAMPLES, seed: int = 0
+) -> dict:
+    """How sure a difference of pose AUC between two methods on the same pairs is.
+
+    scenes: per scene, its pairs' (errors_a, errors_b), each a list of pose errors (one
+    per RANSAC run). Returns "difference", the mean over the scenes of AUC_a - AUC_b at
+    `threshold` (pose_auc over every run of every pair), and "ci95", the 2.5 and 97.5
+    percentiles of that mean when each scene's pairs are drawn again with replacement
+    (a paired bootstrap: a drawn pair brings both methods' errors)."""
+    scenes = [list(s) for s in scenes]
+    if not scenes or any(not s for s in scenes):
+        raise ValueError("paired_auc_difference needs at least one pair in every scene.")
+
+    def mean_difference(draws) -> float:
+        return float(
+            np.mean(
+                [
+                    pose_auc([e for i in idx for e in s[i][0]], (threshold,))[0]
+                    - pose_auc([e for i in idx for e in s[i][1]], (threshold,))[0]
+                    for s, idx in zip(scenes, draws)
+                ]
+            )
+        )
+
+    rng = np.random.default_rng(seed)
+    resampled = [mean_difference([rng.integers(0, len(s), len(s)) for s in scenes]) for _ in range(num_resamples)]
+    low, high = np.percentile(resampled, [2.5, 97.5])
+    return {"difference": mean_difference([range(len(s)) for s in scenes]), "ci95": [float(low), float(high)]}
+
+
 def recover_pose(E: np.ndarray, x0: np.ndarray, x1: np.ndarray):
     """(R, t) of camera 1 relative to camera 0 from an essential matrix and the normalized
     correspondences that support it (cheirality check); None with fewer than 5."""

@@ -30,6 +30,7 @@ import sys
 from pathlib import Path
 
 from mgnet_hloc.cli import entry_point, make_parser
+from mgnet_hloc.eval_pose import difference_text
 
 ROOT = Path(__file__).resolve().parent.parent
 MARKED_FILES = ("README.md", "docs/*.md", "mgnet_hloc/weights/README.md", "training/README.md")
@@ -79,11 +80,36 @@ def _short(value: float) -> str:
     return f"{value:.2f}".lstrip("0") if value < 1 else f"{value:.2f}"
 
 
+def _difference_columns(results: dict) -> list[tuple[str, dict]]:
+    """(column head, eval_pose's difference entry) of each MGNet method minus a baseline."""
+    if not results.get("differences"):
+        raise ValueError("These eval_pose results hold no AUC differences (written before eval_pose computed them).")
+    return [(f"{d['method']} - {d['baseline']}", d) for d in results["differences"]]
+
+
+def format_eval_pose_differences(results: dict) -> str:
+    """eval_pose's AUC@5 differences: a row per scene and the mean, a column per MGNet method
+    minus baseline, cells the difference and its 95 % paired bootstrap interval."""
+    columns = _difference_columns(results)
+    names = [e["name"] for e in results["evaluations"]]
+    rows = [
+        [f"{n} ({e['num_pairs']})"] + [difference_text(d["sets"][n]) for _, d in columns]
+        for n, e in zip(names, results["evaluations"])
+    ]
+    if columns[0][1]["mean"] is not None:
+        rows.append([f"mean over {len(names)} scenes"] + [difference_text(d["mean"]) for _, d in columns])
+    return _table(["AUC@5 difference [95 % interval]"] + [head for head, _ in columns], rows)
+
+
 def format_eval_pose(results: dict, words: list[str]) -> str:
     """mgnet_hloc.eval_pose: a row per scene (pairs), a column per method (`methods=A,B`, in
     that order; default all), cells AUC@5/10/20 and (P, R) of the kept matches (`pr=none`: no
-    P, R; `pr=A,B`: only these methods); `mean`: a last row, the mean over the scenes."""
+    P, R; `pr=A,B`: only these methods); `mean`: a last row, the mean over the scenes;
+    `differences`: instead, each MGNet method's AUC@5 minus each baseline's with its 95 %
+    interval (format_eval_pose_differences)."""
     plain, opts = _options(words)
+    if "differences" in plain:
+        return format_eval_pose_differences(results)
     evaluations = results["evaluations"]
     methods = opts["methods"].split(",") if "methods" in opts else list(evaluations[0]["table"])
     with_pr = methods if "pr" not in opts else [] if opts["pr"] == "none" else opts["pr"].split(",")
@@ -118,8 +144,18 @@ def setting_of(conf: dict) -> str:
 
 def format_eval_pose_means(results: list[dict], words: list[str]) -> str:
     """Several mgnet_hloc.eval_pose results files: a row per file (its settings), a column per
-    method (`methods=A,B`; default the first file's), cells the mean AUC@5 over its scenes."""
-    _, opts = _options(words)
+    method (`methods=A,B`; default the first file's), cells the mean AUC@5 over its scenes;
+    `differences`: instead, columns of each MGNet method minus baseline (the first file's),
+    cells the mean difference over the scenes and its 95 % interval."""
+    plain, opts = _options(words)
+    if "differences" in plain:
+        heads = [head for head, _ in _difference_columns(results[0])]
+        rows = []
+        for r in results:
+            by_head = dict(_difference_columns(r))
+            cells = [f"{setting_of(r.get('conf', {}))} ({sum(e['num_pairs'] for e in r['evaluations'])})"]
+            rows.append(cells + [difference_text(by_head[h]["mean"]) if h in by_head else "-" for h in heads])
+        return _table(["setting (pairs): mean AUC@5 difference [95 % interval]"] + heads, rows)
     methods = opts["methods"].split(",") if "methods" in opts else list(results[0]["mean"])
     rows = []
     for r in results:

@@ -12,6 +12,8 @@ from mgnet_hloc.model import MGNet
 from mgnet_hloc import load_model, save_checkpoint
 from mgnet_hloc.eval_pose import (
     DEFAULT_METHODS,
+    auc_differences,
+    format_differences,
     format_table,
     main,
     pairs_from_gt_file,
@@ -20,6 +22,7 @@ from mgnet_hloc.eval_pose import (
 )
 from mgnet_hloc.geometry import (
     epipolar_line_distances,
+    paired_auc_difference,
     estimate_pose_ransac,
     pixel_epipolar_distance,
     ransac_pose_errors,
@@ -150,6 +153,51 @@ def test_summarize_counts():
     assert "NN-ratio" in format_table("x", 2, {"NN-ratio": table})
 
 
+def test_paired_auc_difference_small_exact_cases():
+    inf = float("inf")
+    same = [([1.0, 2.0], [1.0, 2.0]), ([inf], [inf])]
+    assert paired_auc_difference([same]) == {"difference": 0.0, "ci95": [0.0, 0.0]}
+    better_everywhere = [([0.0], [inf])] * 4
+    assert paired_auc_difference([better_everywhere]) == {"difference": 1.0, "ci95": [1.0, 1.0]}
+    # two pairs, a right on one of them: AUC@5 0.5 against 0; a draw of both pairs again
+    # gives a difference of 1 (p0 twice, 1/4), 0.5 (1/2) or 0 (p1 twice, 1/4)
+    half = [([0.0], [10.0]), ([10.0], [10.0])]
+    result = paired_auc_difference([half])
+    assert result == {"difference": 0.5, "ci95": [0.0, 1.0]}
+    assert paired_auc_difference([half]) == result  # seeded
+    # several scenes: the mean of their differences, each scene resampled on its own
+    assert paired_auc_difference([half, better_everywhere]) == {"difference": 0.75, "ci95": [0.5, 1.0]}
+    with pytest.raises(ValueError, match="at least one pair"):
+        paired_auc_difference([half, []])
+
+
+def test_auc_differences_pair_each_mgnet_method_with_each_baseline_run_beside_it():
+    def evaluation(name, errors):
+        pairs = [
+            {"methods": {m: {"errors": e} for m, e in zip(("NN-ratio", "MGNet+RANSAC", "NN+GT"), row)}}
+            for row in errors
+        ]
+        return {"name": name, "pairs": pairs}
+
+    one = evaluation("a", [([10.0], [0.0], [0.0])] * 3)
+    methods = ["NN-ratio", "MGNet+RANSAC", "NN+GT"]
+    differences = auc_differences([one], methods)
+    assert differences == [
+        {
+            "method": "MGNet+RANSAC",
+            "baseline": "NN-ratio",
+            "sets": {"a": {"difference": 1.0, "ci95": [1.0, 1.0]}},
+            "mean": None,
+        }
+    ]
+    two = auc_differences([one, evaluation("b", [([0.0], [0.0], [0.0])] * 2)], methods)
+    assert two[0]["sets"]["b"]["difference"] == 0.0 and two[0]["mean"]["difference"] == 0.5
+    assert format_differences(two).splitlines()[1] == (
+        "MGNet+RANSAC - NN-ratio: a +1.000 [+1.000, +1.000], b +0.000 [+0.000, +0.000], mean +0.500 [+0.500, +0.500]"
+    )
+    assert auc_differences([one], ["NN-ratio", "NN+GT"]) == []  # no MGNet method: nothing to compare
+
+
 @pytest.mark.slow
 def test_eval_pose_end_to_end(scene, tmp_path, capsys):
     torch.manual_seed(0)
@@ -176,6 +224,13 @@ def test_eval_pose_end_to_end(scene, tmp_path, capsys):
     assert "AUC@5/10/20" in out and "MGNet+RANSAC" in out
     report = json.loads((tmp_path / "out" / "results.json").read_text())
     assert report["weights"] == str(weights) and len(report["evaluations"]) == 2
+    assert [(d["method"], d["baseline"]) for d in report["differences"]] == [
+        ("MGNet", "NN-ratio"),
+        ("MGNet", "AdaLAM"),
+        ("MGNet+RANSAC", "NN-ratio"),
+        ("MGNet+RANSAC", "AdaLAM"),
+    ]
+    assert "AUC@5 difference to the baselines" in out
     assert len(list((tmp_path / "out" / "plots").glob("*.png"))) == 2
 
 

@@ -3,6 +3,8 @@ what the renderer makes of them, and each formatter makes exactly the table it s
 
 import json
 
+import pytest
+
 from pipelines import render_tables as rt
 
 PROVENANCE = {
@@ -200,6 +202,30 @@ def test_memory_table():
     ]
 
 
+def _differences(a: float, mean: float | None):
+    value = {"difference": a, "ci95": [a - 0.05, a + 0.04]}
+    sets = {"fountain-P11": value, "kitchen": {"difference": -0.01, "ci95": [-0.1, 0.08]}}
+    mean_value = None if mean is None else {"difference": mean, "ci95": [mean - 0.03, mean + 0.02]}
+    return [
+        {"method": "MGNet+RANSAC", "baseline": "NN-ratio", "sets": sets, "mean": mean_value},
+        {"method": "MGNet+RANSAC", "baseline": "AdaLAM", "sets": sets, "mean": mean_value},
+    ]
+
+
+def test_eval_pose_differences_table():
+    evaluations = [{"name": "fountain-P11", "num_pairs": 40}, {"name": "kitchen", "num_pairs": 88}]
+    results = {"evaluations": evaluations, "differences": _differences(0.012, 0.001)}
+    assert rt.format_eval_pose(results, ["differences"]).splitlines() == [
+        "| AUC@5 difference [95 % interval] | MGNet+RANSAC - NN-ratio | MGNet+RANSAC - AdaLAM |",
+        "|---|---|---|",
+        "| fountain-P11 (40) | +0.012 [-0.038, +0.052] | +0.012 [-0.038, +0.052] |",
+        "| kitchen (88) | -0.010 [-0.100, +0.080] | -0.010 [-0.100, +0.080] |",
+        "| mean over 2 scenes | +0.001 [-0.029, +0.021] | +0.001 [-0.029, +0.021] |",
+    ]
+    with pytest.raises(ValueError, match="no AUC differences"):
+        rt.format_eval_pose({"evaluations": evaluations}, ["differences"])
+
+
 def test_eval_pose_means_table_has_a_row_per_results_file(tmp_path):
     def results(conf, auc):
         mean = {"NN-ratio": {"auc": [auc, 0.6, 0.7]}, "AdaLAM": {"auc": [auc + 0.01, 0.6, 0.7]}}
@@ -219,3 +245,12 @@ def test_eval_pose_means_table_has_a_row_per_results_file(tmp_path):
         "*The means of 2 results files, weights 2a255780069d: each file's table below.*",
     ]
     assert "`missing.json` is not committed" in rt.render("day.json+missing.json", tmp_path)
+    for name, mean in (("day.json", 0.02), ("night.json", -0.004)):
+        with_differences = {**json.loads((tmp_path / name).read_text()), "differences": _differences(0.0, mean)}
+        (tmp_path / name).write_text(json.dumps(with_differences))
+    assert rt.render("day.json+night.json differences", tmp_path).splitlines()[:4] == [
+        "| setting (pairs): mean AUC@5 difference [95 % interval] | MGNet+RANSAC - NN-ratio | MGNet+RANSAC - AdaLAM |",
+        "|---|---|---|",
+        "| opencv, true K, day (7) | +0.020 [-0.010, +0.040] | +0.020 [-0.010, +0.040] |",
+        "| lo-ransac, inside HLoc, day-night (phone) (7) | -0.004 [-0.034, +0.016] | -0.004 [-0.034, +0.016] |",
+    ]
