@@ -154,7 +154,8 @@ def format_eval_pose_means(results: list[dict], words: list[str]) -> str:
         for r in results:
             by_head = dict(_difference_columns(r))
             cells = [f"{setting_of(r.get('conf', {}))} ({sum(e['num_pairs'] for e in r['evaluations'])})"]
-            rows.append(cells + [difference_text(by_head[h]["mean"]) if h in by_head else "-" for h in heads])
+            means = [by_head[h]["mean"] if h in by_head else None for h in heads]  # None: one scene only
+            rows.append(cells + [difference_text(m) if m else "-" for m in means])
         return _table(["setting (pairs): mean AUC@5 difference [95 % interval]"] + heads, rows)
     methods = opts["methods"].split(",") if "methods" in opts else list(results[0]["mean"])
     rows = []

@@ -254,3 +254,6 @@ def test_eval_pose_means_table_has_a_row_per_results_file(tmp_path):
         "| opencv, true K, day (7) | +0.020 [-0.010, +0.040] | +0.020 [-0.010, +0.040] |",
         "| lo-ransac, inside HLoc, day-night (phone) (7) | -0.004 [-0.034, +0.016] | -0.004 [-0.034, +0.016] |",
     ]
+    one_scene = {**json.loads((tmp_path / "night.json").read_text()), "differences": _differences(0.0, None)}
+    (tmp_path / "night.json").write_text(json.dumps(one_scene))  # no mean: a file of one scene
+    assert rt.render("day.json+night.json differences", tmp_path).splitlines()[3].endswith("(7) | - | - |")
