@@ -30,7 +30,6 @@ import sys
 from pathlib import Path
 
 from mgnet_hloc.cli import entry_point, make_parser
-from mgnet_hloc.eval_pose import difference_text
 
 ROOT = Path(__file__).resolve().parent.parent
 MARKED_FILES = ("README.md", "docs/*.md", "mgnet_hloc/weights/README.md", "training/README.md")
@@ -80,25 +79,37 @@ def _short(value: float) -> str:
     return f"{value:.2f}".lstrip("0") if value < 1 else f"{value:.2f}"
 
 
-def _difference_columns(results: dict) -> list[tuple[str, dict]]:
-    """(column head, eval_pose's difference entry) of each MGNet method minus a baseline."""
+def _difference_columns(results: dict) -> list[tuple[str, dict[str, str], str | None]]:
+    """Each MGNet method minus a baseline in eval_pose's results: (column head, each scene's
+    cell, the mean's cell or None for one scene), cells "difference [95 % interval]"."""
+    from mgnet_hloc.eval_pose import difference_text  # brings torch: imported for these tables only
+
     if not results.get("differences"):
         raise ValueError("These eval_pose results hold no AUC differences (written before eval_pose computed them).")
-    return [(f"{d['method']} - {d['baseline']}", d) for d in results["differences"]]
+    return [
+        (
+            f"{d['method']} - {d['baseline']}",
+            {name: difference_text(value) for name, value in d["sets"].items()},
+            difference_text(d["mean"]) if d["mean"] else None,
+        )
+        for d in results["differences"]
+    ]
+
+
+def _setting_label(results: dict) -> str:
+    """An eval_pose results file's row label: its settings (setting_of) and its pairs."""
+    return f"{setting_of(results.get('conf', {}))} ({sum(e['num_pairs'] for e in results['evaluations'])})"
 
 
 def format_eval_pose_differences(results: dict) -> str:
     """eval_pose's AUC@5 differences: a row per scene and the mean, a column per MGNet method
     minus baseline, cells the difference and its 95 % paired bootstrap interval."""
     columns = _difference_columns(results)
-    names = [e["name"] for e in results["evaluations"]]
-    rows = [
-        [f"{n} ({e['num_pairs']})"] + [difference_text(d["sets"][n]) for _, d in columns]
-        for n, e in zip(names, results["evaluations"])
-    ]
-    if columns[0][1]["mean"] is not None:
-        rows.append([f"mean over {len(names)} scenes"] + [difference_text(d["mean"]) for _, d in columns])
-    return _table(["AUC@5 difference [95 % interval]"] + [head for head, _ in columns], rows)
+    evaluations = results["evaluations"]
+    rows = [[f"{e['name']} ({e['num_pairs']})"] + [cells[e["name"]] for _, cells, _ in columns] for e in evaluations]
+    if columns[0][2] is not None:
+        rows.append([f"mean over {len(evaluations)} scenes"] + [mean for _, _, mean in columns])
+    return _table(["AUC@5 difference [95 % interval]"] + [head for head, _, _ in columns], rows)
 
 
 def format_eval_pose(results: dict, words: list[str]) -> str:
@@ -149,20 +160,17 @@ def format_eval_pose_means(results: list[dict], words: list[str]) -> str:
     cells the mean difference over the scenes and its 95 % interval."""
     plain, opts = _options(words)
     if "differences" in plain:
-        heads = [head for head, _ in _difference_columns(results[0])]
+        heads = [head for head, _, _ in _difference_columns(results[0])]
         rows = []
         for r in results:
-            by_head = dict(_difference_columns(r))
-            cells = [f"{setting_of(r.get('conf', {}))} ({sum(e['num_pairs'] for e in r['evaluations'])})"]
-            means = [by_head[h]["mean"] if h in by_head else None for h in heads]  # None: one scene only
-            rows.append(cells + [difference_text(m) if m else "-" for m in means])
+            means = {head: mean for head, _, mean in _difference_columns(r)}  # None: one scene only
+            rows.append([_setting_label(r)] + [means.get(h) or "-" for h in heads])
         return _table(["setting (pairs): mean AUC@5 difference [95 % interval]"] + heads, rows)
     methods = opts["methods"].split(",") if "methods" in opts else list(results[0]["mean"])
     rows = []
     for r in results:
         means = r["mean"]
-        cells = [f"{setting_of(r.get('conf', {}))} ({sum(e['num_pairs'] for e in r['evaluations'])})"]
-        rows.append(cells + [f"{means[m]['auc'][0]:.3f}" if m in means else "-" for m in methods])
+        rows.append([_setting_label(r)] + [f"{means[m]['auc'][0]:.3f}" if m in means else "-" for m in methods])
     return _table(["setting (pairs): mean AUC@5 over the scenes"] + methods, rows)
 
 

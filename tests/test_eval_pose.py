@@ -22,8 +22,8 @@ from mgnet_hloc.eval_pose import (
 )
 from mgnet_hloc.geometry import (
     epipolar_line_distances,
-    paired_auc_difference,
     estimate_pose_ransac,
+    paired_auc_difference,
     pixel_epipolar_distance,
     ransac_pose_errors,
     relative_pose_error,
