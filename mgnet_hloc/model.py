@@ -43,11 +43,13 @@ gives each pair's scores as alone, up to float rounding (training-mode batch nor
 count padded entries in their batch statistics).
 
 Memory is linear in N (the kNN similarities are reduced in chunks of rows, at inference the
-edges in chunks of nodes, the global graph is low rank; on glibc the process's heap gives freed
-activations back, mgnet_hloc.memory); training holds the (B, N, k, C) edges for the backward pass.
+edges in chunks of nodes, each chunk's result written into one preallocated output so that no
+small block outlives the chunks' temporaries and fragments the heap; the global graph is low
+rank); training holds the (B, N, k, C) edges for the backward pass. Importing the model changes
+no process-wide setting (allocator, threads).
 
-Reduced precision: under torch.autocast the matrix products run in bf16 / fp16; the kNN
-similarity, the eight-point solve and the verification are computed in fp32.
+Reduced precision: under torch.autocast the matrix products (the kNN similarities among them)
+run in bf16 / fp16; the norms, the eight-point solve and the verification are computed in fp32.
 """
 
 from __future__ import annotations
@@ -60,10 +62,7 @@ from torch.nn import functional as F
 
 from .geometry import symmetric_epipolar_distance
 from .knn import chunk_entries, knn_indices
-from .memory import fix_mmap_threshold
 from .side_information import SIDE_INFORMATION, num_channels
-
-fix_mmap_threshold()  # peak memory linear in N (mgnet_hloc.memory)
 
 default_conf = {
     "iterations": 2,
@@ -258,7 +257,7 @@ class ImplicitGraph(nn.Module):
 
 # Edge entries (nodes x k x C, at inference) made and reduced at once on the CPU, sized to
 # stay in the cache (elsewhere knn.ACCELERATOR_CHUNK_ENTRIES).
-EDGE_CHUNK_ENTRIES = 2**20
+EDGE_CHUNK_ENTRIES = 2**18
 
 
 class ExplicitGraph(nn.Module):
@@ -318,13 +317,13 @@ class ExplicitGraph(nn.Module):
         own, neighbour = (t.reshape(b * n, c) for t in self.node_terms(x.transpose(1, 2), w1, b1))
         flat_idx = flat_neighbours(idx).reshape(b * n, k)
         step = max(1, chunk_entries(x.device, EDGE_CHUNK_ENTRIES) // (k * c))
-        maxima = []
+        maxima = own.new_empty(b * n, c)  # filled in place (see knn_indices)
         for i in range(0, b * n, step):
             h = neighbour.index_select(0, flat_idx[i : i + step].reshape(-1)).reshape(-1, k, c)
             h = torch.sub(own[i : i + step, None], h, out=h).relu_()  # (step, k, C), in place
             # max_j (W h_ij + b) = max_j (W h_ij) + b: the bias is added after the max.
-            maxima.append((h @ w2.T).amax(1))
-        return (torch.cat(maxima) + b2).reshape(b, n, c)
+            torch.amax(h @ w2.T, 1, out=maxima[i : i + step])
+        return (maxima + b2).reshape(b, n, c)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         # (B, C, N), mask (B, N) or None -> (B, C, N)
