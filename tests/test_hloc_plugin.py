@@ -1,9 +1,12 @@
-""" "mgnet" as an HLoc matcher: the .pth import hook, against a stand-in `hloc` (tests/fake_hloc).
+""" "mgnet" as an HLoc matcher: the .pth import hook, against the real HLoc.
 
-Every check runs in a fresh interpreter, so that neither the stand-in `hloc` nor the finder
-leaks into this process. `_run(code, pth=True)` starts Python with -S (no site-packages
-processing, so no installed copy of our .pth), gives it this interpreter's sys.path, and
-processes a temporary site directory holding exactly PTH_LINE the way site.py does.
+Every check runs in a fresh interpreter, so that neither `hloc` nor the finder leaks into
+this process. `_run(code, pth=True)` starts Python with -S (no site-packages processing, so
+no installed copy of our .pth), gives it this interpreter's sys.path, and processes a
+temporary site directory holding exactly PTH_LINE the way site.py does. With hloc=True the
+code imports the HLoc installed here (`pip install --no-deps ../shared/hloc`, as .ci/run
+does; the check is skipped without it); with hloc=False an installed HLoc is hidden from
+the interpreter's path finder, as if it were not installed.
 """
 
 import base64
@@ -25,20 +28,45 @@ import pytest
 from mgnet_hloc import hloc_plugin
 
 ROOT = Path(__file__).resolve().parents[1]
-FAKE_HLOC = Path(__file__).resolve().parent / "fake_hloc"
+NO_HLOC = "the real HLoc is not installed (pip install --no-deps ../shared/hloc)"
+
+# Run before the code when hloc=False: the path finder, wrapped so that it finds no `hloc`
+# package or module (the wrapper imports nothing; its type is not named MGNetHlocFinder).
+HIDE_HLOC = """
+import sys
+class HlocHidden:
+    def __init__(self, finder):
+        self.finder = finder
+    def find_spec(self, name, path=None, target=None):
+        if name == "hloc" or name.startswith("hloc."):
+            return None
+        return self.finder.find_spec(name, path, target)
+    def __getattr__(self, name):
+        return getattr(self.finder, name)
+sys.meta_path[:] = [HlocHidden(f) if getattr(f, "__name__", "") == "PathFinder" else f for f in sys.meta_path]
+"""
+
+
+def _hloc_package() -> Path:
+    """The folder of the installed `hloc` package; skips the test where there is none."""
+    spec = importlib.util.find_spec("hloc")
+    if spec is None or spec.origin is None:
+        pytest.skip(NO_HLOC)
+    return Path(spec.origin).parent
 
 
 def _run(code, tmp_path, hloc=True, pth=True, flags=("-S",)):
     """Run `code` in a fresh interpreter; return its stdout parsed as JSON (last line)."""
-    path = [str(FAKE_HLOC)] if hloc else []
-    path += [str(ROOT)] + [p for p in sys.path if p and Path(p).is_dir()]
-    prelude = ""
+    if hloc:
+        _hloc_package()
+    path = [str(ROOT)] + [p for p in sys.path if p and Path(p).is_dir()]
+    prelude = "" if hloc else HIDE_HLOC
     if pth:
         site_dir = tmp_path / "site"
         site_dir.mkdir(exist_ok=True)
         (site_dir / hloc_plugin.PTH_NAME).write_text(hloc_plugin.PTH_LINE, encoding="utf-8")
         # Twice, as some site.py runs do: the finder must still be registered once.
-        prelude = f"import site; site.addsitedir({str(site_dir)!r}); site.addsitedir({str(site_dir)!r})\n"
+        prelude += f"import site; site.addsitedir({str(site_dir)!r}); site.addsitedir({str(site_dir)!r})\n"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(path)}
     result = subprocess.run(
         [sys.executable, *flags, "-c", prelude + textwrap.dedent(code)],
@@ -72,8 +100,6 @@ def test_pth_registers_one_finder_and_imports_nothing(tmp_path):
 
 
 def test_without_hloc_the_module_is_missing_as_usual(tmp_path):
-    if importlib.util.find_spec("hloc") is not None:
-        pytest.skip("a real hloc is installed in this environment")
     out, _ = _run(
         """
         import json, sys
@@ -233,16 +259,18 @@ def test_register_by_hand(tmp_path):
 
 
 def test_hloc_own_matcher_module_wins(tmp_path):
-    """A `hloc/matchers/mgnet.py` inside HLoc is found before ours (the finder comes last)."""
-    fake = tmp_path / "hloc_copy"
-    shutil.copytree(FAKE_HLOC, fake)
-    (fake / "hloc" / "matchers" / "mgnet.py").write_text("OWN = True\n")
+    """A `hloc/matchers/mgnet.py` inside HLoc is found before ours (the finder comes last):
+    a copy of the installed HLoc (it is not ours to write into) with such a file, first on
+    sys.path."""
+    copy = tmp_path / "hloc_copy"
+    shutil.copytree(_hloc_package(), copy / "hloc", ignore=shutil.ignore_patterns("__pycache__"))
+    (copy / "hloc" / "matchers" / "mgnet.py").write_text("OWN = True\n")
     code = (
-        f"import sys; sys.path.insert(0, {str(fake)!r}); import json, hloc.matchers.mgnet as m; "
-        "print(json.dumps(hasattr(m, 'OWN')))"
+        f"import sys; sys.path.insert(0, {str(copy)!r}); import json, hloc.matchers.mgnet as m; "
+        "print(json.dumps([hasattr(m, 'OWN'), m.__file__]))"
     )
-    out, _ = _run(code, tmp_path, hloc=False)
-    assert out is True
+    out, _ = _run(code, tmp_path)
+    assert out == [True, str(copy / "hloc" / "matchers" / "mgnet.py")]
 
 
 def _installed_distribution():

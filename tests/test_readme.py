@@ -3,9 +3,9 @@
 Every ```python block of README.md is executed, one after the other in one namespace (a
 later block may use what an earlier one defined), in a fresh interpreter whose working
 directory holds what the README says is there: the demo's scene in outputs/demo/dataset
-(pipelines.demo, its "tiny" variant to keep this quick). HLoc is not installable here, so
-its block runs against the stand-in tests/fake_hloc (HLoc's extract_features "sift",
-match_features.main and matcher lookup) unless a real HLoc is installed.
+(pipelines.demo, its "tiny" variant to keep this quick). The HLoc block runs against the
+real HLoc (`pip install --no-deps ../shared/hloc`, as .ci/run does); where it is not
+installed the test is skipped.
 """
 
 import importlib.util
@@ -18,13 +18,13 @@ import textwrap
 from pathlib import Path
 
 import h5py
+import pytest
 
 from mgnet_hloc.io import names_to_pair, parse_pairs, read_matches
 from pipelines import demo
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
-FAKE_HLOC = Path(__file__).resolve().parent / "fake_hloc"
 
 RUNNER = textwrap.dedent(
     """
@@ -56,9 +56,10 @@ def test_readme_python_blocks_run_as_pasted(tmp_path):  # 4-10 s: not slow
     text = README.read_text(encoding="utf-8")
     blocks = python_blocks(text)
     assert len(blocks) >= 2 and any("from hloc import" in b for b in blocks), "the HLoc and Python API examples"
+    if importlib.util.find_spec("hloc") is None:
+        pytest.skip("the README's HLoc example needs the real HLoc (pip install --no-deps ../shared/hloc)")
     demo.main(tmp_path / "outputs" / "demo" / "dataset", "tiny")  # what the demo writes there
-    path = [str(ROOT)] + ([str(FAKE_HLOC)] if importlib.util.find_spec("hloc") is None else [])
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(path + [os.environ.get("PYTHONPATH", "")])}
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
     # the HLoc block's result is `matches`, which the API block reuses: keep it under another name
     blocks = [b + ("\nmatches_file = matches\n" if "from hloc import" in b else "") for b in blocks]
     result = subprocess.run(
