@@ -252,13 +252,11 @@ def speed(model, device: torch.device, sizes, repeats: int) -> list[dict]:
     return rows
 
 
-def fountain(device: torch.device, scene: Path, outputs: Path, weights: Sequence[str] = ()) -> dict:
-    """Agreement of reduced precision and batches with fp32 alone, and match_features end
-    to end with MGNet (default weights, then each of `weights`) beside AdaLAM and NN-mutual,
-    on the 27 fountain-P11 pairs i-(i+1..i+3)."""
-    from . import extract_features, logger, match_features
+def scene_pairs(scene: Path, outputs: Path) -> tuple[Path, list[tuple[str, str]]]:
+    """A Strecha scene's SIFT 4096 features (extracted into outputs/feats-sift-n4096.h5 if
+    missing) and its pairs i-(i+1..i+3), also written to outputs/pairs-fountain.txt."""
+    from . import extract_features
     from .io import parse_pairs
-    from .matcher import MGNetMatcher, mgnet_outputs
 
     if not (scene / "images").is_dir():
         raise FileNotFoundError(f"Strecha scene folder {scene} has no images/ (--strecha).")
@@ -271,7 +269,18 @@ def fountain(device: torch.device, scene: Path, outputs: Path, weights: Sequence
     pairs_path.write_text(
         "".join(f"{a} {names[j]}\n" for i, a in enumerate(names) for j in range(i + 1, min(i + 4, len(names))))
     )
-    pairs = parse_pairs(pairs_path)
+    return features, parse_pairs(pairs_path)
+
+
+def fountain(device: torch.device, scene: Path, outputs: Path, weights: Sequence[str] = ()) -> dict:
+    """Agreement of reduced precision and batches with fp32 alone, and match_features end
+    to end with MGNet (default weights, then each of `weights`) beside AdaLAM and NN-mutual,
+    on the 27 fountain-P11 pairs i-(i+1..i+3)."""
+    from . import logger, match_features
+    from .matcher import MGNetMatcher, mgnet_outputs
+
+    features, pairs = scene_pairs(scene, outputs)
+    pairs_path = outputs / "pairs-fountain.txt"
     matcher = MGNetMatcher({"device": str(device)})
     dataset = match_features.FeaturePairsDataset(pairs, features, features, keys=matcher.feature_keys)
     prepared = [matcher.correspondences(dataset[i]) for i in range(len(pairs))]
@@ -340,6 +349,64 @@ def main(
         results["end_to_end"] = fountain(dev, Path(scene), Path(outputs), weights)
     write_results(Path(outputs) / "results.json", results, provenance=provenance)
     return results
+
+
+def profile_run(scene: Path | None, outputs: Path, n: int = 2048, repeats: int = 5, device: str = "cpu") -> dict:
+    """The network's blocks and operators at N in fp32 and in the precision match_features
+    uses ("auto"), and with a Strecha scene (fountain-P11) the stages of matching its pairs
+    with "mgnet" beside "NN-mutual"."""
+    from .matcher import autocast_dtype
+    from .profiling import network_operators, network_regions
+
+    dev = resolve_device(device)
+    results = {"kind": "profile", "N": n, "repeats": repeats, "yardstick_ms": yardstick(dev, repeats)}
+    model = load_model("default", device)
+    x = make_inputs(n, channels=model.input_channels).to(dev)
+    auto = autocast_dtype("auto", dev)
+    results["network"] = {}
+    with torch.no_grad():
+        for name, dtype in {"fp32": None, "auto": auto}.items():
+            row = network_regions(model, x, dtype, repeats)
+            row["operators"] = network_operators(model, x, dtype)
+            row["dtype"] = str(dtype or torch.float32)[6:]
+            results["network"][name] = row
+            print(f"MGNet, N = {n}, {name} ({row['dtype']}): {row['total_ms']:.1f} ms")
+            for label, ms in row["regions_ms"].items():
+                print(f"  {label:>40}: {ms:7.1f} ms")
+    if scene is not None:
+        results["match_features"] = scene_stages(Path(scene), Path(outputs), dev)
+    return results
+
+
+def scene_stages(scene: Path, outputs: Path, device: torch.device) -> dict:
+    """matching_stages of "mgnet" and "NN-mutual" on the scene's pairs i-(i+1..i+3) (SIFT
+    4096, extracted into outputs if missing), each written to an HDF5 matches file."""
+    from . import match_features
+    from .io import H5Appender, names_to_pair
+    from .profiling import matching_stages
+
+    features, pairs = scene_pairs(scene, outputs)
+    stages = {}
+    for name in ("NN-mutual", "mgnet"):
+        conf = match_features.confs[name]["model"]
+        matcher = match_features.build_matcher({**conf, "device": str(device)} if name == "mgnet" else conf)
+        dataset = match_features.FeaturePairsDataset(
+            pairs, features, features, keys=match_features.matcher_feature_keys(matcher)
+        )
+        path = outputs / f"profile-{name}.h5"
+        path.unlink(missing_ok=True)
+        matching_stages(matcher, dataset)  # warm-up: file caches, first-call costs
+        with H5Appender(path) as out:
+            keys = iter([names_to_pair(*pair) for pair in pairs])
+
+            def write(pred, out=out, keys=keys):
+                out.add(next(keys), {k: v.cpu().numpy() for k, v in pred.items()})
+
+            stages[name] = matching_stages(matcher, dataset, write)
+        print(f"match_features {name}, {scene.name}: {stages[name]['total_ms']:.1f} ms per pair")
+        for label, ms in stages[name]["stages_ms"].items():
+            print(f"  {label:>40}: {ms:7.1f} ms")
+    return {"scene": scene.name, "pairs": len(pairs), "stages": stages}
 
 
 def write_results(path: Path, results: dict, weights=None, provenance: dict | None = None) -> None:
@@ -585,6 +652,12 @@ def parser() -> argparse.ArgumentParser:
         "--colmap_confs", nargs="+", default=["mgnet"], help="with --colmap_images: the colmap_db confs"
     )
     parser.add_argument(
+        "--profile",
+        action="store_true",
+        help="where the time goes: the network's blocks and operators at the first of --sizes, "
+        "with --strecha the stages of matching its pairs",
+    )
+    parser.add_argument(
         "--memory", action="store_true", help="peak memory of filter_matches and MGNetMatcher for each of --sizes"
     )
     return parser
@@ -615,6 +688,12 @@ def cli(argv: list[str] | None = None) -> None:
         write_results(args.export_dir / "results.json", results, provenance=provenance)
     elif args.compile:
         compiled_speed(args.device, args.sizes, args.repeats)
+    elif args.profile:
+        from .provenance import run_record
+
+        provenance = run_record("default")  # the commit as the run starts
+        results = profile_run(args.strecha, args.export_dir, args.sizes[0], args.repeats, args.device)
+        write_results(args.export_dir / "profile.json", results, provenance=provenance)
     elif args.memory:
         memory(args.sizes, args.export_dir)
     elif args.compare_plain:

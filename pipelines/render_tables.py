@@ -11,8 +11,8 @@ A markdown file marks a table with
 
 The path (relative to the repository root) is a results file that a measuring command wrote:
 `mgnet_hloc.eval_pose` (results.json), `mgnet_hloc.benchmark` (results.json,
-compare_plain.json, training_speed.json; with --colmap_images), `pipelines.scale` (scale.json; its
-`--compare_scheduler` run's report.json), `pipelines.aachen` (report_full.json) or
+compare_plain.json, training_speed.json, memory.json, profile.json; with --colmap_images),
+`pipelines.scale` (scale.json; its `--compare_scheduler` run's report.json), `pipelines.aachen` (report_full.json) or
 `pipelines.reconstruction` (report.json), or the
 folder `training`, whose runs' log.jsonl and config.json make the table of training runs.
 Several eval_pose results files joined by `+` make one table of their means, a row per file.
@@ -263,6 +263,50 @@ def format_memory(results: dict, words: list[str]) -> str:
     return _table(["N", "features to kept matches", "kept", "MB, model loaded", "peak MB", "s"], rows)
 
 
+def format_profile(results: dict, words: list[str]) -> str:
+    """mgnet_hloc.benchmark --profile: `network` (default): ms per forward of each block in fp32
+    and in the automatic precision, with each one's share and the whole against the fp32
+    matrix-product yardstick; `operators PRECISION` (fp32 or auto): the torch operators by self
+    time; `stages`: ms per pair of each stage of matching the scene's pairs, per matcher."""
+    plain, _ = _options(words)
+    what = plain[0] if plain else "network"
+    if what == "operators":
+        run = results["network"][plain[1] if len(plain) > 1 else "fp32"]
+        rows = [[o["operator"], f"{o['ms']:.1f}", f"{100 * o['share']:.0f} %", o["calls"]] for o in run["operators"]]
+        return _table([f"operator, {run['dtype']}, N = {results['N']}", "ms", "share", "calls"], rows)
+    if what == "stages":
+        stages = results["match_features"]["stages"]
+        labels = list(dict.fromkeys(label for s in stages.values() for label in s["stages_ms"]))
+        rows = [[label] + [_ms(s["stages_ms"].get(label)) for s in stages.values()] for label in labels]
+        rows.append(["**per pair**"] + [f"**{s['total_ms']:.1f}**" for s in stages.values()])
+        head = f"{results['match_features']['scene']} ({results['match_features']['pairs']} pairs), ms per pair"
+        return _table([head, *stages], rows)
+    runs = results["network"]
+    labels = list(dict.fromkeys(label for r in runs.values() for label in r["regions_ms"]))
+    rows = [
+        [label]
+        + [
+            f"{_ms(r['regions_ms'].get(label))} ({_share(r['regions_ms'].get(label), r['total_ms'])})"
+            for r in runs.values()
+        ]
+        for label in labels
+    ]
+    yardstick = results["yardstick_ms"]["float32"]
+    rows.append(
+        ["**forward**"] + [f"**{r['total_ms']:.1f}** ({r['total_ms'] / yardstick:.2f}x)" for r in runs.values()]
+    )
+    head = [f"MGNet, N = {results['N']}, ms (share)"] + [f"{name} ({r['dtype']})" for name, r in runs.items()]
+    return _table(head, rows) + f"\n\n(x: the forward against a 10-GFLOP fp32 matrix product, {yardstick:.1f} ms)"
+
+
+def _ms(value: float | None) -> str:
+    return "-" if value is None else f"{value:.1f}"
+
+
+def _share(value: float | None, total: float) -> str:
+    return "-" if value is None else f"{100 * value / total:.0f} %"
+
+
 def format_scale(results: dict, words: list[str]) -> str:
     """pipelines.scale's scale.json: its own report (every size, exponents, Aachen)."""
     from .scale import format_report
@@ -412,6 +456,7 @@ FORMATTERS = {
     "training_speed": format_training_speed,
     "colmap_db_benchmark": format_colmap_db_benchmark,
     "memory": format_memory,
+    "profile": format_profile,
     "scale": format_scale,
     "compare_scheduler": format_compare_scheduler,
     "aachen": format_aachen,
