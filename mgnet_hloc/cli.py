@@ -5,7 +5,9 @@ Each entry module has `parser() -> argparse.ArgumentParser` (made with `make_par
 decorated with `entry_point`, that parses argv and calls the module's Python `main`; its
 `__main__` block is `sys.exit(cli())`. A user error (bad input, a missing or unreadable file,
 an unknown conf) ends the command with one line `error: ...` on stderr and exit status 1;
-set MGNET_HLOC_TRACEBACK=1 to see the traceback instead.
+set MGNET_HLOC_TRACEBACK=1 to see the traceback instead. Run from the command line (argv None),
+it also sets torch's CPU threads (`command_line_threads`); importing the library or calling
+`cli(argv)` sets nothing process-wide.
 """
 
 from __future__ import annotations
@@ -57,6 +59,19 @@ def error_line(error: BaseException) -> str:
     return f"error: {message}"
 
 
+def command_line_threads() -> int | None:
+    """The torch CPU threads of a command: the CPUs this process may run on less those that other
+    processes keep busy (the 1-minute load average, rounded), at least 1; None where the user
+    chose (OMP_NUM_THREADS). With more threads than free cores, each parallel operator waits for
+    a thread that shares its core with another process: two threads on two cores beside one busy
+    job ran MGNet slower than one thread (docs/benchmarks.md)."""
+    if os.environ.get("OMP_NUM_THREADS"):
+        return None
+    usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    busy = round(os.getloadavg()[0]) if hasattr(os, "getloadavg") else 0
+    return max(1, usable - busy)
+
+
 def _interrupt(signum, frame):
     raise KeyboardInterrupt(f"signal {signum}")
 
@@ -68,6 +83,11 @@ def entry_point(cli: Callable[[list[str] | None], object]) -> Callable[[list[str
 
     @functools.wraps(cli)
     def wrapper(argv: list[str] | None = None) -> int:
+        threads = command_line_threads() if argv is None else None
+        if threads is not None and "torch" in sys.modules:
+            sys.modules["torch"].set_num_threads(threads)
+        elif threads is not None:  # read by torch when it is first imported
+            os.environ["OMP_NUM_THREADS"] = str(threads)
         previous = None
         if threading.current_thread() is threading.main_thread():
             previous = signal.signal(signal.SIGTERM, _interrupt)

@@ -1,0 +1,61 @@
+"""Importing the library changes no process-wide setting; a command run from the command line
+picks torch's CPU threads from the cores that other processes leave free (issue 42, 43)."""
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+from mgnet_hloc import cli
+
+# What HLoc's "mgnet", filter_matches and colmap_db import.
+CORE = "import mgnet_hloc.hloc_matcher, mgnet_hloc.colmap_db; from mgnet_hloc import filter_matches"
+
+
+def _run(code: str, env: dict) -> str:
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env).stdout
+
+
+def test_importing_the_core_sets_no_threads_and_no_allocator():
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    before = _run("import torch; print(torch.get_num_threads())", env)
+    after = _run(f"import torch; {CORE}; print(torch.get_num_threads())", env)
+    assert after == before
+    files = _run(
+        f"import sys; {CORE}; print(*sorted(getattr(m, '__file__', '') or '' for n, m in sys.modules.items() "
+        "if n.startswith('mgnet_hloc')))",
+        env,
+    ).split()
+    assert len(files) > 10
+    for path in files:  # torch.set_num_threads only in cli's command-line runs; no mallopt
+        text = open(path).read()
+        assert "mallopt" not in text, path
+        assert "set_num_threads" not in text or path.endswith("cli.py"), path
+
+
+@pytest.mark.parametrize("load, cpus, threads", [(0.2, 2, 2), (0.9, 2, 1), (1.6, 2, 1), (7.0, 2, 1), (3.4, 16, 13)])
+def test_command_line_threads_leave_the_busy_cores_to_their_jobs(monkeypatch, load, cpus, threads):
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.setattr(os, "getloadavg", lambda: (load, load, load))
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(cpus)))
+    assert cli.command_line_threads() == threads
+
+
+def test_the_users_omp_num_threads_wins(monkeypatch):
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    assert cli.command_line_threads() is None
+
+
+def test_only_a_command_line_run_sets_the_threads(monkeypatch):
+    """cli(argv) (a test, a script) leaves the process as it is; cli() from `python -m`
+    sets OMP_NUM_THREADS before torch is imported (torch.set_num_threads after)."""
+    env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
+    code = (
+        "import os, sys; from mgnet_hloc.cli import entry_point\n"
+        "run = entry_point(lambda argv: None)\n"
+        "run([]); print(os.environ.get('OMP_NUM_THREADS'))\n"
+        "sys.argv = ['x']; run(); print(os.environ.get('OMP_NUM_THREADS'))"
+    )
+    lines = _run(code, env).split()
+    assert lines[0] == "None" and int(lines[1]) >= 1
