@@ -229,26 +229,31 @@ def yardstick(device: torch.device, repeats: int) -> dict:
 
 
 def speed(model, device: torch.device, sizes, repeats: int) -> list[dict]:
+    """ms per pair of MGNet for each N: one pair in fp32 and in the reduced precision, batches of
+    8 and 32 in the precision match_features uses ("auto"; on CUDA also 32 in the reduced one),
+    and beside them NN-mutual of two images of N random 128-D descriptors on the same device."""
     from .matcher import autocast_dtype, mgnet_outputs
+    from .nearest_neighbor import nearest_neighbor_matches0
 
-    auto = autocast_dtype("auto", device)
-    cases = [("fp32", 1, None), (str(reduced_dtype(device))[6:], 1, reduced_dtype(device))]
+    auto, reduced = autocast_dtype("auto", device), reduced_dtype(device)
+    cases = [("fp32", 1, None), (str(reduced)[6:], 1, reduced)]
     cases += [(str(auto)[6:] if auto else "fp32", b, auto) for b in (8, 32)]
-    print(f"  {'N':>5} {'precision':>9} {'B':>3} | {'ms/pair':>8} {'pairs/s':>8}")
+    if device.type == "cuda" and auto != reduced:
+        cases.append((str(reduced)[6:], 32, reduced))
+    print(f"  {'N':>5} {'':>9} {'precision':>9} {'B':>3} | {'ms/pair':>8} {'pairs/s':>8}")
     rows = []
     for n in sizes:
+        generator = torch.Generator().manual_seed(n)
+        desc = [torch.nn.functional.normalize(torch.randn(128, n, generator=generator), dim=0).to(device) for _ in "01"]
+        timings = [("NN-mutual", "fp32", 1, timed(lambda d=desc: nearest_neighbor_matches0(*d), device, repeats))]
         for name, b, dtype in cases:
             corrs = list(make_inputs(n, b, channels=model.input_channels).to(device).unbind(0))
-            ms = (
-                timed(
-                    lambda corrs=corrs, dtype=dtype: mgnet_outputs(model, corrs, dtype),
-                    device,
-                    repeats if b == 1 or device.type == "cuda" else 1,
-                )
-                / b
-            )
-            print(f"  {n:>5} {name:>9} {b:>3} | {ms:>8.1f} {1000 / ms:>8.1f}")
-            rows.append({"N": n, "precision": name, "B": b, "ms_per_pair": ms})
+            batch_repeats = repeats if b == 1 or device.type == "cuda" else 1
+            ms = timed(lambda corrs=corrs, dtype=dtype: mgnet_outputs(model, corrs, dtype), device, batch_repeats)
+            timings.append(("MGNet", name, b, ms / b))
+        for what, name, b, ms in timings:
+            print(f"  {n:>5} {what:>9} {name:>9} {b:>3} | {ms:>8.1f} {1000 / ms:>8.1f}")
+            rows.append({"N": n, "matcher": what, "precision": name, "B": b, "ms_per_pair": ms})
     return rows
 
 

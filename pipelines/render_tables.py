@@ -190,14 +190,16 @@ def format_benchmark(results: dict, words: list[str]) -> str:
         e = results["end_to_end"]
         rows = [[k, f"{100 * v:.2f} %"] for k, v in e["same_as_fp32"].items()]
         return _table([f"{e['scene']}, {e['matches']} mutual matches", "kept / rejected as fp32 alone"], rows)
-    cases = list(dict.fromkeys((r["precision"], r["B"]) for r in results["mgnet"]))
+    # results files before NN-mutual stood beside MGNet name no matcher
+    cases = list(dict.fromkeys((r.get("matcher", "MGNet"), r["precision"], r["B"]) for r in results["mgnet"]))
     by_n = {}
     for r in results["mgnet"]:
-        by_n.setdefault(r["N"], {})[(r["precision"], r["B"])] = r["ms_per_pair"]
+        by_n.setdefault(r["N"], {})[(r.get("matcher", "MGNet"), r["precision"], r["B"])] = r["ms_per_pair"]
     rows = [
         [n] + [f"{ms[c]:.1f} ms ({1000 / ms[c]:.1f}/s)" if c in ms else "-" for c in cases] for n, ms in by_n.items()
     ]
-    return _table(["N"] + [f"{p}, B = {b}" for p, b in cases], rows)
+    head = [f"{p}, B = {b}" if m == "MGNet" else f"{m}, N keypoints per image" for m, p, b in cases]
+    return _table(["N", *head], rows)
 
 
 def format_compare_plain(results: dict, words: list[str]) -> str:

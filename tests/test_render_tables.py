@@ -120,6 +120,51 @@ def test_benchmark_tables():
     )
 
 
+def test_benchmark_table_with_nn_mutual_beside_mgnet():
+    rows = [
+        {"N": 1000, "matcher": "NN-mutual", "precision": "fp32", "B": 1, "ms_per_pair": 5.0},
+        {"N": 1000, "matcher": "MGNet", "precision": "fp32", "B": 1, "ms_per_pair": 50.0},
+    ]
+    assert rt.format_benchmark({"kind": "benchmark", "mgnet": rows}, []).splitlines() == [
+        "| N | NN-mutual, N keypoints per image | fp32, B = 1 |",
+        "|---|---|---|",
+        "| 1000 | 5.0 ms (200.0/s) | 50.0 ms (20.0/s) |",
+    ]
+
+
+def test_profile_tables():
+    run = {
+        "dtype": "float32",
+        "total_ms": 100.0,
+        "regions_ms": {"kNN graph": 60.0, "other": 40.0},
+        "operators": [{"operator": "aten::topk", "ms": 30.0, "share": 0.3, "calls": 8}],
+    }
+    stages = {"NN-mutual": {"total_ms": 50.0, "stages_ms": {"nearest neighbours": 50.0}}}
+    stages["mgnet"] = {"total_ms": 150.0, "stages_ms": {"nearest neighbours": 50.0, "kNN graph": 100.0}}
+    results = {
+        "kind": "profile",
+        "N": 2048,
+        "yardstick_ms": {"float32": 50.0},
+        "network": {"fp32": run, "auto": {**run, "dtype": "bfloat16", "total_ms": 80.0}},
+        "match_features": {"scene": "fountain-P11", "pairs": 27, "stages": stages},
+    }
+    assert rt.format_profile(results, []).splitlines() == [
+        "| MGNet, N = 2048, ms (share) | fp32 (float32) | auto (bfloat16) |",
+        "|---|---|---|",
+        "| kNN graph | 60.0 (60 %) | 60.0 (75 %) |",
+        "| other | 40.0 (40 %) | 40.0 (50 %) |",
+        "| **forward** | **100.0** (2.00x) | **80.0** (1.60x) |",
+        "",
+        "(x: the forward against a 10-GFLOP fp32 matrix product, 50.0 ms)",
+    ]
+    assert rt.format_profile(results, ["operators", "auto"]).splitlines()[2] == "| aten::topk | 30.0 | 30 % | 8 |"
+    assert rt.format_profile(results, ["stages"]).splitlines()[2:] == [
+        "| nearest neighbours | 50.0 | 50.0 |",
+        "| kNN graph | - | 100.0 |",
+        "| **per pair** | **50.0** | **150.0** |",
+    ]
+
+
 def test_compare_plain_table():
     row = {"device": "cpu", "N": 1000, "fast_ms": 50.0, "plain_ms": 100.0, "fast_peak_mb": 45.2, "plain_peak_mb": 114.0}
     row.update(max_logit_diff=3e-5, max_score_diff=1.1e-3)
