@@ -162,7 +162,10 @@ def context_norm_bn_relu(x: torch.Tensor, bn: nn.BatchNorm1d, eps: float, mask: 
     if bn.training or mask is not None or x.shape[-1] == 1:
         return torch.relu(bn(context_norm(x, eps, mask)))
     scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
-    return F.group_norm(x, x.shape[1], scale, bn.bias - bn.running_mean * scale, eps).relu_()
+    # Under autocast x is bf16 / fp16 and would be copied to fp32 and back for the next
+    # product; the group norm takes it as it is (its statistics in fp32 all the same).
+    with torch.autocast(x.device.type, enabled=False):
+        return F.group_norm(x, x.shape[1], scale, bn.bias - bn.running_mean * scale, eps).relu_()
 
 
 class Conv1x1(nn.Conv1d):
@@ -174,8 +177,11 @@ class Conv1x1(nn.Conv1d):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, C, N) -> (B, C', N)
         b = len(x)
+        # x in bf16 / fp16 (under autocast): the bias cast before it is expanded, so that autocast
+        # does not cast a (B, C', N) copy of it
+        bias = self.bias if x.dtype == self.bias.dtype else self.bias.to(x.dtype)
         weight = self.weight[:, :, 0].expand(b, -1, -1)
-        return torch.baddbmm(self.bias[:, None].expand(b, -1, x.shape[-1]), weight, x)
+        return torch.baddbmm(bias[:, None].expand(b, -1, x.shape[-1]), weight, x)
 
 
 class PointCN(nn.Module):
