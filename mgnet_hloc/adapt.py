@@ -395,7 +395,7 @@ def parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--steps", type=int, help="training steps (default: the conf's)")
     parser.add_argument("--minutes", type=float, help="training time budget (default: the conf's)")
-    parser.add_argument("--device", help="default: CUDA when available")
+    parser.add_argument("--device", help="MGNet's device (default: CUDA when available)")
     return parser
 
 

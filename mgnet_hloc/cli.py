@@ -8,6 +8,10 @@ an unknown conf) ends the command with one line `error: ...` on stderr and exit 
 set MGNET_HLOC_TRACEBACK=1 to see the traceback instead. Run from the command line (argv None),
 it also sets torch's CPU threads (`command_line_threads`); importing the library or calling
 `cli(argv)` sets nothing process-wide.
+
+One vocabulary (tests/test_cli_vocabulary.py): an option name means the same thing in every
+command; matchers are named as HLoc's confs (`--matchers mgnet NN-ratio ...`), MGNet's
+precision is `--precision`, and `--device` is DEVICE_HELP's, CUDA when available.
 """
 
 from __future__ import annotations
@@ -21,23 +25,35 @@ import threading
 from typing import Callable
 
 TRACEBACK_VARIABLE = "MGNET_HLOC_TRACEBACK"
+DEVICE_HELP = "MGNet's device (default: CUDA when available)"  # every command's --device
 # What a user's input or files can cause; anything else is a bug and keeps its traceback.
 USER_ERRORS = (ValueError, OSError, KeyError, LookupError)
 
 
+USAGE_ERROR_STATUS = 1  # argparse's own errors too: every user error exits 1 (README)
+# options renamed for one vocabulary (CHANGELOG): an old name's error says the new one
+RENAMED = {"--methods": "--matchers", "--mgnet_precision": "--precision", "--results_path": "--output"}
+
+
 class _Parser(argparse.ArgumentParser):
-    """An unknown option or a bad value is one line `error: ...` on stderr, exit status 2."""
+    """An unknown option or a bad value is one line `error: ...` on stderr (no usage before
+    it), exit status 1 as every other user error."""
 
     def error(self, message: str):
-        self.exit(2, f"error: {message} (see {self.prog} --help)\n")
+        if message.startswith("unrecognized arguments"):
+            given = message.split(":", 1)[1].split()
+            renamed = [f"{old} is {new} now" for old, new in RENAMED.items() if old in given]
+            message += "".join(f"; {r}" for r in renamed)
+        self.exit(USAGE_ERROR_STATUS, f"error: {message} (see {self.prog} --help)\n")
 
 
 class _DefaultsHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
-    """Each option's help followed by its default, unless the help already says it."""
+    """Each option's help followed by its default, unless the help already says it or the
+    option is required (it has none)."""
 
     def _get_help_string(self, action: argparse.Action) -> str:
         help = action.help or ""
-        if "default" in help.lower() or action.default is argparse.SUPPRESS:
+        if "default" in help.lower() or action.default is argparse.SUPPRESS or action.required:
             return help
         return super()._get_help_string(action)
 

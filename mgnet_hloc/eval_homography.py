@@ -63,6 +63,10 @@ from .nearest_neighbor import (
 METHODS = ("NN-ratio", "NN-mutual", "AdaLAM", "MGNet", "MGNet-probability", "NN-mutual+GT")
 ESTIMATORS = ("dlt", "ransac", "magsac")
 METHOD_CONFS = {"MGNet": "mgnet", "MGNet-probability": "mgnet-planar"}  # the match_features conf each runs
+# --matchers: match_features' (HLoc's) conf names, and the ceiling -> the method names that
+# results.json, the tables and docs/results keep (the one place the two are mapped)
+MATCHERS = dict(zip(("NN-ratio", "NN-mutual", "AdaLAM", "mgnet", "mgnet-planar", "NN-mutual+GT"), METHODS))
+assert all(MATCHERS[conf] == method for method, conf in METHOD_CONFS.items())
 CORNER_THRESHOLDS = (1, 3, 5, 10)
 ERROR_CAP = 100.0  # px: a failure or a wild estimate counts as this in the mean corner error
 SWEEP_THRESHOLDS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
@@ -454,9 +458,10 @@ def main(
 ) -> dict:
     """Evaluate each sequence (find_sequences) and all of them together; write
     export_dir/results.json (and results_path where given, its plot beside it),
-    results.md and cumulative_error.png; return the report."""
+    results.md and cumulative_error.png; return the report. methods: METHODS or their
+    matcher names (MATCHERS)."""
     conf = {**confs["default"], **(conf or {})}
-    logger.info(f"Homography evaluation with configuration:\n{pprint.pformat(conf)}")
+    methods = [MATCHERS.get(m, m) for m in methods]
     for what, given, known in (("methods", methods, METHODS), ("estimators", estimators, ESTIMATORS)):
         unknown = [m for m in given if m not in known]
         if unknown:
@@ -464,9 +469,10 @@ def main(
     if conf["features"] not in extract_features.confs:
         raise ValueError(f"Unknown feature conf {conf['features']!r}; known: {list(extract_features.confs)}")
     found = find_sequences(sequences)
+    matcher = _mgnet(methods, weights, conf)
+    logger.info(f"Homography evaluation with configuration:\n{pprint.pformat(conf)}")
     export_dir = Path(export_dir)
     export_dir.mkdir(parents=True, exist_ok=True)
-    matcher = _mgnet(methods, weights, conf)
     from .provenance import run_record
 
     provenance = run_record(weights if matcher else None)  # the commit as the run starts
@@ -502,9 +508,16 @@ def parser() -> argparse.ArgumentParser:
         "--sequences", nargs="+", type=Path, required=True, help="sequence folders, or folders of them (HPatches)"
     )
     parser.add_argument("--export_dir", type=Path, required=True, help="output folder (results.json, .md, plot)")
-    parser.add_argument("--results_path", type=Path, help="also write results.json here (its plot beside it)")
+    parser.add_argument("--output", type=Path, help="also write results.json to this file (its plot beside it)")
     parser.add_argument("--weights", default="default", help="'default', a checkpoint path, or 'none' (untrained)")
-    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS), help="the filters")
+    parser.add_argument(
+        "--matchers",
+        nargs="+",
+        default=list(MATCHERS),
+        choices=list(MATCHERS),
+        help="the matchers compared, by match_features' (HLoc's) conf names (NN-mutual+GT: the ceiling); "
+        "results.json names mgnet MGNet, mgnet-planar MGNet-probability",
+    )
     parser.add_argument(
         "--estimators", nargs="+", default=list(ESTIMATORS), choices=list(ESTIMATORS), help="homography estimators"
     )
@@ -539,7 +552,8 @@ def cli(argv: list[str] | None = None) -> None:
     if args.sweep:
         overrides["sweep"] = True
     weights = None if args.weights.lower() == "none" else args.weights
-    main(args.sequences, args.export_dir, weights, args.methods, overrides, args.estimators, args.results_path)
+    matchers = [MATCHERS[m] for m in args.matchers]
+    main(args.sequences, args.export_dir, weights, matchers, overrides, args.estimators, args.output)
 
 
 if __name__ == "__main__":

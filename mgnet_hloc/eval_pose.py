@@ -87,6 +87,19 @@ from .data.scenes import load_colmap_scene, load_strecha_scene, select_pairs, wi
 
 METHODS = ("NN-ratio", "NN-mutual", "AdaLAM", "MGNet", "MGNet+RANSAC", "MGNet+AdaLAM", "NN-mutual+GT", "NN+GT")
 DEFAULT_METHODS = METHODS[:5]
+# --matchers: match_features' (HLoc's) conf names, and the ceilings -> the method names that
+# results.json, the tables and docs/results keep (the one place the two are mapped)
+MATCHERS = dict(
+    zip(("NN-ratio", "NN-mutual", "AdaLAM", "mgnet", "mgnet+ransac", "mgnet+adalam", "NN-mutual+GT", "NN+GT"), METHODS)
+)
+DEFAULT_MATCHERS = tuple(m for m, method in MATCHERS.items() if method in DEFAULT_METHODS)
+
+
+def methods_of(names: Sequence[str]) -> list[str]:
+    """The method names of matcher names (MATCHERS: mgnet -> MGNet, ...); method names pass as they are."""
+    return [MATCHERS.get(name, name) for name in names]
+
+
 SWEEP_THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95)
 THRESHOLDS = (5, 10, 20)
 PLOT_LINES = 400  # matches drawn per picture (a random subset)
@@ -711,12 +724,14 @@ def main(
 ) -> list[dict]:
     """Evaluate on each Strecha scene, COLMAP (model, images) pair, pairs file and the
     sources of a data manifest (mgnet_hloc.data.build.read_manifest); print per-scene and
-    mean tables and save them (output/results.json, pictures in output/plots)."""
+    mean tables and save them (output/results.json, pictures in output/plots).
+    methods: METHODS or their matcher names (MATCHERS). Bad input is refused before anything
+    is logged or written; an output folder made by a run that fails is removed where empty."""
     conf = {**confs["default"], **(conf or {})}
-    logger.info(f"Relative-pose evaluation with configuration:\n{pprint.pformat(conf)}")
+    methods = methods_of(methods)
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
-        raise ValueError(f"Unknown methods {unknown}; known: {list(METHODS)}")
+        raise ValueError(f"Unknown methods {unknown}; known: {list(METHODS)} (or {list(MATCHERS)})")
     if conf["estimator"] not in POSE_ESTIMATORS:
         raise ValueError(f"Unknown estimator {conf['estimator']!r}; known: {list(POSE_ESTIMATORS)}")
     sources = evaluation_sources(strecha, colmap, manifest, root)
@@ -726,13 +741,31 @@ def main(
         )
     if pairs_file is not None and image_dir is None:
         raise ValueError("A pairs file needs its image folder (image_dir).")
-    output = Path(output)
-    output.mkdir(parents=True, exist_ok=True)
+    if pairs_file is not None and not Path(pairs_file).is_file():
+        raise FileNotFoundError(f"Pairs file {pairs_file} does not exist.")
+    for _, kind, path, _, _ in sources:
+        if kind == "strecha":
+            resolve_strecha_scene(path, strecha_dir)
     model = None
     if any(m.startswith("MGNet") for m in methods):
         from .checkpoint import load_model
 
         model = load_model(weights)
+    logger.info(f"Relative-pose evaluation with configuration:\n{pprint.pformat(conf)}")
+    output = Path(output)
+    made = [p for p in (output, *output.parents) if not p.exists()]
+    output.mkdir(parents=True, exist_ok=True)
+    try:
+        return _evaluate(output, sources, pairs_file, image_dir, weights, methods, conf, model, strecha_dir)
+    except BaseException:
+        for folder in made:  # deepest first: what this run made and left empty
+            if folder.is_dir() and not any(folder.iterdir()):
+                folder.rmdir()
+        raise
+
+
+def _evaluate(output, sources, pairs_file, image_dir, weights, methods, conf, model, strecha_dir) -> list[dict]:
+    """main's evaluation once its input is checked and `output` exists."""
     from .provenance import run_record
 
     provenance = run_record(weights if model is not None else None)  # the commit as the run starts
@@ -791,7 +824,13 @@ def parser() -> argparse.ArgumentParser:
     parser.add_argument("--export_dir", type=Path, required=True, help="output folder (results.json, plots/)")
     parser.add_argument("--weights", default="default", help="'default', a checkpoint path, or 'none' (untrained)")
     parser.add_argument(
-        "--methods", nargs="+", default=list(DEFAULT_METHODS), choices=list(METHODS), help="the filters to compare"
+        "--matchers",
+        nargs="+",
+        default=list(DEFAULT_MATCHERS),
+        choices=list(MATCHERS),
+        help="the matchers compared, by match_features' (HLoc's) conf names, RANSAC on each one's matches "
+        "(mgnet: MGNet's pose from its own E, no RANSAC; mgnet+ransac: RANSAC on its kept matches; "
+        "NN-mutual+GT, NN+GT: the ceilings); results.json names them MGNet, MGNet+RANSAC, MGNet+AdaLAM",
     )
     parser.add_argument(
         "--max_rotation_deg", type=float, help="largest relative rotation of a Strecha pair (default: the conf's)"
@@ -825,9 +864,9 @@ def parser() -> argparse.ArgumentParser:
         help="normalize MGNet's input with the true K (default) or the guessed pinhole, as in HLoc",
     )
     parser.add_argument(
-        "--mgnet_precision",
+        "--precision",
         choices=["auto", "fp32", "bf16", "fp16"],
-        help="MGNet's matrix products (default auto: as MGNetMatcher runs them, bf16 on CPUs with fast bf16)",
+        help="MGNet's precision (default: the conf's, auto: as MGNetMatcher runs it, bf16 on CPUs with fast bf16)",
     )
     return parser
 
@@ -846,7 +885,7 @@ def cli(argv: list[str] | None = None) -> None:
             ("ransac_runs", args.ransac_runs),
             ("estimator", args.estimator),
             ("mgnet_intrinsics", args.mgnet_intrinsics),
-            ("mgnet_precision", args.mgnet_precision),
+            ("mgnet_precision", args.precision),
             ("night", args.night),
             ("night_seed", args.night_seed),
         )
@@ -860,7 +899,7 @@ def cli(argv: list[str] | None = None) -> None:
         args.pairs,
         args.image_dir,
         None if args.weights.lower() == "none" else args.weights,
-        args.methods,
+        methods_of(args.matchers),
         overrides,
         [tuple(c) for c in args.colmap],
         args.manifest,

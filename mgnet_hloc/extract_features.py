@@ -68,6 +68,13 @@ confs = {
     },
 }
 OPENCV_DETECTORS = ("orb", "akaze")
+# what an extraction conf may hold (check_conf): the keys each extractor reads
+CONF_KEYS = ("output", "model", "preprocessing")
+MODEL_KEYS = {
+    "dog": ("name", "options", "descriptor", "max_keypoints"),
+    **dict.fromkeys(OPENCV_DETECTORS, ("name", "max_keypoints", "options")),
+}
+PREPROCESSING_KEYS = ("grayscale", "resize_max", "resize_force")
 
 CHUNK_IMAGES = 32  # at most this many images per task on a Dask cluster
 IMAGE_GLOBS = ["*.jpg", "*.png", "*.jpeg", "*.JPG", "*.PNG"]
@@ -206,6 +213,25 @@ def extract_opencv(image: np.ndarray, conf: dict) -> dict[str, np.ndarray]:
     }
 
 
+def check_conf(conf: dict) -> dict:
+    """conf, or ValueError naming what it holds that no extractor reads (a misspelt option) or
+    an unknown detector: checked before any image is read, also where none is left to extract."""
+    model = conf.get("model", {})
+    if model.get("name") not in MODEL_KEYS:
+        raise ValueError(f"Unknown extractor {model.get('name')!r}; known: {list(MODEL_KEYS)}.")
+    if model.get("descriptor", "rootsift") not in ("rootsift", "sift"):
+        raise ValueError(f"Unknown SIFT descriptor {model['descriptor']!r}; known: ['rootsift', 'sift'].")
+    for what, given, known in (
+        ("extraction conf", conf, CONF_KEYS),
+        (f"{model['name']} extractor", model, MODEL_KEYS[model["name"]]),
+        ("preprocessing", conf.get("preprocessing", {}), PREPROCESSING_KEYS),
+    ):
+        unknown = sorted(set(given) - set(known))
+        if unknown:
+            raise ValueError(f"Unknown {what} options {unknown}; known: {sorted(known)}.")
+    return conf
+
+
 def extract(image: np.ndarray, conf: dict) -> dict[str, np.ndarray]:
     """The features of one image with an extraction conf: SIFT (extract_sift) or OpenCV's
     binary detectors (extract_opencv)."""
@@ -336,10 +362,11 @@ def main(
 ) -> Path:
     """Extract features of the images in image_dir into `feature_path` (default
     export_dir / conf["output"].h5); images already there are skipped unless overwrite.
-    An unreadable image is logged by name and skipped; the others are written.
+    An unreadable image is logged by name and skipped; the others are written. A folder
+    without a readable image (none read, none in the file before) is a ValueError naming it.
     scheduler: chunks of CHUNK_IMAGES images on a Dask cluster (mgnet_hloc.distributed.client:
     an address, "local:N" or a Client), each worker on its own device; the same file."""
-    logger.info(f"Extracting local features with configuration:\n{pprint.pformat(conf)}")
+    check_conf(conf)
     image_dir = check_image_dir(image_dir)
     if feature_path is None:
         if export_dir is None:
@@ -347,6 +374,7 @@ def main(
         feature_path = Path(export_dir, conf["output"] + ".h5")
     feature_path = Path(feature_path)
     names = list_images(image_dir, image_list)
+    logger.info(f"Extracting local features with configuration:\n{pprint.pformat(conf)}")
     with H5Appender(feature_path, flush_items=64) as out:
         if not overwrite:
             done = out.keys()
@@ -376,6 +404,8 @@ def main(
             else "."
         )
     )
+    if failed and len(failed) == len(names) and not feature_path.exists():  # nothing to match, say so
+        raise ValueError(f"Image folder {image_dir} holds no readable image: all {len(failed)} failed.")
     return feature_path
 
 

@@ -39,7 +39,7 @@ from tqdm import tqdm
 
 from . import logger
 from . import validation
-from .cli import entry_point, make_parser
+from .cli import DEVICE_HELP, entry_point, make_parser
 from .adalam import AdalamMatcher
 from .io import (
     H5Appender,
@@ -54,7 +54,7 @@ from .io import (
     read_features,
     unique_pairs,
 )
-from .matcher import MGNetMatcher, mgnet_outputs
+from .matcher import MGNetMatcher
 from .nearest_neighbor import NearestNeighborMatcher, is_binary
 
 confs = {
@@ -102,6 +102,7 @@ confs["mgnet-gated"] = {
 }
 
 MATCHERS = {"mgnet": MGNetMatcher, "nearest_neighbor": NearestNeighborMatcher, "adalam": AdalamMatcher}
+MATCHER_NAMES = {"mgnet": "MGNetMatcher", "nearest_neighbor": "nearest_neighbor", "adalam": "adalam"}  # in messages
 FLUSH_ITEMS = 256  # pairs per part file: at most this many are recomputed after a kill,
 FLUSH_SECONDS = 10.0  # or this many seconds of matching (also while a slow pair runs)
 NUM_WORKERS = min(4, os.cpu_count() or 1)  # feature-loading processes
@@ -114,12 +115,21 @@ CHUNK_PAIRS = 256  # at most this many pairs per task on a Dask cluster
 _models: dict[str, torch.nn.Module] = {}  # a Dask worker's matcher, built on its first chunk
 
 
-def build_matcher(model_conf: dict) -> torch.nn.Module:
-    """The matcher of a conf["model"] (a name of MATCHERS), in eval mode."""
+def check_model_conf(model_conf: dict) -> dict:
+    """A conf["model"] without its name, checked as its matcher checks it: a name of MATCHERS,
+    no option the matcher lacks (ValueError naming them), without building the matcher."""
     name = model_conf.get("name")
     if name not in MATCHERS:
         raise ValueError(f"Unknown matcher {name!r}; known: {sorted(MATCHERS)}.")
-    return MATCHERS[name]({k: v for k, v in model_conf.items() if k != "name"}).eval()
+    options = {k: v for k, v in model_conf.items() if k != "name"}
+    validation.with_defaults(options, MATCHERS[name].default_conf, MATCHER_NAMES[name])
+    return options
+
+
+def build_matcher(model_conf: dict) -> torch.nn.Module:
+    """The matcher of a conf["model"] (a name of MATCHERS), in eval mode."""
+    options = check_model_conf(model_conf)
+    return MATCHERS[model_conf["name"]](options).eval()
 
 
 def matcher_feature_keys(model: torch.nn.Module) -> tuple[str, ...]:
@@ -259,7 +269,7 @@ def match_from_paths(
     intrinsics=None,
     scheduler=None,
 ):
-    logger.info(f"Matching local features with configuration:\n{pprint.pformat(conf)}")
+    check_model_conf(conf["model"])  # a misspelt option is an error also where nothing is left to match
     for path, what in ((feature_path_q, "Query"), (feature_path_ref, "Reference")):
         if not Path(path).exists():
             raise FileNotFoundError(f"{what} feature file {path} does not exist.")
@@ -267,6 +277,7 @@ def match_from_paths(
     check_pair_keys(all_pairs, pairs_path)
     if intrinsics is not None:
         intrinsics = {name: validation.intrinsics(K, f"of image {name!r}") for name, K in intrinsics.items()}
+    logger.info(f"Matching local features with configuration:\n{pprint.pformat(conf)}")
     with H5Appender(match_path, flush_items=FLUSH_ITEMS, flush_seconds=FLUSH_SECONDS) as out:
         pairs = find_unique_new_pairs(all_pairs, out.keys(), overwrite)
         if not pairs:
@@ -386,12 +397,12 @@ def _score_window(model: MGNetMatcher, prepared: list, batch_size: int):
     for start in range(0, len(prepared), batch_size):
         batch = prepared[start : start + batch_size]
         try:
-            outputs = mgnet_outputs(model.model, [p.corr for _, p in batch], model.autocast_dtype)
+            decisions = model.decide([p for _, p in batch])
         except Exception as error:
             names = ", ".join(f"({a}, {b})" for (a, b), _ in batch)
             raise RuntimeError(f"Matching the batch of pairs {names} failed: {error}") from error
-        for (pair, p), out in zip(batch, outputs):
-            yield pair, model.select(p, model.scores(out))
+        for (pair, p), decision in zip(batch, decisions):
+            yield pair, model.select(p, decision)
 
 
 def _run(
@@ -520,6 +531,7 @@ def parser() -> argparse.ArgumentParser:
         "--weights", help="MGNet's weights: a checkpoint path, 'default' or 'none' (untrained; default: the conf's)"
     )
     parser.add_argument("--batch_size", type=int, help="MGNet pairs per batch (default: by device)")
+    parser.add_argument("--device", help=DEVICE_HELP)
     parser.add_argument(
         "--precision", choices=["auto", "fp32", "bf16", "fp16"], help="MGNet's precision (default: the conf's, auto)"
     )
@@ -541,6 +553,8 @@ def cli(argv: list[str] | None = None) -> None:
         conf = {**conf, "model": {**conf["model"], "weights": None if args.weights == "none" else args.weights}}
     if args.precision:
         conf = {**conf, "model": {**conf["model"], "precision": args.precision}}
+    if args.device and conf["model"]["name"] == "mgnet":
+        conf = {**conf, "model": {**conf["model"], "device": args.device}}
     if args.batch_size:
         conf = {**conf, "batch_size": args.batch_size}
     main(

@@ -639,7 +639,7 @@ def parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--export_dir", type=Path, required=True, help="output folder (last.pt, best.pt, log.jsonl, loss_curve.png)"
     )
-    parser.add_argument("--device", default=None, help="default: CUDA when available")
+    parser.add_argument("--device", help="MGNet's device (default: CUDA when available)")
     parser.add_argument("--init_weights", type=Path, help="checkpoint to start from (fine-tuning)")
     parser.add_argument("--max_steps", type=int, default=None, help="training steps (default: the config's)")
     return parser

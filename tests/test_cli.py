@@ -51,7 +51,7 @@ def test_unknown_option_is_one_line(capsys):
 
     with pytest.raises(SystemExit) as exit:
         match_features.cli(["--pairs", "p.txt", "--bogus"])
-    assert exit.value.code == 2
+    assert exit.value.code == 1  # as every user error (README)
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("error: unrecognized arguments: --bogus")
 

@@ -313,7 +313,7 @@ def resolve_strecha_scene(scene: str | Path, strecha_dir: Optional[Path] = None)
     if strecha_dir is not None and (Path(strecha_dir) / str(scene)).is_dir():
         return Path(strecha_dir) / str(scene)
     where = f"nor in {strecha_dir}" if strecha_dir is not None else "and no --strecha_dir is given"
-    raise FileNotFoundError(f"Strecha scene {scene!r} not found: not a directory {where}")
+    raise FileNotFoundError(f"Strecha scene {scene} not found: not a directory {where}")
 
 
 def read_manifest(path: Path, root: Optional[Path] = None) -> list[dict]:
