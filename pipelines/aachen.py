@@ -10,7 +10,10 @@ Every stage keeps what exists in --export_dir, so a re-run recomputes nothing do
 kept artefact was made from (dataset, input files, counts, options, weights) is part of its
 name (the query pairs: `pairs-query-given{num_loc}-{digest of --query_pairs}.txt`) or is
 recorded next to it (`<artefact>.provenance.json`): a re-run with other input refuses to
-reuse it and names it (delete it or use a new --export_dir).
+reuse it and names it (delete it or use a new --export_dir). The features are keyed by the
+images' content too (pipelines.stage_keys: names, sizes, modification times): images new since
+are extracted, the others kept; an image changed since is refused, naming it. The demo scene's
+variant (--demo) and the --strecha scene are the dataset folder's key: another is refused.
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ from mgnet_hloc.validation import check_positive_int, finite_number, positive_in
 from . import demo, evaluation, localization, make_aachen_like, pairs, triangulation
 from .models import add_posed_image, atomic_write_text, read_model, read_nvm
 from .results import read_poses
+from .stage_keys import StageKey, image_key, log_stage
 
 MATCHERS = tuple(match_features.confs)  # the matchers a run compares: match_features' confs
 # MGNet's keep threshold for the query matches by default: None, the weights' own (as for the
@@ -320,13 +324,7 @@ def _prepare(options: AachenOptions, stage) -> _Inputs:
     db_names = sorted(im.name for im in reference.images.values())
     feature_conf, num_loc = options.feature_conf, options.num_loc
     with stage("extraction"):
-        features = extract_features.main(
-            feature_conf,
-            images,
-            image_list=db_names + list(queries),
-            feature_path=outputs / f"{feature_conf['output']}.h5",
-            scheduler=options.scheduler,
-        )
+        features = extract(feature_conf, images, db_names + list(queries), outputs, options.scheduler)
     with stage("covisibility"):
         db_pairs = pairs.main(outputs / f"pairs-db-covis{options.num_covis}.txt", options.num_covis, model=reference)
     if options.query_pairs:
@@ -347,6 +345,30 @@ def _prepare(options: AachenOptions, stage) -> _Inputs:
     return _Inputs(
         dataset, images, query_lists, queries, reference, features, db_pairs, loc_pairs, loc_name, intrinsics
     )
+
+
+def extract(conf: dict, images: Path, names: list[str], outputs: Path, scheduler=None) -> Path:
+    """Stage extraction: outputs/<conf's output>.h5, keyed by the images' names, sizes and
+    modification times (stage_keys). HLoc's skip-existing: images new since the last run are
+    extracted, the others kept (the log says "extended"); an image changed since is refused,
+    naming it, since the matches made from its old features would be kept beside new ones."""
+    path = outputs / f"{conf['output']}.h5"
+    found = image_key(images, names, option="--dataset")
+    key = StageKey(path, {"images": found.images})
+    record = key.recorded() if path.exists() else None
+    if record is not None:
+        old = record.get("key", {}).get("images", {})
+        changed = sorted(n for n, v in found.images.items() if n in old and old[n] != v)
+        if changed:
+            raise ValueError(
+                f"{path} holds features of {len(changed)} images changed since ({', '.join(changed[:5])}"
+                f"{', ...' if len(changed) > 5 else ''}): delete it and the matches made from it (the matchers' "
+                "folders) to recompute them, or use a new --export_dir."
+            )
+    log_stage("Features", path, key.reason(path.exists()), extended=True)
+    features = extract_features.main(conf, images, image_list=found.names, feature_path=path, scheduler=scheduler)
+    key.done()
+    return features
 
 
 def _localize_with(name: str, conf: dict, options: AachenOptions, inputs: _Inputs, stage) -> tuple[list, tuple]:
@@ -488,7 +510,9 @@ def prepare_dataset(
     scene_max_size: int | None = None,
     demo_conf: str = "default",
 ) -> Path:
-    """The dataset folder: given, the demo scene, or a Strecha scene made Aachen-like."""
+    """The dataset folder: given, the demo scene (of the variant demo_conf; a folder holding
+    another variant's is refused, pipelines.demo.main), or a Strecha scene made Aachen-like
+    (another scene or size than the folder's is refused)."""
     if dataset is not None:
         if not Path(dataset).is_dir():
             raise FileNotFoundError(f"Dataset folder {dataset} does not exist or is not a folder (--dataset).")
@@ -496,6 +520,8 @@ def prepare_dataset(
     if scene is None:
         return demo.main(outputs / "dataset", demo_conf)
     target = outputs / "dataset"
+    # the scene is part of the dataset's key: another scene or size is refused, naming the folder
+    check_provenance(target, {"strecha": str(Path(scene).resolve()), "max_size": scene_max_size})
     if not (target / make_aachen_like.GT_NAME).exists():
         if not Path(scene).is_dir():
             raise FileNotFoundError(f"Strecha scene folder {scene} does not exist (--strecha).")

@@ -4,12 +4,15 @@ Several textured planes at different depths and orientations (procedural texture
 scale noise, shapes, text, so SIFT finds and matches features) are rendered by plane-
 induced homographies, far planes first, into cameras on a path in front of them. Some views
 are held out as day queries; night queries are rendered from nearby viewpoints and darkened
-(pipelines.make_aachen_like). Deterministic for a given seed.
+(pipelines.make_aachen_like). Deterministic for a given seed. The variant (`confs`, --conf;
+pipelines.aachen's --demo) is recorded in the scene's folder: a folder holding another
+variant's scene is refused, not reused.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,6 +22,7 @@ import numpy as np
 import pycolmap
 
 from mgnet_hloc import logger, night
+from mgnet_hloc.atomic import atomic_write_text
 from mgnet_hloc.cli import entry_point, make_parser
 
 from .make_aachen_like import View, confs as layout_confs, write_layout
@@ -192,15 +196,66 @@ def make_views(conf: dict) -> tuple[list[View], list[int], list[View]]:
     return views, query_idx, night_views
 
 
+SCENE_RECORD = "demo_scene.json"  # in the scene's folder: the variant's conf it was made with
+
+
+def variant_name(conf: dict) -> str:
+    """The name of the variant in `confs` with this conf, or "a custom conf"."""
+    return next((repr(name) for name, c in confs.items() if _as_json(c) == _as_json(conf)), "a custom conf")
+
+
+def _as_json(value):
+    return json.loads(json.dumps(value, sort_keys=True, default=str))
+
+
+def _made_with(output_dir: Path, conf: dict) -> dict | None:
+    """The conf the complete scene in output_dir was made with: its record. Without one (an
+    older version wrote it): `conf` where the scene's database images and camera are those of
+    `conf` and of no other variant but "default" (the variant older versions made unless told
+    otherwise: "easy" has its sizes too), else None (not known)."""
+    record = output_dir / SCENE_RECORD
+    if record.exists():
+        return json.loads(record.read_text())["conf"]
+    num_db = len(list((output_dir / "images_upright" / "db").glob("*.jpg")))
+    intrinsics = (output_dir / "3D-models" / "database_intrinsics.txt").read_text().split()
+    shown = (num_db, int(intrinsics[2]), int(intrinsics[3]), float(intrinsics[4]))
+    fits = [c for c in confs.values() if (c["num_db"], c["width"], c["height"], c["focal"]) == shown]
+    if conf not in fits or (len(fits) > 1 and _as_json(conf) != _as_json(confs["default"])):
+        return None
+    logger.info(
+        "The demo scene in %s does not record its variant (an older version): taken as %s.",
+        output_dir,
+        variant_name(conf),
+    )
+    atomic_write_text(record, json.dumps({"conf": conf}, indent=1, sort_keys=True) + "\n")
+    return conf
+
+
 def main(output_dir: Path, conf: dict | str = "default") -> Path:
-    """Write the demo scene in the Aachen layout into `output_dir` (skipped if complete)."""
+    """Write the demo scene in the Aachen layout into `output_dir`, with the variant `conf`
+    (a name of `confs` or a conf), recorded in output_dir/demo_scene.json. A complete scene
+    there is kept when made with that conf; another variant's is refused (an error naming the
+    folder): what was computed from it in the export folder would not be of this scene."""
     output_dir = Path(output_dir)
-    if (output_dir / "ground_truth.txt").exists():
-        logger.info("Demo scene already in %s.", output_dir)
-        return output_dir
+    if isinstance(conf, str) and conf not in confs:
+        raise ValueError(f"Unknown demo scene variant {conf!r}: choose from {', '.join(confs)}.")
     conf = confs[conf] if isinstance(conf, str) else conf
+    if (output_dir / "ground_truth.txt").exists():
+        made = _made_with(output_dir, conf)
+        if made is None or _as_json(made) != _as_json(conf):
+            held = (
+                "a demo scene that does not record its variant"
+                if made is None
+                else f"the demo scene {variant_name(made)}"
+            )
+            raise ValueError(
+                f"{output_dir} holds {held}, not {variant_name(conf)}: use another --export_dir, or delete "
+                f"{output_dir} (and what was computed from it) to make this one."
+            )
+        logger.info("Demo scene %s already in %s.", variant_name(conf), output_dir)
+        return output_dir
     views, query_idx, night_views = make_views(conf)
-    return write_layout(
+    write_layout(
         views,
         query_idx,
         output_dir,
@@ -209,6 +264,8 @@ def main(output_dir: Path, conf: dict | str = "default") -> Path:
         night_views=night_views,
         seed=conf["seed"],
     )
+    atomic_write_text(output_dir / SCENE_RECORD, json.dumps({"conf": conf}, indent=1, sort_keys=True) + "\n")
+    return output_dir
 
 
 def parser() -> argparse.ArgumentParser:

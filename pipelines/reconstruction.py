@@ -1,9 +1,16 @@
 """Structure from motion with unknown poses, one model per matcher, compared in one report.
 
 `python -m pipelines.reconstruction --image_dir DIR --export_dir OUT --matchers mgnet NN-ratio
-AdaLAM colmap [--gt GT]`. Stages, each kept in --export_dir and resumed (what each was made
-from is recorded beside it, `<artefact>.provenance.json`, and a re-run with other input
-refuses to reuse it, as in pipelines.aachen):
+AdaLAM colmap [--gt GT]`. Stages, each kept in --export_dir and resumed, keyed by content
+(pipelines.stage_keys): each records the key of its inputs beside its output,
+`<artefact>.key.json` (the images' names, sizes and modification times; the keys of the stages
+it reads), and is kept only for the same key, else redone, atomically, the log saying why
+("3 images added (...); redone"): images added to --image_dir are in the next run's features,
+pairs, matches and models. A re-run with other options (--image_dir, --feature_conf,
+--camera_mode, a matcher's conf or weights, --mapper; `<artefact>.provenance.json`, as in
+pipelines.aachen) refuses to replace what they made, naming it. A file of --image_dir that is
+not a readable image is skipped (counted in one log line); a folder without a readable image
+is an error naming it.
   features   COLMAP SIFT (pycolmap.extract_features) of every image into `database.db`, with
              the --feature_conf's options (keypoint limit, peak threshold, first octave,
              RootSIFT, resize_max as max_image_size), cameras as --camera_mode;
@@ -73,6 +80,7 @@ from .aachen import (
     weights_record,
 )
 from .models import read_model
+from .stage_keys import StageKey, image_key, log_stage
 
 MATCHERS = (*HLOC_MATCHERS, "colmap")  # and COLMAP's own matching
 MAPPERS = ("incremental", "global")
@@ -124,8 +132,9 @@ def _timed_json(path: Path) -> dict | None:
     return json.loads(path.read_text()) if path.exists() else None
 
 
-def extract(options: ReconstructionOptions) -> Path:
-    """Stage features: export_dir/database.db (kept when there), its time in database.db.json."""
+def extract(options: ReconstructionOptions) -> tuple[Path, StageKey]:
+    """Stage features: export_dir/database.db, its time in database.db.json; kept when made
+    from the same images (names, sizes, modification times: stage_keys.image_key), else redone."""
     database = options.export_dir / "database.db"
     check_provenance(
         database,
@@ -135,22 +144,30 @@ def extract(options: ReconstructionOptions) -> Path:
             "camera_mode": options.camera_mode,
         },
     )
-    if database.exists() and database.with_name("database.db.json").exists():
-        logger.info("Features in %s exist, kept.", database)
-        return database
+    images = image_key(options.image_dir)
+    key = StageKey(database, {"images": images.images})
+    reason = key.reason(database.exists() and database.with_name("database.db.json").exists())
+    log_stage("Features", database, reason)
+    if reason is None:
+        return database, key
     start = time.time()
     with atomic_path(database) as tmp, colmap_logging(options.verbose):
         pycolmap.extract_features(
             tmp,
             options.image_dir,
+            image_names=images.names,
             camera_mode=CAMERA_MODES[options.camera_mode],
             extraction_options=extraction_options(options.feature_conf, options.num_threads),
         )
-    with reading(database) as db:
-        stats = {"images": db.num_images(), "keypoints": db.num_keypoints(), "seconds": time.time() - start}
+        with reading(tmp) as db:
+            stats = {"images": db.num_images(), "keypoints": db.num_keypoints(), "seconds": time.time() - start}
+        if not stats["images"]:  # the old database, if any, stays
+            count = len(images.images)
+            raise ValueError(f"Image folder {options.image_dir}: COLMAP could read none of its {count} images.")
     atomic_write_text(database.with_name("database.db.json"), json.dumps(stats, indent=2) + "\n")
+    key.done()
     logger.info("Extracted %d keypoints in %d images (%.1f s).", stats["keypoints"], stats["images"], stats["seconds"])
-    return database
+    return database, key
 
 
 @contextmanager
@@ -169,55 +186,76 @@ def image_names(database: Path) -> list[str]:
         return sorted(im.name for im in db.read_all_images())
 
 
-def export_features(database: Path, path: Path) -> Path:
-    """The database's keypoints and descriptors as an HLoc features.h5 (for retrieval)."""
-    if path.exists():
-        return path
-    with reading(database) as db, H5Appender(path) as out:
-        cameras = {c.camera_id: c for c in db.read_all_cameras()}
-        for image in db.read_all_images():
-            feats = colmap_db.read_image_features(db, image, cameras[image.camera_id])
-            keep = ("keypoints", "descriptors", "scores", "scales", "oris", "image_size")
-            out.add(image.name, *features_for_writing({k: feats[k] for k in keep}))
-    return path
+def export_features(database: Path, features_key: StageKey, path: Path) -> StageKey:
+    """The database's keypoints and descriptors as an HLoc features.h5 (for retrieval); kept
+    when made from this database (features_key), else redone."""
+    key = StageKey(path, {"features": features_key.digest})
+    reason = key.reason(path.exists())
+    log_stage("Features for retrieval", path, reason)
+    if reason is None:
+        return key
+    with atomic_path(path) as tmp:
+        with reading(database) as db, H5Appender(tmp) as out:
+            cameras = {c.camera_id: c for c in db.read_all_cameras()}
+            for image in db.read_all_images():
+                feats = colmap_db.read_image_features(db, image, cameras[image.camera_id])
+                keep = ("keypoints", "descriptors", "scores", "scales", "oris", "image_size")
+                out.add(image.name, *features_for_writing({k: feats[k] for k in keep}))
+    key.done()
+    return key
 
 
-def select_pairs(options: ReconstructionOptions, database: Path) -> Path:
-    """Stage pairs: every pair, or the --num_retrieved most similar images of each."""
+def select_pairs(num_retrieved: int | None, export_dir: Path, database: Path, features_key: StageKey) -> StageKey:
+    """Stage pairs: every pair, or the num_retrieved (--num_retrieved) most similar images of
+    each; kept when made from this database (features_key), else redone. Returns the pairs
+    file's key (its output: the file)."""
     names = image_names(database)
-    if options.num_retrieved is None:
-        path = options.export_dir / "pairs-exhaustive.txt"
-        if not path.exists():
+    if num_retrieved is None:
+        path = export_dir / "pairs-exhaustive.txt"
+        key = StageKey(path, {"names": names})
+        reason = key.reason(path.exists())
+        log_stage("Pairs", path, reason)
+        if reason is not None:
             pair_selection.write_pairs(list(itertools.combinations(names, 2)), path)
-        return path
-    path = options.export_dir / f"pairs-retrieval{options.num_retrieved}.txt"
-    if not path.exists():
-        features = export_features(database, options.export_dir / "features.h5")
-        found = pair_selection.retrieval_pairs(features, names, names, options.num_retrieved + 1)
+            key.done()
+        return key
+    path = export_dir / f"pairs-retrieval{num_retrieved}.txt"
+    features = export_features(database, features_key, export_dir / "features.h5")
+    key = StageKey(path, {"features": features.digest})
+    reason = key.reason(path.exists())
+    log_stage("Pairs", path, reason)
+    if reason is not None:
+        found = pair_selection.retrieval_pairs(features.output, names, names, num_retrieved + 1)
         chosen = sorted({tuple(sorted(p)) for p in found if p[0] != p[1]})
         pair_selection.write_pairs(chosen, path)
-    return path
+        key.done()
+    return key
 
 
-def match(options: ReconstructionOptions, name: str, database: Path, pairs: Path) -> Path:
+def match(options: ReconstructionOptions, name: str, database: Path, features: StageKey, pairs: StageKey) -> StageKey:
     """Stage matching of one matcher: MATCHER/matches.db (the features and the matcher's
-    matches, no two-view geometries) and its statistics (.json)."""
+    matches, no two-view geometries) and its statistics (.json); kept when made from these
+    features and pairs (their keys), else redone."""
     output = options.export_dir / name / "matches.db"
     conf = None if name == "colmap" else matcher_conf(name, options.weights, options.device)
-    made_from = {"features": "database.db", "pairs": pairs.name}
+    pairs_path = pairs.output
+    made_from = {"features": "database.db", "pairs": pairs_path.name}
     if conf is not None:
         made_from["matcher"] = {k: v for k, v in conf["model"].items() if k not in ("weights", "device")}
         made_from["weights"] = weights_digest(conf["model"]["weights"]) if runs_mgnet(name) else None
     check_provenance(output, made_from)
     stats_path = output.with_name("matches.db.json")
-    if output.exists() and stats_path.exists():
-        logger.info("Matches of %s in %s exist, kept.", name, output)
-        return output
+    key = StageKey(output, {"features": features.digest, "pairs": pairs.digest})
+    reason = key.reason(output.exists() and stats_path.exists())
+    log_stage(f"Matches of {name}", output, reason)
+    if reason is None:
+        return key
     if conf is not None:
-        colmap_db.main(database, output, conf, pairs=pairs, verify=False, overwrite=True, name=name)
-        return output
+        colmap_db.main(database, output, conf, pairs=pairs_path, verify=False, overwrite=True, name=name)
+        key.done()
+        return key
     if options.num_retrieved is not None:
-        logger.warning("colmap matches every pair (pycolmap.match_exhaustive), not the %s.", pairs.name)
+        logger.warning("colmap matches every pair (pycolmap.match_exhaustive), not the %s.", pairs_path.name)
     start = time.time()
     with colmap_db.database_copy(database, output) as tmp, colmap_logging(options.verbose):
         matching = pycolmap.FeatureMatchingOptions()
@@ -232,29 +270,27 @@ def match(options: ReconstructionOptions, name: str, database: Path, pairs: Path
         }
     stats["seconds"] = time.time() - start
     atomic_write_text(stats_path, json.dumps(stats, indent=2) + "\n")
-    return output
+    key.done()
+    return key
 
 
-def _counts(stats_path: Path) -> dict:
-    """A stage's statistics without its times (they differ between runs of the same input)."""
-    return {k: v for k, v in (_timed_json(stats_path) or {}).items() if not k.endswith("seconds")}
-
-
-def verify(options: ReconstructionOptions, name: str, matches: Path, seed: int) -> Path:
+def verify(options: ReconstructionOptions, name: str, matches: StageKey, seed: int) -> StageKey:
     """Stage verification of one matcher and seed: MATCHER/seed-S/database.db, the matches with
     COLMAP's two-view geometries (colmap_db.verify_matches, RANSAC seeded by S), and its
-    statistics (.json)."""
+    statistics (.json); kept when made from these matches (their key), else redone."""
     output = options.export_dir / name / f"seed-{seed}" / "database.db"
     output.parent.mkdir(parents=True, exist_ok=True)
-    check_provenance(output, {"matches": _counts(matches.with_name("matches.db.json")), "seed": seed})
     stats_path = output.with_name("database.db.json")
-    if output.exists() and stats_path.exists():
-        logger.info("Verified matches of %s in %s exist, kept.", name, output)
-        return output
-    with colmap_db.database_copy(matches, output) as tmp, colmap_logging(options.verbose):
+    key = StageKey(output, {"matches": matches.digest, "seed": seed})
+    reason = key.reason(output.exists() and stats_path.exists())
+    log_stage(f"Verified matches of {name}", output, reason)
+    if reason is None:
+        return key
+    with colmap_db.database_copy(matches.output, output) as tmp, colmap_logging(options.verbose):
         stats = colmap_db.verify_matches(tmp, seed, options.num_threads)
     atomic_write_text(stats_path, json.dumps(stats, indent=2) + "\n")
-    return output
+    key.done()
+    return key
 
 
 def summarize(rec: pycolmap.Reconstruction | None, num_images: int) -> dict:
@@ -278,16 +314,18 @@ def summarize(rec: pycolmap.Reconstruction | None, num_images: int) -> dict:
     }
 
 
-def map_matches(options: ReconstructionOptions, name: str, database: Path, num_images: int, seed: int) -> Path:
+def map_matches(options: ReconstructionOptions, name: str, verified: StageKey, num_images: int, seed: int) -> Path:
     """Stage mapping of one matcher and seed: MATCHER/seed-S/sfm/model (the largest model) and
-    its summary.json, from the verified matches in `database`."""
+    its summary.json, from the verified matches (their key); kept when made from them, else
+    redone (the new model replaces the old one once written); another --mapper is refused."""
+    database = verified.output
     sfm = database.parent / "sfm"
-    check_provenance(
-        sfm, {"mapper": options.mapper, "seed": seed, "matches": _counts(database.with_name("database.db.json"))}
-    )
     summary_path = sfm / "summary.json"
-    if summary_path.exists():
-        logger.info("Model of %s in %s exists, kept.", name, sfm)
+    key = StageKey(sfm, {"verified": verified.digest, "seed": seed}, options={"mapper": options.mapper})
+    key.check_options()
+    reason = key.reason(summary_path.exists())
+    log_stage(f"Model of {name}", sfm, reason)
+    if reason is None:
         return sfm
     start = time.time()
     work = sfm / "models.tmp"
@@ -303,16 +341,21 @@ def map_matches(options: ReconstructionOptions, name: str, database: Path, num_i
             mapper_options.random_seed, mapper_options.num_threads = seed, options.num_threads
             models = pycolmap.incremental_mapping(database, options.image_dir, work, mapper_options)
     best = max(models.values(), key=lambda m: (m.num_reg_images(), m.num_points3D()), default=None)
-    shutil.rmtree(sfm / "model", ignore_errors=True)
+    new, old = sfm / "model.tmp", sfm / "model.old"
+    for folder in (new, old):
+        shutil.rmtree(folder, ignore_errors=True)
     if best is not None:
-        tmp = sfm / "model.tmp"
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir()
-        best.write(tmp)
-        tmp.rename(sfm / "model")
+        new.mkdir()
+        best.write(new)
+    if (sfm / "model").exists():  # the old model goes only once the new one is written
+        (sfm / "model").rename(old)
+    if best is not None:
+        new.rename(sfm / "model")
+    shutil.rmtree(old, ignore_errors=True)
     shutil.rmtree(work, ignore_errors=True)
     summary = {**summarize(best, num_images), "models": len(models), "seconds": time.time() - start}
     atomic_write_text(summary_path, json.dumps(summary, indent=2) + "\n")
+    key.done()
     logger.info(
         "%s, seed %d: %d of %d images registered, %d points (%.1f s).",
         name,
@@ -531,15 +574,15 @@ def run(options: ReconstructionOptions) -> dict:
     """The whole pipeline; returns the report (also report.json, report.md, report.png)."""
     options = _checked(options)
     options.export_dir.mkdir(parents=True, exist_ok=True)
-    database = extract(options)
-    pairs = select_pairs(options, database)
+    database, features = extract(options)
+    pairs = select_pairs(options.num_retrieved, options.export_dir, database, features)
     num_images = len(image_names(database))
     report = {
         "kind": "reconstruction",
         "image_dir": str(options.image_dir),
         "images": num_images,
-        "pairs": sum(1 for line in pairs.read_text().splitlines() if line.strip()),
-        "pairs_file": pairs.name,
+        "pairs": sum(1 for line in pairs.output.read_text().splitlines() if line.strip()),
+        "pairs_file": pairs.output.name,
         "mapper": options.mapper,
         "seeds": list(options.seeds),
         "extraction": _timed_json(database.with_name("database.db.json")),
@@ -550,20 +593,20 @@ def run(options: ReconstructionOptions) -> dict:
     if covisible is not None:
         report["covisible_pairs"] = len(covisible)
     for name in options.matchers:
-        matches = match(options, name, database, pairs)
-        entry = {"matching": _timed_json(matches.with_name("matches.db.json")), "runs": []}
+        matches = match(options, name, database, features, pairs)
+        entry = {"matching": _timed_json(matches.output.with_name("matches.db.json")), "runs": []}
         for seed in options.seeds:
             verified = verify(options, name, matches, seed)
             sfm = map_matches(options, name, verified, num_images, seed)
             result = {
                 "seed": seed,
-                "verification": _timed_json(verified.with_name("database.db.json")),
+                "verification": _timed_json(verified.output.with_name("database.db.json")),
                 "mapping": _timed_json(sfm / "summary.json"),
             }
             if gt is not None:
                 result["accuracy"] = pose_accuracy(gt, sfm)
             if covisible is not None:  # verified pairs of ground-truth images that share too few points
-                judged = {p for p in verified_pair_names(verified) if p[0] in gt and p[1] in gt}
+                judged = {p for p in verified_pair_names(verified.output) if p[0] in gt and p[1] in gt}
                 result["verified_not_covisible"] = len(judged - covisible)
             entry["runs"].append(result)
         report["matchers"][name] = entry

@@ -140,3 +140,89 @@ def test_the_same_seed_verifies_and_maps_the_same(synthetic, tmp_path):
         for r in reports:
             r[key] = {k: v for k, v in r[key].items() if not k.endswith("seconds")}
     assert reports[0] == reports[1] and reports[0]["seed"] == 3
+
+
+def _copy_images(source, folder, names):
+    folder.mkdir(exist_ok=True)
+    for name in names:
+        (folder / name).write_bytes((source / name).read_bytes())
+
+
+def test_a_folder_without_readable_image_is_an_error_naming_it(tmp_path, capsys, caplog):
+    """Issue 43 item 6: not a 0/0 report with exit status 0; the skipped files in one line."""
+    images = tmp_path / "images"
+    images.mkdir()
+    (images / "notes.txt").write_text("not an image")
+    (images / "broken.jpg").write_bytes(b"not a JPEG")
+    out = tmp_path / "out"
+    args = ["--image_dir", str(images), "--export_dir", str(out), "--matchers", "NN-ratio", "--num_threads", "1"]
+    with caplog.at_level("INFO", logger="mgnet_hloc"):
+        assert reconstruction.cli(args) == 1
+    line = capsys.readouterr().err.strip().splitlines()[-1]  # after the log
+    assert line == f"error: Image folder {images} holds no readable image (2 files skipped) (--image_dir)."
+    skipped = [r.getMessage() for r in caplog.records if "skipped" in r.getMessage()]
+    assert skipped == [f"Image folder {images}: 2 files skipped, not readable images: broken.jpg, notes.txt."]
+    assert not (out / "database.db").exists() and not (out / "report.json").exists()
+
+
+def test_features_and_pairs_follow_the_images_of_the_folder(synthetic, tmp_path, caplog):
+    """Issue 43 item 6: images added to the folder (or changed) are extracted on the next run,
+    the pairs follow; the same images keep the database as it is."""
+    names = sorted(p.name for p in (synthetic / "images").iterdir())
+    images, out = tmp_path / "images", tmp_path / "out"
+    _copy_images(synthetic / "images", images, names[:2])
+    (images / "notes.txt").write_text("not an image")  # skipped, counted
+    options = reconstruction.ReconstructionOptions(
+        image_dir=images, export_dir=out, matchers=["NN-ratio"], num_threads=1, camera_mode="single"
+    )
+
+    def stages():
+        database, features = reconstruction.extract(options)
+        pairs = reconstruction.select_pairs(None, out, database, features)
+        return reconstruction.image_names(database), len(pairs.output.read_text().splitlines())
+
+    out.mkdir()
+    assert stages() == (names[:2], 1)
+    _copy_images(synthetic / "images", images, names[2:])
+    with caplog.at_level("INFO", logger="mgnet_hloc"):
+        assert stages() == (names, 10)
+    added = ", ".join(names[2:])
+    assert f"Features in {out / 'database.db'}: 3 images added ({added}); redone." in caplog.messages
+    kept = (out / "database.db").stat().st_mtime_ns
+    caplog.clear()
+    with caplog.at_level("INFO", logger="mgnet_hloc"):
+        assert stages() == (names, 10)
+    assert f"Features in {out / 'database.db'} exist, kept." in caplog.messages
+    assert (out / "database.db").stat().st_mtime_ns == kept
+    changed = images / names[0]  # rewritten in place: another size and time
+    changed.write_bytes(changed.read_bytes() + b"\0")
+    caplog.clear()
+    with caplog.at_level("INFO", logger="mgnet_hloc"):
+        assert stages() == (names, 10)
+    assert f"Features in {out / 'database.db'}: 1 image changed ({names[0]}); redone." in caplog.messages
+    assert f"Pairs in {out / 'pairs-exhaustive.txt'} exist, kept." in caplog.messages  # the same names
+
+
+def test_a_rerun_after_adding_images_reconstructs_them(synthetic, tmp_path, caplog):
+    """Issue 43 item 6, the newcomer's finding: a run on a folder, then 3 images added: the
+    report has them all, each stage after the features redone (not "exist, kept")."""
+    names = sorted(p.name for p in (synthetic / "images").iterdir())
+    images, out = tmp_path / "images", tmp_path / "out"
+    _copy_images(synthetic / "images", images, names[:2])
+    args = ["--image_dir", str(images), "--export_dir", str(out), "--matchers", "NN-ratio"]
+    args += ["--num_threads", "1", "--camera_mode", "single"]
+    assert reconstruction.cli(args) == 0
+    first = json.loads((out / "report.json").read_text())
+    assert first["images"] == 2 and first["pairs"] == 1
+    _copy_images(synthetic / "images", images, names[2:])
+    with caplog.at_level("INFO", logger="mgnet_hloc"):
+        assert reconstruction.cli(args) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["images"] == 5 and report["pairs"] == 10 and report["extraction"]["images"] == 5
+    run = report["matchers"]["NN-ratio"]["runs"][0]
+    assert run["mapping"]["images"] == 5 and run["mapping"]["registered_images"] == 5
+    redone = [m for m in caplog.messages if m.endswith("; redone.")]
+    assert len(redone) == 5, redone  # features, pairs, matches, verification, model
+    assert not [m for m in caplog.messages if m.endswith("exist, kept.")]
+    assert reconstruction.cli(args + ["--mapper", "global"]) == 1  # another mapper: refused, the model kept
+    assert json.loads((out / "NN-ratio" / "seed-0" / "sfm" / "summary.json").read_text())["images"] == 5
