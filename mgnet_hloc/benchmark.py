@@ -282,28 +282,27 @@ def fountain(device: torch.device, scene: Path, outputs: Path, weights: Sequence
     to end with MGNet (default weights, then each of `weights`) beside AdaLAM and NN-mutual,
     on the 27 fountain-P11 pairs i-(i+1..i+3)."""
     from . import logger, match_features
-    from .matcher import MGNetMatcher, mgnet_outputs
+    from .matcher import MGNetMatcher
 
     features, pairs = scene_pairs(scene, outputs)
     pairs_path = outputs / "pairs-fountain.txt"
     matcher = MGNetMatcher({"device": str(device)})
     dataset = match_features.FeaturePairsDataset(pairs, features, features, keys=matcher.feature_keys)
     prepared = [matcher.correspondences(dataset[i]) for i in range(len(pairs))]
-    corrs = [p.corr for p in prepared]
-    reference = [o["scores"] > 0.5 for c in corrs for o in mgnet_outputs(matcher.model, [c])]
-    total = sum(len(c) for c in corrs)
+    reference = [matcher.decide([p], None)[0].keep for p in prepared]
+    total = sum(len(p.corr) for p in prepared)
     agreement = {}
     for what, dtype, b in (
         ("reduced precision", reduced_dtype(device), 1),
         ("fp32, B = 8", None, 8),
         ("reduced precision, B = 8", reduced_dtype(device), 8),
     ):
-        order = sorted(range(len(corrs)), key=lambda i: len(corrs[i]))
+        order = sorted(range(len(prepared)), key=lambda i: len(prepared[i].corr))
         same = 0
         for start in range(0, len(order), b):
             group = order[start : start + b]
-            for i, o in zip(group, mgnet_outputs(matcher.model, [corrs[i] for i in group], dtype)):
-                same += int(((o["scores"] > 0.5) == reference[i]).sum())
+            for i, decision in zip(group, matcher.decide([prepared[i] for i in group], dtype)):
+                same += int((decision.keep == reference[i]).sum())
         print(f"  kept / rejected as fp32 alone, {what:>24}: {same / total:.4%} of {total} matches")
         agreement[what] = same / total
     level = logger.level
@@ -548,13 +547,17 @@ def compiled_speed(
     device: str = "cpu", sizes=(1000, 2048, 4096), repeats: int = 5, backend: str = "inductor"
 ) -> list[dict]:
     """torch.compile(model, dynamic=True, backend) beside the eager model, both in reduced
-    precision, on random inputs with the default weights."""
-    from .matcher import mgnet_outputs
+    precision, on random inputs with the default weights: ms per pair of the network, and the
+    share of keep / reject decisions (MGNetMatcher.decide) equal to fp32 eager."""
+    from .matcher import MGNetMatcher, PreparedPair, mgnet_outputs
 
     dev = resolve_device(device)
     dtype = reduced_dtype(dev)
     model = load_model("default", device)
     compiled = torch.compile(model, dynamic=True, backend=backend)
+    matchers = {
+        name: MGNetMatcher({"device": device}, model=m) for name, m in (("eager", model), ("compiled", compiled))
+    }
     print(
         f"MGNet {str(dtype)[6:]}, B = 1, torch.compile backend {backend}, {torch.get_num_threads()} threads, {device}"
     )
@@ -564,21 +567,18 @@ def compiled_speed(
     )
     rows = []
     for n in sizes:
-        corrs = [make_inputs(n, channels=model.input_channels)[0].to(dev)]
+        corr = make_inputs(n, channels=model.input_channels)[0].to(dev)
+        prepared = [PreparedPair(torch.zeros(n, 2, dtype=torch.long, device=dev), corr, n)]
         start = time.perf_counter()
-        with torch.no_grad():
-            outputs = {"compiled": mgnet_outputs(compiled, corrs, dtype)[0]}
+        decisions = {"compiled": matchers["compiled"].decide(prepared, dtype)[0]}
         first_s = time.perf_counter() - start
+        decisions["eager"] = matchers["eager"].decide(prepared, dtype)[0]
+        reference = matchers["eager"].decide(prepared, None)[0].keep
         with torch.no_grad():
-            outputs["eager"] = mgnet_outputs(model, corrs, dtype)[0]
-            reference = mgnet_outputs(model, corrs)[0]["scores"] > model.conf["keep_threshold"]
             eager_ms, compiled_ms = (
-                timed(lambda m=m, c=corrs: mgnet_outputs(m, c, dtype), dev, repeats) for m in (model, compiled)
+                timed(lambda m=m, c=corr: mgnet_outputs(m, [c], dtype), dev, repeats) for m in (model, compiled)
             )
-        same = {
-            k: float(((o["scores"] > model.conf["keep_threshold"]) == reference).float().mean())
-            for k, o in outputs.items()
-        }
+        same = {k: float((d.keep == reference).float().mean()) for k, d in decisions.items()}
         row = {
             "N": n,
             "eager_ms": eager_ms,

@@ -26,7 +26,7 @@ L1_ROOT normalization (HLoc's "sift"; the default weights' input) and plain SIFT
 (COLMAP's prior focal length where EXIF gave none), shifted to HLoc's pixel convention.
 
 MGNet ("mgnet" and "mgnet+adalam" confs) runs through MGNetMatcher (correspondences,
-mgnet_outputs, keep / select): on the database's matches, those that are the nearest neighbour
+decide, select): on the database's matches, those that are the nearest neighbour
 of their keypoint of the first image in these descriptors are its putative matches (the
 default weights' ratio is defined on nearest neighbours only; COLMAP's cross-checked matches
 almost all are, the others are dropped and counted); with --pairs or --exhaustive, or a conf
@@ -54,7 +54,7 @@ from .atomic import atomic_path, atomic_write_text
 from .cli import entry_point, make_parser
 from .extract_features import sift_to_rootsift
 from .io import parse_pairs, unique_pairs
-from .matcher import MGNetMatcher, mgnet_outputs
+from .matcher import MGNetMatcher
 from .nearest_neighbor import matches0_to_pairs, nearest_neighbors_and_ratio
 
 SHIFT = np.array([[1, 0, -0.5], [0, 1, -0.5], [0, 0, 1.0]])  # COLMAP pixel corner origin -> pixel centers
@@ -155,10 +155,10 @@ def kept_matches(model: torch.nn.Module, data: dict, given: np.ndarray | None = 
     (or its own nearest neighbours), a baseline's on the descriptors."""
     if isinstance(model, MGNetMatcher):
         prepared = model.correspondences(data, matches=None if given is None else torch.from_numpy(given).long())
-        scores = model.scores(mgnet_outputs(model.model, [prepared.corr], model.autocast_dtype)[0])
-        if given is not None:  # keep() on the given index pairs (they may share a keypoint)
-            return prepared.pairs[model.keep(prepared, scores)].cpu().numpy()
-        return matches0_to_pairs(model.select(prepared, scores)["matches0"]).cpu().numpy()
+        decision = model.decide([prepared])[0]
+        if given is not None:  # the kept ones of the given index pairs (they may share a keypoint)
+            return prepared.pairs[decision.keep].cpu().numpy()
+        return matches0_to_pairs(model.select(prepared, decision)["matches0"]).cpu().numpy()
     pred = model({k: v[None] for k, v in data.items()})
     return matches0_to_pairs(pred["matches0"][0]).cpu().numpy()
 

@@ -77,7 +77,7 @@ from .geometry import (
 )
 from .io import open_h5, read_features
 from .match_features import build_matcher, confs as match_confs, matcher_feature_keys
-from .matcher import MGNetMatcher, mgnet_outputs
+from .matcher import MGNetMatcher
 from .model import KEEP_SCORES, keep_score
 from .nearest_neighbor import is_binary, match_nearest_neighbor, matches0_to_pairs
 from .side_information import KEYPOINT_FEATURES
@@ -275,13 +275,14 @@ def run_mgnet(matcher: MGNetMatcher, data: dict) -> MGNetRun:
     """MGNetMatcher's own steps on one pair (forward without the batch axis), timed."""
     start = time.perf_counter()
     prepared = matcher.correspondences(data)
-    out = mgnet_outputs(matcher.model, [prepared.corr], matcher.autocast_dtype)[0]
-    scores = matcher.scores(out)  # the conf's keep score
-    kept = matches0_to_pairs(matcher.select(prepared, scores)["matches0"])
-    keep = matcher.keep(prepared, scores)
+    decision = matcher.decide([prepared])[0]
+    kept = matches0_to_pairs(matcher.select(prepared, decision)["matches0"])
     elapsed = time.perf_counter() - start
-    outputs = {k: v.double().cpu().numpy() if k == "essential" else v.float().cpu().numpy() for k, v in out.items()}
-    return MGNetRun(prepared.pairs.cpu().numpy(), keep.cpu().numpy(), kept.cpu().numpy(), outputs, elapsed)
+    outputs = {
+        k: v.double().cpu().numpy() if k == "essential" else v.float().cpu().numpy()
+        for k, v in decision.outputs.items()
+    }
+    return MGNetRun(prepared.pairs.cpu().numpy(), decision.keep.cpu().numpy(), kept.cpu().numpy(), outputs, elapsed)
 
 
 def mgnet_pair_data(feats0: dict, feats1: dict, kpts: tuple, pair: PosedPair, mgnet_intrinsics: str):

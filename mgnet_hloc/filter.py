@@ -9,7 +9,7 @@ import torch
 
 from . import logger, validation
 from .checkpoint import load_model
-from .matcher import MGNetMatcher, intrinsics_or_guess, mgnet_outputs
+from .matcher import MGNetMatcher, intrinsics_or_guess
 from .side_information import KEYPOINT_FEATURES, SIDE_INFORMATION
 
 _default_models: dict = {}
@@ -102,9 +102,8 @@ def filter_matches(
     by_hand = {"ratio": ratio, "mutual": mutual, "log_scale_ratio": log_scale_ratio}
     data.update(_channels_by_hand({**by_hand, "orientation_difference": orientation_difference}, len(matches)))
     matcher = MGNetMatcher({"weights": weights, "threshold": threshold, "precision": precision}, model=model)
-    prepared = matcher.correspondences(data, torch.from_numpy(matches))
-    scores = matcher.scores(mgnet_outputs(model, [prepared.corr], matcher.autocast_dtype)[0]).float()
-    return matcher.keep(prepared, scores).cpu().numpy(), scores.cpu().numpy()
+    decision = matcher.decide([matcher.correspondences(data, torch.from_numpy(matches))])[0]
+    return decision.keep.cpu().numpy(), decision.scores.cpu().numpy()
 
 
 def _given_features(kpts0, kpts1, arguments: Mapping) -> dict:

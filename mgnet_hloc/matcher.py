@@ -244,6 +244,16 @@ class PreparedPair(NamedTuple):
     added_scores: torch.Tensor | None = None
 
 
+class Decision(NamedTuple):
+    """MGNetMatcher.decide's answer for one pair: keep (M,) bool over its putative matches,
+    scores (M,) fp32 (what each match is kept by: the conf's keep score, 0 for a pair the
+    min_verified_matches check empties) and outputs, the network's (mgnet_outputs)."""
+
+    keep: torch.Tensor
+    scores: torch.Tensor
+    outputs: dict[str, torch.Tensor]
+
+
 def runs_adalam_with(model_conf: dict, options: dict) -> bool:
     """Whether AdaLAM runs on a pair for these weights and matcher options."""
     return options["adalam_threshold"] is not None or options["adalam_non_mutual"] or runs_adalam_for(model_conf)
@@ -330,9 +340,9 @@ class MGNetMatcher(nn.Module):
     long (index into image 1 or -1) and matching_scores0 (1, N0) (MGNet's score of the
     kept matches, 0 elsewhere). Bad input (wrong shapes, NaN / inf, keypoints far outside
     the image, a singular K) raises mgnet_hloc.validation.BadInputError naming the key.
-    The three steps of forward (correspondences, mgnet_outputs and scores, select) are what every
-    entry point runs: match_features in batches, filter_matches and eval_pose around a
-    model they pass in."""
+    The three steps of forward (correspondences, decide, select) are what every entry point
+    runs: match_features in batches, filter_matches, colmap_db and eval_pose around a model
+    they pass in."""
 
     feature_keys = ("keypoints", "descriptors", "image_size")  # and those the weights' inputs need
     default_conf = {
@@ -411,35 +421,41 @@ class MGNetMatcher(nn.Module):
         what = f"MGNet weights {self.conf['weights']!r}"
         return prepare_pair(self.model.conf, data, self.options, matches, what)
 
-    def scores(self, output: dict) -> torch.Tensor:
-        """(M,) the scores a pair's matches are kept by (keep, select), from its mgnet_outputs
-        output: the network's "scores" (the weights' keep_score), or the conf's keep_score of
-        its verification and probabilities (model.keep_score, as the network derives "scores");
-        all 0 for a pair with fewer verified kept matches than the conf's min_verified_matches."""
-        if self.conf["keep_score"] is None:
-            scores = output["scores"]
-        else:
-            scores = keep_score(self.conf["keep_score"], output["verification"], output["probabilities"])
-        minimum = self.conf["min_verified_matches"]
-        if (
-            minimum is not None
-            and int(((scores > self.conf["threshold"]) & (output["verification"] > 0.5)).sum()) < minimum
-        ):
-            return torch.zeros_like(scores)
-        return scores
+    @torch.no_grad()
+    def decide(self, prepared: list[PreparedPair], dtype: torch.dtype | None | str = "conf") -> list[Decision]:
+        """The one path from MGNet's input to kept matches, for every entry point: the network on
+        the pairs' inputs in one padded batch (mgnet_outputs; dtype: the autocast dtype, "conf":
+        the conf's precision), each pair's scores (the weights' keep score or the conf's, of its
+        verification and probabilities; all 0 for a pair with fewer verified kept matches than
+        min_verified_matches) and which of its matches are kept (keep_mask: the threshold, and
+        AdaLAM's accepted ones from adalam_threshold up)."""
+        dtype = self.autocast_dtype if dtype == "conf" else dtype
+        outputs = mgnet_outputs(self.model, [p.corr for p in prepared], dtype)
+        decisions = []
+        for pair, output in zip(prepared, outputs):
+            if self.conf["keep_score"] is None:
+                scores = output["scores"]
+            else:
+                scores = keep_score(self.conf["keep_score"], output["verification"], output["probabilities"])
+            minimum = self.conf["min_verified_matches"]
+            if (
+                minimum is not None
+                and int(((scores > self.conf["threshold"]) & (output["verification"] > 0.5)).sum()) < minimum
+            ):
+                scores = torch.zeros_like(scores)
+            scores = scores.float()
+            keep = keep_mask(scores, self.conf["threshold"], pair.adalam_kept, self.conf["adalam_threshold"])
+            decisions.append(Decision(keep, scores, output))
+        return decisions
 
-    def keep(self, prepared: PreparedPair, scores: torch.Tensor) -> torch.Tensor:
-        """(M,) bool: which of the pair's putative matches are kept (keep_mask)."""
-        return keep_mask(scores, self.conf["threshold"], prepared.adalam_kept, self.conf["adalam_threshold"])
-
-    def select(self, prepared: PreparedPair, scores: torch.Tensor) -> dict[str, torch.Tensor]:
-        """matches0 (N0,) and matching_scores0 (N0,) (MGNet's scores) of the kept matches
-        (keep), and the added ones of adalam_non_mutual (AdaLAM's confidence)."""
-        pairs, keep, n0 = prepared.pairs, self.keep(prepared, scores), prepared.num_keypoints0
+    def select(self, prepared: PreparedPair, decision: Decision) -> dict[str, torch.Tensor]:
+        """matches0 (N0,) and matching_scores0 (N0,) (MGNet's scores) of the kept matches, and
+        the added ones of adalam_non_mutual (AdaLAM's confidence): HLoc's outputs of a pair."""
+        pairs, keep, n0 = prepared.pairs, decision.keep, prepared.num_keypoints0
         out_matches = torch.full((n0,), -1, dtype=torch.long, device=pairs.device)
         out_scores = torch.zeros(n0, device=pairs.device)
         out_matches[pairs[keep, 0]] = pairs[keep, 1]
-        out_scores[pairs[keep, 0]] = scores[keep].float()
+        out_scores[pairs[keep, 0]] = decision.scores[keep]
         if prepared.added is not None:
             out_matches[prepared.added[:, 0]] = prepared.added[:, 1]
             out_scores[prepared.added[:, 0]] = prepared.added_scores.float()
@@ -451,5 +467,4 @@ class MGNetMatcher(nn.Module):
             raise ValueError("MGNetMatcher matches one pair at a time (batch size 1).")
         validation.pair_features(data)
         prepared = self.correspondences({k: v[0] for k, v in data.items()})
-        scores = self.scores(mgnet_outputs(self.model, [prepared.corr], self.autocast_dtype)[0])
-        return {k: v[None] for k, v in self.select(prepared, scores).items()}
+        return {k: v[None] for k, v in self.select(prepared, self.decide([prepared])[0]).items()}
