@@ -2,21 +2,26 @@
 
     python -m mgnet_hloc.benchmark [--device cpu|cuda] [--sizes 1000 2048 4096] [--repeats 5] \\
         [--strecha path/to/strecha/fountain-P11 [--weights other.pt ...]]
+    python -m mgnet_hloc.benchmark --profile [--strecha ...]   # where the time goes
     python -m mgnet_hloc.benchmark --compare_plain   # the fast beside the plain implementation
     python -m mgnet_hloc.benchmark --training configs/train-cpu-real-ratio.json  # steps per second
     python -m mgnet_hloc.benchmark --compile   # torch.compile beside the eager network
     python -m mgnet_hloc.benchmark --colmap_images DIR   # colmap_db beside COLMAP's verification
 
-One run prints: a 10-GFLOP matrix product in fp32 and in the reduced precision (bf16 on the
-CPU and on CUDA cards that have it, else fp16) as yardsticks of the machine; then, for each N,
-milliseconds per pair and pairs per second of MGNet (default weights) for one pair in fp32,
-one pair in reduced precision and batches of B = 8 and 32 pairs in the precision that
-match_features uses ("auto"); then, with --strecha path/to/strecha/fountain-P11 (SIFT 4096
-extracted into --export_dir if missing), on its 27 pairs i-(i+1..i+3): the share of matches
-whose keep / reject decision in reduced precision and in a batch equals fp32 alone, and the
-end-to-end milliseconds per pair of match_features with "mgnet" beside "AdaLAM",
-"NN-mutual" alone and "mgnet+adalam", and "mgnet" with each --weights file (the time they add).
-Times are medians of --repeats after a warm-up. --compare_plain prints, per N, the fast and
+--device: CUDA when available, else the CPU. One run prints: a 10-GFLOP matrix product in
+fp32 and in the reduced precision (bf16 on the CPU and on CUDA cards that have it, else fp16)
+as yardsticks of the machine; then, for each N, milliseconds per pair and pairs per second of
+NN-mutual on two images of N random descriptors and of MGNet (default weights) for one pair
+in fp32, one pair in reduced precision and batches of B = 8 and 32 pairs in the precision that
+match_features uses ("auto"; on CUDA also B = 32 in the reduced precision); then, with --strecha
+path/to/strecha/fountain-P11 (SIFT 4096 extracted into --export_dir if missing), on its 27
+pairs i-(i+1..i+3): the share of matches whose keep / reject decision in reduced precision and
+in a batch equals fp32 alone, and the end-to-end milliseconds per pair of match_features with
+"mgnet" beside "AdaLAM", "NN-mutual" alone and "mgnet+adalam", and "mgnet" with each --weights
+file (the time they add). Times are medians of --repeats after a warm-up. --profile prints and
+writes profile.json: the network's blocks and torch operators at the first of --sizes in fp32
+and the automatic precision (mgnet_hloc.profiling), with --strecha the stages of matching the
+scene's pairs with "mgnet" beside "NN-mutual". --compare_plain prints, per N, the fast and
 the plain implementation (edge features [f_i || f_i - f_j] materialised for all k
 neighbours, batch norms as modules, the N x N global adjacency built) with peak memory and
 their largest output difference; each CPU measurement runs in a fresh process so that its
@@ -50,7 +55,7 @@ import numpy as np
 import torch
 
 from .checkpoint import DEFAULT_WEIGHTS, load_model, resolve_device
-from .cli import entry_point, make_parser
+from .cli import DEVICE_HELP, entry_point, make_parser
 from .model import MGNet
 
 IMPLEMENTATIONS = ("fast", "plain")
@@ -637,7 +642,7 @@ def compare_plain(sizes=(1000, 2048, 4096), repeats: int = 5, devices=None, outp
 
 def parser() -> argparse.ArgumentParser:
     parser = make_parser("mgnet_hloc.benchmark", __doc__)
-    parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="where MGNet runs")
+    parser.add_argument("--device", help=DEVICE_HELP)
     parser.add_argument("--sizes", type=int, nargs="+", default=[1000, 2048, 4096], help="correspondences per pair")
     parser.add_argument("--repeats", type=int, default=5, help="timed runs per measurement")
     parser.add_argument("--export_dir", type=Path, default=Path("outputs/benchmark"), help="output folder")
@@ -682,6 +687,7 @@ def cli(argv: list[str] | None = None) -> None:
         print(json.dumps(peak_memory(int(argv[1]), argv[2])))
         return
     args = parser().parse_args(argv)
+    args.device = str(resolve_device(args.device))
     if args.training:
         training_speed(args.training, args.device, args.repeats, args.export_dir)
     elif args.colmap_images:
