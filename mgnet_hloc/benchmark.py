@@ -266,7 +266,7 @@ def scene_pairs(scene: Path, outputs: Path) -> tuple[Path, list[tuple[str, str]]
     """A Strecha scene's SIFT 4096 features (extracted into outputs/feats-sift-n4096.h5 if
     missing) and its pairs i-(i+1..i+3), also written to outputs/pairs-fountain.txt."""
     from . import extract_features
-    from .io import parse_pairs
+    from .pairs import parse_pairs
 
     if not (scene / "images").is_dir():
         raise FileNotFoundError(f"Strecha scene folder {scene} has no images/ (--strecha).")

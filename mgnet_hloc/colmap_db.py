@@ -49,13 +49,13 @@ import pycolmap
 import torch
 from tqdm import tqdm
 
-from . import logger, match_features
+from . import logger
 from .atomic import atomic_path, atomic_write_text
 from .cli import entry_point, make_parser
-from .extract_features import sift_to_rootsift
-from .io import parse_pairs, unique_pairs
+from .pairs import parse_pairs, unique_pairs
 from .matcher import MGNetMatcher
-from .nearest_neighbor import matches0_to_pairs, nearest_neighbors_and_ratio
+from .matchers import build_matcher, confs
+from .nearest_neighbor import matches0_to_pairs, nearest_neighbors_and_ratio, sift_to_rootsift
 
 SHIFT = np.array([[1, 0, -0.5], [0, 1, -0.5], [0, 0, 1.0]])  # COLMAP pixel corner origin -> pixel centers
 DESCRIPTORS = ("l1_root", "l2")  # how the database's SIFT descriptors were normalized (COLMAP's option)
@@ -315,7 +315,7 @@ def main(
     (default: the conf's name, or its output)."""
     database = Path(database)
     conf_name = name or (conf if isinstance(conf, str) else conf.get("output", "custom"))
-    conf = match_features.confs[conf] if isinstance(conf, str) else conf
+    conf = confs[conf] if isinstance(conf, str) else conf
     output = Path(output) if output is not None else default_output(database, conf_name)
     if not database.is_file():
         raise FileNotFoundError(f"COLMAP database {database} does not exist (--database).")
@@ -326,7 +326,7 @@ def main(
     if output.exists() and not overwrite:
         raise FileExistsError(f"{output} exists: delete it, or pass --overwrite (overwrite=True).")
     start = time.time()
-    model = match_features.build_matcher(conf["model"])
+    model = build_matcher(conf["model"])
     # everything is read from the copy: opening a database with COLMAP may write to it
     with database_copy(database, output) as tmp:
         todo, existing, feats = read_database(tmp, pairs, exhaustive, descriptors, database)
@@ -379,7 +379,7 @@ def parser() -> argparse.ArgumentParser:
     which = parser.add_mutually_exclusive_group()
     which.add_argument("--pairs", type=Path, help="pairs file (image names) to match anew")
     which.add_argument("--exhaustive", action="store_true", help="match every pair of images anew")
-    add("--conf", default="mgnet", choices=list(match_features.confs), help="matcher conf")
+    add("--conf", default="mgnet", choices=list(confs), help="matcher conf")
     add("--weights", help="MGNet's weights: a checkpoint path, 'default' or 'none' (default: the conf's)")
     add("--device", help="MGNet's device (default: CUDA when available)")
     add("--descriptors", default="l1_root", choices=DESCRIPTORS, help="the database's SIFT normalization")
@@ -393,7 +393,7 @@ def parser() -> argparse.ArgumentParser:
 def cli(argv: list[str] | None = None) -> None:
     """`python -m mgnet_hloc.colmap_db` with these arguments."""
     args = parser().parse_args(argv)
-    conf = match_features.confs[args.conf]
+    conf = confs[args.conf]
     if conf["model"]["name"] == "mgnet" and (args.weights is not None or args.device is not None):
         model = dict(conf["model"])
         if args.weights is not None:

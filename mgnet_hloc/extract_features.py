@@ -25,6 +25,7 @@ from . import logger
 from .atomic import atomic_path
 from .cli import entry_point, make_parser
 from .io import H5Appender, features_for_writing
+from .nearest_neighbor import sift_to_rootsift
 
 confs = {
     # HLoc's "sift": pycolmap SIFT (at most pycolmap's default 8192 features), RootSIFT,
@@ -78,15 +79,7 @@ PREPROCESSING_KEYS = ("grayscale", "resize_max", "resize_force")
 
 CHUNK_IMAGES = 32  # at most this many images per task on a Dask cluster
 IMAGE_GLOBS = ["*.jpg", "*.png", "*.jpeg", "*.JPG", "*.PNG"]
-EPS = 1e-6
 _extractors: dict[tuple, object] = {}
-
-
-def sift_to_rootsift(desc: np.ndarray) -> np.ndarray:
-    """(N, 128) SIFT -> RootSIFT: L1-normalize, square root, L2-normalize."""
-    desc = desc / (np.linalg.norm(desc, ord=1, axis=-1, keepdims=True) + EPS)
-    desc = np.sqrt(desc.clip(min=EPS))
-    return desc / (np.linalg.norm(desc, axis=-1, keepdims=True) + EPS)
 
 
 def _sift_extractor(model_conf: dict):

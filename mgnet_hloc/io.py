@@ -1,4 +1,4 @@
-"""Features, matches and pairs in HLoc's exact file layout.
+"""Features and matches in HLoc's exact file layout (pairs files: mgnet_hloc.pairs).
 
 features.h5: one group per image name ("/" in a name gives nested groups) holding
 `keypoints` (N, 2) pixels (centers at integer coordinates), `descriptors` (D, N),
@@ -36,6 +36,7 @@ import numpy as np
 
 from . import logger
 from .atomic import atomic_path
+from .pairs import unique_pairs
 
 MAX_INT16 = np.iinfo(np.int16).max
 
@@ -69,36 +70,6 @@ def names_to_pair(name0: str, name1: str, separator: str = "/") -> str:
 def names_to_pair_old(name0: str, name1: str) -> str:
     """HLoc's older pair key, joined by "_"."""
     return names_to_pair(name0, name1, separator="_")
-
-
-def parse_pairs(path: Path) -> list[tuple[str, str]]:
-    """Pairs file (one `name0 name1` per line; blank lines and # comments skipped)."""
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"Pairs file {path} does not exist.")
-    pairs = []
-    with open(path, "r") as f:
-        for lineno, line in enumerate(f, 1):
-            line = line.strip()
-            if not line or line.startswith("#"):
-                continue
-            fields = line.split()
-            if len(fields) != 2:
-                raise ValueError(f"{path}:{lineno}: expected 'name0 name1', got {line!r}.")
-            pairs.append((fields[0], fields[1]))
-    return pairs
-
-
-def unique_pairs(pairs: Iterable[tuple[str, str]]) -> list[tuple[str, str]]:
-    """Pairs in their first order, each unordered pair once ((a, b) and (b, a) once)."""
-    seen = set()
-    out = []
-    for name0, name1 in pairs:
-        if (name0, name1) in seen or (name1, name0) in seen:
-            continue
-        seen.add((name0, name1))
-        out.append((name0, name1))
-    return out
 
 
 def check_pair_keys(pairs: Iterable[tuple[str, str]], source: Path | str = "the pairs") -> None:

@@ -288,3 +288,14 @@ def hamming_neighbors_with_side_information(
         ratio = torch.zeros(n0, device=desc0.device)
     mutual = back[nn] == torch.arange(n0, device=desc0.device)
     return nn, ratio, mutual
+
+
+ROOTSIFT_EPS = 1e-6
+
+
+def sift_to_rootsift(desc: np.ndarray) -> np.ndarray:
+    """(N, 128) SIFT -> RootSIFT, the space SIFT is matched in: L1-normalize, square root,
+    L2-normalize (extract_features, colmap_db's COLMAP descriptors)."""
+    desc = desc / (np.linalg.norm(desc, ord=1, axis=-1, keepdims=True) + ROOTSIFT_EPS)
+    desc = np.sqrt(desc.clip(min=ROOTSIFT_EPS))
+    return desc / (np.linalg.norm(desc, axis=-1, keepdims=True) + ROOTSIFT_EPS)

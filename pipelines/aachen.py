@@ -33,7 +33,7 @@ import pycolmap
 from mgnet_hloc import adapt as adaptation, extract_features, load_model, logger, match_features
 from mgnet_hloc.checkpoint import DEFAULT_WEIGHTS
 from mgnet_hloc.cli import entry_point, make_parser
-from mgnet_hloc.io import parse_pairs
+from mgnet_hloc.pairs import parse_pairs
 from mgnet_hloc.provenance import record_or_compare, run_record
 from mgnet_hloc.validation import check_positive_int, finite_number, positive_int
 

@@ -25,7 +25,8 @@ from tqdm import tqdm
 
 from mgnet_hloc import logger
 from mgnet_hloc.cli import entry_point, make_parser
-from mgnet_hloc.io import MissingItemError, open_h5, parse_pairs, read_features, read_matches
+from mgnet_hloc.io import MissingItemError, open_h5, read_features, read_matches
+from mgnet_hloc.pairs import parse_pairs
 
 from .models import atomic_write_text, read_intrinsics, read_model
 from .results import format_pose, log_path, write_poses

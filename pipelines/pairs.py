@@ -23,7 +23,8 @@ from tqdm import tqdm
 
 from mgnet_hloc import logger
 from mgnet_hloc.cli import entry_point, make_parser
-from mgnet_hloc.io import list_h5_names, open_h5, parse_pairs, read_features
+from mgnet_hloc.io import list_h5_names, open_h5, read_features
+from mgnet_hloc.pairs import parse_pairs
 from mgnet_hloc.validation import check_positive_int, positive_int
 
 from .models import atomic_write_text, read_model

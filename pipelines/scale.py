@@ -42,7 +42,8 @@ from mgnet_hloc.extract_features import write_image
 from mgnet_hloc.cli import entry_point, make_parser
 from mgnet_hloc.provenance import run_record
 from mgnet_hloc.validation import positive_int
-from mgnet_hloc.io import H5Appender, list_h5_names, open_h5, parse_pairs, unique_pairs
+from mgnet_hloc.io import H5Appender, list_h5_names, open_h5
+from mgnet_hloc.pairs import parse_pairs, unique_pairs
 
 from . import aachen, demo
 from .make_aachen_like import View, spread_queries, write_layout

@@ -26,7 +26,8 @@ from mgnet_hloc import logger
 from mgnet_hloc.colmap_db import colmap_logging, verified_counts
 from mgnet_hloc.cli import entry_point, make_parser
 from mgnet_hloc.geometry import epipolar_line_distances, essential_from_pose
-from mgnet_hloc.io import MissingItemError, open_h5, parse_pairs, read_features, read_matches, unique_pairs
+from mgnet_hloc.io import MissingItemError, open_h5, read_features, read_matches
+from mgnet_hloc.pairs import parse_pairs, unique_pairs
 
 from .models import atomic_write_text, read_model
 

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from mgnet_hloc import io
+from mgnet_hloc import pairs as pairs_file
 
 
 def _features(n, d=4, seed=0):
@@ -110,12 +111,12 @@ def test_inconsistent_features_are_named(tmp_path):
 def test_parse_pairs_and_unique_pairs(tmp_path):
     path = tmp_path / "pairs.txt"
     path.write_text("a b\n\n# comment\nb a\na c\na b\n")
-    pairs = io.parse_pairs(path)
+    pairs = pairs_file.parse_pairs(path)
     assert pairs == [("a", "b"), ("b", "a"), ("a", "c"), ("a", "b")]
-    assert io.unique_pairs(pairs) == [("a", "b"), ("a", "c")]
+    assert pairs_file.unique_pairs(pairs) == [("a", "b"), ("a", "c")]
     path.write_text("a b\nonly_one\n")
     with pytest.raises(ValueError, match="pairs.txt:2"):
-        io.parse_pairs(path)
+        pairs_file.parse_pairs(path)
 
 
 def test_killed_writer_loses_nothing_flushed(tmp_path):

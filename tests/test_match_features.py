@@ -14,7 +14,10 @@ import pytest
 import torch
 
 from mgnet_hloc import io, load_model
+from mgnet_hloc import pairs as pairs_file
 from mgnet_hloc import match_features as mf
+from mgnet_hloc import matchers
+from mgnet_hloc.nearest_neighbor import NearestNeighborMatcher
 from mgnet_hloc.validation import all_finite
 
 NAMES = ["db/a.jpg", "db/b.jpg", "db/c.jpg", "query/day/q1.jpg", "query/night/q2.jpg"]
@@ -146,7 +149,7 @@ def test_resume_after_kill_loses_and_duplicates_nothing(tmp_path):
     assert len(list(tmp_path.glob("killed.h5.parts/part-*.h5"))) == 2
     resumed = mf.main(mf.confs["NN-mutual"], pairs, feats, matches=killed)
     assert _keys(resumed) == _keys(reference) and len(_keys(reference)) == 10
-    for a, b in io.unique_pairs(io.parse_pairs(pairs)):
+    for a, b in pairs_file.unique_pairs(pairs_file.parse_pairs(pairs)):
         for got, want in zip(io.read_matches(resumed, a, b), io.read_matches(reference, a, b)):
             np.testing.assert_array_equal(got, want)
     assert not (tmp_path / "killed.h5.parts").exists()
@@ -391,7 +394,7 @@ def test_results_before_a_slow_pair_are_on_disk_in_time(tmp_path, monkeypatch):
     pairs = _pairs(tmp_path / "p.txt", [("db/a.jpg", "db/b.jpg"), ("db/a.jpg", "db/c.jpg"), ("db/b.jpg", "db/c.jpg")])
     seen = []
 
-    class SlowThird(mf.NearestNeighborMatcher):
+    class SlowThird(NearestNeighborMatcher):
         def forward(self, data):
             if len(seen) == 2:  # wait (generously) for the flush that FLUSH_SECONDS makes while this pair runs
                 deadline, flushed = time.monotonic() + 60, set()
@@ -404,7 +407,7 @@ def test_results_before_a_slow_pair_are_on_disk_in_time(tmp_path, monkeypatch):
                 seen.append(None)
             return super().forward(data)
 
-    monkeypatch.setattr(mf, "MATCHERS", {"nearest_neighbor": SlowThird})
+    monkeypatch.setattr(matchers, "MATCHERS", {"nearest_neighbor": SlowThird})
     monkeypatch.setattr(mf, "FLUSH_SECONDS", 0.2)
     assert mf.FLUSH_ITEMS > 3
     mf.main(mf.confs["NN-mutual"], pairs, feats, matches=tmp_path / "m.h5")

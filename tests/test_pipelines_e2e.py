@@ -14,7 +14,8 @@ import pytest
 from mgnet_hloc import adapt as adaptation, extract_features, load_model, save_checkpoint
 from mgnet_hloc.checkpoint import read_checkpoint
 from mgnet_hloc.geometry import pixel_epipolar_distance, relative_pose
-from mgnet_hloc.io import parse_pairs, read_features, read_matches
+from mgnet_hloc.io import read_features, read_matches
+from mgnet_hloc.pairs import parse_pairs
 from shared_data import strecha_scene
 from pipelines import aachen, demo, make_aachen_like
 from pipelines.models import read_intrinsics, read_nvm

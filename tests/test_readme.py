@@ -20,7 +20,8 @@ from pathlib import Path
 import h5py
 import pytest
 
-from mgnet_hloc.io import names_to_pair, parse_pairs, read_matches
+from mgnet_hloc.io import names_to_pair, read_matches
+from mgnet_hloc.pairs import parse_pairs
 from pipelines import demo
 
 ROOT = Path(__file__).resolve().parents[1]
