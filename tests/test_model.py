@@ -381,6 +381,37 @@ def test_knn_chunks_equal_one_product(monkeypatch):
     assert (whole[1, :10, 0] == torch.arange(10)).all()  # self is the nearest
 
 
+def test_grouped_top_k_is_torch_topk():
+    """The top k among the best groups of columns equals torch.topk: values, indices and their
+    order, also with -inf columns of padding and with duplicate nodes (rows taken by topk)."""
+    from mgnet_hloc.knn import TOPK_GROUP, grouped_top_k
+
+    g = torch.Generator().manual_seed(0)
+    sim = torch.randn(2, 30, 8 * TOPK_GROUP, generator=g)
+    sim[:, :, 61:] = float("-inf")  # 61 real columns
+    sim[1, 4, 3] = sim[1, 4, 7] = 10.0  # a tie among the top k + 1 of row 4
+    values, indices = grouped_top_k(sim, 5, 61)
+    expected = sim[..., :61].topk(5, dim=-1)
+    assert torch.equal(values, expected.values) and torch.equal(indices, expected.indices)
+    assert set(indices[1, 4, :2].tolist()) == {3, 7}
+    # the groups are columns t + G j: the best of a row can sit in any group
+    one = torch.zeros(1, 1, 8 * TOPK_GROUP)
+    one[0, 0, torch.tensor([5, 13, 22, 47, 63])] = torch.tensor([5.0, 4.0, 3.0, 2.0, 1.0])
+    assert grouped_top_k(one, 4, 64)[1].tolist() == [[[5, 13, 22, 47]]]
+
+
+def test_knn_on_the_grouped_path_equals_torch_topk(monkeypatch):
+    """fp32 similarities of 200-1535 columns go through grouped_top_k: the same neighbours as
+    torch.topk, in the same order, duplicate nodes included."""
+    from mgnet_hloc import knn
+
+    x = torch.randn(1, 16, 600, generator=torch.Generator().manual_seed(1))
+    x[..., 300:320] = x[..., 100:120]  # duplicate nodes: ties
+    grouped = knn.knn_indices(x, 24)
+    monkeypatch.setattr(knn, "TOPK_GROUP", 10**6)  # no grouped path
+    assert torch.equal(grouped, knn.knn_indices(x, 24))
+
+
 def test_folded_context_norm_is_the_three_steps():
     from mgnet_hloc.model import context_norm, context_norm_bn_relu
 
