@@ -236,9 +236,12 @@ def yardstick(device: torch.device, repeats: int) -> dict:
 def speed(model, device: torch.device, sizes, repeats: int) -> list[dict]:
     """ms per pair of MGNet for each N: one pair in fp32 and in the reduced precision, batches of
     8 and 32 in the precision match_features uses ("auto"; on CUDA also 32 in the reduced one),
-    and beside them NN-mutual of two images of N random 128-D descriptors on the same device."""
+    and beside them NN-mutual of two images of N random 128-D descriptors on the same device
+    and filter_matches ("auto") from a synthetic pair's features with N keypoints per image to
+    the kept matches of its mutual nearest neighbours (synthetic_features: about N)."""
+    from .filter import filter_matches
     from .matcher import autocast_dtype, mgnet_outputs
-    from .nearest_neighbor import nearest_neighbor_matches0
+    from .nearest_neighbor import match_nearest_neighbor, nearest_neighbor_matches0
 
     auto, reduced = autocast_dtype("auto", device), reduced_dtype(device)
     cases = [("fp32", 1, None), (str(reduced)[6:], 1, reduced)]
@@ -251,6 +254,11 @@ def speed(model, device: torch.device, sizes, repeats: int) -> list[dict]:
         generator = torch.Generator().manual_seed(n)
         desc = [torch.nn.functional.normalize(torch.randn(128, n, generator=generator), dim=0).to(device) for _ in "01"]
         timings = [("NN-mutual", "fp32", 1, timed(lambda d=desc: nearest_neighbor_matches0(*d), device, repeats))]
+        feats = synthetic_features(n)
+        matches = match_nearest_neighbor(feats[0]["descriptors"], feats[1]["descriptors"], mutual_check=True)
+        pair = (feats[0], feats[1], matches, None, None)
+        ms = timed(lambda p=pair: filter_matches(*p, model=model), device, repeats)
+        timings.append(("filter_matches", str(auto)[6:] if auto else "fp32", 1, ms))
         for name, b, dtype in cases:
             corrs = list(make_inputs(n, b, channels=model.input_channels).to(device).unbind(0))
             batch_repeats = repeats if b == 1 or device.type == "cuda" else 1

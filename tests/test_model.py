@@ -495,10 +495,11 @@ def test_benchmark_speed_runs_the_default_weights(capsys):
 
     rows = speed(load_model("default", device="cpu"), torch.device("cpu"), [64], 1)
     printed = [line.split() for line in capsys.readouterr().out.splitlines() if line.strip().startswith("64 ")]
-    # NN-mutual beside MGNet fp32, reduced precision, B = 8, B = 32
+    # NN-mutual and filter_matches beside MGNet fp32, reduced precision, B = 8, B = 32
     assert [p[1:4] for p in printed] == [[r["matcher"], r["precision"], str(r["B"])] for r in rows]
     assert [(r["matcher"], r["B"]) for r in rows] == [
         ("NN-mutual", 1),
+        ("filter_matches", 1),
         ("MGNet", 1),
         ("MGNet", 1),
         ("MGNet", 8),
