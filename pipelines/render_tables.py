@@ -278,7 +278,9 @@ def format_profile(results: dict, words: list[str]) -> str:
         return _table([f"operator, {run['dtype']}, N = {results['N']}", "ms", "share", "calls"], rows)
     if what == "stages":
         stages = results["match_features"]["stages"]
-        labels = list(dict.fromkeys(label for s in stages.values() for label in s["stages_ms"]))
+        # rows in the order of the matcher with the most stages (largest first), then the others'
+        ordered = sorted(stages.values(), key=lambda s: -len(s["stages_ms"]))
+        labels = list(dict.fromkeys(label for s in ordered for label in s["stages_ms"]))
         rows = [[label] + [_ms(s["stages_ms"].get(label)) for s in stages.values()] for label in labels]
         rows.append(["**per pair**"] + [f"**{s['total_ms']:.1f}**" for s in stages.values()])
         head = f"{results['match_features']['scene']} ({results['match_features']['pairs']} pairs), ms per pair"

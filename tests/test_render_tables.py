@@ -140,7 +140,7 @@ def test_profile_tables():
         "operators": [{"operator": "aten::topk", "ms": 30.0, "share": 0.3, "calls": 8}],
     }
     stages = {"NN-mutual": {"total_ms": 50.0, "stages_ms": {"nearest neighbours": 50.0}}}
-    stages["mgnet"] = {"total_ms": 150.0, "stages_ms": {"nearest neighbours": 50.0, "kNN graph": 100.0}}
+    stages["mgnet"] = {"total_ms": 150.0, "stages_ms": {"kNN graph": 100.0, "nearest neighbours": 50.0}}
     results = {
         "kind": "profile",
         "N": 2048,
@@ -159,8 +159,8 @@ def test_profile_tables():
     ]
     assert rt.format_profile(results, ["operators", "auto"]).splitlines()[2] == "| aten::topk | 30.0 | 30 % | 8 |"
     assert rt.format_profile(results, ["stages"]).splitlines()[2:] == [
-        "| nearest neighbours | 50.0 | 50.0 |",
         "| kNN graph | - | 100.0 |",
+        "| nearest neighbours | 50.0 | 50.0 |",
         "| **per pair** | **50.0** | **150.0** |",
     ]
 
