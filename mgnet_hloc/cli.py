@@ -22,6 +22,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from typing import Callable
 
 TRACEBACK_VARIABLE = "MGNET_HLOC_TRACEBACK"
@@ -77,15 +78,36 @@ def error_line(error: BaseException) -> str:
 
 def command_line_threads() -> int | None:
     """The torch CPU threads of a command: the CPUs this process may run on less those that other
-    processes keep busy (the 1-minute load average, rounded), at least 1; None where the user
-    chose (OMP_NUM_THREADS). With more threads than free cores, each parallel operator waits for
-    a thread that shares its core with another process: two threads on two cores beside one busy
+    processes keep busy (busy_cpus, rounded), at least 1; None where the user chose
+    (OMP_NUM_THREADS). With more threads than free cores, each parallel operator waits for a
+    thread that shares its core with another process: two threads on two cores beside one busy
     job ran MGNet slower than one thread (docs/benchmarks.md)."""
     if os.environ.get("OMP_NUM_THREADS"):
         return None
     usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-    busy = round(os.getloadavg()[0]) if hasattr(os, "getloadavg") else 0
-    return max(1, usable - busy)
+    return max(1, usable - round(busy_cpus()))
+
+
+def busy_cpus(interval: float = 0.1) -> float:
+    """How many CPUs other processes keep busy now: the machine's CPUs times the share of their
+    time that was not idle over `interval` seconds (Linux: /proc/stat); elsewhere the 1-minute
+    load average."""
+    try:
+        before = _cpu_times()
+        time.sleep(interval)
+        after = _cpu_times()
+    except OSError:
+        return os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
+    total = sum(after) - sum(before)
+    idle = sum(after[3:5]) - sum(before[3:5])  # idle, iowait
+    return (1 - idle / total) * (os.cpu_count() or 1) if total > 0 else 0.0
+
+
+def _cpu_times() -> list[int]:
+    """The machine's CPU time so far in /proc/stat's first eight fields (user, nice, system,
+    idle, iowait, irq, softirq, steal)."""
+    with open("/proc/stat") as f:
+        return [int(v) for v in f.readline().split()[1:9]]
 
 
 def _interrupt(signum, frame):

@@ -34,12 +34,29 @@ def test_importing_the_core_sets_no_threads_and_no_allocator():
         assert "set_num_threads" not in text or path.endswith("cli.py"), path
 
 
-@pytest.mark.parametrize("load, cpus, threads", [(0.2, 2, 2), (0.9, 2, 1), (1.6, 2, 1), (7.0, 2, 1), (3.4, 16, 13)])
-def test_command_line_threads_leave_the_busy_cores_to_their_jobs(monkeypatch, load, cpus, threads):
+@pytest.mark.parametrize("busy, cpus, threads", [(0.2, 2, 2), (0.9, 2, 1), (1.6, 2, 1), (7.0, 2, 1), (3.4, 16, 13)])
+def test_command_line_threads_leave_the_busy_cores_to_their_jobs(monkeypatch, busy, cpus, threads):
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
-    monkeypatch.setattr(os, "getloadavg", lambda: (load, load, load))
+    monkeypatch.setattr(cli, "busy_cpus", lambda: busy)
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(cpus)))
     assert cli.command_line_threads() == threads
+
+
+def test_busy_cpus_is_the_share_of_cpu_time_not_idle(monkeypatch):
+    # user nice system idle iowait irq softirq steal: 60 of 100 ticks busy (iowait is idle)
+    snapshots = iter([[100, 0, 0, 100, 0, 0, 0, 0], [150, 0, 10, 130, 10, 0, 0, 0]])
+    monkeypatch.setattr(cli, "_cpu_times", lambda: next(snapshots))
+    monkeypatch.setattr(os, "cpu_count", lambda: 4)
+    assert cli.busy_cpus(0) == pytest.approx(4 * 60 / 100)
+
+
+def test_busy_cpus_without_proc_stat_is_the_load_average(monkeypatch):
+    def missing():
+        raise FileNotFoundError("/proc/stat")
+
+    monkeypatch.setattr(cli, "_cpu_times", missing)
+    monkeypatch.setattr(os, "getloadavg", lambda: (1.5, 1.0, 0.5))
+    assert cli.busy_cpus(0) == 1.5
 
 
 def test_the_users_omp_num_threads_wins(monkeypatch):
