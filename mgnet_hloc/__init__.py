@@ -1,4 +1,12 @@
-"""MGNet (AAAI 2024) outlier filtering of SIFT + nearest-neighbour matches for HLoc and COLMAP."""
+"""MGNet (AAAI 2024) outlier filtering of SIFT + nearest-neighbour matches for HLoc and COLMAP.
+
+Its modules are what the plugin's users import: the network and its weights (model,
+checkpoint), the matcher HLoc loads as "mgnet" (hloc_matcher, matcher, matchers),
+filter_matches, colmap_db, and the HLoc-style commands extract_features and match_features
+with their files (io, pairs). Making weights is mgnet_hloc.training, measuring them
+mgnet_hloc.evaluation: what HLoc's "mgnet", filter_matches and colmap_db import never imports
+either (tests/test_code_structure.py).
+"""
 
 import importlib
 import logging

@@ -65,7 +65,7 @@ def read_checkpoint(path: Path) -> dict:
         raise CheckpointError(
             f"{path} is not an MGNet checkpoint: not a torch file "
             f"({'it is empty' if not magic else f'it starts with {magic!r}'}; "
-            "checkpoints are written by mgnet_hloc.train and mgnet_hloc.export)."
+            "checkpoints are written by mgnet_hloc.training.train and mgnet_hloc.training.export)."
         )
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
@@ -90,7 +90,7 @@ def model_from_checkpoint(path: Path) -> tuple[MGNet, dict]:
     if problems:
         raise CheckpointError(
             f"MGNet checkpoint {path} has an invalid configuration: {'; '.join(problems)}. "
-            "It was not written by mgnet_hloc.train or was edited: use another checkpoint."
+            "It was not written by mgnet_hloc.training.train or was edited: use another checkpoint."
         )
     try:
         model = MGNet(ckpt["conf"])
@@ -117,7 +117,7 @@ def load_model(weights: str | Path | None = "default", device: str | torch.devic
                 raise CheckpointError(
                     f"The default MGNet weights ({DEFAULT_WEIGHTS}) are not part of this "
                     "installation. Pass a checkpoint path (weights=...) or train one with "
-                    "`python -m mgnet_hloc.train`; weights=None gives an untrained network."
+                    "`python -m mgnet_hloc.training.train`; weights=None gives an untrained network."
                 )
             weights = DEFAULT_WEIGHTS
         model, _ = model_from_checkpoint(Path(weights))

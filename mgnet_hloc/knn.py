@@ -21,7 +21,7 @@ def chunk_entries(device: torch.device, cpu_entries: int) -> int:
 def knn_indices(x: torch.Tensor, k: int, mask: torch.Tensor | None = None) -> torch.Tensor:
     """Indices (B, N, min(k, N)) of the nearest nodes of x (B, C, N) in feature space, self
     included. The similarities are a matrix product in the ambient autocast dtype (fp32
-    without autocast; `python -m mgnet_hloc.benchmark --strecha` measures how many decisions
+    without autocast; `python -m mgnet_hloc.evaluation.benchmark --strecha` measures how many decisions
     bf16 changes). mask (B, N): padded nodes are nobody's neighbour; a node of a pair with
     fewer valid nodes than neighbours repeats its nearest one (the max over neighbours is
     unchanged). The (B, N, N) similarities are computed for chunks of rows of at most

@@ -16,7 +16,7 @@ Keypoints are normalized with the cameras' intrinsics K when known (the pipeline
 them), else with the pinhole of `mgnet_hloc.geometry.guess_intrinsics` (focal 1.2 max(w, h),
 principal point at the image center, COLMAP's prior). The data loaders apply the same guess
 when training on guessed input (`guessed_intrinsics_probability`); `python -m
-mgnet_hloc.eval_pose --mgnet_intrinsics guessed` measures what the guess costs.
+mgnet_hloc.evaluation.eval_pose --mgnet_intrinsics guessed` measures what the guess costs.
 
 With "adalam_threshold" set (match_features' "mgnet+adalam"), AdaLAM (mgnet_hloc.adalam, HLoc's
 settings) also runs on the pair, and a putative match that AdaLAM accepts is kept from the lower
@@ -28,7 +28,7 @@ decision as the side input "adalam".
 
 Precision ("precision" option): "auto" runs MGNet's matrix products in bf16 on CPUs with
 AVX-512 BF16 or AMX and in fp32 elsewhere (on CUDA until the agreement with fp32 is
-measured there; `python -m mgnet_hloc.benchmark` measures it); "fp32", "bf16", "fp16" force
+measured there; `python -m mgnet_hloc.evaluation.benchmark` measures it); "fp32", "bf16", "fp16" force
 one. The eight-point solve and the verification are always fp32.
 """
 

@@ -30,7 +30,7 @@ Decisions the paper leaves open, and why:
   and HLoc gets the per-match score it stores as matching_scores0. Which score keeps a
   match (this verification, the inlier probability, or a mix of the two) and at which
   threshold is part of the conf ("keep_score", "keep_threshold"), decided on real pairs
-  (mgnet_hloc.eval_pose --sweep; the model card says on which).
+  (mgnet_hloc.evaluation.eval_pose --sweep; the model card says on which).
 - N < 8 (E undetermined): "essential" is zero and every score falls back to iteration
   2's inlier probability sigmoid(P_g^2). N < k: each node takes all N nodes as neighbours.
   N = 0: empty outputs.

@@ -32,7 +32,7 @@ What a caller has (`side_inputs`' `have`), any of:
       (D, N0), (D, N1) (for ratio and mutual: the matches must be nearest neighbours of
       their keypoint of image 0), "scales0", "scales1", "oris0", "oris1" (N0,), (N1,),
       "keypoints0", "keypoints1" (N0, 2), (N1, 2) in pixels (with scales and oris, for
-      neighbor_consistency, which the training files hold per match: mgnet_hloc.data.oanet),
+      neighbor_consistency, which the training files hold per match: mgnet_hloc.training.data.oanet),
       and "image_size0", "image_size1" (w, h) with the descriptors, keypoints, scales and oris
       for adalam.
 """
@@ -57,7 +57,7 @@ SIDE_INFORMATION = {
     "neighbor_consistency": 1,
     "adalam": 2,
 }
-# The per-match value each channel is computed from (training items' keys, mgnet_hloc.data).
+# The per-match value each channel is computed from (training items' keys, mgnet_hloc.training.data).
 MATCH_SOURCES = {
     "ratio": "ratio",
     "mutual": "mutual",

@@ -30,7 +30,8 @@ from typing import Callable, ContextManager, Sequence
 import numpy as np
 import pycolmap
 
-from mgnet_hloc import adapt as adaptation, extract_features, load_model, logger, match_features
+from mgnet_hloc import extract_features, load_model, logger, match_features
+from mgnet_hloc.training import adapt as adaptation
 from mgnet_hloc.checkpoint import DEFAULT_WEIGHTS
 from mgnet_hloc.cli import entry_point, make_parser
 from mgnet_hloc.pairs import parse_pairs
@@ -175,7 +176,7 @@ class AachenOptions:
     weights: MGNet's ("default" or None: the package's; "none": untrained; or a checkpoint
     path). scheduler: extraction and matching on a Dask cluster (mgnet_hloc.distributed.client's
     argument: an address, "local:N" or a Client). adapt: that many steps (at most
-    adapt_minutes) of mgnet_hloc.adapt on the database images before matching; its weights
+    adapt_minutes) of mgnet_hloc.training.adapt on the database images before matching; its weights
     run as the matcher "mgnet-adapted", for the database and the query pairs.
     localization_runs: each matcher localizes the queries that many times, with absolute
     pose RANSAC seeded 0, 1, ... (the first run's results file is the one to submit; the
@@ -477,7 +478,7 @@ def adapt_weights(
     minutes: float | None = None,
     device: str | None = None,
 ) -> Path:
-    """mgnet_hloc.adapt of `weights` to the reference model in outputs/sfm_reference (its
+    """mgnet_hloc.training.adapt of `weights` to the reference model in outputs/sfm_reference (its
     database images only), in outputs/adapt-STEPS; the augmented images' SIFT is
     `feature_conf`, the features' own."""
     conf = adaptation.confs[conf] if isinstance(conf, str) else conf
@@ -569,8 +570,8 @@ def parser() -> argparse.ArgumentParser:
         type=positive_int,
         const=steps,
         metavar="STEPS",
-        help=f"adapt MGNet to the database images first (mgnet_hloc.adapt, STEPS training steps, default {steps}) "
-        "and localize with it too, as mgnet-adapted",
+        help="adapt MGNet to the database images first (mgnet_hloc.training.adapt, STEPS training steps, "
+        f"default {steps}) and localize with it too, as mgnet-adapted",
     )
     add(
         "--adapt_minutes",
@@ -581,7 +582,7 @@ def parser() -> argparse.ArgumentParser:
         "--adapt_conf",
         default="default",
         choices=list(adaptation.confs),
-        help="the adaptation's recipe (mgnet_hloc.adapt.confs; gpu: bigger batches, more steps)",
+        help="the adaptation's recipe (mgnet_hloc.training.adapt.confs; gpu: bigger batches, more steps)",
     )
     add(
         "--query_threshold",

@@ -21,7 +21,8 @@ import cv2
 import numpy as np
 import pycolmap
 
-from mgnet_hloc import logger, night
+from mgnet_hloc import logger
+from mgnet_hloc.training import night
 from mgnet_hloc.atomic import atomic_write_text
 from mgnet_hloc.cli import entry_point, make_parser
 

@@ -13,7 +13,7 @@ OUT/ground_truth.txt                        query poses in the results-file form
 ```
 Read are the Strecha format (`--strecha SCENE`: `SCENE/images/*.jpg` + `SCENE/gt_dense_cameras/*.camera`) and a
 COLMAP model with its image folder (`--model`, `--image_dir`: for example a scene reconstructed
-by `mgnet_hloc.data.reconstruct`); `write_layout` takes any images with cameras and poses.
+by `mgnet_hloc.training.data.reconstruct`); `write_layout` takes any images with cameras and poses.
 """
 
 from __future__ import annotations
@@ -27,7 +27,8 @@ import cv2
 import numpy as np
 import pycolmap
 
-from mgnet_hloc import logger, night
+from mgnet_hloc import logger
+from mgnet_hloc.training import night
 from mgnet_hloc.cli import entry_point, make_parser
 from mgnet_hloc.extract_features import write_image
 
@@ -42,9 +43,9 @@ QUERY_LISTS = {
 }
 
 confs = {
-    # Night: mgnet_hloc.night's "aachen-like" (dark, sodium-light cast, sensor noise), JPEG
+    # Night: mgnet_hloc.training.night's "aachen-like" (dark, sodium-light cast, sensor noise), JPEG
     # quality 80. SIFT keeps about a third of its day keypoints on the demo scene and on
-    # fountain-P11. Also any other conf of mgnet_hloc.night (--night_conf).
+    # fountain-P11. Also any other conf of mgnet_hloc.training.night (--night_conf).
     "night": night.confs["aachen-like"],
 }
 
@@ -165,7 +166,7 @@ def write_layout(
 ) -> Path:
     """Write the Aachen-like layout of `views`, the ones at `query_indices` as queries.
 
-    Night queries are night renderings (mgnet_hloc.night) of the day queries
+    Night queries are night renderings (mgnet_hloc.training.night) of the day queries
     (`night_versions` of each at the levels of night.versions, named NAME_night{k}.jpg; one:
     NAME_night.jpg at the conf's level), or `night_views` when given (images already in
     night condition, e.g. rendered from other viewpoints).
@@ -229,7 +230,7 @@ def main(
 ) -> Path:
     """A Strecha scene (`scene_dir`) or a COLMAP model (`model` + `image_dir`) -> Aachen-like
     layout with `num_queries` day queries and `night_versions` night versions of each, at the
-    mgnet_hloc.night's conf `night_conf`, its level of light (night.LEVEL_KEYS: the exposure
+    mgnet_hloc.training.night's conf `night_conf`, its level of light (night.LEVEL_KEYS: the exposure
     gain, the phone's photons) set to `night_level` where given (smaller: darker)."""
     if (scene_dir is None) == (model is None):
         raise ValueError("give either scene_dir (Strecha) or model (COLMAP, with image_dir)")
@@ -267,7 +268,10 @@ def parser() -> argparse.ArgumentParser:
     parser.add_argument("--num_queries", type=int, default=3, help="day queries taken from the posed images")
     parser.add_argument("--max_size", type=int, help="downscale images to this longer side (default: as they are)")
     parser.add_argument(
-        "--night_conf", default="aachen-like", choices=list(night.confs), help="the night model (mgnet_hloc.night)"
+        "--night_conf",
+        default="aachen-like",
+        choices=list(night.confs),
+        help="the night model (mgnet_hloc.training.night)",
     )
     parser.add_argument(
         "--night_level", type=float, help="the night's level of light: exposure gain or photons (default: the conf's)"

@@ -10,7 +10,7 @@ A markdown file marks a table with
     <!-- end table -->
 
 The path (relative to the repository root) is a results file that a measuring command wrote:
-`mgnet_hloc.eval_pose` (results.json), `mgnet_hloc.benchmark` (results.json,
+`mgnet_hloc.evaluation.eval_pose` (results.json), `mgnet_hloc.evaluation.benchmark` (results.json,
 compare_plain.json, training_speed.json, memory.json, profile.json; with --colmap_images),
 `pipelines.scale` (scale.json; its `--compare_scheduler` run's report.json), `pipelines.aachen` (report_full.json) or
 `pipelines.reconstruction` (report.json), or the
@@ -82,7 +82,7 @@ def _short(value: float) -> str:
 def _difference_columns(results: dict) -> list[tuple[str, dict[str, str], str | None]]:
     """Each MGNet method minus a baseline in eval_pose's results: (column head, each scene's
     cell, the mean's cell or None for one scene), cells "difference [95 % interval]"."""
-    from mgnet_hloc.eval_pose import difference_text  # brings torch: imported for these tables only
+    from mgnet_hloc.evaluation.eval_pose import difference_text  # brings torch: imported for these tables only
 
     if not results.get("differences"):
         raise ValueError("These eval_pose results hold no AUC differences (written before eval_pose computed them).")
@@ -113,7 +113,7 @@ def format_eval_pose_differences(results: dict) -> str:
 
 
 def format_eval_pose(results: dict, words: list[str]) -> str:
-    """mgnet_hloc.eval_pose: a row per scene (pairs), a column per method (`methods=A,B`, in
+    """mgnet_hloc.evaluation.eval_pose: a row per scene (pairs), a column per method (`methods=A,B`, in
     that order; default all), cells AUC@5/10/20 and (P, R) of the kept matches (`pr=none`: no
     P, R; `pr=A,B`: only these methods); `mean`: a last row, the mean over the scenes;
     `differences`: instead, each MGNet method's AUC@5 minus each baseline's with its 95 %
@@ -154,7 +154,7 @@ def setting_of(conf: dict) -> str:
 
 
 def format_eval_pose_means(results: list[dict], words: list[str]) -> str:
-    """Several mgnet_hloc.eval_pose results files: a row per file (its settings), a column per
+    """Several mgnet_hloc.evaluation.eval_pose results files: a row per file (its settings), a column per
     method (`methods=A,B`; default the first file's), cells the mean AUC@5 over its scenes;
     `differences`: instead, columns of each MGNet method minus baseline (the first file's),
     cells the mean difference over the scenes and its 95 % interval."""
@@ -175,7 +175,7 @@ def format_eval_pose_means(results: list[dict], words: list[str]) -> str:
 
 
 def format_benchmark(results: dict, words: list[str]) -> str:
-    """mgnet_hloc.benchmark: `mgnet` (default): ms per pair (pairs/s) per N and case;
+    """mgnet_hloc.evaluation.benchmark: `mgnet` (default): ms per pair (pairs/s) per N and case;
     `end_to_end`: match_features per matcher on the scene; `yardstick`: the matrix products;
     `agreement`: share of keep / reject decisions equal to fp32 alone."""
     plain, _ = _options(words)
@@ -203,7 +203,7 @@ def format_benchmark(results: dict, words: list[str]) -> str:
 
 
 def format_compare_plain(results: dict, words: list[str]) -> str:
-    """mgnet_hloc.benchmark --compare_plain: per device and N, the fast and the plain network."""
+    """mgnet_hloc.evaluation.benchmark --compare_plain: per device and N, the fast and the plain network."""
     rows = [
         [
             r["device"],
@@ -222,7 +222,7 @@ def format_compare_plain(results: dict, words: list[str]) -> str:
 
 
 def format_colmap_db_benchmark(results: dict, words: list[str]) -> str:
-    """mgnet_hloc.benchmark --colmap_images: COLMAP's matching and verification beside each
+    """mgnet_hloc.evaluation.benchmark --colmap_images: COLMAP's matching and verification beside each
     colmap_db conf's filter of the same matches and the verification of what it kept."""
     c, pairs = results["colmap"], results["pairs"]
     head = [
@@ -250,13 +250,13 @@ def format_colmap_db_benchmark(results: dict, words: list[str]) -> str:
 
 
 def format_training_speed(results: dict, words: list[str]) -> str:
-    """mgnet_hloc.benchmark --training CONFIG: steps per second per precision."""
+    """mgnet_hloc.evaluation.benchmark --training CONFIG: steps per second per precision."""
     rows = [[k, f"{v['steps_per_s']:.2f}", f"{v['loss']:.4f}"] for k, v in results["precisions"].items()]
     return _table([f"training, {Path(results['config']).name}", "steps/s", "loss"], rows)
 
 
 def format_memory(results: dict, words: list[str]) -> str:
-    """mgnet_hloc.benchmark --memory: per N and entry point, the kept matches, the peak resident
+    """mgnet_hloc.evaluation.benchmark --memory: per N and entry point, the kept matches, the peak resident
     memory with the model loaded and after the pair, and the seconds."""
     rows = [
         [r["N"], r["entry"], r["kept"], f"{r['base_mb']:.0f}", f"{r['peak_mb']:.0f}", f"{r['seconds']:.1f}"]
@@ -266,7 +266,7 @@ def format_memory(results: dict, words: list[str]) -> str:
 
 
 def format_profile(results: dict, words: list[str]) -> str:
-    """mgnet_hloc.benchmark --profile: `network` (default): ms per forward of each block in fp32
+    """mgnet_hloc.evaluation.benchmark --profile: `network` (default): ms per forward of each block in fp32
     and in the automatic precision, with each one's share and the whole against the fp32
     matrix-product yardstick; `operators PRECISION` (fp32 or auto): the torch operators by self
     time; `stages`: ms per pair of each stage of matching the scene's pairs, per matcher."""
@@ -417,7 +417,7 @@ def format_training(folder: Path, words: list[str]) -> str:
 
 
 def format_eval_homography(results: dict, words: list[str]) -> str:
-    """mgnet_hloc.eval_homography: a row per method (`methods=A,B`; default all), per estimator
+    """mgnet_hloc.evaluation.eval_homography: a row per method (`methods=A,B`; default all), per estimator
     (`estimators=dlt,ransac`; default all) the share of pairs whose mean corner error is below
     1/3/5/10 px and the mean error (capped), then P, R and matches per pair; `set=NAME` one
     sequence (default: all of them together)."""

@@ -16,7 +16,7 @@ measured items)^max(b, 1), at the benchmark's resolution. Full-resolution column
 1600 px, 4,096 keypoints) scale extraction by the cost of one 1600 x 1200 image and matching
 by the cost of one pair at 4,096 keypoints, both measured in the same run (calibration), and
 triangulation and localization by the ratio of keypoints per image. On one GPU: matching
-at --gpu_pairs_per_s (what `python -m mgnet_hloc.benchmark --device cuda` prints for
+at --gpu_pairs_per_s (what `python -m mgnet_hloc.evaluation.benchmark --device cuda` prints for
 match_features end to end), the other stages as on this CPU.
 """
 
@@ -37,7 +37,8 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from mgnet_hloc import extract_features, logger, match_features, night
+from mgnet_hloc import extract_features, logger, match_features
+from mgnet_hloc.training import night
 from mgnet_hloc.extract_features import write_image
 from mgnet_hloc.cli import entry_point, make_parser
 from mgnet_hloc.provenance import run_record
@@ -622,7 +623,7 @@ def parser() -> argparse.ArgumentParser:
         "--gpu_pairs_per_s",
         type=float,
         help="match_features pairs/s on one GPU at 4096 keypoints (python -m "
-        "mgnet_hloc.benchmark --device cuda prints it; default: none, no GPU extrapolation)",
+        "mgnet_hloc.evaluation.benchmark --device cuda prints it; default: none, no GPU extrapolation)",
     )
     parser.add_argument("--no_calibration", action="store_true", help="skip the full-resolution calibration")
     parser.add_argument(

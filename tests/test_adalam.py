@@ -12,7 +12,7 @@ import torch
 from mgnet_hloc import io
 from mgnet_hloc import match_features as mf
 from mgnet_hloc.adalam import AdalamMatcher, filter_nearest_neighbors, hloc_filter
-from mgnet_hloc.eval_pose import PosedPair, adalam_matches0, confs, evaluate_pair
+from mgnet_hloc.evaluation.eval_pose import PosedPair, adalam_matches0, confs, evaluate_pair
 from mgnet_hloc.matcher import MGNetMatcher, keep_mask, mgnet_outputs, with_adalam_accepted
 from mgnet_hloc.model import keep_score
 from mgnet_hloc.validation import BadInputError
@@ -351,7 +351,7 @@ def test_adalam_on_our_nearest_neighbours_equals_kornias_match_and_filter():
 def _write_nearest_neighbors(path, feats, nn, ratio, mutual):
     """A training file of one pair holding all its nearest neighbours (image 1's keypoint,
     scale and orientation per match, as the builders write them); returns their pixels."""
-    from mgnet_hloc.data.oanet import OANetWriter
+    from mgnet_hloc.training.data.oanet import OANetWriter
 
     pixels = np.concatenate([feats[0]["keypoints"], feats[1]["keypoints"][nn.numpy()]], 1)
     with OANetWriter(path) as writer:
@@ -369,7 +369,7 @@ def test_adalam_channels_of_the_matcher_equal_the_training_items(tmp_path):
     """The "adalam" side input (accepted 0 / 1, confidence) that the matcher builds from the
     features equals what a training item of the same pair holds (computed on all the file's
     nearest neighbours before the mutual ones are taken), and naming what it lacks."""
-    from mgnet_hloc.data.oanet import OANetDataset
+    from mgnet_hloc.training.data.oanet import OANetDataset
     from mgnet_hloc.side_information import side_inputs
 
     feats = _similar_pair()
@@ -448,9 +448,9 @@ def test_mutual_adalam_input_in_the_matcher_eval_pose_and_the_training_items(tmp
     in MGNetMatcher (threshold -1: every input match is output), in eval_pose, and in the
     training items of a file holding all of the pair's nearest neighbours."""
     from mgnet_hloc import save_checkpoint
-    from mgnet_hloc.data.oanet import OANetDataset, OANetWriter
+    from mgnet_hloc.training.data.oanet import OANetDataset, OANetWriter
     from mgnet_hloc.model import MGNet
-    from mgnet_hloc.train import file_conf
+    from mgnet_hloc.training.train import file_conf
 
     feats = _with_copies(_similar_pair())
     nn, ratio, mutual = _nearest_neighbors(feats)
@@ -525,9 +525,9 @@ def test_mutual_ratio_input_in_the_matcher_and_the_training_items(tmp_path):
     neighbour is their twin's), in MGNetMatcher and in the training items of a file holding
     all of the pair's nearest neighbours; no AdaLAM runs for them."""
     from mgnet_hloc import save_checkpoint
-    from mgnet_hloc.data.oanet import OANetDataset
+    from mgnet_hloc.training.data.oanet import OANetDataset
     from mgnet_hloc.model import SUPERSET_RATIO, MGNet
-    from mgnet_hloc.train import file_conf
+    from mgnet_hloc.training.train import file_conf
 
     feats = _with_copies(_similar_pair())
     nn, ratio, mutual = _nearest_neighbors(feats)

@@ -1,4 +1,4 @@
-"""mgnet_hloc.adapt: a tiny map (the "tiny" demo scene's 5 database images) adapts without
+"""mgnet_hloc.training.adapt: a tiny map (the "tiny" demo scene's 5 database images) adapts without
 its queries, its weights record the map and load in the matcher and in HLoc."""
 
 import json
@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from mgnet_hloc import adapt, extract_features, load_model, save_checkpoint
+from mgnet_hloc import extract_features, load_model, save_checkpoint
+from mgnet_hloc.training import adapt
 from mgnet_hloc.checkpoint import DEFAULT_WEIGHTS, read_checkpoint
-from mgnet_hloc.data.oanet import OANetDataset
+from mgnet_hloc.training.data.oanet import OANetDataset
 from mgnet_hloc.io import read_features
 from mgnet_hloc.matcher import MGNetMatcher
 from mgnet_hloc.nvm import read_intrinsics
@@ -115,7 +116,7 @@ def test_the_choice_keeps_the_base_weights_unless_beaten():
 def test_the_map_gets_the_best_checkpoint_or_the_base(tiny_map, tmp_path, monkeypatch, base_score, chosen, step):
     """Held-out selection scores 0.25, 0.41, 0.38 at steps 1, 2, 3: the adapted weights are
     step 2's when they beat the base weights' score, else the base weights themselves."""
-    import mgnet_hloc.train as train_module
+    import mgnet_hloc.training.train as train_module
 
     root, args, intrinsics, _ = tiny_map
     for name in ("data", "reference", "base_validation.json"):  # the built sets: no rebuilding

@@ -110,7 +110,7 @@ def test_putative_matches_select_hamming_by_dtype_and_keep_float_as_it_was():
 
 
 def test_mgnet_scores_orb_matches_through_its_one_path():
-    from mgnet_hloc.eval_pose import mgnet_pair_data
+    from mgnet_hloc.evaluation.eval_pose import mgnet_pair_data
     from mgnet_hloc.matcher import MGNetMatcher, mgnet_outputs
 
     image = _texture((240, 320))
@@ -134,7 +134,7 @@ def _exact_binary_pair():
     mutually. The float path on the bytes as numbers (the cast baseline) pairs them otherwise.
     Image 1 lies along x from image 0 (R = I): a match is a ground-truth inlier where both
     keypoints are on the same row, which only the Hamming pairs (0, 0) and (1, 1) are."""
-    from mgnet_hloc.eval_pose import PosedPair
+    from mgnet_hloc.evaluation.eval_pose import PosedPair
 
     def feats(values, rows, x):
         kpts = np.array([[x, r] for r in rows], np.float32)
@@ -147,7 +147,7 @@ def _exact_binary_pair():
 
 
 def test_eval_pose_baselines_match_binary_descriptors_by_hamming_distance():
-    from mgnet_hloc.eval_pose import confs, evaluate_pair
+    from mgnet_hloc.evaluation.eval_pose import confs, evaluate_pair
 
     pair, f0, f1 = _exact_binary_pair()
     d0, d1 = (torch.from_numpy(f["descriptors"]) for f in (f0, f1))
@@ -168,8 +168,8 @@ def test_eval_pose_baselines_match_binary_descriptors_by_hamming_distance():
 
 
 def test_eval_pose_adalam_on_orb_is_eval_homographys():
-    from mgnet_hloc import eval_homography
-    from mgnet_hloc.eval_pose import adalam_matches0
+    from mgnet_hloc.evaluation import eval_homography
+    from mgnet_hloc.evaluation.eval_pose import adalam_matches0
     from mgnet_hloc.nearest_neighbor import matches0_to_pairs
 
     image = _texture((240, 320))

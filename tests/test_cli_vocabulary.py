@@ -65,7 +65,7 @@ def _options() -> dict[str, list[tuple[str, argparse.Action]]]:
 
 
 def test_every_parser_module_is_read():
-    assert len(PARSER_MODULES) >= 20 and "mgnet_hloc.eval_pose" in PARSER_MODULES, PARSER_MODULES
+    assert len(PARSER_MODULES) >= 20 and "mgnet_hloc.evaluation.eval_pose" in PARSER_MODULES, PARSER_MODULES
     assert "pipelines.aachen" in PARSER_MODULES and "mgnet_hloc.match_features" in PARSER_MODULES
 
 
@@ -91,7 +91,7 @@ def test_matchers_are_named_as_hloc_confs():
 def test_one_precision_option():
     """MGNet's precision is --precision, with the same choices everywhere."""
     uses = _options()["--precision"]
-    assert {m for m, _ in uses} >= {"mgnet_hloc.match_features", "mgnet_hloc.eval_pose"}
+    assert {m for m, _ in uses} >= {"mgnet_hloc.match_features", "mgnet_hloc.evaluation.eval_pose"}
     for module, action in uses:
         assert list(action.choices) == ["auto", "fp32", "bf16", "fp16"], module
         assert action.default is None, module
@@ -183,7 +183,7 @@ def _run(cli, argv):
 def test_eval_pose_matchers_by_hloc_names(monkeypatch):
     """--matchers mgnet mgnet+adalam ... (not --methods MGNet MGNet+AdaLAM), --precision (not
     --mgnet_precision): mapped to the method names and conf key that results files keep."""
-    from mgnet_hloc import eval_pose
+    from mgnet_hloc.evaluation import eval_pose
 
     calls = []
     monkeypatch.setattr(eval_pose, "main", lambda *args: calls.append(args))
@@ -200,7 +200,7 @@ def test_eval_pose_matchers_by_hloc_names(monkeypatch):
 
 
 def test_eval_homography_matchers_by_hloc_names(monkeypatch):
-    from mgnet_hloc import eval_homography
+    from mgnet_hloc.evaluation import eval_homography
 
     calls = []
     monkeypatch.setattr(eval_homography, "main", lambda *args: calls.append(args))
@@ -222,7 +222,7 @@ def test_match_features_device(monkeypatch):
 def test_eval_pose_user_error_prints_one_line_and_leaves_nothing(tmp_path):
     """A missing scene: one line naming it (no PosixPath(...)), no config dump before it, no
     empty export folder left behind."""
-    from mgnet_hloc import eval_pose
+    from mgnet_hloc.evaluation import eval_pose
 
     export = tmp_path / "new" / "eval"
     argv = ["--strecha", str(tmp_path / "absent"), "--export_dir", str(export), "--matchers", "NN-ratio"]

@@ -258,7 +258,7 @@ def test_side_inputs_of_the_database_matches_are_those_mgnet_computes(scene):
 def test_benchmark_filters_colmaps_own_matches(scene, tmp_path):
     """benchmark --colmap_images: colmap_db filters exactly the matches COLMAP's matching made,
     the verification of the kept ones is timed apart from the filter, and the table renders."""
-    from mgnet_hloc import benchmark
+    from mgnet_hloc.evaluation import benchmark
     from pipelines import render_tables
 
     _, images, _ = scene

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from mgnet_hloc import extract_features
-from mgnet_hloc.data.augment import (
+from mgnet_hloc.training.data.augment import (
     augment_image,
     invert_affine,
     map_points,
@@ -58,11 +58,11 @@ def test_photometric_stays_in_range_and_night_is_a_noisy_auto_exposed_shot():
     gray = np.full((32, 32), 0.6, np.float32)
     night = photometric(gray, rng, {**_defaults(), "night_probability": 1.0, "blur_probability": 0.0})
     assert night.min() >= 0 and night.max() <= 1
-    assert abs(night.mean() - 0.6) < 0.1 and night.std() > 0.03  # mgnet_hloc.night's phone
+    assert abs(night.mean() - 0.6) < 0.1 and night.std() > 0.03  # mgnet_hloc.training.night's phone
 
 
 def _defaults():
-    from mgnet_hloc.data.augment import default_conf
+    from mgnet_hloc.training.data.augment import default_conf
 
     return dict(default_conf)
 

@@ -6,12 +6,18 @@ import numpy as np
 import pycolmap
 import pytest
 
-from mgnet_hloc.data import INLIER_THRESHOLD
-from mgnet_hloc.data import build
-from mgnet_hloc.data.augment import resize_and_rotation
-from mgnet_hloc.data.build import main as build_main, pair_correspondences
-from mgnet_hloc.data.oanet import OANetDataset, confs as oanet_confs
-from mgnet_hloc.data.scenes import View, load_colmap_scene, load_strecha_scene, read_strecha_camera, select_pairs
+from mgnet_hloc.training.data import INLIER_THRESHOLD
+from mgnet_hloc.training.data import build
+from mgnet_hloc.training.data.augment import resize_and_rotation
+from mgnet_hloc.training.data.build import main as build_main, pair_correspondences
+from mgnet_hloc.training.data.oanet import OANetDataset, confs as oanet_confs
+from mgnet_hloc.training.data.scenes import (
+    View,
+    load_colmap_scene,
+    load_strecha_scene,
+    read_strecha_camera,
+    select_pairs,
+)
 from mgnet_hloc.geometry import normalize_keypoints
 from shared_data import strecha_scene
 
@@ -368,7 +374,7 @@ def test_build_with_augmentations_labels_every_set(tmp_path):
 def test_day_night_sets_render_image_0_only(tmp_path):
     """conf sift-nn-night: one set per pair and direction, image 0 a phone night (unmoved:
     its keypoints in place, same size), image 1 the day image's own features."""
-    from mgnet_hloc.data.build import confs as build_confs, feature_cache_path
+    from mgnet_hloc.training.data.build import confs as build_confs, feature_cache_path
     from mgnet_hloc.io import open_h5, read_features
 
     scene = strecha_scene("entry-P10")
@@ -388,7 +394,7 @@ def test_day_night_sets_render_image_0_only(tmp_path):
 
 
 def test_without_views_reindexes_covisibility():
-    from mgnet_hloc.data.scenes import without_views
+    from mgnet_hloc.training.data.scenes import without_views
 
     views = _views([0, 10, 20])
     covisible = {(0, 1): 5, (0, 2): 7, (1, 2): 9}
@@ -400,7 +406,7 @@ def test_without_views_reindexes_covisibility():
 
 
 def test_building_into_a_file_of_an_older_build_warns(tmp_path, monkeypatch, caplog):
-    from mgnet_hloc.data.oanet import OANetWriter
+    from mgnet_hloc.training.data.oanet import OANetWriter
 
     old = tmp_path / "old.h5"
     with OANetWriter(old) as writer:  # written before the keypoints' scales and orientations were stored
@@ -417,7 +423,7 @@ def test_building_into_a_file_of_an_older_build_warns(tmp_path, monkeypatch, cap
 def test_a_weak_reconstruction_leaves_its_source_out(tmp_path, monkeypatch, caplog):
     """A folder of photos whose reconstruction is refused is named and left out; with only it,
     negative sets have too few sources."""
-    from mgnet_hloc.data import reconstruct
+    from mgnet_hloc.training.data import reconstruct
 
     def weak(*args, **kwargs):
         raise reconstruct.WeakReconstructionError("2 of 10 images registered")

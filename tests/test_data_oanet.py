@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import torch
 
-from mgnet_hloc.data import collate_pairs
-from mgnet_hloc.data.oanet import OANetDataset, OANetWriter
-from mgnet_hloc.data.synthetic import pair_rng, sample_pair
+from mgnet_hloc.training.data import collate_pairs
+from mgnet_hloc.training.data.oanet import OANetDataset, OANetWriter
+from mgnet_hloc.training.data.synthetic import pair_rng, sample_pair
 from mgnet_hloc.geometry import skew
 
 
@@ -55,7 +55,7 @@ def test_round_trip(tmp_path):
     ratio = OANetDataset(tmp_path / "d.h5", {"ratio_threshold": 0.5})[1]
     assert len(ratio["correspondences"]) == int((np.linspace(0.1, 1, 41) < 0.5).sum())
     # Re-normalized with the guessed pinhole (image sizes stored by the writer).
-    from mgnet_hloc.data import with_guessed_intrinsics
+    from mgnet_hloc.training.data import with_guessed_intrinsics
 
     guessed = OANetDataset(tmp_path / "d.h5", {"guessed_intrinsics_probability": 1.0})[1]
     expected = with_guessed_intrinsics(items[1], items[1]["image_size0"], items[1]["image_size1"])

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from mgnet_hloc.data.build import read_manifest
-from mgnet_hloc.data.reconstruct import WeakReconstructionError, check_model, confs
+from mgnet_hloc.training.data.build import read_manifest
+from mgnet_hloc.training.data.reconstruct import WeakReconstructionError, check_model, confs
 
 
 def test_weak_models_are_refused_with_every_reason(tmp_path):

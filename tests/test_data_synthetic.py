@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from mgnet_hloc.data import INLIER_THRESHOLD, collate_pairs, PairCollator
-from mgnet_hloc.data.synthetic import (
+from mgnet_hloc.training.data import INLIER_THRESHOLD, collate_pairs, PairCollator
+from mgnet_hloc.training.data.synthetic import (
     OUTLIER_KINDS,
     SyntheticPairs,
     SyntheticValidationSet,

@@ -9,7 +9,7 @@ import torch
 from torch.overrides import TorchFunctionMode
 
 from mgnet_hloc import filter_matches
-from mgnet_hloc.benchmark import make_inputs, synthetic_features
+from mgnet_hloc.evaluation.benchmark import make_inputs, synthetic_features
 from mgnet_hloc.matcher import MGNetMatcher, mgnet_outputs
 from mgnet_hloc.model import MGNet
 from mgnet_hloc.nearest_neighbor import match_nearest_neighbor

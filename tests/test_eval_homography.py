@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from mgnet_hloc import eval_homography as eh
+from mgnet_hloc.evaluation import eval_homography as eh
 from pipelines import render_tables
 
 W, H = 320, 240

@@ -10,7 +10,7 @@ import torch
 from mgnet_hloc.model import MGNet
 
 from mgnet_hloc import load_model, save_checkpoint
-from mgnet_hloc.eval_pose import (
+from mgnet_hloc.evaluation.eval_pose import (
     DEFAULT_METHODS,
     auc_differences,
     format_differences,
@@ -272,7 +272,7 @@ def _posed_features(unrelated: int = 0):
 
 @pytest.mark.parametrize("intrinsics", ["true", "guessed"])
 def test_mgnet_pose_uses_the_network_frame(intrinsics):
-    from mgnet_hloc.eval_pose import PosedPair, confs, evaluate_pair
+    from mgnet_hloc.evaluation.eval_pose import PosedPair, confs, evaluate_pair
     from mgnet_hloc.geometry import essential_from_pose, guess_intrinsics
 
     R, t, feats = _posed_features()
@@ -289,7 +289,7 @@ def test_mgnet_pose_uses_the_network_frame(intrinsics):
 
 
 def test_ground_truth_filter_keeps_exactly_the_correct_mutual_matches():
-    from mgnet_hloc.eval_pose import PosedPair, confs, evaluate_pair
+    from mgnet_hloc.evaluation.eval_pose import PosedPair, confs, evaluate_pair
 
     # 80 true mutual matches and 20 of unrelated keypoints
     R, t, feats = _posed_features(unrelated=20)
@@ -324,7 +324,7 @@ def test_ransac_runs_are_different_samples_of_the_pose_error():
 
 
 def test_mgnet_gets_the_scale_and_orientation_inputs_its_weights_declare():
-    from mgnet_hloc.eval_pose import PosedPair, confs, evaluate_pair
+    from mgnet_hloc.evaluation.eval_pose import PosedPair, confs, evaluate_pair
     from mgnet_hloc.geometry import essential_from_pose
     from mgnet_hloc.validation import BadInputError
 
@@ -364,7 +364,7 @@ def test_matches_that_do_not_move_give_no_pose_and_no_error():
 
 
 def test_all_neighbours_ceiling_keeps_the_correct_matches_that_are_not_mutual():
-    from mgnet_hloc.eval_pose import PosedPair, confs, evaluate_pair
+    from mgnet_hloc.evaluation.eval_pose import PosedPair, confs, evaluate_pair
 
     # keypoint 0 of image 0 twice (the copy half a pixel away, the same descriptor): both
     # have image 1's keypoint 0 as nearest neighbour, which is mutual with the first only
@@ -399,7 +399,8 @@ def test_day_night_pairs_render_the_second_image(scene, tmp_path):
 def test_results_name_the_commit_as_the_run_starts(scene, tmp_path, monkeypatch):
     """The provenance is recorded before the first pair: a commit made while a run goes on
     is not the one that it ran."""
-    from mgnet_hloc import eval_pose, provenance
+    from mgnet_hloc.evaluation import eval_pose
+    from mgnet_hloc import provenance
 
     calls = []
     original = eval_pose.evaluate_set

@@ -1,5 +1,5 @@
 """Peak memory from features to kept matches is linear in the correspondences: every side
-input, the nearest neighbours and the network included (mgnet_hloc.benchmark.peak_memory, in
+input, the nearest neighbours and the network included (mgnet_hloc.evaluation.benchmark.peak_memory, in
 a fresh process each)."""
 
 import subprocess
@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from mgnet_hloc.benchmark import MEMORY_ENTRIES, peak_memory_in_subprocess
+from mgnet_hloc.evaluation.benchmark import MEMORY_ENTRIES, peak_memory_in_subprocess
 
 # MB per 1,000 correspondences beyond the process with the model loaded: 4 GB at 100,000 with
 # torch's own footprint. An (N, N) fp32 matrix alone is 576 MB at N = 12,000.

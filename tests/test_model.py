@@ -300,7 +300,7 @@ def test_default_weights_are_shipped_and_trained():
 
     from mgnet_hloc import extract_features
     from mgnet_hloc.checkpoint import DEFAULT_WEIGHTS, read_checkpoint
-    from mgnet_hloc.eval_pose import confs, evaluate_pair, pairs_from_strecha
+    from mgnet_hloc.evaluation.eval_pose import confs, evaluate_pair, pairs_from_strecha
 
     ckpt = read_checkpoint(DEFAULT_WEIGHTS)
     made_by = ckpt["metadata"]["made_by"]
@@ -460,7 +460,7 @@ def test_no_tensor_grows_faster_than_the_correspondences():
 
 def test_benchmark_speed_runs_the_default_weights(capsys):
     """The benchmark feeds the shipped weights the input they take (side information too)."""
-    from mgnet_hloc.benchmark import speed
+    from mgnet_hloc.evaluation.benchmark import speed
 
     rows = speed(load_model("default", device="cpu"), torch.device("cpu"), [64], 1)
     printed = [line.split() for line in capsys.readouterr().out.splitlines() if line.strip().startswith("64 ")]
@@ -479,7 +479,7 @@ def test_benchmark_speed_runs_the_default_weights(capsys):
 def test_compiled_benchmark_compares_with_fp32(capsys):
     """With the eager backend (tracing only, no code generation) the compiled network is
     the eager one: the same decisions."""
-    from mgnet_hloc.benchmark import compiled_speed
+    from mgnet_hloc.evaluation.benchmark import compiled_speed
 
     rows = compiled_speed("cpu", [64, 100], 1, backend="eager")
     assert [r["N"] for r in rows] == [64, 100]

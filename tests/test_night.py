@@ -1,11 +1,11 @@
-"""mgnet_hloc.night: the seeded night renderings, pinned on small exact cases."""
+"""mgnet_hloc.training.night: the seeded night renderings, pinned on small exact cases."""
 
 import cv2
 import numpy as np
 import pytest
 
-from mgnet_hloc import night
-from mgnet_hloc.data.augment import augment_image
+from mgnet_hloc.training import night
+from mgnet_hloc.training.data.augment import augment_image
 
 
 def _texture(h=64, w=80, seed=0):

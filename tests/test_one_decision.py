@@ -18,13 +18,13 @@ ALLOWED = {
     ("mgnet_hloc/matcher.py", "MGNetMatcher.decide"),  # the one decision function
     ("mgnet_hloc/model.py", "keep_score"),  # its definition
     ("mgnet_hloc/model.py", "MGNet.forward"),  # the network's own "scores" output
-    ("mgnet_hloc/benchmark.py", "speed"),  # times the network alone
-    ("mgnet_hloc/benchmark.py", "compiled_speed"),  # times the network alone (decisions: decide)
-    ("mgnet_hloc/profiling.py", "network_regions"),  # times the network's blocks
-    ("mgnet_hloc/profiling.py", "network_operators"),
-    ("mgnet_hloc/eval_pose.py", "sweep_keep_rules"),  # other keep rules than the conf's, for the sweep
-    ("mgnet_hloc/eval_homography.py", "sweep_keep_rules"),
-    ("mgnet_hloc/train.py", "validate"),  # training batches (padded, labelled), not pairs of features
+    ("mgnet_hloc/evaluation/benchmark.py", "speed"),  # times the network alone
+    ("mgnet_hloc/evaluation/benchmark.py", "compiled_speed"),  # times the network alone (decisions: decide)
+    ("mgnet_hloc/evaluation/profiling.py", "network_regions"),  # times the network's blocks
+    ("mgnet_hloc/evaluation/profiling.py", "network_operators"),
+    ("mgnet_hloc/evaluation/eval_pose.py", "sweep_keep_rules"),  # other keep rules than the conf's, for the sweep
+    ("mgnet_hloc/evaluation/eval_homography.py", "sweep_keep_rules"),
+    ("mgnet_hloc/training/train.py", "validate"),  # training batches (padded, labelled), not pairs of features
 }
 
 

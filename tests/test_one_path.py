@@ -8,7 +8,7 @@ import torch
 
 from mgnet_hloc import extract_features, filter_matches, io, load_model
 from mgnet_hloc import match_features as mf
-from mgnet_hloc.eval_pose import confs as eval_confs, evaluate_pair, pairs_from_strecha
+from mgnet_hloc.evaluation.eval_pose import confs as eval_confs, evaluate_pair, pairs_from_strecha
 from mgnet_hloc.matcher import MGNetMatcher, keep_mask, mgnet_outputs
 from mgnet_hloc.nearest_neighbor import match_nearest_neighbor, matches0_to_pairs
 

@@ -11,7 +11,8 @@ import numpy as np
 import pycolmap
 import pytest
 
-from mgnet_hloc import adapt as adaptation, extract_features, load_model, save_checkpoint
+from mgnet_hloc import extract_features, load_model, save_checkpoint
+from mgnet_hloc.training import adapt as adaptation
 from mgnet_hloc.checkpoint import read_checkpoint
 from mgnet_hloc.geometry import pixel_epipolar_distance, relative_pose
 from mgnet_hloc.io import read_features, read_matches

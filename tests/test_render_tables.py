@@ -16,7 +16,7 @@ PROVENANCE = {
     "cuda_device": None,
     "commit": "0123456789abcdef0123456789abcdef01234567-dirty",
     "weights_sha256": {"default": "ab" * 32},
-    "command": ["python", "-m", "mgnet_hloc.benchmark", "--sizes", "1000"],
+    "command": ["python", "-m", "mgnet_hloc.evaluation.benchmark", "--sizes", "1000"],
     "date": "2026-12-20T15:00:00",
 }
 
@@ -56,7 +56,7 @@ def test_missing_results_file_renders_a_line_not_an_error(tmp_path):
 def test_provenance_line():
     assert rt.provenance_line({"provenance": PROVENANCE}) == (
         "*Measured 2026-12-20 on Some CPU (2 cores, 1 threads), torch 2.13.0+cpu, commit 0123456789ab-dirty, "
-        "weights default abababababab: `python -m mgnet_hloc.benchmark --sizes 1000`*"
+        "weights default abababababab: `python -m mgnet_hloc.evaluation.benchmark --sizes 1000`*"
     )
     line = rt.provenance_line({"provenance": {**PROVENANCE, "load_average": 3.14}})
     assert "(2 cores, 1 threads, load 3.1)" in line

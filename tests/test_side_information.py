@@ -8,12 +8,12 @@ import pytest
 import torch
 
 from mgnet_hloc import filter_matches, save_checkpoint
-from mgnet_hloc.data import collate_pairs
+from mgnet_hloc.training.data import collate_pairs
 from mgnet_hloc.matcher import MGNetMatcher, putative_matches
 from mgnet_hloc.model import MGNet, model_input
 from mgnet_hloc.nearest_neighbor import nearest_neighbor_matches0, nearest_neighbors_with_side_information
 from mgnet_hloc.side_information import feature_keys, neighbor_consistency, side_inputs
-from mgnet_hloc.train import load_initial_weights
+from mgnet_hloc.training.train import load_initial_weights
 from mgnet_hloc.validation import BadInputError
 
 
@@ -175,7 +175,7 @@ def test_filter_matches_asks_for_the_side_information_the_weights_need():
 def test_export_writes_the_keep_rule_and_drops_training_state(tmp_path):
     from mgnet_hloc import load_model
     from mgnet_hloc.checkpoint import read_checkpoint
-    from mgnet_hloc.export import main as export
+    from mgnet_hloc.training.export import main as export
 
     torch.manual_seed(0)
     model = MGNet({"side_information": ["ratio"]})
@@ -273,7 +273,7 @@ def rotated_scaled_pair():
     import cv2
 
     from mgnet_hloc import extract_features
-    from mgnet_hloc.data.augment import resize_and_rotation
+    from mgnet_hloc.training.data.augment import resize_and_rotation
 
     image = _textured()
     resize, rotate, (w1, h1), (w2, h2) = resize_and_rotation(480, 400, 30.0, 0.5)
@@ -286,7 +286,7 @@ def rotated_scaled_pair():
 def _mutual_matches_and_correct(pair):
     """Both images' features, their mutual nearest-neighbour matches (M, 2) and which of
     them the map between the images confirms (within 1.5 px)."""
-    from mgnet_hloc.data.augment import map_points
+    from mgnet_hloc.training.data.augment import map_points
 
     feats0, feats1, A = pair
     desc0, desc1 = (torch.from_numpy(f["descriptors"]) for f in (feats0, feats1))
@@ -429,7 +429,7 @@ def test_neighbor_consistency_counts_the_neighbours_that_share_the_similarity():
 
 
 def test_neighbor_consistency_from_keypoints_equals_the_training_items(tmp_path):
-    from mgnet_hloc.data.oanet import OANetDataset, OANetWriter
+    from mgnet_hloc.training.data.oanet import OANetDataset, OANetWriter
 
     pixels, scales, oris = _similar_matches()
     order = torch.tensor([3, 0, 5, 1, 4, 2])  # keypoints stored in another order than the matches

@@ -10,8 +10,8 @@ import torch
 
 from mgnet_hloc import load_model
 from mgnet_hloc.checkpoint import read_checkpoint
-from mgnet_hloc.losses import classification_loss, default_conf as loss_conf, geometric_loss, mgnet_loss
-from mgnet_hloc.train import lr_factor, main as train, read_config, unknown_options
+from mgnet_hloc.training.losses import classification_loss, default_conf as loss_conf, geometric_loss, mgnet_loss
+from mgnet_hloc.training.train import lr_factor, main as train, read_config, unknown_options
 
 TINY = {
     "batch_size": 2,
@@ -138,8 +138,8 @@ def _real_file(path, pairs=6, n=60, seed=0, mutual_share=1.0, keypoints=False, p
     the matched keypoints in pixels)."""
     import numpy as np
 
-    from mgnet_hloc.data.oanet import OANetWriter
-    from mgnet_hloc.data.synthetic import sample_pair, pair_rng
+    from mgnet_hloc.training.data.oanet import OANetWriter
+    from mgnet_hloc.training.data.synthetic import sample_pair, pair_rng
 
     rng = np.random.default_rng(seed)
     with OANetWriter(path) as writer:
@@ -226,8 +226,8 @@ def test_tiny_run_with_neighbor_consistency_and_adalam(tmp_path):
     train(conf, [str(data)], tmp_path / "out", [val], device="cpu")
     model = load_model(tmp_path / "out" / "best.pt", device="cpu")
     assert model.conf["side_information"][-2:] == ("neighbor_consistency", "adalam") and model.input_channels == 11
-    from mgnet_hloc.data.oanet import OANetDataset
-    from mgnet_hloc.train import file_conf
+    from mgnet_hloc.training.data.oanet import OANetDataset
+    from mgnet_hloc.training.train import file_conf
 
     item = OANetDataset(data, file_conf("mutual", cues))[0]
     assert item["adalam"].shape == (len(item["correspondences"]), 2) and set(item["adalam"][:, 0]) <= {0.0, 1.0}
@@ -325,7 +325,7 @@ def test_zero_padding_trains_with_the_mask_and_frozen_batch_norms(tmp_path, monk
 
 
 def test_training_speed_benchmark_runs_both_precisions(tmp_path):
-    from mgnet_hloc.benchmark import training_speed
+    from mgnet_hloc.evaluation.benchmark import training_speed
 
     config = tmp_path / "c.json"
     config.write_text(
@@ -339,8 +339,8 @@ def test_training_speed_benchmark_runs_both_precisions(tmp_path):
 def test_real_validation_pairs_keep_the_true_cameras(tmp_path):
     import numpy as np
 
-    from mgnet_hloc.data.oanet import OANetDataset
-    from mgnet_hloc.train import RealPairs
+    from mgnet_hloc.training.data.oanet import OANetDataset
+    from mgnet_hloc.training.train import RealPairs
 
     path = _real_file(tmp_path / "val.h5", pairs=2)
     true = OANetDataset(path)[1]
@@ -366,7 +366,7 @@ def test_validation_is_deterministic_and_leaves_the_global_rng_alone(tmp_path):
     """The collate shuffles each pair's correspondences (RANSAC depends on their order):
     validate draws that order from its own seed, the same on every call."""
     from mgnet_hloc.model import MGNet
-    from mgnet_hloc.train import real_validation_sets, validate
+    from mgnet_hloc.training.train import real_validation_sets, validate
 
     path = _real_file(tmp_path / "val.h5", pairs=4, n=80)
     torch.manual_seed(0)
@@ -384,10 +384,10 @@ def test_validation_is_deterministic_and_leaves_the_global_rng_alone(tmp_path):
 
 def test_validation_counts_every_ransac_run(tmp_path, monkeypatch):
     """validation_ransac_runs seeded samples per pair, every one in the RANSAC AUCs."""
-    import mgnet_hloc.train as train_module
+    import mgnet_hloc.training.train as train_module
     from mgnet_hloc.geometry import pose_auc
     from mgnet_hloc.model import MGNet
-    from mgnet_hloc.train import real_validation_sets, validate
+    from mgnet_hloc.training.train import real_validation_sets, validate
 
     path = _real_file(tmp_path / "val.h5", pairs=3, n=80)
     torch.manual_seed(0)

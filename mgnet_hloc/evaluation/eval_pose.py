@@ -23,7 +23,7 @@ settings of each baseline), then per method:
   NN+GT                 the same of all nearest neighbours (one per keypoint of image 0):
                         the ceiling of any filter of them (not in the default methods).
 Day-night pairs (conf "night", --night): the second image of each pair is replaced by its
-night rendering (mgnet_hloc.night, seeded by night_seed and the image's name), written
+night rendering (mgnet_hloc.training.night, seeded by night_seed and the image's name), written
 under the output folder; the first image stays as it is.
 RANSAC (estimator): "opencv", OpenCV's five-point on normalized coordinates (SuperGlue's
 evaluation), or "lo-ransac", pycolmap's LO-RANSAC on the relative pose refined on its
@@ -58,10 +58,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from . import extract_features, logger, night
-from .atomic import atomic_write_text
-from .cli import entry_point, make_parser
-from .geometry import (
+from .. import extract_features, logger
+from ..atomic import atomic_write_text
+from ..cli import entry_point, make_parser
+from ..geometry import (
     POSE_ESTIMATORS,
     guess_intrinsics,
     mean_focal,
@@ -75,15 +75,16 @@ from .geometry import (
     relative_pose,
     relative_pose_error,
 )
-from .io import open_h5, read_features
-from .match_features import build_matcher, confs as match_confs, matcher_feature_keys
-from .matcher import MGNetMatcher
-from .model import KEEP_SCORES, keep_score
-from .nearest_neighbor import is_binary, match_nearest_neighbor, matches0_to_pairs
-from .side_information import KEYPOINT_FEATURES
-from .data import reconstruct
-from .data.build import feature_cache_path, read_manifest, resolve_strecha_scene, scene_features
-from .data.scenes import load_colmap_scene, load_strecha_scene, select_pairs, without_views
+from ..io import open_h5, read_features
+from ..match_features import build_matcher, confs as match_confs, matcher_feature_keys
+from ..matcher import MGNetMatcher
+from ..model import KEEP_SCORES, keep_score
+from ..nearest_neighbor import is_binary, match_nearest_neighbor, matches0_to_pairs
+from ..side_information import KEYPOINT_FEATURES
+from ..training import night
+from ..training.data import reconstruct
+from ..training.data.build import feature_cache_path, read_manifest, resolve_strecha_scene, scene_features
+from ..training.data.scenes import load_colmap_scene, load_strecha_scene, select_pairs, without_views
 
 METHODS = ("NN-ratio", "NN-mutual", "AdaLAM", "MGNet", "MGNet+RANSAC", "MGNet+AdaLAM", "NN-mutual+GT", "NN+GT")
 DEFAULT_METHODS = METHODS[:5]
@@ -123,7 +124,7 @@ confs = {
         "num_plots": 3,
         "sweep": False,  # also sweep the keep score and threshold (sweep_keep_rules)
         "seed": 0,  # of the RANSAC runs' orders
-        "night": None,  # a conf of mgnet_hloc.night: day-night pairs, the second image rendered so
+        "night": None,  # a conf of mgnet_hloc.training.night: day-night pairs, the second image rendered so
         "night_seed": 0,
     },
 }
@@ -724,7 +725,7 @@ def main(
     strecha_dir: Optional[Path] = None,
 ) -> list[dict]:
     """Evaluate on each Strecha scene, COLMAP (model, images) pair, pairs file and the
-    sources of a data manifest (mgnet_hloc.data.build.read_manifest); print per-scene and
+    sources of a data manifest (mgnet_hloc.training.data.build.read_manifest); print per-scene and
     mean tables and save them (output/results.json, pictures in output/plots).
     methods: METHODS or their matcher names (MATCHERS). Bad input is refused before anything
     is logged or written; an output folder made by a run that fails is removed where empty."""
@@ -749,7 +750,7 @@ def main(
             resolve_strecha_scene(path, strecha_dir)
     model = None
     if any(m.startswith("MGNet") for m in methods):
-        from .checkpoint import load_model
+        from ..checkpoint import load_model
 
         model = load_model(weights)
     logger.info(f"Relative-pose evaluation with configuration:\n{pprint.pformat(conf)}")
@@ -767,7 +768,7 @@ def main(
 
 def _evaluate(output, sources, pairs_file, image_dir, weights, methods, conf, model, strecha_dir) -> list[dict]:
     """main's evaluation once its input is checked and `output` exists."""
-    from .provenance import run_record
+    from ..provenance import run_record
 
     provenance = run_record(weights if model is not None else None)  # the commit as the run starts
     evaluations = []
@@ -803,7 +804,7 @@ def _evaluate(output, sources, pairs_file, image_dir, weights, methods, conf, mo
 
 
 def parser() -> argparse.ArgumentParser:
-    parser = make_parser("mgnet_hloc.eval_pose", __doc__)
+    parser = make_parser("mgnet_hloc.evaluation.eval_pose", __doc__)
     parser.add_argument(
         "--strecha", nargs="*", type=Path, default=[], help="Strecha-format scene folders, or names under --strecha_dir"
     )
@@ -851,7 +852,7 @@ def parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--night",
         choices=list(night.confs),
-        help="day-night pairs: the second image of each pair rendered as night by this model (mgnet_hloc.night)",
+        help="day-night pairs: the second image of each pair rendered as night by this model (training.night)",
     )
     parser.add_argument("--night_seed", type=int, help="seed of the night renderings (default 0)")
     parser.add_argument(
@@ -874,7 +875,7 @@ def parser() -> argparse.ArgumentParser:
 
 @entry_point
 def cli(argv: list[str] | None = None) -> None:
-    """`python -m mgnet_hloc.eval_pose` with these arguments."""
+    """`python -m mgnet_hloc.evaluation.eval_pose` with these arguments."""
     args = parser().parse_args(argv)
     overrides = {
         k: v

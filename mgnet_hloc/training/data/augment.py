@@ -3,7 +3,7 @@ different SIFT sets, each labelled from the same ground truth.
 
 An augmented image is the original under a random similarity (in-plane rotation, scale
 0.5 to 1) and random photometric changes (blur, brightness, contrast, gamma, noise; with
-probability `night_probability` a night rendering instead, mgnet_hloc.night: `night` or, where
+probability `night_probability` a night rendering instead, mgnet_hloc.training.night: `night` or, where
 None, a phone drawn by night.training_conf). SIFT detected in it is mapped
 back to the original image's pixels by the inverse similarity, so the camera of the
 original image still normalizes it.
@@ -29,7 +29,7 @@ default_conf = {
     "gamma": (0.7, 1.5),
     "noise_sigma": (0.0, 0.02),
     "night_probability": 0.25,
-    "night": None,  # a night conf (mgnet_hloc.night) or its name; None: night.training_conf
+    "night": None,  # a night conf (mgnet_hloc.training.night) or its name; None: night.training_conf
 }
 
 

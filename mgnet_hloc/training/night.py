@@ -33,7 +33,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from .extract_features import write_image
+from ..extract_features import write_image
 
 confs = {
     # A low-light phone shot (the benchmark's default level).

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from . import INLIER_THRESHOLD, with_guessed_intrinsics
-from ..geometry import (
+from ...geometry import (
     essential_from_pose,
     normalize_keypoints,
     rotation_angle_deg,
@@ -214,9 +214,9 @@ def _true_match_count(rng, conf: dict, wrong: np.ndarray, E: np.ndarray, most: i
 
 def sample_pair(rng: np.random.Generator, num_correspondences: int = 2000, conf: Optional[dict] = None) -> dict:
     """One random pair with exactly `num_correspondences` correspondences (see
-    mgnet_hloc.data for the item layout; extra keys: "K0", "K1", "image_size0/1",
+    mgnet_hloc.training.data for the item layout; extra keys: "K0", "K1", "image_size0/1",
     "intrinsics" ("true", or "guessed" for the share conf["guessed_intrinsics_probability"]
-    normalized as mgnet_hloc.data.with_guessed_intrinsics does) and "outlier_kind" (N,) int8:
+    normalized as mgnet_hloc.training.data.with_guessed_intrinsics does) and "outlier_kind" (N,) int8:
     -1 for true matches, else the index in OUTLIER_KINDS of the kind of wrong match, which
     the label may still call an inlier when it falls on its epipolar line). t is unit-norm.
     The labelled inlier ratio is drawn from conf["inlier_ratio"] (it ends higher only when

@@ -1,16 +1,16 @@
 """Adapt MGNet to a map before localizing in it: fine-tune on the map's own database pairs.
 
-    python -m mgnet_hloc.adapt --reference sfm_reference --image_dir images_upright \\
+    python -m mgnet_hloc.training.adapt --reference sfm_reference --image_dir images_upright \\
         --features feats-sift-4096.h5 --export_dir outputs/adapt --steps 300 --minutes 6
 
 The reference model (a COLMAP model folder, or an NVM file with --intrinsics, as
 mgnet_hloc.nvm reads them) gives the database images with their poses and cameras. Every
 covisible pair of them (relative rotation <= max_rotation_deg, and at least min_covisible
 shared 3D points where the model has points) is a training pair labelled by its known
-poses (mgnet_hloc.data.build), once from the given features and once per augmentation
+poses (mgnet_hloc.training.data.build), once from the given features and once per augmentation
 (SIFT re-extracted on an image made query-like: darker, blurred, noisy, scaled by 0.5 to
-1, rotated; mgnet_hloc.data.augment). Every `heldout_every`-th database image is held
-out: its pairs are never trained on and choose the stopping point (mgnet_hloc.train's
+1, rotated; mgnet_hloc.training.data.augment). Every `heldout_every`-th database image is held
+out: its pairs are never trained on and choose the stopping point (mgnet_hloc.training.train's
 selection score: RANSAC AUC@5 of the held-out pairs, with true and with guessed
 intrinsics), each pair as it is and with the held-out image made a night query. The
 base weights are scored on the same pairs first, so the result is never worse there
@@ -18,7 +18,7 @@ than the base. Only the database images named by the reference model and
 their entries in the features file are read; queries and their ground truth never.
 
 Written to --export_dir: data/ (the training and held-out sets, the augmented SIFT), train/
-(mgnet_hloc.train's last.pt, best.pt, log.jsonl, loss_curve.png), base_validation.json
+(mgnet_hloc.training.train's last.pt, best.pt, log.jsonl, loss_curve.png), base_validation.json
 and mgnet_adapted.pt, a checkpoint whose metadata["adaptation"] records the map (digests
 of the reference model and of the database images), the steps, the data and the base
 weights. A re-run resumes where a killed one stopped; a re-run with other input into the
@@ -37,21 +37,21 @@ from pathlib import Path
 
 import h5py
 
-from . import logger
-from . import extract_features
-from .atomic import atomic_write_text
-from .cli import entry_point, make_parser
-from .checkpoint import DEFAULT_WEIGHTS, model_from_checkpoint, read_checkpoint, resolve_device, save_checkpoint
+from .. import logger
+from .. import extract_features
+from ..atomic import atomic_write_text
+from ..cli import entry_point, make_parser
+from ..checkpoint import DEFAULT_WEIGHTS, model_from_checkpoint, read_checkpoint, resolve_device, save_checkpoint
 from .data import build
 from .data.oanet import OANetWriter
 from .data.scenes import load_colmap_scene, select_pairs
-from .nvm import read_nvm
-from .provenance import record_or_compare
+from ..nvm import read_nvm
+from ..provenance import record_or_compare
 from .train import default_conf as train_defaults, main as train, real_validation_sets, selection_score, validate
 
 ADAPTED_NAME = "mgnet_adapted.pt"
 
-NIGHTS = {"night_probability": 0.5}  # phone nights drawn by mgnet_hloc.night.training_conf
+NIGHTS = {"night_probability": 0.5}  # phone nights drawn by mgnet_hloc.training.night.training_conf
 confs = {
     # For the CPU: short bf16 fine-tuning of the whole network on each pair's full set of
     # mutual matches (zero padding masked, batch norms frozen).
@@ -379,7 +379,7 @@ def validation_at(log_path: Path, step: int) -> dict:
 
 
 def parser() -> argparse.ArgumentParser:
-    parser = make_parser("mgnet_hloc.adapt", __doc__)
+    parser = make_parser("mgnet_hloc.training.adapt", __doc__)
     parser.add_argument("--reference", type=Path, required=True, help="COLMAP model folder, or an .nvm file")
     parser.add_argument("--intrinsics", type=Path, help="the NVM's intrinsics list (database_intrinsics.txt)")
     parser.add_argument("--image_dir", type=Path, required=True, help="the folder the model's image names start at")
@@ -401,7 +401,7 @@ def parser() -> argparse.ArgumentParser:
 
 @entry_point
 def cli(argv: list[str] | None = None) -> None:
-    """`python -m mgnet_hloc.adapt` with these arguments."""
+    """`python -m mgnet_hloc.training.adapt` with these arguments."""
     args = parser().parse_args(argv)
     conf = confs[args.conf]
     conf = {**conf, "build": {**conf["build"], "features": args.feature_conf}}

@@ -1,12 +1,12 @@
 """Inference speed of MGNet and of matching end to end.
 
-    python -m mgnet_hloc.benchmark [--device cpu|cuda] [--sizes 1000 2048 4096] [--repeats 5] \\
+    python -m mgnet_hloc.evaluation.benchmark [--device cpu|cuda] [--sizes 1000 2048 4096] [--repeats 5] \\
         [--strecha path/to/strecha/fountain-P11 [--weights other.pt ...]]
-    python -m mgnet_hloc.benchmark --profile [--strecha ...]   # where the time goes
-    python -m mgnet_hloc.benchmark --compare_plain   # the fast beside the plain implementation
-    python -m mgnet_hloc.benchmark --training configs/train-cpu-real-ratio.json  # steps per second
-    python -m mgnet_hloc.benchmark --compile   # torch.compile beside the eager network
-    python -m mgnet_hloc.benchmark --colmap_images DIR   # colmap_db beside COLMAP's verification
+    python -m mgnet_hloc.evaluation.benchmark --profile [--strecha ...]   # where the time goes
+    python -m mgnet_hloc.evaluation.benchmark --compare_plain   # the fast beside the plain implementation
+    python -m mgnet_hloc.evaluation.benchmark --training configs/train-cpu-real-ratio.json  # steps per second
+    python -m mgnet_hloc.evaluation.benchmark --compile   # torch.compile beside the eager network
+    python -m mgnet_hloc.evaluation.benchmark --colmap_images DIR   # colmap_db beside COLMAP's verification
 
 --device: CUDA when available, else the CPU. One run prints: a 10-GFLOP matrix product in
 fp32 and in the reduced precision (bf16 on the CPU and on CUDA cards that have it, else fp16)
@@ -20,7 +20,7 @@ in a batch equals fp32 alone, and the end-to-end milliseconds per pair of match_
 "mgnet" beside "AdaLAM", "NN-mutual" alone and "mgnet+adalam", and "mgnet" with each --weights
 file (the time they add). Times are medians of --repeats after a warm-up. --profile prints and
 writes profile.json: the network's blocks and torch operators at the first of --sizes in fp32
-and the automatic precision (mgnet_hloc.profiling), with --strecha the stages of matching the
+and the automatic precision (mgnet_hloc.evaluation.profiling), with --strecha the stages of matching the
 scene's pairs with "mgnet" beside "NN-mutual". --compare_plain prints, per N, the fast and
 the plain implementation (edge features [f_i || f_i - f_j] materialised for all k
 neighbours, batch norms as modules, the N x N global adjacency built) with peak memory and
@@ -54,11 +54,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .checkpoint import DEFAULT_WEIGHTS, load_model, resolve_device
-from .cli import DEVICE_HELP, entry_point, make_parser
-from .model import MGNet
+from ..checkpoint import DEFAULT_WEIGHTS, load_model, resolve_device
+from ..cli import DEVICE_HELP, entry_point, make_parser
+from ..model import MGNet
 
 IMPLEMENTATIONS = ("fast", "plain")
+MODULE = "mgnet_hloc.evaluation.benchmark"  # `python -m MODULE`: the workers' command, the parser's name
 
 
 def make_inputs(n: int, b: int = 1, seed: int = 0, channels: int = 4) -> torch.Tensor:
@@ -107,7 +108,7 @@ def measure(n: int, implementation: str, device: str, repeats: int) -> dict:
 
 
 def measure_in_subprocess(n: int, implementation: str, device: str, repeats: int) -> dict:
-    cmd = [sys.executable, "-m", "mgnet_hloc.benchmark", "--worker", str(n), implementation, device, str(repeats)]
+    cmd = [sys.executable, "-m", MODULE, "--worker", str(n), implementation, device, str(repeats)]
     result = subprocess.run(cmd, capture_output=True, text=True, check=True)
     return json.loads(result.stdout.splitlines()[-1])
 
@@ -151,9 +152,9 @@ def peak_memory(n: int, entry: str) -> dict:
     (filter_matches on the mutual nearest neighbours, or MGNetMatcher's forward) -> N, entry,
     the kept matches, the peak resident memory in MB before (the model loaded) and after, and
     the seconds it took."""
-    from .filter import filter_matches
-    from .matcher import MGNetMatcher
-    from .nearest_neighbor import match_nearest_neighbor
+    from ..filter import filter_matches
+    from ..matcher import MGNetMatcher
+    from ..nearest_neighbor import match_nearest_neighbor
 
     matcher = MGNetMatcher({"device": "cpu"})
     feats = synthetic_features(n)
@@ -174,7 +175,7 @@ def peak_memory(n: int, entry: str) -> dict:
 
 def peak_memory_in_subprocess(n: int, entry: str) -> dict:
     """peak_memory in a fresh Python process, whose peak is this pair's alone."""
-    cmd = [sys.executable, "-m", "mgnet_hloc.benchmark", "--memory_worker", str(n), entry]
+    cmd = [sys.executable, "-m", MODULE, "--memory_worker", str(n), entry]
     result = subprocess.run(cmd, capture_output=True, text=True, check=True)
     return json.loads(result.stdout.splitlines()[-1])
 
@@ -182,7 +183,7 @@ def peak_memory_in_subprocess(n: int, entry: str) -> dict:
 def memory(sizes: Sequence[int], export_dir: Path | None = None) -> list[dict]:
     """Peak resident memory of each entry point from features to kept matches, per N (each in
     a fresh process); printed and written to export_dir/memory.json."""
-    from .provenance import run_record
+    from ..provenance import run_record
 
     rows, provenance = [], run_record(DEFAULT_WEIGHTS)  # the commit as the run starts
     print(f"{'N':>8} {'entry':>15} {'kept':>8} {'base MB':>8} {'peak MB':>8} {'s':>7}")
@@ -237,8 +238,8 @@ def speed(model, device: torch.device, sizes, repeats: int) -> list[dict]:
     """ms per pair of MGNet for each N: one pair in fp32 and in the reduced precision, batches of
     8 and 32 in the precision match_features uses ("auto"; on CUDA also 32 in the reduced one),
     and beside them NN-mutual of two images of N random 128-D descriptors on the same device."""
-    from .matcher import autocast_dtype, mgnet_outputs
-    from .nearest_neighbor import nearest_neighbor_matches0
+    from ..matcher import autocast_dtype, mgnet_outputs
+    from ..nearest_neighbor import nearest_neighbor_matches0
 
     auto, reduced = autocast_dtype("auto", device), reduced_dtype(device)
     cases = [("fp32", 1, None), (str(reduced)[6:], 1, reduced)]
@@ -265,8 +266,8 @@ def speed(model, device: torch.device, sizes, repeats: int) -> list[dict]:
 def scene_pairs(scene: Path, outputs: Path) -> tuple[Path, list[tuple[str, str]]]:
     """A Strecha scene's SIFT 4096 features (extracted into outputs/feats-sift-n4096.h5 if
     missing) and its pairs i-(i+1..i+3), also written to outputs/pairs-fountain.txt."""
-    from . import extract_features
-    from .pairs import parse_pairs
+    from .. import extract_features
+    from ..pairs import parse_pairs
 
     if not (scene / "images").is_dir():
         raise FileNotFoundError(f"Strecha scene folder {scene} has no images/ (--strecha).")
@@ -286,8 +287,8 @@ def fountain(device: torch.device, scene: Path, outputs: Path, weights: Sequence
     """Agreement of reduced precision and batches with fp32 alone, and match_features end
     to end with MGNet (default weights, then each of `weights`) beside AdaLAM and NN-mutual,
     on the 27 fountain-P11 pairs i-(i+1..i+3)."""
-    from . import logger, match_features
-    from .matcher import MGNetMatcher
+    from .. import logger, match_features
+    from ..matcher import MGNetMatcher
 
     features, pairs = scene_pairs(scene, outputs)
     pairs_path = outputs / "pairs-fountain.txt"
@@ -345,7 +346,7 @@ def main(
         f"torch {torch.__version__}, {torch.get_num_threads()} CPU threads, device {device}"
         + (f" ({torch.cuda.get_device_name(dev)})" if dev.type == "cuda" else "")
     )
-    from .provenance import run_record
+    from ..provenance import run_record
 
     provenance = run_record(["default", *weights])  # the commit as the run starts
     print("Yardstick:")
@@ -364,7 +365,7 @@ def profile_run(scene: Path | None, outputs: Path, n: int = 2048, repeats: int =
     """The network's blocks and operators at N in fp32 and in the precision match_features
     uses ("auto"), and with a Strecha scene (fountain-P11) the stages of matching its pairs
     with "mgnet" beside "NN-mutual"."""
-    from .matcher import autocast_dtype
+    from ..matcher import autocast_dtype
     from .profiling import network_operators, network_regions
 
     dev = resolve_device(device)
@@ -390,8 +391,8 @@ def profile_run(scene: Path | None, outputs: Path, n: int = 2048, repeats: int =
 def scene_stages(scene: Path, outputs: Path, device: torch.device) -> dict:
     """matching_stages of "mgnet" and "NN-mutual" on the scene's pairs i-(i+1..i+3) (SIFT
     4096, extracted into outputs if missing), each written to an HDF5 matches file."""
-    from . import match_features
-    from .io import H5Appender, names_to_pair
+    from .. import match_features
+    from ..io import H5Appender, names_to_pair
     from .profiling import matching_stages
 
     features, pairs = scene_pairs(scene, outputs)
@@ -421,8 +422,8 @@ def scene_stages(scene: Path, outputs: Path, device: torch.device) -> dict:
 def write_results(path: Path, results: dict, weights=None, provenance: dict | None = None) -> None:
     """The results with the run's provenance (machine, torch, commit, weights, command):
     `provenance`, or run_record(weights) now."""
-    from .atomic import atomic_write_text
-    from .provenance import run_record
+    from ..atomic import atomic_write_text
+    from ..provenance import run_record
 
     path.parent.mkdir(parents=True, exist_ok=True)
     record = provenance or run_record(weights)
@@ -439,8 +440,8 @@ def colmap_database_speed(images: Path, outputs: Path, confs: Sequence[str] = ("
     every database there is made anew."""
     import pycolmap
 
-    from . import colmap_db
-    from .atomic import atomic_path
+    from .. import colmap_db
+    from ..atomic import atomic_path
 
     if not Path(images).is_dir():
         raise FileNotFoundError(f"Image folder {images} does not exist (--colmap_images).")
@@ -502,10 +503,10 @@ def colmap_database_speed(images: Path, outputs: Path, confs: Sequence[str] = ("
 def training_speed(config: Path, device: str = "cpu", steps: int = 10, outputs: Path | None = None) -> dict:
     """Training steps per second in fp32 and bf16 on one fixed batch, side by side; written to
     outputs/training_speed.json when `outputs` is given."""
-    from .data import collate_pairs
-    from .data.synthetic import pair_rng, sample_pair
-    from .losses import mgnet_loss
-    from .train import batch_input, default_conf, read_config
+    from ..training.data import collate_pairs
+    from ..training.data.synthetic import pair_rng, sample_pair
+    from ..training.losses import mgnet_loss
+    from ..training.train import batch_input, default_conf, read_config
 
     conf = {**default_conf, **read_config(config)}
     dev = resolve_device(device)
@@ -554,7 +555,7 @@ def compiled_speed(
     """torch.compile(model, dynamic=True, backend) beside the eager model, both in reduced
     precision, on random inputs with the default weights: ms per pair of the network, and the
     share of keep / reject decisions (MGNetMatcher.decide) equal to fp32 eager."""
-    from .matcher import MGNetMatcher, PreparedPair, mgnet_outputs
+    from ..matcher import MGNetMatcher, PreparedPair, mgnet_outputs
 
     dev = resolve_device(device)
     dtype = reduced_dtype(dev)
@@ -641,7 +642,7 @@ def compare_plain(sizes=(1000, 2048, 4096), repeats: int = 5, devices=None, outp
 
 
 def parser() -> argparse.ArgumentParser:
-    parser = make_parser("mgnet_hloc.benchmark", __doc__)
+    parser = make_parser(MODULE, __doc__)
     parser.add_argument("--device", help=DEVICE_HELP)
     parser.add_argument("--sizes", type=int, nargs="+", default=[1000, 2048, 4096], help="correspondences per pair")
     parser.add_argument("--repeats", type=int, default=5, help="timed runs per measurement")
@@ -675,7 +676,7 @@ def parser() -> argparse.ArgumentParser:
 
 @entry_point
 def cli(argv: list[str] | None = None) -> None:
-    """`python -m mgnet_hloc.benchmark` with these arguments (`--worker N IMPLEMENTATION DEVICE
+    """`python -m mgnet_hloc.evaluation.benchmark` with these arguments (`--worker N IMPLEMENTATION DEVICE
     REPEATS`: one measurement in this process, printed as JSON, for `measure_in_subprocess`;
     `--memory_worker N ENTRY`: peak_memory, for `peak_memory_in_subprocess`)."""
     argv = sys.argv[1:] if argv is None else list(argv)
@@ -691,7 +692,7 @@ def cli(argv: list[str] | None = None) -> None:
     if args.training:
         training_speed(args.training, args.device, args.repeats, args.export_dir)
     elif args.colmap_images:
-        from .provenance import run_record
+        from ..provenance import run_record
 
         weights = ["default"] if any("mgnet" in c for c in args.colmap_confs) else None
         provenance = run_record(weights)  # the commit as the run starts
@@ -700,7 +701,7 @@ def cli(argv: list[str] | None = None) -> None:
     elif args.compile:
         compiled_speed(args.device, args.sizes, args.repeats)
     elif args.profile:
-        from .provenance import run_record
+        from ..provenance import run_record
 
         provenance = run_record("default")  # the commit as the run starts
         results = profile_run(args.strecha, args.export_dir, args.sizes[0], args.repeats, args.device)

@@ -1,5 +1,5 @@
 """Where MGNet's time goes: per block of the network, per torch operator, and per stage of
-matching a pair from its features (`python -m mgnet_hloc.benchmark --profile` runs them).
+matching a pair from its features (`python -m mgnet_hloc.evaluation.benchmark --profile` runs them).
 
 Blocks and stages are timed by wrapping the functions that compute them (RegionTimer): each
 region's time is exclusive, the regions it calls subtracted, so the regions and "other" add
@@ -16,10 +16,10 @@ from typing import Callable, Iterator, Sequence
 
 import torch
 
-from . import matcher as matcher_module
-from . import model as model_module
-from .model import MGNet, ExplicitGraph, ImplicitGraph, Iteration, OAFilter, PointCN
-from .nearest_neighbor import NearestNeighborMatcher
+from .. import matcher as matcher_module
+from .. import model as model_module
+from ..model import MGNet, ExplicitGraph, ImplicitGraph, Iteration, OAFilter, PointCN
+from ..nearest_neighbor import NearestNeighborMatcher
 
 # (owner, attribute, region): the network's blocks, in the order of a forward pass. The
 # implicit graph's own time is DiffPool / DiffUnpool (its PointCN blocks and OA filters are
@@ -106,7 +106,7 @@ class RegionTimer:
 def network_regions(model: MGNet, x: torch.Tensor, dtype: torch.dtype | None, repeats: int) -> dict:
     """ms per forward of each block (NETWORK_REGIONS) of MGNet on x (1, N, C), after a
     warm-up; dtype: autocast dtype (None: fp32)."""
-    from .matcher import mgnet_outputs
+    from ..matcher import mgnet_outputs
 
     inputs = list(x.unbind(0))
     mgnet_outputs(model, inputs, dtype)
@@ -123,7 +123,7 @@ def network_operators(model: MGNet, x: torch.Tensor, dtype: torch.dtype | None, 
     """The `top` torch operators by self time in one forward of MGNet on x (1, N, C)."""
     from torch.profiler import profile
 
-    from .matcher import mgnet_outputs
+    from ..matcher import mgnet_outputs
 
     inputs = list(x.unbind(0))
     mgnet_outputs(model, inputs, dtype)

@@ -12,7 +12,7 @@ as HLoc stores them (float16 where as_half). Per method, the kept matches:
   AdaLAM                HLoc's settings on the nearest neighbours of every keypoint of image 0
                         (mgnet_hloc.adalam.filter_nearest_neighbors, the keypoints' scales and
                         orientations);
-  MGNet                 MGNetMatcher's own steps (mgnet_hloc.eval_pose.run_mgnet: prepare_pair,
+  MGNet                 MGNetMatcher's own steps (mgnet_hloc.evaluation.eval_pose.run_mgnet: prepare_pair,
                         the weights' putative matches and keep rule), keypoints normalized with
                         the guessed pinhole (no K), as inside HLoc;
   MGNet-probability     match_features' "mgnet-planar" conf through MGNetMatcher (keep_score
@@ -47,13 +47,13 @@ import cv2
 import numpy as np
 import torch
 
-from . import extract_features, logger
-from .adalam import filter_nearest_neighbors, hloc_filter
-from .atomic import atomic_write_text
-from .cli import entry_point, make_parser
+from .. import extract_features, logger
+from ..adalam import filter_nearest_neighbors, hloc_filter
+from ..atomic import atomic_write_text
+from ..cli import entry_point, make_parser
 from .eval_pose import mgnet_matcher, mgnet_pair_data, run_mgnet
-from .model import KEEP_SCORES, keep_score
-from .nearest_neighbor import (
+from ..model import KEEP_SCORES, keep_score
+from ..nearest_neighbor import (
     is_binary,
     matches0_to_pairs,
     nearest_neighbor_matches0,
@@ -436,7 +436,7 @@ def _mgnet(methods, weights, conf):
     where given."""
     if not any(m in METHOD_CONFS for m in methods):
         return None
-    from .checkpoint import load_model
+    from ..checkpoint import load_model
 
     model = load_model(weights)
     planar = {**conf, "mgnet_threshold": conf["probability_threshold"]}
@@ -473,7 +473,7 @@ def main(
     logger.info(f"Homography evaluation with configuration:\n{pprint.pformat(conf)}")
     export_dir = Path(export_dir)
     export_dir.mkdir(parents=True, exist_ok=True)
-    from .provenance import run_record
+    from ..provenance import run_record
 
     provenance = run_record(weights if matcher else None)  # the commit as the run starts
     evaluations = [evaluate_sequence(n, p, methods, matcher, conf, estimators) for n, p in found.items()]
@@ -503,7 +503,7 @@ def _json_default(value):
 
 
 def parser() -> argparse.ArgumentParser:
-    parser = make_parser("mgnet_hloc.eval_homography", __doc__)
+    parser = make_parser("mgnet_hloc.evaluation.eval_homography", __doc__)
     parser.add_argument(
         "--sequences", nargs="+", type=Path, required=True, help="sequence folders, or folders of them (HPatches)"
     )
@@ -537,7 +537,7 @@ def parser() -> argparse.ArgumentParser:
 
 @entry_point
 def cli(argv: list[str] | None = None) -> None:
-    """`python -m mgnet_hloc.eval_homography` with these arguments."""
+    """`python -m mgnet_hloc.evaluation.eval_homography` with these arguments."""
     args = parser().parse_args(argv)
     overrides = {
         k: v

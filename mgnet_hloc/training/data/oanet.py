@@ -31,11 +31,11 @@ import h5py
 import numpy as np
 import torch
 
-from ..atomic import atomic_path
-from ..geometry import essential_from_pose
-from ..model import SUPERSET_RATIO
-from ..io import open_h5
-from ..side_information import adalam_decision, neighbor_consistency
+from ...atomic import atomic_path
+from ...geometry import essential_from_pose
+from ...model import SUPERSET_RATIO
+from ...io import open_h5
+from ...side_information import adalam_decision, neighbor_consistency
 from . import with_guessed_intrinsics
 
 REQUIRED_GROUPS = ("xs", "ys", "Rs", "ts")
@@ -45,7 +45,7 @@ SIZE_GROUPS = ("size1s", "size2s")
 KEYPOINT_GROUPS = ("scales", "oris")  # (N, 2) per pair, read as items' "scales", "oris"
 WRITE_ORDER = ("ys", "Rs", "ts") + SIDE_GROUPS + INTRINSICS_GROUPS + SIZE_GROUPS + ("pixels",) + KEYPOINT_GROUPS
 WRITE_ORDER += ("names", "xs")
-# The groups that each item key (mgnet_hloc.data's per-correspondence inputs) is read or computed from.
+# The groups that each item key (mgnet_hloc.training.data's per-correspondence inputs) is read or computed from.
 ITEM_GROUPS = {
     "ratio": ("ratios",),
     "mutual": ("mutuals",),
@@ -101,7 +101,7 @@ confs = {
 }
 # guessed_intrinsics_probability: the share of items re-normalized with
 # geometry.guess_intrinsics instead of the file's intrinsics (drawn with torch's RNG, which
-# DataLoader seeds per worker; see mgnet_hloc.data.with_guessed_intrinsics). Image sizes
+# DataLoader seeds per worker; see mgnet_hloc.training.data.with_guessed_intrinsics). Image sizes
 # come from size1s / size2s, else are estimated as 2 c + 1 from the principal point.
 # neighbor_consistency: items also hold side_information.neighbor_consistency of the whole
 # set (for networks that read it; it costs a kNN over the set's keypoints per item).
@@ -120,7 +120,7 @@ def _intrinsics(f: np.ndarray, cx: np.ndarray, cy: np.ndarray) -> np.ndarray:
 
 
 class OANetDataset(torch.utils.data.Dataset):
-    """Items (see mgnet_hloc.data) from an OANet-layout HDF5 file: our own builders'
+    """Items (see mgnet_hloc.training.data) from an OANet-layout HDF5 file: our own builders'
     output or the community's YFCC100M / SUN3D dumps. The file is opened lazily in each
     DataLoader worker."""
 
@@ -151,7 +151,7 @@ class OANetDataset(torch.utils.data.Dataset):
                 )
             if self.conf["guessed_intrinsics_probability"] > 0 and not all(g in f for g in INTRINSICS_GROUPS):
                 raise ValueError(f"{self.path} has no intrinsics ({INTRINSICS_GROUPS}), needed to guess them")
-            # the per-correspondence inputs that every item holds (mgnet_hloc.data.SIDE_KEYS)
+            # the per-correspondence inputs that every item holds (mgnet_hloc.training.data.SIDE_KEYS)
             self.side_keys = {
                 key for key, groups in ITEM_GROUPS.items() if all(g in f and len(f[g]) == self.length for g in groups)
             }

@@ -6,12 +6,12 @@ image 0 (OANet's convention) with its Lowe ratio and mutual-NN flag, normalized
 coordinates, the matched keypoints' SIFT scales and orientations (the side inputs
 log_scale_ratio and orientation_difference, mgnet_hloc.side_information) and the squared
 symmetric epipolar distance under the ground-truth pose.
-Read the result with mgnet_hloc.data.oanet.OANetDataset (conf "mutual" gives the
+Read the result with mgnet_hloc.training.data.oanet.OANetDataset (conf "mutual" gives the
 mutual nearest neighbours that mgnet_hloc's matcher feeds MGNet).
 
-  python -m mgnet_hloc.data.build --strecha Herz-Jesus-P25 Herz-Jesus-P8 entry-P10 \\
+  python -m mgnet_hloc.training.data.build --strecha Herz-Jesus-P25 Herz-Jesus-P8 entry-P10 \\
       --strecha_dir data/strecha --output train.h5
-  python -m mgnet_hloc.data.build --colmap MODEL_DIR IMAGE_DIR --output mine.h5
+  python -m mgnet_hloc.training.data.build --colmap MODEL_DIR IMAGE_DIR --output mine.h5
 
 With --negatives N the output holds instead N sets of two images of two different sources,
 drawn with the conf's seed: pairs without overlap, whose correspondences are all outliers
@@ -37,13 +37,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .. import logger
-from .. import extract_features
-from ..cli import entry_point, make_parser
-from ..geometry import essential_from_pose, relative_pose, symmetric_epipolar_distance_np
-from ..io import H5Appender, features_for_writing, open_h5, read_features
-from ..nearest_neighbor import nearest_neighbors_with_side_information
-from ..side_information import KEYPOINT_FEATURES
+from ... import logger
+from ... import extract_features
+from ...cli import entry_point, make_parser
+from ...geometry import essential_from_pose, relative_pose, symmetric_epipolar_distance_np
+from ...io import H5Appender, features_for_writing, open_h5, read_features
+from ...nearest_neighbor import nearest_neighbors_with_side_information
+from ...side_information import KEYPOINT_FEATURES
 from . import INLIER_THRESHOLD, PAD_EPIPOLAR_DISTANCE
 from . import reconstruct
 from .augment import augment_image, invert_affine, map_points, map_scales_and_orientations
@@ -57,7 +57,7 @@ confs = {
         "min_covisible": 20,  # COLMAP models only: shared 3D points of a pair
         "both_directions": True,  # (i, j) and (j, i): different nearest-neighbour sets
         # Extra correspondence sets per pair, each from SIFT re-extracted on randomly
-        # transformed images (mgnet_hloc.data.augment; options in "augmentation").
+        # transformed images (mgnet_hloc.training.data.augment; options in "augmentation").
         "augmentations": 0,
         "augmentation": {},
         "augmented_views": "both",  # "first": only image 0 of a set (a query against a database image)
@@ -68,11 +68,11 @@ confs = {
         "seed": 0,
     },
 }
-# Content of the augmented feature caches: 3 = nights rendered by mgnet_hloc.night (2: the
+# Content of the augmented feature caches: 3 = nights rendered by mgnet_hloc.training.night (2: the
 # darkening before it; 1: keypoints only, the unmarked "-augmented.h5" files).
 AUGMENTED_FEATURES = 3
 confs["sift-nn-aug"] = {**confs["sift-nn"], "augmentations": 3, "min_inliers": 15}
-# Day-night sets: image 0 of each pair rendered as a night phone shot (mgnet_hloc.night
+# Day-night sets: image 0 of each pair rendered as a night phone shot (mgnet_hloc.training.night
 # "phone"), unmoved, against image 1 as it is; no day sets.
 confs["sift-nn-night"] = {
     **confs["sift-nn"],
@@ -394,7 +394,7 @@ def main(
     strecha_dir: Optional[Path] = None,
 ) -> Path:
     """Build (or complete) `output` from Strecha scenes, COLMAP (model, images) pairs,
-    folders of unposed photos (reconstructed by mgnet_hloc.data.reconstruct into the cache)
+    folders of unposed photos (reconstructed by mgnet_hloc.training.data.reconstruct into the cache)
     and the sources of a manifest."""
     conf = {**confs["sift-nn"], **(conf or {})}
     logger.info(f"Building correspondences with configuration:\n{pprint.pformat(conf)}")
@@ -449,7 +449,7 @@ def main(
 
 
 def parser() -> argparse.ArgumentParser:
-    parser = make_parser("mgnet_hloc.data.build", __doc__)
+    parser = make_parser("mgnet_hloc.training.data.build", __doc__)
     parser.add_argument("--strecha", nargs="*", default=[], help="Strecha scene folders, or names under --strecha_dir")
     parser.add_argument("--strecha_dir", type=Path, help="the folder of Strecha scenes that scene names refer to")
     parser.add_argument(
@@ -490,7 +490,7 @@ def parser() -> argparse.ArgumentParser:
 
 @entry_point
 def cli(argv: list[str] | None = None) -> None:
-    """`python -m mgnet_hloc.data.build` with these arguments."""
+    """`python -m mgnet_hloc.training.data.build` with these arguments."""
     args = parser().parse_args(argv)
     overrides = {}
     if args.max_rotation_deg is not None:

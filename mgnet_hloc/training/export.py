@@ -2,9 +2,9 @@
 decided on validation pairs written into the network's configuration, and a record of how
 the weights were made.
 
-  python -m mgnet_hloc.export --checkpoint outputs/train/best.pt \
+  python -m mgnet_hloc.training.export --checkpoint outputs/train/best.pt \
       --output mgnet_hloc/weights/mgnet_default.pt --keep_score adaptive --keep_threshold 0.5 \
-      --made_by "python -m mgnet_hloc.train ..."
+      --made_by "python -m mgnet_hloc.training.train ..."
 """
 
 from __future__ import annotations
@@ -14,11 +14,11 @@ import datetime
 import sys
 from pathlib import Path
 
-from . import logger
-from .checkpoint import model_from_checkpoint, save_checkpoint
-from .cli import entry_point, make_parser
-from .model import KEEP_SCORES, MGNet
-from .validation import model_conf_problems
+from .. import logger
+from ..checkpoint import model_from_checkpoint, save_checkpoint
+from ..cli import entry_point, make_parser
+from ..model import KEEP_SCORES, MGNet
+from ..validation import model_conf_problems
 
 
 def main(
@@ -54,8 +54,8 @@ def main(
 
 
 def parser() -> argparse.ArgumentParser:
-    parser = make_parser("mgnet_hloc.export", __doc__)
-    parser.add_argument("--checkpoint", type=Path, required=True, help="training checkpoint (mgnet_hloc.train)")
+    parser = make_parser("mgnet_hloc.training.export", __doc__)
+    parser.add_argument("--checkpoint", type=Path, required=True, help="training checkpoint (training.train)")
     parser.add_argument("--output", type=Path, required=True, help="the weights file to write")
     parser.add_argument("--keep_score", choices=KEEP_SCORES, help="keep rule's score (default: the checkpoint's)")
     parser.add_argument("--keep_threshold", type=float, help="keep rule's threshold (default: the checkpoint's)")
@@ -65,7 +65,7 @@ def parser() -> argparse.ArgumentParser:
 
 @entry_point
 def cli(argv: list[str] | None = None) -> None:
-    """`python -m mgnet_hloc.export` with these arguments."""
+    """`python -m mgnet_hloc.training.export` with these arguments."""
     args = parser().parse_args(argv)
     main(args.checkpoint, args.output, args.keep_score, args.keep_threshold, args.made_by)
 

@@ -25,7 +25,7 @@ from typing import Optional
 import numpy as np
 import torch
 
-from ..geometry import guess_intrinsics, normalize_keypoints
+from ...geometry import guess_intrinsics, normalize_keypoints
 
 # OANet / CLNet ground-truth label: squared symmetric epipolar distance in normalized coords.
 INLIER_THRESHOLD = 1e-4

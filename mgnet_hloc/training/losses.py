@@ -16,7 +16,7 @@ import torch
 from torch.nn import functional as F
 
 from .data import INLIER_THRESHOLD
-from .geometry import symmetric_epipolar_distance
+from ..geometry import symmetric_epipolar_distance
 
 default_conf = {
     "beta": 0.5,

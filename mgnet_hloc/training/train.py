@@ -1,11 +1,11 @@
 """Train MGNet: the paper's recipe, resumable, with validation, logs and a loss curve.
 
-    python -m mgnet_hloc.train --config configs/train-paper.json --data synthetic \
+    python -m mgnet_hloc.training.train --config configs/train-paper.json --data synthetic \
         --data strecha-train.h5 --export_dir outputs/train
 
 `--data` takes "synthetic" (the unlimited generator) or OANet-layout HDF5 files (the
 YFCC100M / SUN3D dumps of OANet, CLNet and U-Match, or files written by
-`python -m mgnet_hloc.data.build`). `--val` files are real pairs, each validated twice: with
+`python -m mgnet_hloc.training.data.build`). `--val` files are real pairs, each validated twice: with
 their true intrinsics and with the guessed pinhole (as inside HLoc). The output folder holds
 last.pt (resumed from when present), best.pt, log.jsonl and loss_curve.png. best.pt is
 chosen by the mean AUC@5 of the pose from RANSAC on the kept matches over the real
@@ -28,17 +28,17 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from . import logger
-from .checkpoint import read_checkpoint, resolve_device, save_checkpoint
-from .cli import entry_point, make_parser
+from .. import logger
+from ..checkpoint import read_checkpoint, resolve_device, save_checkpoint
+from ..cli import entry_point, make_parser
 from .data import INLIER_THRESHOLD, PairCollator, check_padding, with_guessed_intrinsics
 from .data.oanet import ITEM_GROUPS, OANetDataset, confs as oanet_confs
 from .data.synthetic import SyntheticValidationSet, sample_pair, pair_rng
-from .geometry import mean_focal, pose_auc, pose_map, ransac_pose_errors, recover_pose, relative_pose_error
+from ..geometry import mean_focal, pose_auc, pose_map, ransac_pose_errors, recover_pose, relative_pose_error
 from .losses import mgnet_loss
-from .matcher import keep_mask
-from .model import MGNet, model_input
-from .side_information import MATCH_SOURCES, input_channel_names, side_inputs
+from ..matcher import keep_mask
+from ..model import MGNet, model_input
+from ..side_information import MATCH_SOURCES, input_channel_names, side_inputs
 
 # The paper's recipe (Implementation Details): also the GPU preset.
 default_conf = {
@@ -214,7 +214,8 @@ def check_side_inputs(model: MGNet, files: list[OANetDataset]) -> None:
             groups = sorted({g for name in missing for g in ITEM_GROUPS[MATCH_SOURCES[name]]})
             raise ValueError(
                 f"{dataset.path} has no group {groups}, which the side input(s) {missing} of this network are computed "
-                "from: rebuild it with python -m mgnet_hloc.data.build (it writes them), or train without them."
+                "from: rebuild it with python -m mgnet_hloc.training.data.build (it writes them), "
+                "or train without them."
             )
 
 
@@ -630,7 +631,7 @@ def record_score(progress: Progress, score: float, conf: dict) -> bool:
 
 
 def parser() -> argparse.ArgumentParser:
-    parser = make_parser("mgnet_hloc.train", __doc__)
+    parser = make_parser("mgnet_hloc.training.train", __doc__)
     parser.add_argument("--config", type=Path, help="JSON file of options over the paper's recipe")
     parser.add_argument(
         "--data", action="append", required=True, help='"synthetic" or an OANet-layout .h5 (repeatable)'
@@ -647,7 +648,7 @@ def parser() -> argparse.ArgumentParser:
 
 @entry_point
 def cli(argv: list[str] | None = None) -> None:
-    """`python -m mgnet_hloc.train` with these arguments."""
+    """`python -m mgnet_hloc.training.train` with these arguments."""
     args = parser().parse_args(argv)
     conf = read_config(args.config) if args.config else {}
     if args.init_weights:

@@ -6,8 +6,8 @@ matching with COLMAP's geometric verification, incremental mapping; the largest 
 kept. A model that registers too few images or points, or whose mean reprojection error is
 too large, is refused: the poses of a weak model would label correspondences wrongly.
 
-  python -m mgnet_hloc.data.reconstruct --image_dir photos/ --export_dir recon/
-  python -m mgnet_hloc.data.build --photos photos/ --output train.h5   # the same, then pairs
+  python -m mgnet_hloc.training.data.reconstruct --image_dir photos/ --export_dir recon/
+  python -m mgnet_hloc.training.data.build --photos photos/ --output train.h5   # the same, then pairs
 
 The model goes to EXPORT_DIR/sparse (binary COLMAP files), a summary to
 EXPORT_DIR/summary.json; an existing EXPORT_DIR/sparse is reused.
@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from .. import extract_features, logger
-from ..cli import entry_point, make_parser
+from ... import extract_features, logger
+from ...cli import entry_point, make_parser
 
 confs = {
     "default": {
@@ -137,7 +137,7 @@ def main(image_dir: Path, output: Path, conf: dict | None = None) -> Path:
 
 
 def parser() -> argparse.ArgumentParser:
-    parser = make_parser("mgnet_hloc.data.reconstruct", __doc__)
+    parser = make_parser("mgnet_hloc.training.data.reconstruct", __doc__)
     parser.add_argument("--image_dir", type=Path, required=True, help="the folder of unposed photos")
     parser.add_argument("--export_dir", type=Path, required=True, help="output folder (sparse/, summary.json)")
     parser.add_argument(
@@ -148,7 +148,7 @@ def parser() -> argparse.ArgumentParser:
 
 @entry_point
 def cli(argv: list[str] | None = None) -> None:
-    """`python -m mgnet_hloc.data.reconstruct` with these arguments."""
+    """`python -m mgnet_hloc.training.data.reconstruct` with these arguments."""
     args = parser().parse_args(argv)
     main(args.image_dir, args.export_dir, {"matching": args.matching})
 
