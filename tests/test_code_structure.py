@@ -1,5 +1,8 @@
-"""The code's layers and sizes (issue 31): the library never imports the application,
-its modules import each other without a cycle, and no function grows past MAX_LINES.
+"""The code's layers and sizes (issues 31 and 43): the library never imports the application,
+its modules import each other without a cycle, and no function grows past MAX_LINES. The
+core (what HLoc's "mgnet", filter_matches and colmap_db import) imports neither
+mgnet_hloc.training nor mgnet_hloc.evaluation and stays within MAX_CORE_LINES; training never
+imports evaluation, and evaluation imports training only where EVALUATION_USES_TRAINING says why.
 
 Imports are read with `ast` from every module, those inside functions included (a lazy
 import is still a dependency)."""
@@ -13,6 +16,22 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = "mgnet_hloc"
 APPLICATION = "pipelines"
 MAX_LINES = 80
+# the plugin's core: the import closure of HLoc's "mgnet" (hloc_matcher), filter_matches and colmap_db
+CORE = (f"{PACKAGE}.hloc_matcher", f"{PACKAGE}.filter", f"{PACKAGE}.colmap_db")
+MAX_CORE_LINES = 3500
+TRAINING = f"{PACKAGE}.training"
+EVALUATION = f"{PACKAGE}.evaluation"
+# (evaluation module, training module or package it may import): why. Any other import from
+# evaluation into training fails, as does any from training into evaluation.
+EVALUATION_USES_TRAINING = {
+    (f"{EVALUATION}.eval_pose", f"{TRAINING}.data"): "the evaluation scenes (Strecha, COLMAP models, data "
+    "manifests, photos reconstructed) read and their features cached by the readers that build the training data",
+    (f"{EVALUATION}.eval_pose", f"{TRAINING}.night"): "day-night pairs (--night): the seeded night renderings "
+    "that training augments with",
+    (f"{EVALUATION}.benchmark", f"{TRAINING}.train"): "--training: the speed of training steps",
+    (f"{EVALUATION}.benchmark", f"{TRAINING}.losses"): "--training: the loss of those steps",
+    (f"{EVALUATION}.benchmark", f"{TRAINING}.data"): "--training: their batches of synthetic pairs",
+}
 
 
 def module_files(package: str) -> dict[str, Path]:
@@ -78,6 +97,22 @@ def import_graph() -> dict[str, set[str]]:
     for module, path in files.items():
         graph[module] = {name for name in imported_modules(module, path, set(files)) if name in files} - {module}
     return graph
+
+
+def import_closure(graph: dict[str, set[str]], roots: tuple[str, ...]) -> set[str]:
+    """The roots and every module they import, directly or not."""
+    found, stack = set(), list(roots)
+    while stack:
+        module = stack.pop()
+        if module not in found:
+            found.add(module)
+            stack.extend(graph[module])
+    return found
+
+
+def within(module: str, package: str) -> bool:
+    """module is the package or one of its submodules."""
+    return module == package or module.startswith(package + ".")
 
 
 def find_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
@@ -156,6 +191,56 @@ def test_the_package_has_no_import_cycle():
     assert not cycles, "import cycles:\n" + "\n".join(" -> ".join(cycle) for cycle in cycles)
 
 
+def test_the_core_imports_neither_training_nor_evaluation():
+    graph = import_graph()
+    core = import_closure(graph, CORE)
+    leaked = {module for module in core if within(module, TRAINING) or within(module, EVALUATION)}
+    offenders = [f"{m} imports {n}" for m in sorted(core - leaked) for n in sorted(graph[m] & leaked)]
+    assert not leaked, f"the core imports {sorted(leaked)}:\n" + "\n".join(offenders)
+
+
+def test_training_never_imports_evaluation():
+    graph = import_graph()
+    offenders = [
+        f"{m} imports {n}"
+        for m in sorted(graph)
+        if within(m, TRAINING)
+        for n in sorted(graph[m])
+        if within(n, EVALUATION)
+    ]
+    assert not offenders, f"{TRAINING} must not depend on {EVALUATION}:\n" + "\n".join(offenders)
+
+
+def test_evaluation_imports_training_only_where_allowed():
+    graph = import_graph()
+
+    def allowed(module: str, name: str) -> bool:  # the package itself: any of its modules runs it first
+        return name == TRAINING or any(m == module and within(name, a) for m, a in EVALUATION_USES_TRAINING)
+
+    offenders = [
+        f"{m} imports {n}"
+        for m in sorted(graph)
+        if within(m, EVALUATION)
+        for n in sorted(graph[m])
+        if within(n, TRAINING) and not allowed(m, n)
+    ]
+    assert not offenders, "not in EVALUATION_USES_TRAINING (say why there, or import it otherwise):\n" + "\n".join(
+        offenders
+    )
+    unused = [pair for pair in EVALUATION_USES_TRAINING if not any(within(n, pair[1]) for n in graph[pair[0]])]
+    assert not unused, f"in EVALUATION_USES_TRAINING but no longer imported: {unused}"
+
+
+def test_the_core_is_at_most_max_core_lines():
+    files = module_files(PACKAGE)
+    core = sorted(import_closure(import_graph(), CORE))
+    lines = {module: len(files[module].read_text().splitlines()) for module in core}
+    assert sum(lines.values()) <= MAX_CORE_LINES, (
+        f"the core is {sum(lines.values())} lines in {len(core)} files (at most {MAX_CORE_LINES}): "
+        + ", ".join(f"{module} {n}" for module, n in sorted(lines.items(), key=lambda item: -item[1]))
+    )
+
+
 def test_no_function_is_longer_than_the_limit():
     paths = [path for folder in (PACKAGE, APPLICATION) for path in sorted((ROOT / folder).rglob("*.py"))]
     found = long_functions(paths, MAX_LINES)
@@ -168,6 +253,8 @@ def test_the_checks_see_what_they_look_for(tmp_path):
     graph = {"p.a": {"p.b"}, "p.b": {"p.c"}, "p.c": {"p.a"}, "p.d": {"p.a"}}
     assert find_cycles(graph) == [["p.a", "p.b", "p.c", "p.a"]]
     assert find_cycles({"p.a": {"p.b"}, "p.b": set()}) == []
+    assert import_closure(graph, ("p.b",)) == {"p.a", "p.b", "p.c"} and import_closure(graph, ("p.d",)) == set(graph)
+    assert within("p.a", "p") and within("p", "p") and not within("pa", "p")
     source = tmp_path / "m.py"
     source.write_text("def f():\n    from ..q import r\n    import importlib\n    importlib.import_module('x.y')\n")
     assert imported_modules("p.s.m", source, {"p.q.r"}) == {"p", "p.q", "p.q.r", "importlib", "x", "x.y"}

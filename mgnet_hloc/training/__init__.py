@@ -6,6 +6,7 @@ the loss, training, fine-tuning on a map (adapt), export, and night renderings o
     python -m mgnet_hloc.training.export        # a training checkpoint -> shippable weights
     python -m mgnet_hloc.training.adapt         # fine-tune the weights on a map's own images
 
-It imports the core (mgnet_hloc's network, matcher and I/O); the core never imports it, nor
-does it import mgnet_hloc.evaluation (tests/test_code_structure.py).
+It imports mgnet_hloc's own modules (the network, matcher, features and files); the plugin's
+core never imports it, and it never imports mgnet_hloc.evaluation
+(tests/test_code_structure.py).
 """
