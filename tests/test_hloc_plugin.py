@@ -344,7 +344,7 @@ def _project_copy(tmp_path):
 def test_wheels_ship_the_startup_files(tmp_path, hook):
     """Both the wheel (pip install .) and the editable wheel (pip install -e .) carry the
     .pth and the .start at their root, listed with their hashes in RECORD; the wheel also
-    the weights."""
+    the weights and the subpackages (training, training.data, evaluation)."""
     missing = [m for m in ("hatchling", "editables") if importlib.util.find_spec(m) is None]
     if missing:
         pytest.skip(f"{', '.join(missing)} (the build backend's) not installed here; .ci/run installs both ways")
@@ -373,4 +373,6 @@ def test_wheels_ship_the_startup_files(tmp_path, hook):
             assert [name, f"sha256={digest}", str(len(data))] in rows
     if hook == "build_wheel":
         assert "mgnet_hloc/weights/mgnet_default.pt" in names
+        for package in ("training", "training/data", "evaluation"):
+            assert f"mgnet_hloc/{package}/__init__.py" in names, package
         assert not any(n.startswith("mgnet_hloc/startup/") for n in names)
