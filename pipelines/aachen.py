@@ -241,7 +241,16 @@ def run(options: AachenOptions, stage: Callable[[str], ContextManager] | None = 
     stage = stage or (lambda name: contextlib.nullcontext())
     synthetic = options.dataset is None and options.strecha is None  # the built-in demo scene
     options = _checked(options)
-    inputs = _prepare(options, stage)
+    inputs = _prepare(
+        options.dataset,
+        options.export_dir,
+        options.feature_conf,
+        options.num_covis,
+        options.num_loc,
+        options.query_pairs,
+        options.scheduler,
+        stage,
+    )
     mgnet_weights = {"mgnet": options.weights, **{f"mgnet-{k}": str(v) for k, v in options.other_weights.items()}}
     matchers = list(options.matchers) + [f"mgnet-{k}" for k in options.other_weights]
     if options.adapt is not None:
@@ -264,7 +273,18 @@ def run(options: AachenOptions, stage: Callable[[str], ContextManager] | None = 
     for name in matchers:
         weights = mgnet_weights.get(name, options.weights)
         conf = matcher_conf("mgnet" if name in mgnet_weights else name, weights, options.device)
-        results[name], localized_from[name] = _localize_with(name, conf, options, inputs, stage)
+        results[name], localized_from[name] = _localize_with(
+            options.export_dir / name,
+            name,
+            conf,
+            options.query_threshold,
+            options.triangulation_conf,
+            options.localization_conf,
+            options.localization_runs,
+            inputs,
+            options.scheduler,
+            stage,
+        )
     gt = Path(options.gt) if options.gt else inputs.dataset / make_aachen_like.GT_NAME
     if not gt.exists():
         logger.info(
@@ -274,7 +294,9 @@ def run(options: AachenOptions, stage: Callable[[str], ContextManager] | None = 
         )
         return None
     with stage("evaluation"):
-        report = _evaluate(options, inputs, gt, results, localized_from, demo.SYNTHETIC_NOTE if synthetic else None)
+        max_error = options.localization_conf["estimation"]["ransac"]["max_error"]
+        note = demo.SYNTHETIC_NOTE if synthetic else None
+        report = _evaluate(options.export_dir, max_error, inputs, gt, results, localized_from, note)
     report["weights"] = {  # which MGNet weights localized what
         n: weights_record(matcher_conf("mgnet", mgnet_weights.get(n, options.weights), None)["model"]["weights"])
         for n in matchers
@@ -312,9 +334,18 @@ def _checked(options: AachenOptions) -> AachenOptions:
     return replace(options, dataset=dataset, export_dir=export_dir)
 
 
-def _prepare(options: AachenOptions, stage) -> _Inputs:
-    """The reference model, the features of every image, the database and query pairs."""
-    dataset, outputs = options.dataset, options.export_dir
+def _prepare(
+    dataset: Path,
+    outputs: Path,
+    feature_conf: dict,
+    num_covis: int,
+    num_loc: int,
+    query_pairs: Path | None,
+    scheduler,
+    stage,
+) -> _Inputs:
+    """The reference model, the features of every image (feature_conf), the database pairs
+    (num_covis co-visible) and query pairs (num_loc: from query_pairs if given, else retrieved)."""
     outputs.mkdir(parents=True, exist_ok=True)
     images = dataset / "images_upright"
     query_lists = sorted((dataset / "queries").glob("*_queries_with_intrinsics.txt"))
@@ -323,13 +354,12 @@ def _prepare(options: AachenOptions, stage) -> _Inputs:
     queries = localization.read_query_lists(query_lists)
     reference = load_reference(dataset, outputs)
     db_names = sorted(im.name for im in reference.images.values())
-    feature_conf, num_loc = options.feature_conf, options.num_loc
     with stage("extraction"):
-        features = extract(feature_conf, images, db_names + list(queries), outputs, options.scheduler)
+        features = extract(feature_conf, images, db_names + list(queries), outputs, scheduler)
     with stage("covisibility"):
-        db_pairs = pairs.main(outputs / f"pairs-db-covis{options.num_covis}.txt", options.num_covis, model=reference)
-    if options.query_pairs:
-        loc_name = f"pairs-query-given{num_loc}-{digest(Path(options.query_pairs))}.txt"
+        db_pairs = pairs.main(outputs / f"pairs-db-covis{num_covis}.txt", num_covis, model=reference)
+    if query_pairs:
+        loc_name = f"pairs-query-given{num_loc}-{digest(Path(query_pairs))}.txt"
     else:
         loc_name = f"pairs-query-bow{num_loc}.txt"
         check_provenance(outputs / loc_name, {"features": features.name, "retrieval": pairs.confs["bow-rootsift"]})
@@ -340,7 +370,7 @@ def _prepare(options: AachenOptions, stage) -> _Inputs:
             features=features,
             query_names=list(queries),
             db_names=db_names,
-            pairs_file=options.query_pairs,
+            pairs_file=query_pairs,
         )
     intrinsics = intrinsics_matrices(reference, queries)
     return _Inputs(
@@ -372,10 +402,21 @@ def extract(conf: dict, images: Path, names: list[str], outputs: Path, scheduler
     return features
 
 
-def _localize_with(name: str, conf: dict, options: AachenOptions, inputs: _Inputs, stage) -> tuple[list, tuple]:
-    """One matcher's chain: database matches, triangulation, query matches, localization
-    (localization_runs seeds); returns its results files and (model, query matches)."""
-    run_dir = options.export_dir / name
+def _localize_with(
+    run_dir: Path,
+    name: str,
+    conf: dict,
+    query_threshold: float | None,
+    triangulation_conf: dict,
+    localization_conf: dict,
+    localization_runs: int,
+    inputs: _Inputs,
+    scheduler,
+    stage,
+) -> tuple[list, tuple]:
+    """One matcher's chain in run_dir: database matches, triangulation, query matches (MGNet's
+    keep threshold query_threshold), localization (localization_runs seeds); returns its
+    results files and (model, query matches)."""
     made_from = {  # the weights by content; the device changes no result
         "matcher": {k: v for k, v in conf["model"].items() if k not in ("weights", "device")},
         "weights": weights_digest(conf["model"]["weights"]) if conf["model"]["name"] == "mgnet" else None,
@@ -383,21 +424,21 @@ def _localize_with(name: str, conf: dict, options: AachenOptions, inputs: _Input
     }
     query_conf = conf
     if conf["model"]["name"] == "mgnet":  # the query pairs' keep threshold (None: the weights')
-        made_from["query_threshold"] = options.query_threshold
-        if options.query_threshold is not None:
-            query_conf = {**conf, "model": {**conf["model"], "threshold": options.query_threshold}}
+        made_from["query_threshold"] = query_threshold
+        if query_threshold is not None:
+            query_conf = {**conf, "model": {**conf["model"], "threshold": query_threshold}}
     check_provenance(run_dir, made_from)
-    check_provenance(run_dir / "sfm", {"pairs": inputs.db_pairs.name, "triangulation": options.triangulation_conf})
+    check_provenance(run_dir / "sfm", {"pairs": inputs.db_pairs.name, "triangulation": triangulation_conf})
     results_path = run_dir / f"Aachen_mgnet-hloc_{name}_{inputs.loc_name}"
     seeded = {  # results file -> its localization conf (RANSAC seed k)
         results_path if k == 0 else results_path.with_name(f"{results_path.stem}_seed{k}.txt"): (
-            localization.with_seed(options.localization_conf, k)
+            localization.with_seed(localization_conf, k)
         )
-        for k in range(options.localization_runs)
+        for k in range(localization_runs)
     }
     for path, loc_conf in seeded.items():
         check_provenance(path, {"localization": loc_conf})
-    features, scheduler = inputs.features, options.scheduler
+    features = inputs.features
     with stage(f"matching-db/{name}"):
         sfm_matches = match_features.main(
             conf,
@@ -415,7 +456,7 @@ def _localize_with(name: str, conf: dict, options: AachenOptions, inputs: _Input
             inputs.db_pairs,
             features,
             sfm_matches,
-            options.triangulation_conf,
+            triangulation_conf,
         )
     with stage(f"matching-query/{name}"):
         loc_matches = match_features.main(
@@ -435,11 +476,16 @@ def _localize_with(name: str, conf: dict, options: AachenOptions, inputs: _Input
 
 
 def _evaluate(
-    options: AachenOptions, inputs: _Inputs, gt: Path, results: dict, localized_from: dict, note: str | None
+    outputs: Path,
+    max_error: float,
+    inputs: _Inputs,
+    gt: Path,
+    results: dict,
+    localized_from: dict,
+    note: str | None,
 ) -> dict:
-    """The report: accuracy and 2D-3D correspondences per matcher, retrieval, triangulation;
-    `note` opens report.md and titles report.png."""
-    max_error = options.localization_conf["estimation"]["ransac"]["max_error"]
+    """The report in outputs: accuracy and 2D-3D correspondences (inliers within max_error
+    pixels) per matcher, retrieval, triangulation; `note` opens report.md and titles report.png."""
     gt_poses = read_poses(gt)
     correspondences = {
         n: evaluation.correspondence_accuracy(
@@ -450,7 +496,7 @@ def _evaluate(
     summaries = evaluation.main(
         results,
         gt,
-        options.export_dir,
+        outputs,
         inputs.query_lists,
         correspondences=correspondences,
         max_error_px=max_error,
@@ -461,9 +507,7 @@ def _evaluate(
         "accuracy": summaries,
         "max_error_px": max_error,
         "retrieval": retrieval,
-        "triangulation": {
-            n: json.loads((options.export_dir / n / "sfm" / "summary.json").read_text()) for n in results
-        },
+        "triangulation": {n: json.loads((outputs / n / "sfm" / "summary.json").read_text()) for n in results},
     }
 
 

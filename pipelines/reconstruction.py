@@ -110,6 +110,16 @@ class ReconstructionOptions:
     verbose: bool = False
 
 
+@dataclass(frozen=True)
+class ColmapConf:
+    """What the COLMAP stages share: the folder of their outputs, COLMAP's threads (-1: all
+    cores) and whether COLMAP's own log is shown."""
+
+    export_dir: Path
+    num_threads: int = -1
+    verbose: bool = False
+
+
 def extraction_options(feature_conf: dict, num_threads: int = -1) -> pycolmap.FeatureExtractionOptions:
     """pycolmap's SIFT options of an mgnet_hloc.extract_features conf (SIFT confs only)."""
     model = feature_conf["model"]
@@ -132,38 +142,38 @@ def _timed_json(path: Path) -> dict | None:
     return json.loads(path.read_text()) if path.exists() else None
 
 
-def extract(options: ReconstructionOptions) -> tuple[Path, StageKey]:
+def extract(colmap: ColmapConf, image_dir: Path, feature_conf: dict, camera_mode: str) -> tuple[Path, StageKey]:
     """Stage features: export_dir/database.db, its time in database.db.json; kept when made
     from the same images (names, sizes, modification times: stage_keys.image_key), else redone."""
-    database = options.export_dir / "database.db"
+    database = colmap.export_dir / "database.db"
     check_provenance(
         database,
         {
-            "image_dir": str(Path(options.image_dir).resolve()),
-            "features": options.feature_conf,
-            "camera_mode": options.camera_mode,
+            "image_dir": str(Path(image_dir).resolve()),
+            "features": feature_conf,
+            "camera_mode": camera_mode,
         },
     )
-    images = image_key(options.image_dir)
+    images = image_key(image_dir)
     key = StageKey(database, {"images": images.images})
     reason = key.reason(database.exists() and database.with_name("database.db.json").exists())
     log_stage("Features", database, reason)
     if reason is None:
         return database, key
     start = time.time()
-    with atomic_path(database) as tmp, colmap_logging(options.verbose):
+    with atomic_path(database) as tmp, colmap_logging(colmap.verbose):
         pycolmap.extract_features(
             tmp,
-            options.image_dir,
+            image_dir,
             image_names=images.names,
-            camera_mode=CAMERA_MODES[options.camera_mode],
-            extraction_options=extraction_options(options.feature_conf, options.num_threads),
+            camera_mode=CAMERA_MODES[camera_mode],
+            extraction_options=extraction_options(feature_conf, colmap.num_threads),
         )
         with reading(tmp) as db:
             stats = {"images": db.num_images(), "keypoints": db.num_keypoints(), "seconds": time.time() - start}
         if not stats["images"]:  # the old database, if any, stays
             count = len(images.images)
-            raise ValueError(f"Image folder {options.image_dir}: COLMAP could read none of its {count} images.")
+            raise ValueError(f"Image folder {image_dir}: COLMAP could read none of its {count} images.")
     atomic_write_text(database.with_name("database.db.json"), json.dumps(stats, indent=2) + "\n")
     key.done()
     logger.info("Extracted %d keypoints in %d images (%.1f s).", stats["keypoints"], stats["images"], stats["seconds"])
@@ -232,12 +242,22 @@ def select_pairs(num_retrieved: int | None, export_dir: Path, database: Path, fe
     return key
 
 
-def match(options: ReconstructionOptions, name: str, database: Path, features: StageKey, pairs: StageKey) -> StageKey:
+def match(
+    colmap: ColmapConf,
+    name: str,
+    database: Path,
+    features: StageKey,
+    pairs: StageKey,
+    weights: str | None,
+    device: str | None,
+    retrieved: bool,
+) -> StageKey:
     """Stage matching of one matcher: MATCHER/matches.db (the features and the matcher's
     matches, no two-view geometries) and its statistics (.json); kept when made from these
-    features and pairs (their keys), else redone."""
-    output = options.export_dir / name / "matches.db"
-    conf = None if name == "colmap" else matcher_conf(name, options.weights, options.device)
+    features and pairs (their keys), else redone. weights, device: MGNet's; retrieved: the
+    pairs are retrieval's (colmap warns that it matches every pair)."""
+    output = colmap.export_dir / name / "matches.db"
+    conf = None if name == "colmap" else matcher_conf(name, weights, device)
     pairs_path = pairs.output
     made_from = {"features": "database.db", "pairs": pairs_path.name}
     if conf is not None:
@@ -254,12 +274,12 @@ def match(options: ReconstructionOptions, name: str, database: Path, features: S
         colmap_db.main(database, output, conf, pairs=pairs_path, verify=False, overwrite=True, name=name)
         key.done()
         return key
-    if options.num_retrieved is not None:
+    if retrieved:
         logger.warning("colmap matches every pair (pycolmap.match_exhaustive), not the %s.", pairs_path.name)
     start = time.time()
-    with colmap_db.database_copy(database, output) as tmp, colmap_logging(options.verbose):
+    with colmap_db.database_copy(database, output) as tmp, colmap_logging(colmap.verbose):
         matching = pycolmap.FeatureMatchingOptions()
-        matching.num_threads = options.num_threads  # COLMAP's defaults otherwise
+        matching.num_threads = colmap.num_threads  # COLMAP's defaults otherwise
         matching.skip_geometric_verification = True
         pycolmap.match_exhaustive(tmp, matching_options=matching)
     with reading(output) as db:
@@ -274,11 +294,11 @@ def match(options: ReconstructionOptions, name: str, database: Path, features: S
     return key
 
 
-def verify(options: ReconstructionOptions, name: str, matches: StageKey, seed: int) -> StageKey:
+def verify(colmap: ColmapConf, name: str, matches: StageKey, seed: int) -> StageKey:
     """Stage verification of one matcher and seed: MATCHER/seed-S/database.db, the matches with
     COLMAP's two-view geometries (colmap_db.verify_matches, RANSAC seeded by S), and its
     statistics (.json); kept when made from these matches (their key), else redone."""
-    output = options.export_dir / name / f"seed-{seed}" / "database.db"
+    output = colmap.export_dir / name / f"seed-{seed}" / "database.db"
     output.parent.mkdir(parents=True, exist_ok=True)
     stats_path = output.with_name("database.db.json")
     key = StageKey(output, {"matches": matches.digest, "seed": seed})
@@ -286,8 +306,8 @@ def verify(options: ReconstructionOptions, name: str, matches: StageKey, seed: i
     log_stage(f"Verified matches of {name}", output, reason)
     if reason is None:
         return key
-    with colmap_db.database_copy(matches.output, output) as tmp, colmap_logging(options.verbose):
-        stats = colmap_db.verify_matches(tmp, seed, options.num_threads)
+    with colmap_db.database_copy(matches.output, output) as tmp, colmap_logging(colmap.verbose):
+        stats = colmap_db.verify_matches(tmp, seed, colmap.num_threads)
     atomic_write_text(stats_path, json.dumps(stats, indent=2) + "\n")
     key.done()
     return key
@@ -314,14 +334,17 @@ def summarize(rec: pycolmap.Reconstruction | None, num_images: int) -> dict:
     }
 
 
-def map_matches(options: ReconstructionOptions, name: str, verified: StageKey, num_images: int, seed: int) -> Path:
+def map_matches(
+    colmap: ColmapConf, name: str, verified: StageKey, num_images: int, seed: int, image_dir: Path, mapper: str
+) -> Path:
     """Stage mapping of one matcher and seed: MATCHER/seed-S/sfm/model (the largest model) and
-    its summary.json, from the verified matches (their key); kept when made from them, else
-    redone (the new model replaces the old one once written); another --mapper is refused."""
+    its summary.json, from the verified matches (their key) and the images of image_dir; kept
+    when made from them, else redone (the new model replaces the old one once written);
+    another mapper (--mapper) is refused."""
     database = verified.output
     sfm = database.parent / "sfm"
     summary_path = sfm / "summary.json"
-    key = StageKey(sfm, {"verified": verified.digest, "seed": seed}, options={"mapper": options.mapper})
+    key = StageKey(sfm, {"verified": verified.digest, "seed": seed}, options={"mapper": mapper})
     key.check_options()
     reason = key.reason(summary_path.exists())
     log_stage(f"Model of {name}", sfm, reason)
@@ -331,15 +354,15 @@ def map_matches(options: ReconstructionOptions, name: str, verified: StageKey, n
     work = sfm / "models.tmp"
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir(parents=True)
-    with colmap_logging(options.verbose):
-        if options.mapper == "global":
+    with colmap_logging(colmap.verbose):
+        if mapper == "global":
             mapper_options = pycolmap.GlobalPipelineOptions()
-            mapper_options.random_seed, mapper_options.num_threads = seed, options.num_threads
-            models = pycolmap.global_mapping(database, options.image_dir, work, mapper_options)
+            mapper_options.random_seed, mapper_options.num_threads = seed, colmap.num_threads
+            models = pycolmap.global_mapping(database, image_dir, work, mapper_options)
         else:
             mapper_options = pycolmap.IncrementalPipelineOptions()
-            mapper_options.random_seed, mapper_options.num_threads = seed, options.num_threads
-            models = pycolmap.incremental_mapping(database, options.image_dir, work, mapper_options)
+            mapper_options.random_seed, mapper_options.num_threads = seed, colmap.num_threads
+            models = pycolmap.incremental_mapping(database, image_dir, work, mapper_options)
     best = max(models.values(), key=lambda m: (m.num_reg_images(), m.num_points3D()), default=None)
     new, old = sfm / "model.tmp", sfm / "model.old"
     for folder in (new, old):
@@ -574,7 +597,8 @@ def run(options: ReconstructionOptions) -> dict:
     """The whole pipeline; returns the report (also report.json, report.md, report.png)."""
     options = _checked(options)
     options.export_dir.mkdir(parents=True, exist_ok=True)
-    database, features = extract(options)
+    colmap = ColmapConf(options.export_dir, options.num_threads, options.verbose)
+    database, features = extract(colmap, options.image_dir, options.feature_conf, options.camera_mode)
     pairs = select_pairs(options.num_retrieved, options.export_dir, database, features)
     num_images = len(image_names(database))
     report = {
@@ -593,11 +617,12 @@ def run(options: ReconstructionOptions) -> dict:
     if covisible is not None:
         report["covisible_pairs"] = len(covisible)
     for name in options.matchers:
-        matches = match(options, name, database, features, pairs)
+        retrieved = options.num_retrieved is not None
+        matches = match(colmap, name, database, features, pairs, options.weights, options.device, retrieved)
         entry = {"matching": _timed_json(matches.output.with_name("matches.db.json")), "runs": []}
         for seed in options.seeds:
-            verified = verify(options, name, matches, seed)
-            sfm = map_matches(options, name, verified, num_images, seed)
+            verified = verify(colmap, name, matches, seed)
+            sfm = map_matches(colmap, name, verified, num_images, seed, options.image_dir, options.mapper)
             result = {
                 "seed": seed,
                 "verification": _timed_json(verified.output.with_name("database.db.json")),

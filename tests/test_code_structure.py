@@ -3,6 +3,7 @@ its modules import each other without a cycle, and no function grows past MAX_LI
 core (what HLoc's "mgnet", filter_matches and colmap_db import) imports neither
 mgnet_hloc.training nor mgnet_hloc.evaluation and stays within MAX_CORE_LINES; training never
 imports evaluation, and evaluation imports training only where EVALUATION_USES_TRAINING says why.
+No pipeline stage takes a whole options object (issue 43 item 7): only ORCHESTRATORS do.
 
 Imports are read with `ast` from every module, those inside functions included (a lazy
 import is still a dependency)."""
@@ -32,6 +33,8 @@ EVALUATION_USES_TRAINING = {
     (f"{EVALUATION}.benchmark", f"{TRAINING}.losses"): "--training: the loss of those steps",
     (f"{EVALUATION}.benchmark", f"{TRAINING}.data"): "--training: their batches of synthetic pairs",
 }
+# the functions of pipelines/ that may take a whole options object (a class of pipelines/ named *Options)
+ORCHESTRATORS = {"run", "_checked", "options_from_arguments", "main", "cli"}
 
 
 def module_files(package: str) -> dict[str, Path]:
@@ -175,6 +178,47 @@ def long_functions(paths: list[Path], max_lines: int, root: Path = ROOT) -> list
     return found
 
 
+def options_classes(paths: list[Path]) -> set[str]:
+    """The names of the classes defined in these files whose name ends in "Options"."""
+    return {
+        node.name
+        for path in paths
+        for node in ast.walk(ast.parse(path.read_text(), str(path)))
+        if isinstance(node, ast.ClassDef) and node.name.endswith("Options")
+    }
+
+
+def annotation_names(annotation: ast.expr | None) -> set[str]:
+    """The names an annotation mentions (`a.B` gives B; a string annotation is parsed)."""
+    names = set()
+    for node in ast.walk(annotation) if annotation is not None else ():
+        if isinstance(node, ast.Name):
+            names.add(node.id)
+        elif isinstance(node, ast.Attribute):
+            names.add(node.attr)
+        elif isinstance(node, ast.Constant) and isinstance(node.value, str):
+            try:
+                names |= annotation_names(ast.parse(node.value, mode="eval").body)
+            except SyntaxError:
+                pass
+    return names
+
+
+def functions_taking(paths: list[Path], classes: set[str], allowed: set[str], root: Path = ROOT) -> list[str]:
+    """`path:line name(parameter: Class)` for every function (nested ones and methods too),
+    not named in `allowed`, with a parameter annotated with one of `classes`."""
+    found = []
+    for path in paths:
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if not isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) or node.name in allowed:
+                continue
+            a = node.args
+            for arg in [*a.posonlyargs, *a.args, *a.kwonlyargs, *filter(None, (a.vararg, a.kwarg))]:
+                for name in sorted(annotation_names(arg.annotation) & classes):
+                    found.append(f"{path.relative_to(root)}:{node.lineno} {node.name}({arg.arg}: {name})")
+    return found
+
+
 def test_the_package_never_imports_the_application():
     files = module_files(PACKAGE)
     offenders = [
@@ -247,6 +291,18 @@ def test_no_function_is_longer_than_the_limit():
     assert not found, f"functions over {MAX_LINES} lines:\n" + "\n".join(found)
 
 
+def test_no_pipeline_stage_takes_a_whole_options_object():
+    """Issue 43 item 7: a stage takes its own arguments (or a small conf), not AachenOptions
+    or ReconstructionOptions; only the orchestrators unpack those."""
+    paths = sorted((ROOT / APPLICATION).rglob("*.py"))
+    classes = options_classes(paths)
+    assert {"AachenOptions", "ReconstructionOptions"} <= classes
+    found = functions_taking(paths, classes, ORCHESTRATORS)
+    assert not found, f"functions other than {sorted(ORCHESTRATORS)} taking a whole options object:\n" + "\n".join(
+        found
+    )
+
+
 def test_the_checks_see_what_they_look_for(tmp_path):
     """The helpers find a cycle, a lazy relative import and a long function (def line to
     the end of the body, decorators aside)."""
@@ -266,3 +322,14 @@ def test_the_checks_see_what_they_look_for(tmp_path):
         + "        x = 1\n" * 5
     )
     assert long_functions([source], 5, tmp_path) == ["m.py:9 long (6 lines)"]
+    source.write_text(
+        "class RunOptions:\n    pass\n"
+        "def run(options: RunOptions): ...\n"
+        "def stage(a: int, *, options: 'm.RunOptions | None' = None): ...\n"
+        "class C:\n    def method(self, *more: list[RunOptions]): ...\n"
+    )
+    assert options_classes([source]) == {"RunOptions"}
+    assert functions_taking([source], {"RunOptions"}, {"run"}, tmp_path) == [
+        "m.py:4 stage(options: RunOptions)",
+        "m.py:6 method(more: RunOptions)",
+    ]

@@ -177,7 +177,8 @@ def test_features_and_pairs_follow_the_images_of_the_folder(synthetic, tmp_path,
     )
 
     def stages():
-        database, features = reconstruction.extract(options)
+        colmap = reconstruction.ColmapConf(out, options.num_threads, options.verbose)
+        database, features = reconstruction.extract(colmap, images, options.feature_conf, options.camera_mode)
         pairs = reconstruction.select_pairs(None, out, database, features)
         return reconstruction.image_names(database), len(pairs.output.read_text().splitlines())
 
