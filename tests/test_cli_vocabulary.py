@@ -17,11 +17,11 @@ import re
 from contextlib import redirect_stderr, redirect_stdout
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from mgnet_hloc import cli as command_line
 from mgnet_hloc.match_features import confs as match_confs
+from test_cli import _features  # a features file of two images
 
 ROOT = Path(__file__).resolve().parent.parent
 PARSER_MODULES = sorted(
@@ -250,23 +250,6 @@ def test_extract_features_user_error_prints_one_line(tmp_path):
         status == 1 and out == "" and err.splitlines() == [f"error: Image folder {tmp_path / 'absent'} does not exist."]
     )
     assert not (tmp_path / "out").exists()
-
-
-def _features(path, names=("a.jpg", "b.jpg")):
-    from mgnet_hloc.io import write_features
-
-    rs = np.random.RandomState(0)
-    feats = {}
-    for name in names:
-        desc = rs.randn(32, 40)
-        feats[name] = {
-            "keypoints": (rs.rand(40, 2) * [640, 480]).astype(np.float32),
-            "descriptors": (desc / np.linalg.norm(desc, axis=0)).astype(np.float32),
-            "scores": np.zeros(40, np.float32),
-            "image_size": np.array([640, 480]),
-        }
-    write_features(path, feats)
-    return path
 
 
 def test_misspelt_option_is_an_error_also_where_the_output_exists(tmp_path):
