@@ -76,6 +76,13 @@ def test_no_two_names_for_one_thing():
     assert not met, f"say {', '.join(f'{SYNONYMS[o]} (not {o}: {m})' for o, m in met.items())}"
 
 
+def test_weights_is_one_checkpoint_everywhere():
+    """--weights names MGNet's weights ("default", a path or "none"), one value in every
+    command; extra checkpoints compared beside them are --other_weights."""
+    takes_many = [m for m, action in _options()["--weights"] if action.nargs not in (None, "?")]
+    assert not takes_many, takes_many
+
+
 def test_matchers_are_named_as_hloc_confs():
     """Every option that takes matchers is --matchers and its names are match_features' confs
     (HLoc's names: mgnet, mgnet+adalam, NN-ratio, NN-mutual, AdaLAM, ...), or evaluation-only ones."""

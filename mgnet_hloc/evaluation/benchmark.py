@@ -1,7 +1,7 @@
 """Inference speed of MGNet and of matching end to end.
 
     python -m mgnet_hloc.evaluation.benchmark [--device cpu|cuda] [--sizes 1000 2048 4096] [--repeats 5] \\
-        [--strecha path/to/strecha/fountain-P11 [--weights other.pt ...]]
+        [--strecha path/to/strecha/fountain-P11 [--other_weights other.pt ...]]
     python -m mgnet_hloc.evaluation.benchmark --profile [--strecha ...]   # where the time goes
     python -m mgnet_hloc.evaluation.benchmark --compare_plain   # the fast beside the plain implementation
     python -m mgnet_hloc.evaluation.benchmark --training configs/train-cpu-real-ratio.json  # steps per second
@@ -17,7 +17,7 @@ match_features uses ("auto"; on CUDA also B = 32 in the reduced precision); then
 path/to/strecha/fountain-P11 (SIFT 4096 extracted into --export_dir if missing), on its 27
 pairs i-(i+1..i+3): the share of matches whose keep / reject decision in reduced precision and
 in a batch equals fp32 alone, and the end-to-end milliseconds per pair of match_features with
-"mgnet" beside "AdaLAM", "NN-mutual" alone and "mgnet+adalam", and "mgnet" with each --weights
+"mgnet" beside "AdaLAM", "NN-mutual" alone and "mgnet+adalam", and "mgnet" with each --other_weights
 file (the time they add). Times are medians of --repeats after a warm-up. --profile prints and
 writes profile.json: the network's blocks and torch operators at the first of --sizes in fp32
 and the automatic precision (mgnet_hloc.evaluation.profiling), with --strecha the stages of matching the
@@ -659,7 +659,7 @@ def parser() -> argparse.ArgumentParser:
         "--strecha", type=Path, help="the Strecha fountain-P11 folder (images/): agreement and end to end"
     )
     parser.add_argument(
-        "--weights", nargs="+", default=[], help="with --strecha: mgnet end to end with these checkpoints too"
+        "--other_weights", nargs="+", default=[], help="with --strecha: mgnet end to end with these checkpoints too"
     )
     parser.add_argument("--compare_plain", action="store_true", help="the fast beside the plain implementation")
     parser.add_argument("--training", type=Path, metavar="CONFIG", help="training steps per second, fp32 and bf16")
@@ -719,7 +719,7 @@ def cli(argv: list[str] | None = None) -> None:
     elif args.compare_plain:
         compare_plain(args.sizes, args.repeats, [args.device], args.export_dir)
     else:
-        main(args.device, args.sizes, args.repeats, args.export_dir, args.strecha, args.weights)
+        main(args.device, args.sizes, args.repeats, args.export_dir, args.strecha, args.other_weights)
 
 
 if __name__ == "__main__":
