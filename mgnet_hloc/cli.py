@@ -33,7 +33,12 @@ USER_ERRORS = (ValueError, OSError, KeyError, LookupError)
 
 USAGE_ERROR_STATUS = 1  # argparse's own errors too: every user error exits 1 (README)
 # options renamed for one vocabulary (CHANGELOG): an old name's error says the new one
-RENAMED = {"--methods": "--matchers", "--mgnet_precision": "--precision", "--results_path": "--output"}
+RENAMED = {
+    "--methods": "--matchers",
+    "--mgnet_precision": "--precision",
+    "--results_path": "--output",
+    "--demo": "--demo_conf",
+}
 
 
 class _Parser(argparse.ArgumentParser):

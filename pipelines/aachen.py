@@ -13,7 +13,7 @@ recorded next to it (`<artefact>.provenance.json`): a re-run with other input re
 reuse it and names it (delete it or use a new --export_dir). The features are keyed by the
 images' content too (pipelines.stage_keys: names, sizes, modification times): images new since
 are extracted, the others kept; an image changed since is refused, naming it. The demo scene's
-variant (--demo) and the --strecha scene are the dataset folder's key: another is refused.
+variant (--demo_conf) and the --strecha scene are the dataset folder's key: another is refused.
 """
 
 from __future__ import annotations
@@ -580,7 +580,7 @@ def parser() -> argparse.ArgumentParser:
     add("--dataset", type=Path, help="Aachen v1.0 / v1.1 folder (default: the built-in demo scene)")
     add("--strecha", type=Path, help="instead of --dataset: a Strecha scene folder made Aachen-like")
     add("--strecha_max_size", type=int, help="downscale the --strecha scene's images to this longer side")
-    add("--demo", default="default", choices=list(demo.confs), help="demo scene variant (no --dataset)")
+    add("--demo_conf", default="default", choices=list(demo.confs), help="demo scene variant (no --dataset)")
     add("--export_dir", type=Path, default=Path("outputs/aachen"), help="output folder")
     add("--matchers", nargs="+", default=["mgnet"], choices=MATCHERS, help="match_features confs to compare")
     add("--query_pairs", type=Path, help="retrieval pairs, e.g. pairs-query-netvlad50.txt (default: bag of words)")
@@ -692,7 +692,7 @@ def options_from_arguments(args: argparse.Namespace) -> AachenOptions:
         query_threshold=args.query_threshold,
         strecha=args.strecha,
         strecha_max_size=args.strecha_max_size,
-        demo=args.demo,
+        demo=args.demo_conf,
     )
 
 

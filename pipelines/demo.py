@@ -5,7 +5,7 @@ scale noise, shapes, text, so SIFT finds and matches features) are rendered by p
 induced homographies, far planes first, into cameras on a path in front of them. Some views
 are held out as day queries; night queries are rendered from nearby viewpoints and darkened
 (pipelines.make_aachen_like). Deterministic for a given seed. The variant (`confs`, --conf;
-pipelines.aachen's --demo) is recorded in the scene's folder: a folder holding another
+pipelines.aachen's --demo_conf) is recorded in the scene's folder: a folder holding another
 variant's scene is refused, not reused.
 """
 

@@ -282,7 +282,7 @@ def test_aachen_demo_reports_adalam(tmp_path):
     assert (
         aachen.cli(
             [
-                "--demo",
+                "--demo_conf",
                 "tiny",
                 "--export_dir",
                 str(out),

@@ -45,6 +45,7 @@ SYNONYMS = {
     "--outdir": "--export_dir",
     "--checkpoint_path": "--weights",
     "--gpu": "--device",
+    "--demo": "--demo_conf",  # a pipeline's conf of another module is --<module>_conf
     "--cuda": "--device",
 }
 # matcher names that are no conf of match_features: the ceilings and variants that only the

@@ -250,7 +250,7 @@ def test_cli_on_tiny_demo(tmp_path):
     assert (
         aachen.cli(
             [
-                "--demo",
+                "--demo_conf",
                 "tiny",
                 "--export_dir",
                 str(out),

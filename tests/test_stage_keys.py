@@ -52,12 +52,12 @@ def tiny_scene(tmp_path_factory):
 
 
 def test_the_demo_scene_records_its_variant_and_refuses_another(tiny_scene, capsys):
-    """`--demo easy` into a folder holding another variant's scene: one error line naming it."""
+    """`--demo_conf easy` into a folder holding another variant's scene: one error line naming it."""
     assert demo.main(tiny_scene, "tiny") == tiny_scene  # the same variant: kept
     with pytest.raises(ValueError, match=f"{tiny_scene} holds the demo scene 'tiny', not 'easy'"):
         demo.main(tiny_scene, "easy")
     export_dir = tiny_scene.parent
-    assert aachen.cli(["--demo", "easy", "--export_dir", str(export_dir), "--matchers", "NN-ratio"]) == 1
+    assert aachen.cli(["--demo_conf", "easy", "--export_dir", str(export_dir), "--matchers", "NN-ratio"]) == 1
     line = capsys.readouterr().err.strip().splitlines()[-1]  # after the log
     assert line.startswith(f"error: {tiny_scene} holds the demo scene 'tiny', not 'easy': use another --export_dir")
     recorded = json.loads((tiny_scene / demo.SCENE_RECORD).read_text())["conf"]
