@@ -423,7 +423,7 @@ class Iteration(nn.Module):
         super().__init__()
         c = conf["channels"]
         self.global_graph = conf["global_graph"]
-        self.global_edges = global_edges_plain if conf["implementation"] == "plain" else global_edges
+        self.plain = conf["implementation"] == "plain"
         self.perceptron = Conv1x1(in_channels, c)
         self.local_graphs = nn.ModuleList(
             ImplicitGraph(conf) if g == "implicit" else ExplicitGraph(conf) for g in conf["local_graphs"]
@@ -439,7 +439,8 @@ class Iteration(nn.Module):
             v = graph(v, mask)
         local_logits = self.local_head(v)[:, 0]  # (B, N)
         p = torch.relu(torch.tanh(local_logits))
-        g = self.global_block(torch.cat([v, self.global_edges(v, p, self.global_graph, mask)], 1), mask)
+        edges = (global_edges_plain if self.plain else global_edges)(v, p, self.global_graph, mask)  # (B, C, N)
+        g = self.global_block(torch.cat([v, edges], 1), mask)
         return local_logits, self.global_head(g)
 
 

@@ -120,20 +120,23 @@ def network_regions(model: MGNet, x: torch.Tensor, dtype: torch.dtype | None, re
 
 
 def network_operators(model: MGNet, x: torch.Tensor, dtype: torch.dtype | None, top: int = 12) -> list[dict]:
-    """The `top` torch operators by self time in one forward of MGNet on x (1, N, C)."""
-    from torch.profiler import profile
+    """The `top` torch operators by self time in one forward of MGNet on x (1, N, C): CPU time on
+    the CPU, kernel time on CUDA."""
+    from torch.profiler import ProfilerActivity, profile
 
     from ..matcher import mgnet_outputs
 
+    def self_us(event) -> float:
+        return event.self_device_time_total if x.is_cuda else event.self_cpu_time_total
+
     inputs = list(x.unbind(0))
     mgnet_outputs(model, inputs, dtype)
-    with profile() as prof:
+    with profile(activities=[ProfilerActivity.CPU, *([ProfilerActivity.CUDA] if x.is_cuda else [])]) as prof:
         mgnet_outputs(model, inputs, dtype)
-    events = sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)
-    total = sum(e.self_cpu_time_total for e in events)
+    events = sorted(prof.key_averages(), key=lambda e: -self_us(e))
+    total = sum(self_us(e) for e in events)
     return [
-        {"operator": e.key, "ms": e.self_cpu_time_total / 1e3, "share": e.self_cpu_time_total / total, "calls": e.count}
-        for e in events[:top]
+        {"operator": e.key, "ms": self_us(e) / 1e3, "share": self_us(e) / total, "calls": e.count} for e in events[:top]
     ]
 
 
