@@ -271,9 +271,9 @@ def speed(model, device: torch.device, sizes, repeats: int) -> list[dict]:
     return rows
 
 
-def scene_pairs(scene: Path, outputs: Path) -> tuple[Path, list[tuple[str, str]]]:
+def scene_pairs(scene: Path, outputs: Path) -> tuple[Path, Path, list[tuple[str, str]]]:
     """A Strecha scene's SIFT 4096 features (extracted into outputs/feats-sift-n4096.h5 if
-    missing) and its pairs i-(i+1..i+3), also written to outputs/pairs-fountain.txt."""
+    missing), the pairs file outputs/pairs-fountain.txt of its pairs i-(i+1..i+3), and those pairs."""
     from .. import extract_features
     from ..pairs import parse_pairs
 
@@ -288,7 +288,7 @@ def scene_pairs(scene: Path, outputs: Path) -> tuple[Path, list[tuple[str, str]]
     pairs_path.write_text(
         "".join(f"{a} {names[j]}\n" for i, a in enumerate(names) for j in range(i + 1, min(i + 4, len(names))))
     )
-    return features, parse_pairs(pairs_path)
+    return features, pairs_path, parse_pairs(pairs_path)
 
 
 def fountain(device: torch.device, scene: Path, outputs: Path, weights: Sequence[str] = ()) -> dict:
@@ -298,8 +298,7 @@ def fountain(device: torch.device, scene: Path, outputs: Path, weights: Sequence
     from .. import logger, match_features
     from ..matcher import MGNetMatcher
 
-    features, pairs = scene_pairs(scene, outputs)
-    pairs_path = outputs / "pairs-fountain.txt"
+    features, pairs_path, pairs = scene_pairs(scene, outputs)
     matcher = MGNetMatcher({"device": str(device)})
     dataset = match_features.FeaturePairsDataset(pairs, features, features, keys=matcher.feature_keys)
     prepared = [matcher.correspondences(dataset[i]) for i in range(len(pairs))]
@@ -403,7 +402,7 @@ def scene_stages(scene: Path, outputs: Path, device: torch.device) -> dict:
     from ..io import H5Appender, names_to_pair
     from .profiling import matching_stages
 
-    features, pairs = scene_pairs(scene, outputs)
+    features, _, pairs = scene_pairs(scene, outputs)
     stages = {}
     for name in ("NN-mutual", "mgnet"):
         conf = match_features.confs[name]["model"]
