@@ -1,6 +1,7 @@
 """Importing the library changes no process-wide setting; a command run from the command line
 picks torch's CPU threads from the cores that other processes leave free (issue 42, 43)."""
 
+import importlib.util
 import os
 import subprocess
 import sys
@@ -9,8 +10,9 @@ import pytest
 
 from mgnet_hloc import cli
 
-# What HLoc's "mgnet", filter_matches and colmap_db import.
-CORE = "import mgnet_hloc.hloc_matcher, mgnet_hloc.colmap_db; from mgnet_hloc import filter_matches"
+# What HLoc's "mgnet" (where HLoc is installed), filter_matches and colmap_db import.
+HLOC_MATCHER = "import mgnet_hloc.hloc_matcher; " if importlib.util.find_spec("hloc") else ""
+CORE = HLOC_MATCHER + "import mgnet_hloc.colmap_db; from mgnet_hloc import filter_matches"
 
 
 def _run(code: str, env: dict) -> str:
