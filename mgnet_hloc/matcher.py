@@ -29,7 +29,7 @@ decision as the side input "adalam".
 Precision ("precision" option): "auto" runs MGNet's matrix products in bf16 on CPUs with
 AVX-512 BF16 or AMX and in fp32 elsewhere (on CUDA until the agreement with fp32 is
 measured there; `python -m mgnet_hloc.evaluation.benchmark` measures it); "fp32", "bf16", "fp16" force
-one. The eight-point solve and the verification are always fp32.
+one. The eight-point solve and the verification are always fp64 (mgnet_hloc.model).
 """
 
 from __future__ import annotations

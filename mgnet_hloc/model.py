@@ -49,7 +49,9 @@ rank); training holds the (B, N, k, C) edges for the backward pass. Importing th
 no process-wide setting (allocator, threads).
 
 Reduced precision: under torch.autocast the matrix products (the kNN similarities among them)
-run in bf16 / fp16; the norms, the eight-point solve and the verification are computed in fp32.
+run in bf16 / fp16; the norms are computed in fp32. The eight-point solve and the verification
+are fp64 always: in fp32 the smallest eigenvalues of X^T W X lie closer together than its
+rounding, and rounding-level changes of the weights (batching, threads, autocast) moved E.
 """
 
 from __future__ import annotations
@@ -549,7 +551,7 @@ class MGNet(nn.Module):
                 x = torch.cat([inputs.transpose(1, 2), prior[:, None].to(inputs.dtype)], 1)  # (B, 5 + s, N)
         if mask is not None:
             logits = [lg.masked_fill(~mask, 0) for lg in logits]
-        with torch.autocast(corr.device.type, enabled=False):  # the geometry in fp32
+        with torch.autocast(corr.device.type, enabled=False):  # the geometry in fp64
             global_out = global_out.to(dtype)
             probabilities = torch.sigmoid(logits[-1])
             if mask is not None:
@@ -563,11 +565,12 @@ class MGNet(nn.Module):
                     "logits": logits,
                     "essential": corr.new_zeros(b, 3, 3, dtype=dtype),
                 }
-            geometry = corr.to(dtype)
-            weights = probabilities * torch.exp(global_out[:, 1].clamp(max=10.0))
+            geometry = corr.double()
+            weights = probabilities.double() * torch.exp(global_out[:, 1].double().clamp(max=10.0))
             essential = weighted_eight_point(geometry, weights)
             distance = symmetric_epipolar_distance(geometry[..., :2], geometry[..., 2:], essential)
             verification = torch.exp(-math.log(2) * distance / self.conf["verification_threshold"])
+            essential, distance, verification = essential.to(dtype), distance.to(dtype), verification.to(dtype)
             if mask is not None:  # pairs with N < 8 as alone; padded entries out
                 small = mask.sum(1) < 8
                 essential = essential.masked_fill(small[:, None, None], 0)

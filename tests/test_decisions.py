@@ -1,59 +1,73 @@
-"""The default weights' fp32 decisions on a real pair are pinned: a change of the network's
-code that moves a keep / reject decision beyond float rounding fails here.
+"""The default weights' decisions on a real pair are pinned: a change of the network's code
+that moves a keep / reject decision beyond float rounding fails here.
 
 tests/data/fountain-0004-0005-mgnet.npz holds MGNet's input for fountain-P11 0004 / 0005
 (SIFT, 1,024 keypoints, mutual nearest neighbours, the default weights' side inputs, the
-pinhole guessed from the image size, as HLoc's match_features calls it) and the scores the
-default weights gave it in fp32 on one thread before the forward was made faster (commit
-f3ed9a5), with the CPU and torch that gave them: there the decisions must be exactly these.
+pinhole guessed from the image size, as HLoc's match_features calls it) and the scores of the
+default weights run in fp64, which no CPU's or thread count's rounding moves. The fp32 forward
+must give the same scores within ROUNDING on any machine, alone or padded in a batch (before
+the eight-point solve was fp64, its fp32 rounding moved 2 of these 347 decisions).
 `python tests/test_decisions.py` writes it again from ../shared/data.
 """
 
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from mgnet_hloc import load_model
 from mgnet_hloc.matcher import mgnet_outputs
-from mgnet_hloc.provenance import cpu_model
 
 FIXTURE = Path(__file__).parent / "data" / "fountain-0004-0005-mgnet.npz"
-# Scores this close to the keep threshold may flip with float rounding.
+# fp32 against fp64: measured within 1e-5 on one and two threads.
 ROUNDING = 1e-4
 
 
-def pinned_scores(corr: torch.Tensor) -> np.ndarray:
-    """The default weights' fp32 scores on one thread, as the fixture was made: the reduction
-    order of a matrix product, and so its rounding, depends on the threads."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        return mgnet_outputs(load_model("default", "cpu"), [corr])[0]["scores"].numpy()
-    finally:
-        torch.set_num_threads(threads)
+def reference_scores(corr: torch.Tensor) -> np.ndarray:
+    """The default weights' scores of one pair's input (M, 4 + s), the network run in fp64."""
+    with torch.no_grad():
+        return load_model("default", "cpu").double()(corr.double()[None])["scores"][0].numpy()
 
 
-def test_fp32_decisions_on_a_real_pair_are_unchanged():
-    reference = np.load(FIXTURE)
-    scores = pinned_scores(torch.from_numpy(reference["correspondences"]))
+@pytest.fixture(scope="module")
+def reference():
+    return np.load(FIXTURE)
+
+
+def assert_decisions_pinned(scores: np.ndarray, reference) -> None:
     threshold = load_model("default", "cpu").conf["keep_threshold"]
-    flipped = (scores > threshold) != (reference["scores"] > threshold)
-    if cpu_model() == str(reference["cpu"]) and torch.__version__ == str(reference["torch"]):
-        decided = np.abs(reference["scores"] - threshold) > ROUNDING
-        assert decided.sum() > 300  # the pin is on a real pair's decisions, not on its rounding band
-        assert not flipped[decided].any()
-        np.testing.assert_allclose(scores, reference["scores"], atol=ROUNDING)
-    else:
-        # Another CPU's or torch's kernels round otherwise, and this pair's kNN graphs have
-        # near-ties that rounding moves: two threads instead of one, same machine, flip 4 of its
-        # 347 decisions and leave the median score within 4e-5.
-        assert flipped.mean() <= 0.02
-        assert np.median(np.abs(scores - reference["scores"])) <= 1e-3
+    decided = np.abs(reference["scores"] - threshold) > ROUNDING
+    assert decided.sum() > 300  # the pin is on a real pair's decisions, not on its rounding band
+    assert ((scores > threshold) == (reference["scores"] > threshold))[decided].all()
+    np.testing.assert_allclose(scores, reference["scores"], atol=ROUNDING)
+
+
+def test_fp64_scores_are_the_pinned_ones(reference):
+    scores = reference_scores(torch.from_numpy(reference["correspondences"]))
+    np.testing.assert_allclose(scores, reference["scores"], atol=1e-9)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_fp32_decisions_on_a_real_pair_are_the_pinned_ones(reference, threads):
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        scores = mgnet_outputs(load_model("default", "cpu"), [torch.from_numpy(reference["correspondences"])])
+    finally:
+        torch.set_num_threads(before)
+    assert_decisions_pinned(scores[0]["scores"].numpy(), reference)
+
+
+def test_fp32_decisions_padded_in_a_batch_are_the_pinned_ones(reference):
+    corr = torch.from_numpy(reference["correspondences"])
+    longer = torch.cat([corr, corr[:100]])  # the pair is padded to the other pair's length
+    scores = mgnet_outputs(load_model("default", "cpu"), [corr, longer])[0]["scores"].numpy()
+    assert_decisions_pinned(scores, reference)
 
 
 def write_fixture(path: Path = FIXTURE) -> None:
-    """MGNet's input and fp32 scores of fountain-P11 0004 / 0005 into `path`."""
+    """MGNet's input and fp64 scores of fountain-P11 0004 / 0005 into `path`."""
     from shared_data import strecha_scene
 
     from mgnet_hloc import extract_features
@@ -71,8 +85,7 @@ def write_fixture(path: Path = FIXTURE) -> None:
         for k in matcher.feature_keys
     }
     corr = matcher.correspondences(data).corr
-    scores = pinned_scores(corr)
-    np.savez_compressed(path, correspondences=corr.numpy(), scores=scores, cpu=cpu_model(), torch=torch.__version__)
+    np.savez_compressed(path, correspondences=corr.numpy(), scores=reference_scores(corr))
 
 
 if __name__ == "__main__":
