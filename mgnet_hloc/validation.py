@@ -208,12 +208,3 @@ def check_positive_int(value, name: str) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
         raise ValueError(f"{name} must be an integer >= 1, got {value!r}.")
     return int(value)
-
-
-def add_option(parser: argparse.ArgumentParser, name: str, *old_spellings: str, **kwargs) -> None:
-    """parser.add_argument(name, **kwargs), plus earlier spellings of the option that set
-    the same value and are left out of --help."""
-    action = parser.add_argument(name, **kwargs)
-    hidden = {**kwargs, "dest": action.dest, "help": argparse.SUPPRESS, "default": argparse.SUPPRESS}
-    for old in old_spellings:
-        parser.add_argument(old, **hidden)

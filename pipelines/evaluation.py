@@ -23,7 +23,7 @@ import numpy as np
 from mgnet_hloc import logger
 from mgnet_hloc.atomic import atomic_path
 from mgnet_hloc.cli import entry_point, make_parser
-from mgnet_hloc.geometry import rotation_angle_deg
+from mgnet_hloc.poses import rotation_angle_deg
 from mgnet_hloc.io import open_h5
 
 from .localization import correspondences_2d3d, query_keypoints, retrieved_images

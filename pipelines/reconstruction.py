@@ -65,7 +65,7 @@ from mgnet_hloc.colmap_db import colmap_logging
 from mgnet_hloc.atomic import atomic_path, atomic_write_text
 from mgnet_hloc.cli import entry_point, make_parser
 from mgnet_hloc.training.data.scenes import load_strecha_scene
-from mgnet_hloc.geometry import pose_auc, rotation_angle_deg
+from mgnet_hloc.poses import pose_auc, rotation_angle_deg
 from mgnet_hloc.io import H5Appender, features_for_writing
 from mgnet_hloc.provenance import run_record
 from mgnet_hloc.validation import positive_int

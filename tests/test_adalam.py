@@ -16,7 +16,7 @@ from mgnet_hloc.evaluation.eval_pose import PosedPair, adalam_matches0, confs, e
 from mgnet_hloc.matcher import MGNetMatcher, keep_mask, mgnet_outputs, with_adalam_accepted
 from mgnet_hloc.model import keep_score
 from mgnet_hloc.validation import BadInputError
-from mgnet_hloc.geometry import estimate_pose_lo_ransac, ransac_pose_errors, relative_pose_error
+from mgnet_hloc.poses import estimate_pose_lo_ransac, ransac_pose_errors, relative_pose_error
 from pipelines import aachen
 from test_eval_pose import K, _posed_features, _rotation
 

@@ -12,7 +12,8 @@ from mgnet_hloc.training.data.synthetic import (
     pair_rng,
     sample_pair,
 )
-from mgnet_hloc.geometry import essential_from_pose, rotation_angle_deg, skew, symmetric_epipolar_distance_np
+from mgnet_hloc.geometry import essential_from_pose, skew, symmetric_epipolar_distance_np
+from mgnet_hloc.poses import rotation_angle_deg
 
 
 @pytest.fixture(scope="module")

@@ -20,14 +20,8 @@ from mgnet_hloc.evaluation.eval_pose import (
     pairs_from_strecha,
     summarize,
 )
-from mgnet_hloc.geometry import (
-    epipolar_line_distances,
-    estimate_pose_ransac,
-    paired_auc_difference,
-    pixel_epipolar_distance,
-    ransac_pose_errors,
-    relative_pose_error,
-)
+from mgnet_hloc.geometry import epipolar_line_distances, pixel_epipolar_distance
+from mgnet_hloc.poses import estimate_pose_ransac, paired_auc_difference, ransac_pose_errors, relative_pose_error
 
 W, H = 480, 360
 K = np.array([[420.0, 0, W / 2 - 0.5], [0, 420.0, H / 2 - 0.5], [0, 0, 1]])

@@ -378,21 +378,6 @@ def test_counts_and_dataset_are_checked_first(tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
-def test_old_option_spellings_are_hidden_aliases():
-    import argparse
-
-    from mgnet_hloc.validation import add_option
-
-    parser = argparse.ArgumentParser()
-    add_option(parser, "--num_loc", "--num-loc", type=int, default=50, help="retrieved images")
-    add_option(parser, "--covisibility_clustering", "--covisibility-clustering", action="store_true")
-    assert parser.parse_args([]).num_loc == 50 and not parser.parse_args([]).covisibility_clustering
-    assert parser.parse_args(["--num-loc", "3", "--covisibility-clustering"]).num_loc == 3
-    assert parser.parse_args(["--covisibility-clustering"]).covisibility_clustering
-    assert parser.parse_args(["--num_loc", "4"]).num_loc == 4
-    assert "--num_loc" in parser.format_help() and "--num-loc" not in parser.format_help()
-
-
 @pytest.mark.slow  # demo_run
 def test_other_weights_localize_beside_the_matchers(demo_run, checkpoint):
     """other_weights {"copy": the same checkpoint}: a matcher mgnet-copy in the report, whose

@@ -385,7 +385,7 @@ def test_validation_is_deterministic_and_leaves_the_global_rng_alone(tmp_path):
 def test_validation_counts_every_ransac_run(tmp_path, monkeypatch):
     """validation_ransac_runs seeded samples per pair, every one in the RANSAC AUCs."""
     import mgnet_hloc.training.train as train_module
-    from mgnet_hloc.geometry import pose_auc
+    from mgnet_hloc.poses import pose_auc
     from mgnet_hloc.model import MGNet
     from mgnet_hloc.training.train import real_validation_sets, validate
 

@@ -27,7 +27,7 @@ night rendering (mgnet_hloc.training.night, seeded by night_seed and the image's
 under the output folder; the first image stays as it is.
 RANSAC (estimator): "opencv", OpenCV's five-point on normalized coordinates (SuperGlue's
 evaluation), or "lo-ransac", pycolmap's LO-RANSAC on the relative pose refined on its
-inliers (geometry.estimate_pose_lo_ransac); threshold ransac_threshold_px divided by the
+inliers (poses.estimate_pose_lo_ransac); threshold ransac_threshold_px divided by the
 mean focal length; ransac_runs runs per pair, each a new random sample.
 Reported: AUC@5/10/20 of the pose error max(rotation error, translation angle) (failures
 count as infinite), OANet's mAP@5/10/20, precision and recall of the kept matches against
@@ -35,7 +35,7 @@ ground-truth inliers (symmetric epipolar distance in pixels below inlier_thresho
 recall over the GT inliers among all nearest-neighbour matches, one per keypoint of
 image 0), and the time per pair (matching + filtering + pose); for each MGNet method, its
 AUC@5 minus NN-ratio's and AdaLAM's (where they ran) per set and over the sets, with a 95 %
-paired bootstrap interval over the pairs (geometry.paired_auc_difference): how far apart
+paired bootstrap interval over the pairs (poses.paired_auc_difference): how far apart
 two methods must be before these pairs tell them apart. Also a picture of the matches kept
 and rejected for a few pairs.
 
@@ -61,18 +61,15 @@ from tqdm import tqdm
 from .. import extract_features, logger
 from ..atomic import atomic_write_text
 from ..cli import entry_point, make_parser
-from ..geometry import (
+from ..geometry import guess_intrinsics, normalize_keypoints, pixel_epipolar_distance, relative_pose
+from ..poses import (
     POSE_ESTIMATORS,
-    guess_intrinsics,
     mean_focal,
-    normalize_keypoints,
     paired_auc_difference,
-    pixel_epipolar_distance,
     pose_auc,
     pose_map,
     ransac_pose_errors,
     recover_pose,
-    relative_pose,
     relative_pose_error,
 )
 from ..io import open_h5, read_features
@@ -111,9 +108,9 @@ confs = {
         "max_rotation_deg": 60.0,
         "ransac_threshold_px": 1.0,
         "ransac_confidence": 0.99999,
-        "estimator": "opencv",  # or "lo-ransac" (geometry.ransac_pose_errors)
+        "estimator": "opencv",  # or "lo-ransac" (poses.ransac_pose_errors)
         # RANSAC runs per pair, each a new random sample of the pose error
-        # (geometry.ransac_pose_errors): more runs, less noise in AUC
+        # (poses.ransac_pose_errors): more runs, less noise in AUC
         "ransac_runs": 1,
         "inlier_threshold_px": 4.0,
         "mgnet_threshold": None,  # keep score > this; None: the weights' keep_threshold
@@ -680,7 +677,7 @@ BASELINES = ("NN-ratio", "AdaLAM")  # what each MGNet method's difference is mea
 
 def auc_differences(evaluations: list[dict], methods: Sequence[str]) -> list[dict]:
     """AUC@5 of each MGNet method minus each baseline run beside it, per set and (for several
-    sets) their mean, with the 95 % interval of geometry.paired_auc_difference."""
+    sets) their mean, with the 95 % interval of poses.paired_auc_difference."""
     out = []
     for method in (m for m in methods if m.startswith("MGNet")):
         for baseline in (b for b in BASELINES if b in methods):

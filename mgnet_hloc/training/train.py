@@ -34,7 +34,7 @@ from ..cli import entry_point, make_parser
 from .data import INLIER_THRESHOLD, PairCollator, check_padding, with_guessed_intrinsics
 from .data.oanet import ITEM_GROUPS, OANetDataset, confs as oanet_confs
 from .data.synthetic import SyntheticValidationSet, sample_pair, pair_rng
-from ..geometry import mean_focal, pose_auc, pose_map, ransac_pose_errors, recover_pose, relative_pose_error
+from ..poses import mean_focal, pose_auc, pose_map, ransac_pose_errors, recover_pose, relative_pose_error
 from .losses import mgnet_loss
 from ..matcher import keep_mask
 from ..model import MGNet, model_input
@@ -77,7 +77,7 @@ default_conf = {
     # a checkpoint to start from (fine-tuning); input channels it lacks start at zero
     "init_weights": None,
     "ransac_threshold_px": 1.0,  # validation: RANSAC on the kept matches
-    # RANSAC runs per validation pair, each a seeded sample (geometry.ransac_pose_errors): the
+    # RANSAC runs per validation pair, each a seeded sample (poses.ransac_pose_errors): the
     # AUCs count every run, so more runs make the selection score less noisy
     "validation_ransac_runs": 1,
     "validation_every": 5_000,

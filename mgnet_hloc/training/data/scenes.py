@@ -13,7 +13,8 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from ...geometry import normalize_keypoints, relative_pose, rotation_angle_deg
+from ...geometry import normalize_keypoints, relative_pose
+from ...poses import rotation_angle_deg
 
 STRECHA_SPLIT = {
     "train": ("Herz-Jesus-P25", "Herz-Jesus-P8", "entry-P10"),

@@ -24,12 +24,8 @@ import numpy as np
 import torch
 
 from . import INLIER_THRESHOLD, with_guessed_intrinsics
-from ...geometry import (
-    essential_from_pose,
-    normalize_keypoints,
-    rotation_angle_deg,
-    symmetric_epipolar_distance_np,
-)
+from ...geometry import essential_from_pose, normalize_keypoints, symmetric_epipolar_distance_np
+from ...poses import rotation_angle_deg
 
 OUTLIER_KINDS = ("uniform", "nearby", "repeated", "offset")
 
