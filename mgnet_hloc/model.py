@@ -549,33 +549,19 @@ class MGNet(nn.Module):
             if i < len(self.iterations) - 1:
                 prior = torch.relu(torch.tanh(global_logits)).detach()
                 x = torch.cat([inputs.transpose(1, 2), prior[:, None].to(inputs.dtype)], 1)  # (B, 5 + s, N)
-        if mask is not None:
-            logits = [lg.masked_fill(~mask, 0) for lg in logits]
+        valid = mask if mask is not None else torch.ones(b, n, dtype=torch.bool, device=corr.device)
+        logits = [lg.masked_fill(~valid, 0) for lg in logits]
         with torch.autocast(corr.device.type, enabled=False):  # the geometry in fp64
-            global_out = global_out.to(dtype)
-            probabilities = torch.sigmoid(logits[-1])
-            if mask is not None:
-                probabilities = probabilities.masked_fill(~mask, 0)
-            if n < 8:
-                return {
-                    "scores": probabilities,
-                    "probabilities": probabilities,
-                    "verification": probabilities,
-                    "epipolar_distance": corr.new_full((b, n), float("inf"), dtype=dtype),
-                    "logits": logits,
-                    "essential": corr.new_zeros(b, 3, 3, dtype=dtype),
-                }
+            probabilities = torch.sigmoid(logits[-1]).masked_fill(~valid, 0)
+            small = valid.sum(1) < 8  # (B,) pairs without an E: verification is the probability
             geometry = corr.double()
             weights = probabilities.double() * torch.exp(global_out[:, 1].double().clamp(max=10.0))
-            essential = weighted_eight_point(geometry, weights)
+            essential = weighted_eight_point(geometry, weights).masked_fill(small[:, None, None], 0)
             distance = symmetric_epipolar_distance(geometry[..., :2], geometry[..., 2:], essential)
+            distance = distance.masked_fill(small[:, None] | ~valid, float("inf"))
             verification = torch.exp(-math.log(2) * distance / self.conf["verification_threshold"])
-            essential, distance, verification = essential.to(dtype), distance.to(dtype), verification.to(dtype)
-            if mask is not None:  # pairs with N < 8 as alone; padded entries out
-                small = mask.sum(1) < 8
-                essential = essential.masked_fill(small[:, None, None], 0)
-                distance = distance.masked_fill(small[:, None] | ~mask, float("inf"))
-                verification = torch.where(small[:, None], probabilities, verification.masked_fill(~mask, 0))
+            verification = torch.where(small[:, None], probabilities.double(), verification)
+            essential, distance, verification = (t.to(dtype) for t in (essential, distance, verification))
             scores = keep_score(self.conf["keep_score"], verification, probabilities)
         return {
             "scores": scores,

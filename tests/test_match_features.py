@@ -265,23 +265,20 @@ def _write_scene(path, sizes, seed=0):
 
 
 def test_mgnet_batches_give_the_unbatched_matches(tmp_path, monkeypatch, caplog):
-    # pairs of 0 (no keypoints), 5 (< 8) and 200 to 400 keypoints. (A pair with a handful of
-    # confident matches has a near-degenerate eight-point problem whose E amplifies float
-    # rounding; tests/test_model.py checks such pairs in float64.)
+    # pairs of 0 (no keypoints), 5 (< 8) and 200 to 400 keypoints.
     sizes = dict(zip(NAMES, [0, 5, 200, 300, 400]))
     feats = _write_scene(tmp_path / "f.h5", sizes)
     pairs = _pairs(tmp_path / "p.txt", [(a, b) for i, a in enumerate(NAMES) for b in NAMES[i + 1 :]])
     monkeypatch.setattr(mf, "SORT_WINDOW", 1)  # several windows, the last one short
-    # float32 sums of other shapes (a batch of 3, other thread counts) round differently, and
-    # exp(-ln 2 d / 1e-4) amplifies float-level differences of E (test_model.py): a few scores
-    # of these random pairs move by a few hundredths, most not at all. So a score next to the
-    # keep threshold may land on either side of it (101 kept against 100 with 2 threads on an
-    # AMD EPYC). What is meant: the same putative matches, close scores, and the same decision
-    # for every match whose scores are farther than that tolerance from the threshold. With
-    # threshold -1 every putative match is written with its score, so both runs' full scores
-    # are compared and the weights' threshold is applied here.
+    # float32 sums of other shapes (a batch of 3, other thread counts) round differently: the
+    # scores move by float rounding (the eight-point solve is fp64; in fp32 its E amplified that
+    # to a few hundredths), so a score next to the keep threshold may land on either side of it.
+    # What is meant: the same putative matches, close scores, and the same decision for every
+    # match whose scores are farther than that tolerance from the threshold. With threshold -1
+    # every putative match is written with its score, so both runs' full scores are compared and
+    # the weights' threshold is applied here.
     keep_threshold = load_model("default", device="cpu").conf["keep_threshold"]
-    tolerance = 6e-2  # the largest score change tolerated, and the margin around the threshold
+    tolerance = 1e-4  # the largest score change tolerated, and the margin around the threshold
     out = {}
     for batch_size in (1, 3):
         conf = {
@@ -303,7 +300,7 @@ def test_mgnet_batches_give_the_unbatched_matches(tmp_path, monkeypatch, caplog)
             kept += int((s1 > keep_threshold).sum())
             undecided += int((~clear).sum())
     differences = np.concatenate(differences)
-    assert differences.max() < tolerance and differences.mean() < 5e-3, (differences.max(), differences.mean())
+    assert differences.max() < tolerance and differences.mean() < 1e-5, (differences.max(), differences.mean())
     assert kept > 100  # the default weights keep many of the true matches
     assert undecided < 0.05 * len(differences), (undecided, len(differences))  # few next to the threshold
     with pytest.raises(ValueError, match="batch_size"):

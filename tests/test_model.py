@@ -96,8 +96,8 @@ def test_batch_equals_single_pairs(model):
         for i in range(3):
             single = model(x[i : i + 1])
             torch.testing.assert_close(single["logits"][-1], batch["logits"][-1][i : i + 1], atol=1e-3, rtol=1e-3)
-            # scores = exp(-ln 2 d / 1e-4) amplify float-level differences of E
-            torch.testing.assert_close(single["scores"], batch["scores"][i : i + 1], atol=1e-2, rtol=1e-2)
+            # the eight-point solve is fp64 (1e-2 with it in fp32, whose E rounding moved)
+            torch.testing.assert_close(single["scores"], batch["scores"][i : i + 1], atol=1e-3, rtol=1e-3)
 
 
 def test_gradients_reach_every_parameter():
