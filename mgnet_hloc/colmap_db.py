@@ -53,7 +53,7 @@ from . import logger
 from .atomic import atomic_path, atomic_write_text
 from .cli import entry_point, make_parser
 from .pairs import parse_pairs, unique_pairs
-from .matcher import MGNetMatcher
+from .matcher import MGNetMatcher, size_batches
 from .matchers import build_matcher, confs
 from .nearest_neighbor import matches0_to_pairs, nearest_neighbors_and_ratio, sift_to_rootsift
 
@@ -61,6 +61,11 @@ SHIFT = np.array([[1, 0, -0.5], [0, 1, -0.5], [0, 0, 1.0]])  # COLMAP pixel corn
 DESCRIPTORS = ("l1_root", "l2")  # how the database's SIFT descriptors were normalized (COLMAP's option)
 # COLMAP's two-view verification on the kept matches (its defaults: min_num_inliers 15, ...)
 TWO_VIEW_OPTIONS: dict = {}
+# MGNet scores the pairs in batches of similar size (matcher.size_batches) of at most this many
+# padded correspondences: on the CPU a batch of small pairs costs less per pair than each pair
+# alone, of large ones no less; CUDA takes 32 pairs of 2,048 at once.
+BATCH_CORRESPONDENCES = {"cpu": 2048, "cuda": 32 * 2048}
+WINDOW_PAIRS = 256  # pairs made ready, then sorted into batches, at once
 
 
 def keypoint_scales_orientations(keypoints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -150,17 +155,25 @@ def filters_given_matches(model: torch.nn.Module) -> bool:
 
 
 @torch.no_grad()
-def kept_matches(model: torch.nn.Module, data: dict, given: np.ndarray | None = None) -> np.ndarray:
-    """(K, 2) the matcher's kept matches of one pair: MGNet's on the `given` putative matches
-    (or its own nearest neighbours), a baseline's on the descriptors."""
-    if isinstance(model, MGNetMatcher):
-        prepared = model.correspondences(data, matches=None if given is None else torch.from_numpy(given).long())
-        decision = model.decide([prepared])[0]
-        if given is not None:  # the kept ones of the given index pairs (they may share a keypoint)
-            return prepared.pairs[decision.keep].cpu().numpy()
-        return matches0_to_pairs(model.select(prepared, decision)["matches0"]).cpu().numpy()
-    pred = model({k: v[None] for k, v in data.items()})
-    return matches0_to_pairs(pred["matches0"][0]).cpu().numpy()
+def kept_matches(model: torch.nn.Module, window: list) -> list[np.ndarray]:
+    """(K, 2) the matcher's kept matches of each pair of a window [(ids, data, given)] (given:
+    the putative matches, or None: the matcher's own nearest neighbours): MGNet's on batches of
+    pairs of similar size (BATCH_CORRESPONDENCES), a baseline's on the descriptors."""
+    if not isinstance(model, MGNetMatcher):
+        return [
+            matches0_to_pairs(model({k: v[None] for k, v in d.items()})["matches0"][0]).cpu().numpy()
+            for _, d, _ in window
+        ]
+    prepared = [model.correspondences(d, None if g is None else torch.from_numpy(g).long()) for _, d, g in window]
+    device = prepared[0].corr.device.type
+    kept = [None] * len(window)
+    for batch in size_batches([len(p.corr) for p in prepared], WINDOW_PAIRS, BATCH_CORRESPONDENCES.get(device, 2048)):
+        for i, decision in zip(batch, model.decide([prepared[i] for i in batch])):
+            if window[i][2] is not None:  # the kept ones of the given index pairs (they may share a keypoint)
+                kept[i] = prepared[i].pairs[decision.keep].cpu().numpy()
+            else:
+                kept[i] = matches0_to_pairs(model.select(prepared[i], decision)["matches0"]).cpu().numpy()
+    return kept
 
 
 def database_pairs(db: pycolmap.Database) -> dict[tuple[int, int], np.ndarray]:
@@ -212,23 +225,29 @@ def colmap_logging(verbose: bool):
         pycolmap.logging.minloglevel = level
 
 
-def filter_pair(model, out: pycolmap.Database, ids, feats, given, stats: dict) -> None:
-    """One pair: the matcher's kept matches (of the `given` database matches that are nearest
-    neighbours, or its own), written into `out`; `stats` counts them and times the filter
-    (matching included where the matcher matches)."""
-    start = time.perf_counter()
-    data = pair_data(*feats)
-    if given is not None:
-        stats["input_matches"] += len(given)
-        nearest, side_inputs = nearest_neighbor_subset(data, given)
-        stats["not_nearest_neighbors"] += len(given) - len(nearest)
-        given = nearest
-        data.update(side_inputs)
-    kept = kept_matches(model, data, given)
-    stats["kept_matches"] += len(kept)
-    stats["filter_seconds"] += time.perf_counter() - start
-    if len(kept):
-        out.write_matches(*ids, kept.astype(np.uint32))
+def filter_pairs(model, out: pycolmap.Database, todo: list, existing: dict, feats: dict, stats: dict, desc: str):
+    """The kept matches of each pair of `todo`, WINDOW_PAIRS at a time, written into `out`: of
+    its database matches in `existing` those that are nearest neighbours (with their side
+    inputs), else the matcher's own; `stats` counts them and times the filter."""
+    with tqdm(total=len(todo), desc=desc, disable=len(todo) < 20) as progress:
+        for first in range(0, len(todo), WINDOW_PAIRS):
+            start, window = time.perf_counter(), []
+            for ids in todo[first : first + WINDOW_PAIRS]:
+                data, given = pair_data(feats[ids[0]], feats[ids[1]]), existing.get(ids)
+                if given is not None:
+                    nearest, side_inputs = nearest_neighbor_subset(data, given)
+                    stats["input_matches"] += len(given)
+                    stats["not_nearest_neighbors"] += len(given) - len(nearest)
+                    given = nearest
+                    data.update(side_inputs)
+                window.append((ids, data, given))
+            kept = kept_matches(model, window)
+            stats["filter_seconds"] += time.perf_counter() - start
+            for (ids, _, _), matches in zip(window, kept):
+                stats["kept_matches"] += len(matches)
+                if len(matches):
+                    out.write_matches(*ids, matches.astype(np.uint32))
+            progress.update(len(window))
 
 
 def verify_matches(database: Path, seed: int = 0, num_threads: int = -1, two_view_options: dict | None = None) -> dict:
@@ -348,9 +367,7 @@ def main(
         with pycolmap.Database.open(tmp) as out, pycolmap.DatabaseTransaction(out):
             out.clear_matches()
             out.clear_two_view_geometries()
-            for id0, id1 in tqdm(todo, desc=f"pairs ({conf_name})", disable=len(todo) < 20):
-                given = existing.get((id0, id1)) if given_ok else None
-                filter_pair(model, out, (id0, id1), (feats[id0], feats[id1]), given, stats)
+            filter_pairs(model, out, todo, existing if given_ok else {}, feats, stats, f"pairs ({conf_name})")
         if verify:
             with colmap_logging(False):
                 stats.update(verify_matches(tmp, seed, num_threads, two_view_options))

@@ -61,7 +61,7 @@ def filter_matches(
     K0, K1: 3x3 intrinsics, or None to use the pinhole guessed from image_size0/1 (w, h).
     model: an MGNet (default: the package's weights, loaded once); threshold: keep score >
     threshold (default: the weights' keep_threshold, as MGNetMatcher); precision: MGNetMatcher's
-    option (auto: bf16 on CPUs with fast bf16, else fp32). The matches are scored by
+    option (auto: fp32). The matches are scored by
     MGNetMatcher's own steps (mgnet_hloc.matcher.prepare_pair), as inside HLoc.
     The side information the weights take (model.conf["side_information"]) is built from
     the features: ratio and mutual from descriptors0/1 (the matches must then be nearest

@@ -51,7 +51,7 @@ from .io import (
     open_h5,
     read_features,
 )
-from .matcher import MGNetMatcher
+from .matcher import MGNetMatcher, size_batches
 from .matchers import build_matcher, check_model_conf, confs
 from .nearest_neighbor import is_binary
 from .pairs import parse_pairs, unique_pairs
@@ -329,9 +329,8 @@ def match_chunk(
 def _score_window(model: MGNetMatcher, prepared: list, batch_size: int):
     """[((name0, name1), MGNetMatcher.correspondences of the pair)] -> [((name0, name1),
     output)]: MGNet on batches of pairs sorted by their number of matches."""
-    prepared = sorted(prepared, key=lambda item: len(item[1].corr))
-    for start in range(0, len(prepared), batch_size):
-        batch = prepared[start : start + batch_size]
+    for indices in size_batches([len(p.corr) for _, p in prepared], batch_size):
+        batch = [prepared[i] for i in indices]
         try:
             decisions = model.decide([p for _, p in batch])
         except Exception as error:

@@ -26,10 +26,11 @@ join the output (adalam_additions). AdaLAM runs once per pair, on the nearest ne
 keypoints of image 0 that the putative matches come from, also for weights that read its
 decision as the side input "adalam".
 
-Precision ("precision" option): "auto" runs MGNet's matrix products in bf16 on CPUs with
-AVX-512 BF16 or AMX and in fp32 elsewhere (on CUDA until the agreement with fp32 is
-measured there; `python -m mgnet_hloc.evaluation.benchmark` measures it); "fp32", "bf16", "fp16" force
-one. The eight-point solve and the verification are always fp64 (mgnet_hloc.model).
+Precision ("precision" option): "auto" is the precision whose keep / reject decisions are
+measured to stay those of fp32 (>= 99.9 %): fp32 on every device today, since bf16 changed
+about 1 % of a real COLMAP scene's (docs/benchmarks.md, `python -m mgnet_hloc.evaluation.benchmark
+--colmap_images`); "fp32", "bf16", "fp16" force one. The eight-point solve and the
+verification are always fp64 (mgnet_hloc.model).
 """
 
 from __future__ import annotations
@@ -63,11 +64,10 @@ from .nearest_neighbor import (
 PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 
 
-def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
-    """The autocast dtype of a "precision" option on device; None: fp32."""
+def autocast_dtype(precision: str) -> torch.dtype | None:
+    """The autocast dtype of a "precision" option; None: fp32."""
     if precision == "auto":
-        fast_bf16 = torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
-        return torch.bfloat16 if device.type == "cpu" and fast_bf16 else None
+        return None
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be 'auto' or one of {sorted(PRECISIONS)}, not {precision!r}.")
     return PRECISIONS[precision]
@@ -297,6 +297,20 @@ def _nearest_neighbor_input(model_conf: dict, data: dict, options: dict, what: s
     return pairs, have, added
 
 
+def size_batches(sizes: list[int], max_pairs: int, max_correspondences: int | None = None) -> list[list[int]]:
+    """Indices of pairs with `sizes` matches in batches for MGNetMatcher.decide: sorted by size
+    (little padding), at most max_pairs per batch and, if given, max_correspondences padded
+    correspondences (pairs x the batch's largest pair; a larger pair alone)."""
+    batches: list[list[int]] = []
+    for i in sorted(range(len(sizes)), key=sizes.__getitem__):  # each pair the largest of its batch so far
+        last = batches[-1] if batches else []
+        if 0 < len(last) < max_pairs and (len(last) + 1) * sizes[i] <= (max_correspondences or math.inf):
+            last.append(i)
+        else:
+            batches.append([i])
+    return batches
+
+
 def prepare_pair(
     model_conf: dict, data: dict, options: dict | None = None, matches=None, what: str = "these MGNet weights"
 ) -> PreparedPair:
@@ -391,8 +405,7 @@ class MGNetMatcher(nn.Module):
                 f"nearest-neighbour matches; do_mutual_check={self.conf['do_mutual_check']} would feed them "
                 "another kind. Leave do_mutual_check unset (None)."
             )
-        device = next(self.model.parameters()).device
-        self.autocast_dtype = autocast_dtype(self.conf["precision"], device)
+        self.autocast_dtype = autocast_dtype(self.conf["precision"])
         if self.conf["adalam_threshold"] is not None:
             self.conf["adalam_threshold"] = validation.finite_number(
                 self.conf["adalam_threshold"], "MGNetMatcher adalam_threshold"

@@ -243,7 +243,8 @@ def format_colmap_db_benchmark(results: dict, words: list[str]) -> str:
         row("COLMAP verification of its matches", c["verification_s"], c["verified_pairs"], c["inlier_matches"]),
     ]
     for name, f in results["filters"].items():
-        rows.append(row(f"{name}: filter ({f['kept_matches']} kept)", f["filter_seconds"]))
+        same = f", {100 * f['same_as_fp32']:.2f} % of the decisions as fp32" if "same_as_fp32" in f else ""
+        rows.append(row(f"{name}: filter ({f['kept_matches']} kept{same})", f["filter_seconds"]))
         verified = (f["verified_pairs"], f["inlier_matches"])
         rows.append(row(f"{name}: COLMAP verification of the kept", f["verification_seconds"], *verified))
     return _table(head, rows)
@@ -267,8 +268,8 @@ def format_memory(results: dict, words: list[str]) -> str:
 
 def format_profile(results: dict, words: list[str]) -> str:
     """mgnet_hloc.evaluation.benchmark --profile: `network` (default): ms per forward of each block in fp32
-    and in the automatic precision, with each one's share and the whole against the fp32
-    matrix-product yardstick; `operators PRECISION` (fp32 or auto): the torch operators by self
+    and in the reduced precision, with each one's share and the whole against the fp32
+    matrix-product yardstick; `operators PRECISION` (fp32 or reduced): the torch operators by self
     time; `stages`: ms per pair of each stage of matching the scene's pairs, per matcher."""
     plain, _ = _options(words)
     what = plain[0] if plain else "network"
@@ -300,7 +301,8 @@ def format_profile(results: dict, words: list[str]) -> str:
         ["**forward**"] + [f"**{r['total_ms']:.1f}** ({r['total_ms'] / yardstick:.2f}x)" for r in runs.values()]
     )
     head = [f"MGNet, N = {results['N']}, ms (share)"] + [f"{name} ({r['dtype']})" for name, r in runs.items()]
-    return _table(head, rows) + f"\n\n(x: the forward against a 10-GFLOP fp32 matrix product, {yardstick:.1f} ms)"
+    work = f"; the forward is {results['gflop']:.1f} GFLOP" if "gflop" in results else ""
+    return _table(head, rows) + f"\n\n(x: the forward against a 10-GFLOP fp32 matrix product, {yardstick:.1f} ms{work})"
 
 
 def _ms(value: float | None) -> str:

@@ -139,6 +139,7 @@ def test_an_interrupted_run_leaves_no_output(scene, tmp_path, monkeypatch):
 
     original = colmap_db.kept_matches
     monkeypatch.setattr(colmap_db, "kept_matches", failing)
+    monkeypatch.setattr(colmap_db, "WINDOW_PAIRS", 1)  # killed after the first pair
     with pytest.raises(KeyboardInterrupt):
         colmap_db.main(database, tmp_path / "out.db", "NN-mutual")
     assert list(tmp_path.iterdir()) == []
@@ -227,8 +228,28 @@ def test_kept_matches_are_mgnet_matchers_own(scene):
     model = match_features.build_matcher(match_features.confs["mgnet"]["model"])
     data = colmap_db.pair_data(feats[1], feats[2])
     expected = matches0_to_pairs(model({k: v[None] for k, v in data.items()})["matches0"][0]).numpy()
-    np.testing.assert_array_equal(colmap_db.kept_matches(model, data), expected)
+    np.testing.assert_array_equal(colmap_db.kept_matches(model, [((1, 2), data, None)])[0], expected)
     assert len(expected) > 50 and isinstance(data["keypoints0"], torch.Tensor)
+
+
+def _all_matches(database: Path) -> dict:
+    with pycolmap.Database.open(database) as db:
+        ids, matches = db.read_all_matches()
+        return {pycolmap.pair_id_to_image_pair(i): np.asarray(m).tolist() for i, m in zip(ids, matches)}
+
+
+def test_pairs_scored_in_batches_keep_what_each_pair_alone_keeps(scene, tmp_path, monkeypatch):
+    """MGNet scores a window's pairs in batches of similar size (the padding changes no decision)."""
+    _, _, database = scene
+    batches = []
+    decide = colmap_db.MGNetMatcher.decide
+    monkeypatch.setattr(colmap_db.MGNetMatcher, "decide", lambda self, p: batches.append(len(p)) or decide(self, p))
+    batched = colmap_db.main(database, tmp_path / "batched.db", "mgnet", verify=False)
+    assert sum(batches) == batched["pairs"] and max(batches) > 1
+    monkeypatch.setattr(colmap_db, "WINDOW_PAIRS", 1)
+    alone = colmap_db.main(database, tmp_path / "alone.db", "mgnet", verify=False)
+    assert batched["kept_matches"] == alone["kept_matches"] > 100
+    assert _all_matches(tmp_path / "batched.db") == _all_matches(tmp_path / "alone.db")
 
 
 def test_side_inputs_of_the_database_matches_are_those_mgnet_computes(scene):
@@ -268,12 +289,19 @@ def test_benchmark_filters_colmaps_own_matches(scene, tmp_path):
     assert colmap["matched_pairs"] == 6 and colmap["verified_pairs"] >= 3
     assert mgnet["input_matches"] == colmap["matches"] and 0 < mgnet["kept_matches"] <= colmap["matches"]
     assert results["filters"]["NN-mutual"]["pairs"] == 6
+    bf16 = results["filters"]["mgnet (bf16)"]  # beside fp32: the decisions it changes, counted
+    changed = benchmark.changed_decisions(tmp_path / "matched-mgnet.db", tmp_path / "matched-mgnet-bf16.db")
+    assert changed >= abs(bf16["kept_matches"] - mgnet["kept_matches"])
+    putative = mgnet["input_matches"] - mgnet["not_nearest_neighbors"]
+    assert bf16["same_as_fp32"] == pytest.approx(1 - changed / putative) and bf16["same_as_fp32"] > 0.9
+    assert benchmark.changed_decisions(tmp_path / "matched-mgnet.db", tmp_path / "matched-mgnet.db") == 0
     for stats in results["filters"].values():
         assert 0 < stats["filter_seconds"] and 0 < stats["verification_seconds"]
         assert stats["filter_seconds"] + stats["verification_seconds"] <= stats["seconds"]
     table = render_tables.FORMATTERS[render_tables.kind_of(results)](results, [])
     assert table.splitlines()[0].startswith("| 4 images, 6 pairs, ")
-    assert len(table.splitlines()) == 2 + 2 + 2 * 2
+    assert len(table.splitlines()) == 2 + 2 + 3 * 2
+    assert "% of the decisions as fp32" in table
     with pytest.raises(FileNotFoundError, match="--colmap_images"):
         benchmark.colmap_database_speed(tmp_path / "missing", tmp_path)
     (tmp_path / "empty").mkdir()

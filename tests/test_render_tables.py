@@ -145,19 +145,20 @@ def test_profile_tables():
         "kind": "profile",
         "N": 2048,
         "yardstick_ms": {"float32": 50.0},
-        "network": {"fp32": run, "auto": {**run, "dtype": "bfloat16", "total_ms": 80.0}},
+        "gflop": 9.63,
+        "network": {"fp32": run, "reduced": {**run, "dtype": "bfloat16", "total_ms": 80.0}},
         "match_features": {"scene": "fountain-P11", "pairs": 27, "stages": stages},
     }
     assert rt.format_profile(results, []).splitlines() == [
-        "| MGNet, N = 2048, ms (share) | fp32 (float32) | auto (bfloat16) |",
+        "| MGNet, N = 2048, ms (share) | fp32 (float32) | reduced (bfloat16) |",
         "|---|---|---|",
         "| kNN graph | 60.0 (60 %) | 60.0 (75 %) |",
         "| other | 40.0 (40 %) | 40.0 (50 %) |",
         "| **forward** | **100.0** (2.00x) | **80.0** (1.60x) |",
         "",
-        "(x: the forward against a 10-GFLOP fp32 matrix product, 50.0 ms)",
+        "(x: the forward against a 10-GFLOP fp32 matrix product, 50.0 ms; the forward is 9.6 GFLOP)",
     ]
-    assert rt.format_profile(results, ["operators", "auto"]).splitlines()[2] == "| aten::topk | 30.0 | 30 % | 8 |"
+    assert rt.format_profile(results, ["operators", "reduced"]).splitlines()[2] == "| aten::topk | 30.0 | 30 % | 8 |"
     assert rt.format_profile(results, ["stages"]).splitlines()[2:] == [
         "| kNN graph | - | 100.0 |",
         "| nearest neighbours | 50.0 | 50.0 |",

@@ -20,7 +20,7 @@ in a batch equals fp32 alone, and the end-to-end milliseconds per pair of match_
 "mgnet" beside "AdaLAM", "NN-mutual" alone and "mgnet+adalam", and "mgnet" with each --other_weights
 file (the time they add). Times are medians of --repeats after a warm-up. --profile prints and
 writes profile.json: the network's blocks and torch operators at the first of --sizes in fp32
-and the automatic precision (mgnet_hloc.evaluation.profiling), with --strecha the stages of matching the
+and the reduced precision (mgnet_hloc.evaluation.profiling), with --strecha the stages of matching the
 scene's pairs with "mgnet" beside "NN-mutual". --compare_plain prints, per N, the fast and
 the plain implementation (edge features [f_i || f_i - f_j] materialised for all k
 neighbours, batch norms as modules, the N x N global adjacency built) with peak memory and
@@ -244,7 +244,7 @@ def speed(model, device: torch.device, sizes, repeats: int) -> list[dict]:
     from ..matcher import autocast_dtype, mgnet_outputs
     from ..nearest_neighbor import match_nearest_neighbor, nearest_neighbor_matches0
 
-    auto, reduced = autocast_dtype("auto", device), reduced_dtype(device)
+    auto, reduced = autocast_dtype("auto"), reduced_dtype(device)
     cases = [("fp32", 1, None), (str(reduced)[6:], 1, reduced)]
     cases += [(str(auto)[6:] if auto else "fp32", b, auto) for b in (8, 32)]
     if device.type == "cuda" and auto != reduced:
@@ -369,20 +369,23 @@ def main(
 
 
 def profile_run(scene: Path | None, outputs: Path, n: int = 2048, repeats: int = 5, device: str = "cpu") -> dict:
-    """The network's blocks and operators at N in fp32 and in the precision match_features
-    uses ("auto"), and with a Strecha scene (fountain-P11) the stages of matching its pairs
-    with "mgnet" beside "NN-mutual"."""
-    from ..matcher import autocast_dtype
+    """The network's blocks and operators at N in fp32 and in the reduced precision, and with a
+    Strecha scene (fountain-P11) the stages of matching its pairs with "mgnet" beside
+    "NN-mutual"."""
+    from torch.utils.flop_counter import FlopCounterMode
+
     from .profiling import network_operators, network_regions
 
     dev = resolve_device(device)
     results = {"kind": "profile", "N": n, "repeats": repeats, "yardstick_ms": yardstick(dev, repeats)}
     model = load_model("default", device)
     x = make_inputs(n, channels=model.input_channels).to(dev)
-    auto = autocast_dtype("auto", dev)
     results["network"] = {}
     with torch.no_grad():
-        for name, dtype in {"fp32": None, "auto": auto}.items():
+        with FlopCounterMode(display=False) as flops:
+            model(x)
+        results["gflop"] = flops.get_total_flops() / 1e9  # of one forward: matrix products and convolutions
+        for name, dtype in {"fp32": None, "reduced": reduced_dtype(dev)}.items():
             row = network_regions(model, x, dtype, repeats)
             row["operators"] = network_operators(model, x, dtype)
             row["dtype"] = str(dtype or torch.float32)[6:]
@@ -447,7 +450,7 @@ def colmap_database_speed(images: Path, outputs: Path, confs: Sequence[str] = ("
     every database there is made anew."""
     import pycolmap
 
-    from .. import colmap_db
+    from .. import colmap_db, match_features
     from ..atomic import atomic_path
 
     if not Path(images).is_dir():
@@ -488,14 +491,25 @@ def colmap_database_speed(images: Path, outputs: Path, confs: Sequence[str] = ("
     print(f"  {n} images, {keypoints} keypoints, {pairs} pairs, {threads} threads")
     print(f"  COLMAP matching {matching_s:.1f} s, its verification {verification_s:.1f} s")
     filters = {}
-    for name in confs:
-        stats = colmap_db.main(matched, outputs / f"matched-{name}.db", name, num_threads=threads, overwrite=True)
+    runs = {name: (name, name) for name in confs}
+    if "mgnet" in confs:  # beside fp32 ("auto"), bf16: its speed and the decisions it changes
+        mgnet = match_features.confs["mgnet"]
+        runs["mgnet (bf16)"] = ({**mgnet, "model": {**mgnet["model"], "precision": "bf16"}}, "mgnet-bf16")
+    for name, (conf, slug) in runs.items():
+        stats = colmap_db.main(
+            matched, outputs / f"matched-{slug}.db", conf, num_threads=threads, overwrite=True, name=name
+        )
         filters[name] = stats
         print(
             f"  {name}: filter {stats['filter_seconds']:.1f} s "
             f"({stats['filter_seconds'] / verification_s:.2f}x COLMAP's verification), "
             f"verification of the kept {stats['verification_seconds']:.1f} s"
         )
+    if "mgnet" in confs:
+        putative = filters["mgnet"]["input_matches"] - filters["mgnet"]["not_nearest_neighbors"]
+        changed = changed_decisions(outputs / "matched-mgnet.db", outputs / "matched-mgnet-bf16.db")
+        filters["mgnet (bf16)"]["same_as_fp32"] = 1 - changed / putative
+        print(f"  mgnet (bf16): {1 - changed / putative:.2%} of the {putative} keep / reject decisions as fp32")
     return {
         "kind": "colmap_db_benchmark",
         "images": n,
@@ -505,6 +519,19 @@ def colmap_database_speed(images: Path, outputs: Path, confs: Sequence[str] = ("
         "colmap": colmap,
         "filters": filters,
     }
+
+
+def changed_decisions(database0: Path, database1: Path) -> int:
+    """How many matches one of two colmap_db outputs of the same putative matches keeps and
+    the other does not."""
+    import pycolmap
+
+    kept = []
+    for database in (database0, database1):
+        with pycolmap.Database.open(database) as db:
+            ids, matches = db.read_all_matches()
+            kept.append({(int(i), int(a), int(b)) for i, m in zip(ids, matches) for a, b in np.asarray(m)})
+    return len(kept[0] ^ kept[1])
 
 
 def training_speed(config: Path, device: str = "cpu", steps: int = 10, outputs: Path | None = None) -> dict:

@@ -865,7 +865,7 @@ def parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--precision",
         choices=["auto", "fp32", "bf16", "fp16"],
-        help="MGNet's precision (default: the conf's, auto: as MGNetMatcher runs it, bf16 on CPUs with fast bf16)",
+        help="MGNet's precision (default: the conf's, auto: as MGNetMatcher runs it, fp32)",
     )
     return parser
 
