@@ -438,3 +438,13 @@ def test_mgnet_reads_scales_and_orientations_only_when_its_weights_take_them(tmp
     out = mf.main({**conf, "model": {**conf["model"], "weights": str(cues)}}, pairs, feats, matches=tmp_path / "c.h5")
     m, s = io.read_matches(out, "db/a.jpg", "db/b.jpg")
     assert len(m) > 0 and ((s >= 0) & (s <= 1)).all()
+
+
+def test_size_batches_sorts_pairs_by_size_within_both_limits():
+    from mgnet_hloc.matcher import size_batches
+
+    sizes = [5, 1, 300, 3000, 2, 900]
+    assert size_batches(sizes, 3) == [[1, 4, 0], [2, 5, 3]]
+    assert size_batches(sizes, 3, 2048) == [[1, 4, 0], [2, 5], [3]]  # 3 x 3000 > 2048: alone
+    assert size_batches(sizes, 1) == [[1], [4], [0], [2], [5], [3]]
+    assert size_batches([], 8, 2048) == []
