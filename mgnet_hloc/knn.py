@@ -12,7 +12,7 @@ from torch.nn import functional as F
 # launches: a batch of 32 pairs at N = 2048 takes 2 kNN and 3 edge chunks instead of 128 and 192.
 KNN_CHUNK_ENTRIES = 2**20
 ACCELERATOR_CHUNK_ENTRIES = 2**26
-# fp32 similarities of rows of fewer than 64 k columns, where torch.topk's CPU kernel takes its
+# fp32 similarities of rows of fewer than 64 x k columns, where torch.topk's CPU kernel takes its
 # slower path, have their top k taken among the groups of TOPK_GROUP columns with the largest
 # maxima (grouped_top_k). Not in bf16 / fp16: rounding makes ties common, which torch.topk
 # would have to break again.
