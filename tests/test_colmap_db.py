@@ -239,7 +239,7 @@ def _all_matches(database: Path) -> dict:
 
 
 def test_pairs_scored_in_batches_keep_what_each_pair_alone_keeps(scene, tmp_path, monkeypatch):
-    """MGNet scores a window's pairs in batches of similar size (the padding changes no decision)."""
+    """MGNet scores a window's pairs in batches of similar size; the padding changes no decision beyond rounding."""
     _, _, database = scene
     batches = []
     decide = colmap_db.MGNetMatcher.decide
