@@ -24,10 +24,13 @@ class CheckpointError(ValueError):
 
 def resolve_device(device: str | torch.device | None = None) -> torch.device:
     """`device`, or CUDA when available and else the CPU for None. A CUDA device that this
-    torch cannot use is an error naming it (instead of torch's assertion deep in a run)."""
+    torch cannot use is an error naming it (instead of torch's assertion deep in a run), and
+    so is MPS, which has no float64 for MGNet's eight-point solve."""
     if device is None:
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     device = torch.device(device)
+    if device.type == "mps":
+        raise ValueError("device 'mps' has no float64, which MGNet's eight-point solve needs: use 'cpu'.")
     if device.type == "cuda" and not torch.cuda.is_available():
         build = f"built with CUDA {torch.version.cuda}" if torch.version.cuda else "a CPU-only build"
         raise ValueError(f"device {str(device)!r} was asked for, but torch {torch.__version__} ({build}) sees no GPU.")

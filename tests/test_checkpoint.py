@@ -59,3 +59,5 @@ def test_a_cuda_device_without_a_gpu_is_named(monkeypatch):
         load_model(None, "cuda:1")
     assert next(load_model(None, "cpu").parameters()).device.type == "cpu"
     assert next(load_model(None).parameters()).device.type == "cpu"  # None: CUDA only when available
+    with pytest.raises(ValueError, match="device 'mps' has no float64"):
+        load_model(None, "mps")
