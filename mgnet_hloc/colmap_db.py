@@ -165,9 +165,9 @@ def kept_matches(model: torch.nn.Module, window: list) -> list[np.ndarray]:
             for _, d, _ in window
         ]
     prepared = [model.correspondences(d, None if g is None else torch.from_numpy(g).long()) for _, d, g in window]
-    device = prepared[0].corr.device.type
+    cap = BATCH_CORRESPONDENCES.get(prepared[0].corr.device.type, BATCH_CORRESPONDENCES["cpu"])
     kept = [None] * len(window)
-    for batch in size_batches([len(p.corr) for p in prepared], WINDOW_PAIRS, BATCH_CORRESPONDENCES.get(device, 2048)):
+    for batch in size_batches([len(p.corr) for p in prepared], WINDOW_PAIRS, cap):
         for i, decision in zip(batch, model.decide([prepared[i] for i in batch])):
             if window[i][2] is not None:  # the kept ones of the given index pairs (they may share a keypoint)
                 kept[i] = prepared[i].pairs[decision.keep].cpu().numpy()
